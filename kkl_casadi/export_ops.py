@@ -10,7 +10,9 @@ CasADi's C++ definitions (``casadi/core/calculus.hpp``), not Python's where they
 * ``FMIN``/``FMAX`` are C ``fmin``/``fmax`` (a NaN operand is ignored) = ``torch.fmin/fmax``;
 * comparisons and logic return 0.0/1.0 in the working dtype; ``AND``/``OR``/``NOT`` test
   ``!= 0``; ``IF_ELSE_ZERO(c, x)`` is ``c != 0 ? x : 0``;
-* ``SIGN`` is −1, 0, +1 (and NaN for NaN) = ``torch.sign``.
+* ``SIGN`` is −1, ±0 (the zero itself), +1, NaN for NaN;
+* ``ERFINV``: CasADi's own numeric erfinv is an approximation accurate to about 1e-6 relative; the
+  export uses ``torch.erfinv``, exact to rounding (checked against ``scipy.special.erfinv``).
 
 Templates reference these names from the generated function's namespace: ``torch``, ``_dt``
 (working dtype), ``_zero`` (0-d zero tensor of that dtype/device), ``_remainder``.
@@ -71,7 +73,7 @@ _op("ERF", 1, "torch.erf({0})")
 _op("ERFINV", 1, "torch.erfinv({0})")
 # non-smooth
 _op("FABS", 1, "torch.abs({0})")
-_op("SIGN", 1, "torch.sign({0})")
+_op("SIGN", 1, "torch.copysign(torch.sign({0}), {0})")  # sign(-0.0) = -0.0 as CasADi
 _op("COPYSIGN", 2, "torch.copysign({0}, {1})")
 _op("FLOOR", 1, "torch.floor({0})")
 _op("CEIL", 1, "torch.ceil({0})")
@@ -127,5 +129,5 @@ def remainder(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
                       torch.where(ar < three_half, r - s * ay, r - 2.0 * s * ay))
     # exact value (a - a == 0 exactly), CasADi's derivatives: those of x - n y, n held constant
     n = ((x - val) / y).detach().round()
-    smooth = x - n * y
+    smooth = x - torch.where(n != 0, n * y, 0.0)   # 0·inf must not poison remainder(x, inf)
     return val.detach() + (smooth - smooth.detach())

@@ -59,10 +59,9 @@ def square(M, name: str, n: int | None = None) -> np.ndarray:
 
 def weight(M, name: str, n: int) -> np.ndarray:
     """A weight matrix: scalar ``q`` means ``q I_n``; otherwise square ``n x n``."""
-    arr = np.asarray(M, dtype=np.float64) if np.isscalar(M) or np.ndim(M) == 0 else M
-    if np.ndim(arr) == 0:
-        arr = float(arr) * np.eye(n)
-    return square(arr, name, n)
+    if isinstance(M, (int, float, np.integer, np.floating)):
+        M = float(M) * np.eye(n)
+    return square(M, name, n)
 
 
 def symmetrized(M: np.ndarray, name: str, rtol: float = SYMMETRY_RTOL) -> np.ndarray:

@@ -81,3 +81,10 @@ __all__ = [
     "IllConditionedError", "NotHurwitzError", "NotControllableError", "NotEquilibriumError",
     "SystemFileError",
 ]
+
+
+class InconsistentObserverError(LinearCheckError):
+    """(F, G, T, tau) is not a KKL observer of (A, C): FT != TA - GC or tau T != I."""
+
+
+__all__ += ["InconsistentObserverError"]

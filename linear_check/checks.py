@@ -1,0 +1,412 @@
+r"""The linear check: every closed-form identity of the paper's Appendix A, verified.
+
+:func:`check` solves the filter ARE of ``(A, C, Q, R)``, forms the information matrix and the
+optimal gain, builds (or takes) a linear KKL observer ``z' = F z + G y, xhat = tau z`` and
+reports each identity as ``{value, tol, passed}``:
+
+==============================  ==========================================================
+check                           quantity (relative unless stated)
+==============================  ==========================================================
+``filter_are_residual``         :math:`AS + SA^\top + Q - SC^\top R^{-1}CS`
+``info_are_residual``           :math:`PA + A^\top P + PQP - C^\top R^{-1}C` (eq:PDRE, L_fP=0)
+``S_control_vs_scipy``          python-control ``lqe`` vs ``scipy solve_continuous_are``
+``S_control_vs_hamiltonian``    vs the ordered-Schur Hamiltonian solution
+``K_control_vs_scipy``          the two optimal gains
+``K_equals_Pinv_Ct_Rinv``       :math:`K_{opt} = P^{-1}C^\top R^{-1}` with :math:`P = S^{-1}`
+``closed_loop_hurwitz``         spectral abscissa of :math:`A - K_{opt}C` (must be < 0)
+``lyapunov_identity``           :math:`(A-KC)^\top P + P(A-KC) + PQP + C^\top R^{-1}C`
+``sylvester_residual``          :math:`TA - FT - GC`
+``T_recovered``                 T from ``control.lyap(F, -A, G C)`` vs the T used
+``T_control_vs_scipy``          the same from ``scipy.linalg.solve_sylvester``
+``left_inverse``                :math:`\|\tau T - I\|` (absolute)
+``psi_equals_K_opt``            :math:`\Psi = \tau G` vs :math:`K_{opt}` (local optimality)
+``F_T_equals_T_A_KC``           :math:`FT - T(A - K_{opt}C)` (proves the spectral inclusion)
+``spectrum_F_contains_A_KC``    :math:`\sigma(A - K_{opt}C) \subseteq \sigma(F)` (equal if nz=nx)
+``F_hurwitz``                   spectral abscissa of F (must be < 0)
+``covariance_equals_S``         :math:`\tau\Sigma_e\tau^\top` vs S
+``kalman_optimality``           :math:`\lambda_{min}(\tau\Sigma_e\tau^\top - S)/\|S\|\ge -tol`
+==============================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+from scipy.optimize import linear_sum_assignment
+
+from . import _validate as V
+from .covariance import kkl_error_covariance, observer_error_covariance
+from .errors import (LinearCheckError, NotControllableError, NotEquilibriumError, ShapeError,
+                     SystemFileError)
+from .latent import (left_inverse, lifted_observer, transversal_injection, transversal_leak)
+from .riccati import (filter_are_residual, info_are_residual, lyapunov_identity_residual,
+                      solve_filter_are, solve_filter_are_hamiltonian, solve_filter_are_scipy)
+from .sylvester import (check_conditioning, controllability_rank, intertwiner,
+                        random_well_conditioned, solve_kkl_sylvester, spectral_separation,
+                        sylvester_residual)
+
+#: default relative tolerance of residual checks (scaled by condition numbers, see `check`).
+RTOL = 1e-9
+
+
+@dataclass
+class Check:
+    """One verified identity: ``passed = value <= tol`` (or ``value < tol`` for strict)."""
+
+    value: float
+    tol: float
+    passed: bool
+
+    def to_dict(self) -> dict:
+        return {"value": float(self.value), "tol": float(self.tol), "passed": bool(self.passed)}
+
+
+def _le(value: float, tol: float) -> Check:
+    return Check(float(value), float(tol), bool(np.isfinite(value) and value <= tol))
+
+
+def _lt(value: float, tol: float) -> Check:
+    return Check(float(value), float(tol), bool(np.isfinite(value) and value < tol))
+
+
+def _rel_diff(X: np.ndarray, Y: np.ndarray) -> float:
+    return V.rel(np.linalg.norm(X - Y), max(np.linalg.norm(X), np.linalg.norm(Y)))
+
+
+def sylvester_operator_separation(F: np.ndarray, A: np.ndarray, max_size: int = 1600) -> float:
+    r"""Relative separation :math:`\sigma_{min}(L)/\|L\|_2` of the Sylvester operator
+    :math:`L(T) = FT - TA`, i.e. :math:`L = I\otimes F - A^\top\otimes I` on ``vec(T)``: the
+    inverse condition number of the Sylvester equation (1/cond bounds the relative error of T
+    per unit relative residual). Above ``max_size`` unknowns the eigenvalue separation is
+    used instead (cheaper, optimistic for non-normal matrices)."""
+    nz, nx = F.shape[0], A.shape[0]
+    if nz * nx > max_size:
+        return max(spectral_separation(F, A), 1e-300)
+    L = np.kron(np.eye(nx), F) - np.kron(A.T, np.eye(nz))
+    s = np.linalg.svd(L, compute_uv=False)
+    return max(float(s[-1] / s[0]), 1e-300)
+
+
+def eigenvalue_condition(M: np.ndarray) -> float:
+    """Largest eigenvalue condition number ``1 / |y_i^H x_i|`` (unit left / right eigenvectors);
+    ``inf`` for a defective matrix."""
+    _, vl, vr = sla.eig(M, left=True, right=True)
+    d = np.abs(np.sum(vl.conj() * vr, axis=0))
+    return float(np.max(1.0 / np.maximum(d, 1e-300)))
+
+
+def spectrum_inclusion_error(sub: np.ndarray, full: np.ndarray) -> float:
+    """Max distance of an optimal one-to-one matching of eigenvalues of ``sub`` into those of
+    ``full`` (Hungarian assignment), divided by ``max(1, max |eig|)``."""
+    a, b = np.linalg.eigvals(sub), np.linalg.eigvals(full)
+    D = np.abs(a[:, None] - b[None, :])
+    r, c = linear_sum_assignment(D)
+    return float(D[r, c].max()) / max(1.0, float(np.max(np.abs(b))))
+
+
+@dataclass
+class LinearCheckResult:
+    """Result of :func:`check`. ``K`` is ``K_opt``; ``Sigma`` is the observer's error
+    covariance :math:`\\tau\\Sigma_e\\tau^\\top`; ``mode`` is ``'matched'`` (constructed with
+    :math:`\\Psi = K_{opt}`) or ``'heuristic'`` (user / default (F, G), Psi from Sylvester)."""
+
+    A: np.ndarray
+    C: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    S: np.ndarray
+    P: np.ndarray
+    K: np.ndarray
+    poles: np.ndarray
+    T: np.ndarray
+    tau: np.ndarray
+    F: np.ndarray
+    G: np.ndarray
+    Psi: np.ndarray
+    Sigma: np.ndarray
+    mode: str
+    checks: dict[str, Check]
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def K_opt(self) -> np.ndarray:
+        return self.K
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks.values())
+
+    @property
+    def failed(self) -> list[str]:
+        return [k for k, c in self.checks.items() if not c.passed]
+
+    def to_dict(self) -> dict:
+        """JSON-able dict with the keys of DESIGN.md (S, P, K, T, F, G, checks, passed) and
+        extras (tau, Psi, Sigma, poles as [re, im] pairs, mode, diagnostics)."""
+        def m(X):
+            return np.asarray(X, dtype=float).tolist()
+        return {
+            "S": m(self.S), "P": m(self.P), "K": m(self.K), "T": m(self.T), "F": m(self.F),
+            "G": m(self.G),
+            "checks": {k: c.to_dict() for k, c in self.checks.items()},
+            "passed": self.passed,
+            "tau": m(self.tau), "Psi": m(self.Psi), "Sigma": m(self.Sigma),
+            "poles": [[float(p.real), float(p.imag)] for p in self.poles],
+            "mode": self.mode,
+            "diagnostics": {k: (float(v) if isinstance(v, (float, np.floating)) else v)
+                            for k, v in self.diagnostics.items()},
+        }
+
+    def report(self) -> str:
+        """Human-readable multi-line report."""
+        nx, nz = self.A.shape[0], self.F.shape[0]
+        np_opts = dict(precision=6, suppress_small=True, max_line_width=100)
+        lines = [f"linear check: nx = {nx}, ny = {self.C.shape[0]}, nz = {nz}, "
+                 f"observer = {self.mode}", ""]
+        for name, X in [("S (filter covariance)", self.S), ("P = S^-1 (information)", self.P),
+                        ("K_opt = P^-1 C^T R^-1", self.K), ("T", self.T), ("F", self.F),
+                        ("G", self.G)]:
+            lines.append(f"{name}:")
+            lines.append("  " + np.array2string(np.asarray(X), **np_opts).replace("\n", "\n  "))
+        lines.append("poles of A - K_opt C: " + ", ".join(
+            f"{p.real:.6g}{p.imag:+.6g}j" for p in self.poles))
+        lines.append("")
+        w = max(len(k) for k in self.checks)
+        for k, c in self.checks.items():
+            lines.append(f"  [{'PASS' if c.passed else 'FAIL'}] {k:<{w}}  "
+                         f"value = {c.value:.3e}   tol = {c.tol:.1e}")
+        if self.diagnostics:
+            lines.append("")
+            lines.append("diagnostics:")
+            for k, v in self.diagnostics.items():
+                lines.append(f"  {k} = {v:.6g}" if isinstance(v, (float, int, np.floating))
+                             else f"  {k} = {v}")
+        lines.append("")
+        lines.append("ALL CHECKS PASSED" if self.passed
+                     else f"FAILED: {', '.join(self.failed)}")
+        return "\n".join(lines)
+
+
+def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None,
+          seed: int = 0, rtol: float = RTOL) -> LinearCheckResult:
+    r"""Solve the linear problem of Appendix A and verify every identity.
+
+    Parameters
+    ----------
+    A : (nx, nx), C : (ny, nx), Q : (nx, nx) or float, R : (ny, ny) or float
+        Plant and weights (a scalar weight q means q I).
+    T : (nz, nx) array_like, optional
+        Immersion of the matched observer (nz >= nx; nz > nx uses
+        :func:`linear_check.latent.lifted_observer` with :math:`\tau = T^+`). Default: a seeded
+        random well-conditioned ``nz x nx`` matrix (nz = ``nz`` or nx).
+    F : (nz, nz) array_like, optional
+        Latent dynamics to test instead. With ``G`` given, T solves the Sylvester equation and
+        the observer is evaluated as is (``'heuristic'``); without ``G``, if
+        :math:`\sigma(A-K_{opt}C)\subseteq\sigma(F)` a T with :math:`FT = T(A - K_{opt}C)` and
+        ``G = T K_opt`` is constructed (``'matched'``), else a seeded controllable G is used.
+    G : (nz, ny) array_like, optional
+    tau : (nx, nz) array_like, optional
+        Left inverse of T (default ``pinv(T)``).
+    nz : int, optional
+        Latent dimension of the default random T.
+    seed : int
+        Seed of the random T / G.
+    rtol : float
+        Base relative tolerance. Tolerances of quantities that go through an inverse are
+        multiplied by the relevant condition number (cond S for P, cond T for the observer,
+        1/separation for the Sylvester solution), printed with each check.
+
+    Returns
+    -------
+    LinearCheckResult
+
+    Raises
+    ------
+    LinearCheckError
+        Any subclass, on bad input or an unsolvable problem (see :mod:`linear_check.errors`).
+    """
+    A, C, Q, R = V.plant(A, C, Q, R)
+    nx, ny = A.shape[0], C.shape[0]
+    are = solve_filter_are(A, C, Q, R)
+    S, P, K = are.S, are.P, are.K_opt
+    S_sc, K_sc = solve_filter_are_scipy(A, C, Q, R)
+    S_h, _ = solve_filter_are_hamiltonian(A, C, Q, R)
+    cond_S = float(np.linalg.cond(S))
+    Acl = A - K @ C
+    ck: dict[str, Check] = {}
+    ck["filter_are_residual"] = _le(filter_are_residual(A, C, Q, R, S), rtol)
+    ck["info_are_residual"] = _le(info_are_residual(A, C, Q, R, P), rtol * cond_S)
+    ck["S_control_vs_scipy"] = _le(_rel_diff(S, S_sc), 10 * rtol)
+    ck["S_control_vs_hamiltonian"] = _le(_rel_diff(S, S_h), 10 * rtol * cond_S)
+    ck["K_control_vs_scipy"] = _le(_rel_diff(K, K_sc), 10 * rtol)
+    ck["K_equals_Pinv_Ct_Rinv"] = _le(_rel_diff(np.linalg.solve(P, C.T @ np.linalg.inv(R)), K),
+                                      rtol * cond_S)
+    ck["closed_loop_hurwitz"] = _lt(float(np.max(np.linalg.eigvals(Acl).real)), 0.0)
+    ck["lyapunov_identity"] = _le(lyapunov_identity_residual(A, C, Q, R, P, K), rtol * cond_S)
+
+    # ---- the observer -------------------------------------------------------------------
+    diag: dict[str, Any] = {"cond_S": cond_S}
+    if F is None:
+        if G is not None:
+            raise ShapeError("G was given without F; give both (a heuristic observer to "
+                             "evaluate) or neither (a matched observer is constructed)")
+        if T is None:
+            T = random_well_conditioned(nx if nz is None else int(nz), nx, seed=seed)
+        obs = lifted_observer(A, C, K, T, tau)
+        F, G, T, tau = obs.F, obs.G, obs.T, obs.tau
+        mode = "matched"
+    else:
+        F = V.square(F, "F")
+        nzF = F.shape[0]
+        if nzF < nx:
+            raise ShapeError(f"F must be nz x nz with nz >= nx = {nx}, got {F.shape}")
+        if T is not None:
+            raise ShapeError("give T or F, not both: T is solved from (F, G)")
+        if G is None and spectrum_inclusion_error(Acl, F) <= 1e-8:
+            T = intertwiner(F, Acl, seed=seed)
+            G = T @ K
+            mode = "matched"
+        else:
+            if G is None:
+                G = np.random.default_rng(seed).standard_normal((nzF, ny))
+            G = V.as_matrix(G, "G", shape=(nzF, ny))
+            if controllability_rank(F, G) < nzF:
+                raise NotControllableError("(F, G) is not controllable: some latent mode "
+                                           "receives no output injection; change G")
+            T = solve_kkl_sylvester(F, G, A, C)
+            mode = "heuristic"
+        T = np.asarray(T, float)
+        tau = left_inverse(T) if tau is None else V.as_matrix(tau, "tau", shape=(nx, nzF))
+    cond_T = check_conditioning(T)
+    sep = spectral_separation(F, A)
+    sep_op = sylvester_operator_separation(F, A)
+    kappa_eig = eigenvalue_condition(Acl)
+    kappa_F = float(np.linalg.norm(F, 2) / max(abs(np.max(np.linalg.eigvals(F).real)), 1e-300))
+    T_rec = solve_kkl_sylvester(F, G, A, C, method="control")
+    T_sc = solve_kkl_sylvester(F, G, A, C, method="scipy")
+    tol_T = rtol * cond_T
+    ck["sylvester_residual"] = _le(sylvester_residual(T, F, G, A, C), tol_T)
+    ck["T_recovered"] = _le(_rel_diff(T_rec, T), 10 * tol_T / sep_op)
+    ck["T_control_vs_scipy"] = _le(_rel_diff(T_rec, T_sc), 10 * tol_T / sep_op)
+    ck["left_inverse"] = _le(float(np.linalg.norm(tau @ T - np.eye(nx))), tol_T)
+    Psi = tau @ G
+    ck["psi_equals_K_opt"] = _le(_rel_diff(Psi, K), 10 * tol_T)
+    inter = [F @ T, -T @ Acl]
+    ck["F_T_equals_T_A_KC"] = _le(V.rel(np.linalg.norm(sum(inter)),
+                                        sum(np.linalg.norm(x) for x in inter)), tol_T)
+    ck["spectrum_F_contains_A_KC"] = _le(spectrum_inclusion_error(Acl, F),
+                                         10 * tol_T * kappa_eig)
+    ck["F_hurwitz"] = _lt(float(np.max(np.linalg.eigvals(F).real)), 0.0)
+    Sigma = np.full((nx, nx), np.nan)
+    tol_cov = 10 * tol_T ** 2 / rtol * kappa_F
+    if ck["F_hurwitz"].passed:
+        Sigma = kkl_error_covariance(F, G, T, tau, A, C, Q, R)
+        gap = np.linalg.eigvalsh(Sigma - S)[0] / np.linalg.norm(S, 2)
+        ck["covariance_equals_S"] = _le(_rel_diff(Sigma, S), tol_cov)
+        ck["kalman_optimality"] = _le(-gap, tol_cov)
+        diag["trace_ratio_Sigma_over_S"] = float(np.trace(Sigma) / np.trace(S))
+    else:
+        ck["covariance_equals_S"] = Check(float("nan"), tol_cov, False)
+    diag.update({"sylvester_operator_separation": sep_op, "eigenvalue_condition_A_KC": kappa_eig,
+                 "kappa_F": kappa_F})
+    diag.update({"cond_T": cond_T, "sylvester_separation": sep,
+                 "psi_error_norm": float(np.linalg.norm(Psi - K, 2)),
+                 "transversal_injection": transversal_injection(G, T, tau),
+                 "transversal_leak": transversal_leak(F, T, tau)})
+    try:
+        Sig_psi = observer_error_covariance(A, C, Q, R, Psi)
+        diag["trace_ratio_SigmaPsi_over_S"] = float(np.trace(Sig_psi) / np.trace(S))
+    except LinearCheckError as exc:
+        diag["trace_ratio_SigmaPsi_over_S"] = f"n/a ({exc.__class__.__name__})"
+    return LinearCheckResult(A, C, Q, R, S, P, K, are.poles, T, tau, F, G, Psi, Sigma, mode,
+                             ck, diag)
+
+
+def linearize_and_check(system, x_eq, Q, R, *, f_tol: float = 1e-8, **kwargs
+                        ) -> LinearCheckResult:
+    r"""Linear check of a :class:`kkl_casadi.SymbolicSystem` at an equilibrium.
+
+    At :math:`f(x_{eq}) = 0` the Lie-derivative term of eq:PDRE vanishes for a constant
+    field, so a correct :math:`\hat P^{-1}(x_{eq})` must equal the ARE covariance
+    :math:`S` of the linearization :math:`(A_0, C_0) =` ``system.linearize(x_eq)``.
+
+    Parameters
+    ----------
+    system : SymbolicSystem
+        Needs ``nx``, ``f`` (casadi Function of x) and ``linearize(x) -> (A0, C0)``.
+    x_eq : (nx,) array_like
+    Q, R : weights as in :func:`check`.
+    f_tol : float
+        Largest accepted ``|f(x_eq)|_2 / max(1, |x_eq|_2)``.
+    **kwargs
+        Passed to :func:`check` (T, nz, seed, ...).
+
+    Returns
+    -------
+    LinearCheckResult
+        ``S`` is the oracle for :math:`\hat P^{-1}(x_{eq})`, ``K`` the optimal gain there;
+        ``diagnostics`` holds ``x_eq`` and ``f_norm``.
+
+    Raises
+    ------
+    NotEquilibriumError
+        ``f(x_eq)`` is not zero.
+    NotDetectableError, InformationMatrixSingularError, ...
+        As :func:`check` (e.g. the reverse Duffing at 0 is not detectable).
+    """
+    x_eq = np.asarray(x_eq, dtype=np.float64).reshape(-1)
+    nx = int(system.nx)
+    if x_eq.shape != (nx,) or not np.all(np.isfinite(x_eq)):
+        raise ShapeError(f"x_eq must be a finite vector of length {nx}, got {x_eq!r}")
+    fx = np.asarray(system.f(x_eq), dtype=np.float64).reshape(-1)
+    f_norm = float(np.linalg.norm(fx))
+    if f_norm > f_tol * max(1.0, float(np.linalg.norm(x_eq))):
+        raise NotEquilibriumError(
+            f"x_eq = {x_eq.tolist()} is not an equilibrium of {getattr(system, 'name', '?')}: "
+            f"|f(x_eq)| = {f_norm:.3e} > {f_tol:.0e}; use system.equilibria()")
+    A0, C0 = system.linearize(x_eq)
+    res = check(np.asarray(A0, float), np.asarray(C0, float), Q, R, **kwargs)
+    res.diagnostics["x_eq"] = x_eq.tolist()
+    res.diagnostics["f_norm"] = f_norm
+    return res
+
+
+_KEYS = {"A", "C", "Q", "R", "T", "F", "G", "tau", "nz", "seed", "name", "description"}
+
+
+def load_system(path) -> dict:
+    """Read a SYSTEM.json (keys A, C, Q, R; optional T, F, G, tau, nz, seed, name,
+    description) into a dict of keyword arguments for :func:`check`.
+
+    Raises
+    ------
+    SystemFileError
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise SystemFileError(f"no such SYSTEM.json file: {path}") from exc
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SystemFileError(f"{path} is not readable JSON: {exc}") from exc
+    if not isinstance(data, dict):
+        raise SystemFileError(f"{path} must hold a JSON object with keys A, C, Q, R")
+    missing = [k for k in ("A", "C", "Q", "R") if k not in data]
+    if missing:
+        raise SystemFileError(f"{path} lacks the key(s) {missing} (need A, C, Q, R)")
+    unknown = sorted(set(data) - _KEYS)
+    if unknown:
+        raise SystemFileError(f"{path} has unknown key(s) {unknown}; allowed: {sorted(_KEYS)}")
+    if "T" in data and "F" in data:
+        raise SystemFileError(f"{path}: give T or F, not both")
+    kw = {k: data[k] for k in ("A", "C", "Q", "R", "T", "F", "G", "tau") if k in data}
+    if "nz" in data:
+        kw["nz"] = int(data["nz"])
+    if "seed" in data:
+        kw["seed"] = int(data["seed"])
+    return kw

@@ -1,0 +1,115 @@
+"""Stage-1 benchmark: residual, λ_min, equilibrium error, interior error vs characteristics, time.
+
+Run (one heavy job at a time on shared machines)::
+
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage1.py --preset quick
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage1.py --preset quick --seeds 0 1 2
+
+For VdP and reverse Duffing at R = 1 and R = 1e-2 (Q = I), plus 2- and 3-state linear plants
+(where the exact P⁻¹ is the constant Kalman covariance S), it trains ``P̂⁻¹`` and prints
+
+* ``res_rel`` = mean ‖ϱ‖_F² / ‖Q‖_F² on the validation set (eq:P_residual),
+* ``lmin`` = λ_min(P̂⁻¹) over a 201×201 grid of the domain,
+* ``eq_err`` = ‖P̂⁻¹(x_eq) − S‖_F / ‖S‖_F (``n/a`` where the linearization is not detectable),
+* ``int_max`` = max relative Frobenius error against the characteristics oracle at interior
+  points (VdP: inside the limit cycle; linear plants: against S on a grid of the domain),
+* training seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from kkl_casadi import systems
+from kkl_casadi.characteristics import compare_to_characteristics
+from kkl_casadi.info import train_info
+
+VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
+                       [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])
+
+
+def _linear_err(model, sys_, Q, R, n=21):
+    A0, C0 = sys_.linearize(np.zeros(sys_.nx))
+    S = scipy.linalg.solve_continuous_are(A0.T, C0.T, Q, np.atleast_2d(R))
+    lo, hi = sys_.domain
+    axes = [np.linspace(a, b, n if sys_.nx == 2 else 9) for a, b in zip(lo, hi)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, sys_.nx)
+    with torch.no_grad():
+        P = model(torch.as_tensor(pts)).numpy()
+    return float((np.linalg.norm(P - S, axis=(1, 2)) / np.linalg.norm(S)).max())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--only", nargs="*", default=None,
+                    help="subset of: vdp duffing lin2 lin3")
+    ap.add_argument("--R", type=float, nargs="+", default=[1.0, 1e-2])
+    ap.add_argument("--json", default=None, help="also write all rows to this JSON file")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    cases = {
+        "vdp": systems.van_der_pol(),
+        "duffing": systems.reverse_duffing(),
+        "lin2": systems.linear(np.array([[0.3, 1.0], [-1.0, 0.2]]), np.array([[1.0, 0.0]]),
+                               domain=([-2.0, -2.0], [2.0, 2.0])),
+        "lin3": systems.linear(np.array([[0.1, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, -2.0, 0.2]]),
+                               np.array([[1.0, 0.0, 0.0]])),
+    }
+    rows = []
+    print(f"{'system':8s} {'R':>6s} {'seed':>4s} {'res_rel':>9s} {'lmin':>9s} {'eq_err':>9s} "
+          f"{'int_max':>9s} {'time_s':>7s}")
+    for name, sys_ in cases.items():
+        if args.only and name not in args.only:
+            continue
+        Rs = args.R if name in ("vdp", "duffing") else [args.R[0]]
+        for R in Rs:
+            Q = np.eye(sys_.nx)
+            for seed in args.seeds:
+                t0 = time.perf_counter()
+                model, met = train_info(sys_, Q, R, preset=args.preset, seed=seed,
+                                        progress=False)
+                wall = time.perf_counter() - t0
+                if name == "vdp":
+                    cmp = compare_to_characteristics(model, sys_, VDP_POINTS, Q, R)
+                    interior = cmp["max_rel_err"]
+                elif name.startswith("lin"):
+                    interior = _linear_err(model, sys_, Q, R)
+                else:
+                    interior = None
+                eq = met["equilibrium_are_rel_err"]
+                row = {"system": name, "R": R, "seed": seed, "preset": args.preset,
+                       "pdre_residual_rel": met["pdre_residual_rel"],
+                       "lambda_min_pinv": met["lambda_min_pinv"],
+                       "equilibrium_are_rel_err": eq, "interior_max_rel_err": interior,
+                       "train_seconds": met["train_seconds"], "wall_seconds": wall,
+                       "epochs_run": met["epochs_run"]}
+                if name == "duffing":
+                    rec = met["equilibria"][0]
+                    row["pinv_eigs_at_0"] = rec["pinv_eigs_at_eq"]
+                    row["near_0"] = rec["near_box_0.05"]
+                rows.append(row)
+                print(f"{name:8s} {R:6.0e} {seed:4d} {met['pdre_residual_rel']:9.2e} "
+                      f"{met['lambda_min_pinv']:9.2e} "
+                      f"{'n/a' if eq is None else format(eq, '9.2e'):>9s} "
+                      f"{'n/a' if interior is None else format(interior, '9.2e'):>9s} "
+                      f"{met['train_seconds']:7.1f}", flush=True)
+                if name == "duffing":
+                    print(f"{'':8s} P_inv(0) eigenvalues {np.round(rec['pinv_eigs_at_eq'], 3)}; "
+                          f"near 0 (box 5%): lambda_max {row['near_0']['lambda_max_pinv']:.3g}, "
+                          f"residual {row['near_0']['residual_mse']:.3g}", flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,726 @@
+"""Stage 1: learn the inverse information matrix ``P̂⁻¹(x; θ_P)`` from the inverse PDRE.
+
+The locally optimal gain of the paper is ``Ψ_opt(x) = P(x)⁻¹ C(x)ᵀ R⁻¹ C(x)`` where ``P`` solves
+eq:PDRE.  Multiplying eq:PDRE left and right by ``P⁻¹`` gives the residual eq:P_residual
+
+.. math::  ϱ(x) = -L_f \\hat P^{-1} + \\hat P^{-1} A^T + A \\hat P^{-1}
+                 - \\hat P^{-1} C^T R^{-1} C \\hat P^{-1} + Q ,
+
+which stage 1 drives to zero in the mean-square sense over samples of the domain
+(eq:dataset, eq:optimization_P).
+
+Robust equilibrium handling.  The PDRE is hyperbolic; its characteristics are the trajectories
+of ``f``.  Where all of them come out of an equilibrium (inside the Van der Pol limit cycle),
+``P⁻¹`` is fixed by its value there, which a uniform least-squares residual pins down only
+weakly.  At an equilibrium with a detectable linearization the PDRE reduces to the ARE, so this
+module (i) initialises the network at the ARE solution ``S`` of the first such equilibrium
+(:class:`InfoInvNet` is parametrised around a reference matrix) and (ii) adds the penalty
+``w_eq · ‖P̂⁻¹(x_eq) − S‖_F² / ‖S‖_F²`` for every detectable equilibrium.  Non-detectable
+equilibria (reverse Duffing at 0: the exact ``P⁻¹`` is unbounded there) get no ARE term; they
+are reported with a note and with the behaviour of ``P̂⁻¹`` next to them.
+
+Public API: :class:`InfoInvNet`, :func:`pdre_residual`, :func:`train_info`,
+:func:`load_info_inv`, :func:`stage1_metrics`, :data:`PRESETS`.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._io import atomic_write_json, load_checkpoint, save_checkpoint
+from .characteristics import check_weights, detectable_equilibria
+from .errors import CheckpointError, ConfigError, DataError
+
+log = logging.getLogger(__name__)
+Tensor = torch.Tensor
+
+__all__ = ["InfoInvNet", "pdre_residual", "train_info", "load_info_inv", "stage1_metrics",
+           "PRESETS", "CHECKPOINT_NAME", "METRICS_NAME", "KIND"]
+
+KIND = "info_inv"
+CHECKPOINT_NAME = "info_inv.pt"
+METRICS_NAME = "stage1.json"
+
+#: Training presets.  ``n_train``/``n_val``: uniform samples of the domain (eq:dataset);
+#: ``epochs``, ``batch``; cosine learning rate ``lr`` → ``lr_min`` over all iterations;
+#: ``patience``: early stopping on the validation loss (epochs); ``eq_weight``: weight of the
+#: ARE penalty at detectable equilibria; ``anchor``: hard constraint P̂⁻¹(x_eq) = S at the
+#: first detectable equilibrium (see :class:`InfoInvNet`); ``ref_are``: parametrise around that
+#: S; ``grow``: fraction of the iterations over which the sampled box grows from 10 % to 100 %
+#: about the equilibrium (curriculum that follows the characteristics outward); ``hidden``:
+#: MLP widths; ``dtype``: training dtype; ``grid``: points per axis for λ_min.
+_COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.5,
+               dtype="float64")
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
+                  patience=50, hidden=(32, 32), grid=41, ckpt_every=1),
+    "quick": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=150, batch=1000, patience=40,
+                  hidden=(64, 64, 64), grid=201, ckpt_every=5),
+    "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=400, batch=1000, patience=80,
+                  hidden=(64, 64, 64), grid=201, ckpt_every=5),
+}
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+# --------------------------------------------------------------------------------------------
+# network
+# --------------------------------------------------------------------------------------------
+def _as_domain(domain, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        lower, upper = (np.asarray(b, float).reshape(-1) for b in domain)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"domain must be a (lower, upper) pair, got {domain!r}") from exc
+    if lower.shape != (nx,) or upper.shape != (nx,):
+        raise DataError(f"domain bounds must have length {nx}, got {lower.shape}, {upper.shape}")
+    if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.all(upper > lower)):
+        raise DataError(f"domain must be finite with upper > lower, got {lower}, {upper}")
+    return lower, upper
+
+
+class InfoInvNet(nn.Module):
+    """``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``, symmetric positive definite by construction.
+
+    .. math::  \\hat P^{-1}(x) = M L(s) L(s)^T M^T + ε I, \\qquad s = (x - c) / w ,
+
+    where ``c``, ``w`` are the centre and half-widths of the domain box, ``L(s)`` is lower
+    triangular with the MLP's outputs below the diagonal and ``softplus(· + log(e − 1))`` on it
+    (so a zero output gives ``L = I``), ``M`` is the Cholesky factor of a fixed SPD reference
+    matrix (the ARE solution at an equilibrium, or ``I``) and ``ε > 0`` a floor.  For every
+    input and every parameter value ``λ_min(P̂⁻¹) ≥ ε`` (``L`` has a positive diagonal, so the
+    first term is positive definite too).
+
+    Parameters
+    ----------
+    nx : int
+        State dimension.
+    domain : (lower, upper)
+        The domain box; inputs are scaled to ``[-1, 1]^nx`` with it.
+    hidden : sequence of int
+        Hidden layer widths (tanh).
+    eps : float, optional
+        Eigenvalue floor; default ``1e-4 · λ_min(ref)``.
+    ref : array_like (nx, nx), optional
+        SPD reference matrix (default identity).
+    anchor : array_like (nx,), optional
+        Hard constraint: with an anchor ``x_a`` the MLP output is shifted by its value at
+        ``x_a`` (``raw(s) − raw(s_a)``) and ``M = chol(ref − εI)``, so that
+        ``P̂⁻¹(x_a) = ref`` exactly for every parameter value (used with ``ref = S`` at a
+        detectable equilibrium, where eq:PDRE reduces to the ARE).
+    """
+
+    def __init__(self, nx: int, domain, hidden: Sequence[int] = (64, 64, 64),
+                 eps: float | None = None, ref: Any = None, anchor: Any = None):
+        super().__init__()
+        if not isinstance(nx, (int, np.integer)) or nx < 1:
+            raise ConfigError(f"nx must be a positive integer, got {nx!r}")
+        nx = int(nx)
+        hidden = tuple(int(h) for h in hidden)
+        if not hidden or min(hidden) < 1:
+            raise ConfigError(f"hidden must be a non-empty sequence of positive widths: {hidden}")
+        lower, upper = _as_domain(domain, nx)
+        ref = np.eye(nx) if ref is None else np.asarray(ref, float)
+        if ref.shape != (nx, nx) or not np.all(np.isfinite(ref)) or \
+                np.max(np.abs(ref - ref.T)) > 1e-10 * max(1.0, np.abs(ref).max()):
+            raise ConfigError(f"ref must be a finite symmetric {nx}x{nx} matrix")
+        ref = 0.5 * (ref + ref.T)
+        lam = np.linalg.eigvalsh(ref)
+        if lam.min() <= 0:
+            raise ConfigError(f"ref must be positive definite (eigenvalues {lam.tolist()})")
+        if eps is None:
+            eps = 1e-4 * float(lam.min())
+        eps = float(eps)
+        if not (eps > 0 and math.isfinite(eps)):
+            raise ConfigError(f"eps must be a positive finite float, got {eps}")
+        if anchor is not None:
+            anchor = np.asarray(anchor, float).reshape(-1)
+            if anchor.shape != (nx,) or not np.all(np.isfinite(anchor)):
+                raise ConfigError(f"anchor must be a finite point of length {nx}, got {anchor}")
+            if eps >= lam.min():
+                raise ConfigError(f"eps={eps} must be below lambda_min(ref)={lam.min()} "
+                                  "when an anchor is used")
+            chol = np.linalg.cholesky(ref - eps * np.eye(nx))
+        else:
+            chol = np.linalg.cholesky(ref)
+        self.nx, self.hidden, self.eps = nx, hidden, eps
+        self._config = {"nx": nx, "domain": [lower.tolist(), upper.tolist()],
+                        "hidden": list(hidden), "eps": eps, "ref": ref.tolist(),
+                        "anchor": None if anchor is None else anchor.tolist()}
+        m = nx * (nx + 1) // 2
+        rows, cols = np.tril_indices(nx)
+        E = torch.zeros(m, nx * nx, dtype=torch.float64)
+        E[torch.arange(m), torch.as_tensor(rows * nx + cols)] = 1.0
+        self.register_buffer("_scatter", E)
+        self.register_buffer("_is_diag", torch.as_tensor(rows == cols))
+        self.register_buffer("_centre", torch.as_tensor(0.5 * (lower + upper)))
+        self.register_buffer("_half", torch.as_tensor(0.5 * (upper - lower)))
+        self.register_buffer("_ref_chol", torch.as_tensor(chol))
+        self._has_anchor = anchor is not None
+        self.register_buffer("_anchor_s", torch.as_tensor(
+            np.zeros(nx) if anchor is None else (anchor - 0.5 * (lower + upper))
+            / (0.5 * (upper - lower))))
+        self.register_buffer("_eye", torch.eye(nx, dtype=torch.float64))
+        layers: list[nn.Module] = []
+        width = nx
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.Tanh()]
+            width = h
+        last = nn.Linear(width, m)
+        self.mlp = nn.Sequential(*layers, last)
+        self.double()
+        self.reset_parameters()
+
+    _SP_SHIFT = math.log(math.e - 1.0)  # softplus(0 + shift) = 1
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """Xavier-uniform weights, zero biases, last layer scaled by 0.1 (P̂⁻¹ ≈ ref at init)."""
+        with torch.no_grad():
+            lin = [mod for mod in self.mlp if isinstance(mod, nn.Linear)]
+            for i, mod in enumerate(lin):
+                bound = math.sqrt(6.0 / (mod.in_features + mod.out_features))
+                w = torch.rand(mod.weight.shape, generator=generator, dtype=torch.float64)
+                mod.weight.copy_((2 * w - 1) * bound * (0.1 if i == len(lin) - 1 else 1.0))
+                mod.bias.zero_()
+
+    def config(self) -> dict:
+        """Constructor arguments (JSON-able) to rebuild this network."""
+        return copy.deepcopy(self._config)
+
+    def cholesky_factor(self, x: Tensor) -> Tensor:
+        """``M L(s)`` so that ``P̂⁻¹ = (M L)(M L)ᵀ + εI``; shape ``(..., nx, nx)``."""
+        if not isinstance(x, Tensor):
+            raise DataError(f"x must be a torch.Tensor, got {type(x).__name__}")
+        if x.shape[-1:] != (self.nx,):
+            raise DataError(f"x must have shape (..., {self.nx}), got {tuple(x.shape)}")
+        dt = self._half.dtype  # the module's dtype (buffers follow .to(dtype))
+        s = (x.to(dt) - self._centre) / self._half
+        raw = self.mlp(s)
+        if self._has_anchor:
+            raw = raw - self.mlp(self._anchor_s)
+        vals = torch.where(self._is_diag, nn.functional.softplus(raw + self._SP_SHIFT), raw)
+        L = (vals @ self._scatter).reshape(*x.shape[:-1], self.nx, self.nx)
+        return self._ref_chol @ L
+
+    def forward(self, x: Tensor) -> Tensor:
+        ML = self.cholesky_factor(x)
+        return ML @ ML.transpose(-1, -2) + self.eps * self._eye
+
+
+# --------------------------------------------------------------------------------------------
+# residual
+# --------------------------------------------------------------------------------------------
+def _as_matrix(M: Any, n: int, like: Tensor, name: str) -> Tensor:
+    if isinstance(M, Tensor):
+        M = M.detach().to(dtype=like.dtype, device=like.device)
+        if M.ndim == 0:
+            M = M * torch.eye(n, dtype=like.dtype, device=like.device)
+    else:
+        arr = np.asarray(M, dtype=float)
+        if arr.ndim == 0:
+            arr = float(arr) * np.eye(n)
+        M = torch.as_tensor(arr, dtype=like.dtype, device=like.device)
+    if M.shape != (n, n):
+        raise ConfigError(f"{name} must be a scalar or {n}x{n}, got shape {tuple(M.shape)}")
+    return M
+
+
+def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
+                  return_value: bool = False):
+    """Residual of the inverse PDRE, eq:P_residual, at states ``x``.
+
+    .. math::  ϱ(x) = -L_f \\hat P^{-1}(x) + \\hat P^{-1} A(x)^T + A(x) \\hat P^{-1}
+                     - \\hat P^{-1} C(x)^T R^{-1} C(x) \\hat P^{-1} + Q
+
+    ``L_f P̂⁻¹(x) = d/dt P̂⁻¹(x + t f(x))|_{t=0}`` is one forward-mode directional derivative
+    (``torch.func.jvp`` with tangent ``f(x)``), never a full Jacobian or finite difference.
+
+    Parameters
+    ----------
+    info_inv : callable
+        ``x (..., nx) -> (..., nx, nx)``; must act pointwise over leading dimensions.
+    system_torch : object
+        With callables ``f`` ``(..., nx)->(..., nx)``, ``A`` ``(..., nx)->(..., nx, nx)``,
+        ``C`` ``(..., nx)->(..., ny, nx)`` (``SymbolicSystem.to_torch()``).
+    x : Tensor ``(..., nx)``
+    Q : ``(nx, nx)`` or scalar;  R : ``(ny, ny)`` or scalar (not re-validated here: see
+        :func:`kkl_casadi.characteristics.check_weights`).
+    return_value : bool
+        Also return ``P̂⁻¹(x)``.
+
+    Returns
+    -------
+    rho : Tensor ``(..., nx, nx)`` (and ``P̂⁻¹(x)`` if ``return_value``).
+    """
+    if not isinstance(x, Tensor):
+        raise DataError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if not torch.all(torch.isfinite(x)):
+        raise DataError("x contains NaN or inf")
+    fx = system_torch.f(x)
+    Ax = system_torch.A(x)
+    Cx = system_torch.C(x)
+    nx = x.shape[-1]
+    if fx.shape != x.shape or Ax.shape[-2:] != (nx, nx):
+        raise DataError(f"system shapes do not match x {tuple(x.shape)}: f {tuple(fx.shape)}, "
+                        f"A {tuple(Ax.shape)}")
+    ny = Cx.shape[-2]
+    Qm = _as_matrix(Q, nx, x, "Q")
+    Rm = _as_matrix(R, ny, x, "R")
+    Pi, LfPi = torch.func.jvp(info_inv, (x,), (fx,))
+    CtRinvC = Cx.transpose(-1, -2) @ torch.linalg.solve(Rm, Cx)
+    PiAt = Pi @ Ax.transpose(-1, -2)
+    rho = -LfPi + PiAt + PiAt.transpose(-1, -2) - Pi @ CtRinvC @ Pi + Qm
+    return (rho, Pi) if return_value else rho
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+def _grid(lower: np.ndarray, upper: np.ndarray, per_dim: int) -> np.ndarray:
+    axes = [np.linspace(lo, hi, per_dim) for lo, hi in zip(lower, upper)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(lower))
+
+
+def _grid_size(nx: int, grid: int) -> int:
+    # same total budget as grid**2 points in 2-D
+    return max(3, int(round((grid ** 2) ** (1.0 / nx)))) if nx != 2 else grid
+
+
+def _check_system_on(system_torch, x: Tensor, what: str) -> None:
+    with torch.no_grad():
+        for name in ("f", "A", "C"):
+            val = getattr(system_torch, name)(x)
+            if not torch.all(torch.isfinite(val)):
+                bad = x[~torch.isfinite(val).reshape(x.shape[0], -1).all(-1)][:3]
+                raise DataError(f"{name}(x) is not finite on {what} (e.g. at "
+                                f"{bad.tolist()}): the domain must exclude singularities of the "
+                                "model; shrink it")
+            if val.abs().max() > 1e8:
+                raise DataError(f"{name}(x) reaches {val.abs().max().item():.3g} on {what}: f "
+                                "blows up in this domain; shrink it")
+
+
+def _batched(fn, x: Tensor, chunk: int = 8192) -> Tensor:
+    return torch.cat([fn(x[i:i + chunk]) for i in range(0, x.shape[0], chunk)])
+
+
+def _eq_record(e) -> dict:
+    return {"x": e.x.tolist(), "detectable": bool(e.detectable),
+            "S": None if e.S is None else e.S.tolist(), "note": e.note}
+
+
+# --------------------------------------------------------------------------------------------
+# metrics
+# --------------------------------------------------------------------------------------------
+def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | None = None,
+                   n_val: int = 10_000, grid: int = 201, seed: int = 0,
+                   equilibria: Sequence | None = None) -> dict:
+    """The DESIGN.md ``stage1`` block for a trained ``P̂⁻¹`` (float64 evaluation).
+
+    Returns
+    -------
+    dict
+        ``pdre_residual_mse`` = mean ``‖ϱ‖_F²`` (eq:P_residual) over ``x_val`` (default:
+        ``n_val`` fresh uniform samples from ``seed``); ``pdre_residual_rel`` = that divided by
+        ``‖Q‖_F²``; ``lambda_min_pinv``/``lambda_max_pinv`` over a ``grid``-per-axis grid of the
+        domain; ``equilibrium`` (the first equilibrium, closest to the domain centre, or None),
+        ``equilibrium_are_rel_err`` = ``‖P̂⁻¹(x_eq) − S‖_F/‖S‖_F`` or None with a reason in
+        ``equilibrium_note``; ``equilibria`` (all, with per-equilibrium errors or, for
+        non-detectable ones, ``P̂⁻¹(x_eq)``, its eigenvalues and the residual near it).
+    """
+    Qn, Rn = check_weights(Q, R, system.nx, system.ny)
+    st = system.to_torch()
+    model = copy.deepcopy(model).double().eval()
+    lower, upper = _as_domain(system.domain, system.nx)
+    lo, hi = torch.as_tensor(lower), torch.as_tensor(upper)
+    if x_val is None:
+        g = torch.Generator().manual_seed(int(seed) + 7919)
+        x_val = lo + (hi - lo) * torch.rand(n_val, system.nx, generator=g, dtype=torch.float64)
+    x_val = x_val.double()
+
+    def res_sq(xb):
+        return pdre_residual(model, st, xb, Qn, Rn).square().sum((-1, -2)).detach()
+
+    with torch.no_grad():
+        r2 = _batched(res_sq, x_val)
+        xg = torch.as_tensor(_grid(lower, upper, _grid_size(system.nx, grid)))
+        lam = _batched(lambda xb: torch.linalg.eigvalsh(model(xb)), xg)
+    qn = float(np.sum(Qn ** 2))
+    out: dict[str, Any] = {
+        "pdre_residual_mse": float(r2.mean()),
+        "pdre_residual_rel": float(r2.mean()) / qn if qn > 0 else None,
+        "pdre_residual_max": float(r2.max()),
+        "lambda_min_pinv": float(lam[:, 0].min()),
+        "lambda_max_pinv": float(lam[:, -1].max()),
+        "lambda_grid_points": int(xg.shape[0]),
+        "n_val": int(x_val.shape[0]),
+    }
+    eqs = detectable_equilibria(system, Qn, Rn, equilibria)
+    half = 0.5 * (upper - lower)
+    recs = []
+    for e in eqs:
+        rec = _eq_record(e)
+        with torch.no_grad():
+            P0 = model(torch.as_tensor(e.x)).numpy()
+        rec["pinv_at_eq"] = P0.tolist()
+        rec["pinv_eigs_at_eq"] = np.linalg.eigvalsh(P0).tolist()
+        if e.S is not None:
+            rec["are_rel_err"] = float(np.linalg.norm(P0 - e.S) / np.linalg.norm(e.S))
+        else:
+            # report how P̂⁻¹ behaves next to a non-detectable equilibrium instead of fitting it
+            g = torch.Generator().manual_seed(int(seed) + 104729)
+            for frac in (0.05, 0.2):
+                xb = torch.as_tensor(e.x) + torch.as_tensor(frac * half) * (
+                    2 * torch.rand(2000, system.nx, generator=g, dtype=torch.float64) - 1)
+                with torch.no_grad():
+                    rb = res_sq(xb)
+                    lb = torch.linalg.eigvalsh(model(xb))
+                rec[f"near_box_{frac}"] = {
+                    "residual_mse": float(rb.mean()),
+                    "lambda_max_pinv": float(lb[:, -1].max()),
+                    "lambda_min_pinv": float(lb[:, 0].min())}
+        recs.append(rec)
+    out["equilibria"] = recs
+    if recs:
+        first = recs[0]
+        out["equilibrium"] = first["x"]
+        out["equilibrium_are_rel_err"] = first.get("are_rel_err")
+        out["equilibrium_note"] = first["note"] or (
+            "P_inv(x_eq) compared with the stabilizing ARE solution S of the linearization")
+    else:
+        out["equilibrium"] = None
+        out["equilibrium_are_rel_err"] = None
+        out["equilibrium_note"] = "no equilibrium of the model lies in the domain"
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# training
+# --------------------------------------------------------------------------------------------
+def _resolve_preset(preset: str | Mapping, overrides: Mapping | None) -> dict:
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+        cfg = dict(PRESETS[preset], name=preset)
+    elif isinstance(preset, Mapping):
+        cfg = dict(PRESETS["quick"], name="custom")
+        cfg.update(preset)
+    else:
+        raise ConfigError(f"preset must be a name or a dict, got {preset!r}")
+    for k, v in (overrides or {}).items():
+        if k not in PRESETS["quick"]:
+            raise ConfigError(f"unknown training option {k!r}; known: {sorted(PRESETS['quick'])}")
+        cfg[k] = v
+    for k in ("n_train", "n_val", "epochs", "batch", "grid", "ckpt_every"):
+        if int(cfg[k]) < 1:
+            raise ConfigError(f"{k} must be >= 1, got {cfg[k]}")
+        cfg[k] = int(cfg[k])
+    if cfg["dtype"] not in _DTYPES:
+        raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg['dtype']!r}")
+    if not (cfg["lr"] > 0 and cfg["lr_min"] >= 0 and cfg["eq_weight"] >= 0):
+        raise ConfigError("lr must be > 0, lr_min and eq_weight >= 0")
+    cfg["hidden"] = [int(h) for h in cfg["hidden"]]
+    return cfg
+
+
+def _reference(eqs, system_torch, x: Tensor, Qn: np.ndarray, Rn: np.ndarray) -> np.ndarray:
+    """SPD reference for the network: S of the first detectable equilibrium, else a scalar
+    guess ``s·I`` from the scalar Riccati balance ``q = s² c²/r`` (``s = √(q/γ)``, γ the mean
+    of ``‖CᵀR⁻¹C‖``)."""
+    for e in eqs:
+        if e.S is not None:
+            return e.S
+    with torch.no_grad():
+        Cx = system_torch.C(x[:2048]).double()
+        G = Cx.transpose(-1, -2) @ torch.linalg.solve(torch.as_tensor(Rn), Cx)
+        gam = float(torch.linalg.matrix_norm(G, ord=2).mean())
+    q = float(np.linalg.norm(Qn, 2))
+    nx = Qn.shape[0]
+    s = math.sqrt(q / gam) if (q > 0 and gam > 0) else 1.0
+    return s * np.eye(nx)
+
+
+def _meta(system, Qn, Rn, cfg, seed, net_cfg) -> dict:
+    return {"system": getattr(system, "name", "?"),
+            "fingerprint": str(getattr(system, "fingerprint", "")),
+            "nx": int(system.nx), "ny": int(system.ny),
+            "Q": Qn.tolist(), "R": Rn.tolist(), "architecture": net_cfg,
+            "preset": cfg, "seed": int(seed)}
+
+
+def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "quick",
+               seed: int = 0, out: str | Path | None = None, device: str = "cpu",
+               dtype: torch.dtype | str | None = None, progress: bool = True,
+               resume: bool = True, equilibria: Sequence | None = None,
+               overrides: Mapping | None = None, stop_after: int | None = None
+               ) -> tuple[InfoInvNet, dict]:
+    """Train ``P̂⁻¹(x; θ_P)`` by minimising eq:optimization_P (+ the ARE penalty).
+
+    Loss per mini-batch ``B``:
+
+    .. math::  \\frac{1}{|B| \\|Q\\|_F^2} \\sum_{x \\in B} \\|ϱ(x)\\|_F^2
+               + w_{eq} \\sum_{x_e} \\frac{\\|\\hat P^{-1}(x_e) - S_e\\|_F^2}{\\|S_e\\|_F^2}
+
+    over ``n_train`` uniform samples of ``system.domain`` (eq:dataset), Adam, cosine learning
+    rate per iteration, early stopping on a fresh validation set (best weights kept).
+
+    Parameters
+    ----------
+    system : SymbolicSystem
+    Q, R : weights (Q ⪰ 0, R ≻ 0; scalars mean multiples of I).
+    preset : "smoke" | "quick" | "paper" | dict
+        See :data:`PRESETS`; a dict updates "quick".
+    seed : int
+        Seeds data, initialisation and shuffling (same seed → same numbers on CPU).
+    out : path, optional
+        Directory for ``info_inv.pt`` (checkpoint, kind "info_inv") and ``stage1.json``.
+    device : str
+    dtype : torch dtype or "float32"/"float64", optional
+        Training dtype (default: the preset's). Metrics are always computed in float64.
+    progress : bool
+        tqdm progress bar.
+    resume : bool
+        Continue from ``out/info_inv.pt`` if present (refused if made for another system,
+        Q, R, preset or seed); ``False`` starts afresh and overwrites it.
+    equilibria : sequence of points, optional
+        Replaces ``system.equilibria()``.
+    overrides : dict, optional
+        Preset entries to change (e.g. ``{"epochs": 10}``).
+    stop_after : int, optional
+        Run at most this many epochs in this call, then checkpoint and return (resumable).
+
+    Returns
+    -------
+    model : InfoInvNet (float64, eval mode, on CPU)
+    metrics : dict
+        :func:`stage1_metrics` plus ``train_seconds``, ``epochs_run``, ``best_epoch``,
+        ``best_val_loss``, ``completed``, ``preset``, ``seed``, ``Q``, ``R``.
+
+    Raises
+    ------
+    ConfigError, DataError, CheckpointError
+    """
+    from tqdm.auto import tqdm
+
+    cfg = _resolve_preset(preset, overrides)
+    if dtype is not None:
+        if isinstance(dtype, str):
+            if dtype not in _DTYPES:
+                raise ConfigError(f"dtype must be float32 or float64, got {dtype!r}")
+            cfg["dtype"] = dtype
+        elif dtype in (torch.float32, torch.float64):
+            cfg["dtype"] = "float32" if dtype == torch.float32 else "float64"
+        else:
+            raise ConfigError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    tdt = _DTYPES[cfg["dtype"]]
+    if not isinstance(seed, (int, np.integer)):
+        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    nx, ny = int(system.nx), int(system.ny)
+    Qn, Rn = check_weights(Q, R, nx, ny)
+    lower, upper = _as_domain(system.domain, nx)
+    st = system.to_torch()
+    dev = torch.device(device)
+
+    # ---- data (eq:dataset), seeded; regenerated identically on resume
+    g = torch.Generator().manual_seed(int(seed))
+    lo, hi = torch.as_tensor(lower), torch.as_tensor(upper)
+    x_tr = lo + (hi - lo) * torch.rand(cfg["n_train"], nx, generator=g, dtype=torch.float64)
+    x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], nx, generator=g, dtype=torch.float64)
+    _check_system_on(st, x_tr, "the training samples")
+    _check_system_on(st, torch.as_tensor(_grid(lower, upper, _grid_size(nx, 21))),
+                     "a grid of the domain")
+
+    eqs = detectable_equilibria(system, Qn, Rn, equilibria)
+    for e in eqs:
+        if e.S is None:
+            log.warning("%s: %s", getattr(system, "name", "system"), e.note)
+    fit = [e for e in eqs if e.S is not None]
+    ref = _reference(eqs if cfg["ref_are"] else [], st, x_tr, Qn, Rn)
+
+    torch.manual_seed(int(seed))
+    anchor = fit[0].x if (cfg["anchor"] and fit) else None
+    model = InfoInvNet(nx, (lower, upper), hidden=cfg["hidden"], ref=ref, anchor=anchor)
+    model.reset_parameters(torch.Generator().manual_seed(int(seed) + 1))
+    net_cfg = model.config()
+    meta = _meta(system, Qn, Rn, cfg, seed, net_cfg)
+    model = model.to(device=dev, dtype=tdt)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
+
+    n_it = math.ceil(cfg["n_train"] / cfg["batch"])
+    total_it = cfg["epochs"] * n_it
+    grow_it = int(cfg["grow"] * total_it)
+    grow_c = (torch.as_tensor(fit[0].x, dtype=tdt, device=dev)
+              if (fit and grow_it > 0) else None)
+    state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
+             "seconds": 0.0, "history": [], "completed": False}
+    best_sd = copy.deepcopy(model.state_dict())
+
+    ckpt = Path(out) / CHECKPOINT_NAME if out is not None else None
+    if ckpt is not None and ckpt.exists() and resume:
+        expect = {k: meta[k] for k in ("fingerprint", "system", "nx", "Q", "R", "architecture",
+                                       "preset", "seed")}
+        _, saved = load_checkpoint(ckpt, KIND, expect=expect)
+        try:
+            model.load_state_dict(saved["train"]["model_current"])
+            opt.load_state_dict(saved["train"]["optimizer"])
+            state.update(saved["train"]["state"])
+            best_sd = saved["model"]
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{ckpt} cannot be resumed: {exc}") from exc
+        log.info("resumed stage 1 from %s at epoch %d", ckpt, state["epoch"])
+
+    qn = float(np.sum(Qn ** 2)) or 1.0
+    Qt = torch.as_tensor(Qn, dtype=tdt, device=dev)
+    Rt = torch.as_tensor(Rn, dtype=tdt, device=dev)
+    xe_t = torch.as_tensor(np.stack([e.x for e in fit]) if fit else np.zeros((0, nx)),
+                           dtype=tdt, device=dev)
+    Se_t = torch.as_tensor(np.stack([e.S for e in fit]) if fit else np.zeros((0, nx, nx)),
+                           dtype=tdt, device=dev)
+    Se_n = Se_t.square().sum((-1, -2)) if fit else None
+    x_tr_d, x_va_d = x_tr.to(dev, tdt), x_va.to(dev, tdt)
+
+    def loss_fn(xb):
+        r = pdre_residual(model, st, xb, Qt, Rt)
+        loss = r.square().sum((-1, -2)).mean() / qn
+        if fit and cfg["eq_weight"] > 0:
+            d = (model(xe_t) - Se_t).square().sum((-1, -2)) / Se_n
+            loss = loss + cfg["eq_weight"] * d.sum()
+        return loss
+
+    def val_loss():
+        with torch.no_grad():
+            r2 = _batched(lambda xb: pdre_residual(model, st, xb, Qt, Rt)
+                          .square().sum((-1, -2)), x_va_d)
+            v = float(r2.mean()) / qn
+            if fit and cfg["eq_weight"] > 0:
+                d = (model(xe_t) - Se_t).square().sum((-1, -2)) / Se_n
+                v += cfg["eq_weight"] * float(d.sum())
+        return v
+
+    def save(completed: bool):
+        if ckpt is None:
+            return
+        state["completed"] = completed
+        save_checkpoint(ckpt, KIND, meta, {
+            "model": best_sd,
+            "train": {"model_current": model.state_dict(), "optimizer": opt.state_dict(),
+                      "state": dict(state)}})
+
+    run_epochs = cfg["epochs"] - state["epoch"]
+    if stop_after is not None:
+        run_epochs = min(run_epochs, int(stop_after))
+    stop_early = state["completed"]
+    bar = tqdm(total=cfg["epochs"], initial=state["epoch"], disable=not progress,
+               desc=f"stage1 {getattr(system, 'name', '')}", unit="ep")
+    t_start = time.perf_counter()
+    ep_done = 0
+    while not stop_early and ep_done < run_epochs:
+        ep = state["epoch"]
+        model.train()
+        perm = torch.randperm(cfg["n_train"],
+                              generator=torch.Generator().manual_seed(int(seed) * 100003 + ep))
+        tot = 0.0
+        for i in range(n_it):
+            it = ep * n_it + i
+            lr = cfg["lr_min"] + 0.5 * (cfg["lr"] - cfg["lr_min"]) * (
+                1 + math.cos(math.pi * it / max(1, total_it)))
+            for pg in opt.param_groups:
+                pg["lr"] = lr
+            xb = x_tr_d[perm[i * cfg["batch"]:(i + 1) * cfg["batch"]].to(dev)]
+            if grow_c is not None and it < grow_it:
+                # curriculum: the sampled box grows from 10 % to 100 % about the equilibrium
+                # (characteristics leave the equilibrium, so the solution is built outward)
+                alpha = 0.1 + 0.9 * it / grow_it
+                xb = grow_c + alpha * (xb - grow_c)
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(xb)
+            if not torch.isfinite(loss):
+                raise DataError(f"stage-1 loss became {loss.item()} at epoch {ep}: the residual "
+                                "overflowed (f or the weights too large for this domain?)")
+            loss.backward()
+            opt.step()
+            tot += float(loss.detach())
+        v = val_loss()
+        state["history"].append([ep, tot / n_it, v])
+        state["epoch"] = ep + 1
+        if v < state["best_val"]:
+            state.update(best_val=v, best_epoch=ep, bad_epochs=0)
+            best_sd = copy.deepcopy(model.state_dict())
+        else:
+            state["bad_epochs"] += 1
+        ep_done += 1
+        bar.update(1)
+        bar.set_postfix(train=f"{tot / n_it:.3g}", val=f"{v:.3g}", lr=f"{lr:.2g}")
+        log.debug("epoch %d train %.4g val %.4g", ep, tot / n_it, v)
+        if state["bad_epochs"] >= cfg["patience"]:
+            log.info("early stop at epoch %d (best %d)", ep, state["best_epoch"])
+            stop_early = True
+        state["seconds"] += time.perf_counter() - t_start
+        t_start = time.perf_counter()
+        if ckpt is not None and (state["epoch"] % cfg["ckpt_every"] == 0):
+            save(False)
+    bar.close()
+    completed = stop_early or state["epoch"] >= cfg["epochs"]
+    save(completed)
+
+    final = InfoInvNet(**net_cfg)
+    final.load_state_dict({k: v.to(torch.float64).cpu() for k, v in best_sd.items()})
+    final.eval()
+    final.meta = meta
+    metrics = stage1_metrics(final, system, Qn, Rn, x_val=x_va, grid=cfg["grid"],
+                             seed=seed, equilibria=equilibria)
+    metrics.update({"train_seconds": float(state["seconds"]), "epochs_run": state["epoch"],
+                    "best_epoch": state["best_epoch"], "best_val_loss": state["best_val"],
+                    "completed": bool(completed), "preset": cfg["name"], "seed": int(seed),
+                    "dtype": cfg["dtype"], "Q": Qn.tolist(), "R": Rn.tolist(),
+                    "system": meta["system"], "n_train": cfg["n_train"]})
+    if out is not None:
+        atomic_write_json(Path(out) / METRICS_NAME, metrics)
+    return final, metrics
+
+
+# --------------------------------------------------------------------------------------------
+# loading
+# --------------------------------------------------------------------------------------------
+def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) -> InfoInvNet:
+    """Load a trained ``P̂⁻¹`` written by :func:`train_info`.
+
+    Parameters
+    ----------
+    path : path
+        The output directory (``info_inv.pt`` inside it) or the checkpoint file itself.
+    expect : mapping, optional
+        Metadata that must match (e.g. ``{"fingerprint": system.fingerprint}``).
+
+    Returns
+    -------
+    InfoInvNet
+        float64, eval mode; ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``; ``.meta`` holds the
+        checkpoint metadata (system, fingerprint, Q, R, preset, seed).
+
+    Raises
+    ------
+    CheckpointError
+        Missing file, another kind of checkpoint, a foreign/corrupt file, mismatched ``expect``.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / CHECKPOINT_NAME
+    meta, state = load_checkpoint(p, KIND, expect=expect)
+    try:
+        net = InfoInvNet(**meta["architecture"])
+        net.load_state_dict({k: v.to(torch.float64) for k, v in state["model"].items()})
+    except (KeyError, TypeError, RuntimeError, ConfigError, DataError) as exc:
+        raise CheckpointError(f"{p} is an info_inv checkpoint but cannot be rebuilt: {exc}") \
+            from exc
+    net.eval()
+    net.meta = meta
+    return net

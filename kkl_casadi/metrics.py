@@ -16,6 +16,7 @@ observer driven by the same ``y`` approach each other, against the certified rat
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
@@ -150,7 +151,7 @@ def convergence_times(x: Any, xhat: Any, t: Any, threshold: float = 0.5) -> np.n
 
 def convergence_time_median(x: Any, xhat: Any, t: Any, threshold: float = 0.5) -> float:
     """Median over trajectories of :func:`convergence_times` (``inf`` counts as largest)."""
-    return float(np.median(convergence_times(x, xhat, t, threshold)))
+    return _quantile(convergence_times(x, xhat, t, threshold), 0.5)
 
 
 def diverged_mask(xhat: Any, bound: float = 100.0) -> np.ndarray:
@@ -192,8 +193,20 @@ def bootstrap_rmse_ci(mse: Any, *, n_boot: int = 1000, level: float = 0.95,
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, mse.size, size=(int(n_boot), mse.size))
     stats = np.sqrt(mse[idx].mean(axis=1))
-    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
+    return _quantile(stats, (1 - level) / 2), _quantile(stats, (1 + level) / 2)
+
+
+def _quantile(a: np.ndarray, q: float) -> float:
+    """Linear-interpolation quantile where ``inf`` entries count as the largest values.
+
+    An interpolation that touches an ``inf`` entry returns ``inf`` (numpy would give NaN).
+    """
+    a = np.sort(np.asarray(a, dtype=np.float64).reshape(-1))
+    pos = q * (a.size - 1)
+    lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+    if not np.isfinite(a[hi]):
+        return math.inf
+    return float(a[lo] + (pos - lo) * (a[hi] - a[lo]))
 
 
 def observer_metrics(x: Any, xhat: Any, t: Any, *, t_window: Sequence[float] = (15.0, 30.0),
@@ -215,12 +228,12 @@ def observer_metrics(x: Any, xhat: Any, t: Any, *, t_window: Sequence[float] = (
     ok = ~div & np.isfinite(mse)
     out = {
         "rmse": float(np.sqrt(mse.mean())),
-        "conv_time_median": float(np.median(ct)),
+        "conv_time_median": _quantile(ct, 0.5),
         "diverged": int(div.sum()),
         "rmse_ci": list(bootstrap_rmse_ci(mse, n_boot=n_boot, level=ci_level, seed=seed)),
         "rmse_finite": float(np.sqrt(mse[ok].mean())) if ok.any() else None,
-        "conv_time_q25": float(np.quantile(ct, 0.25)),
-        "conv_time_q75": float(np.quantile(ct, 0.75)),
+        "conv_time_q25": _quantile(ct, 0.25),
+        "conv_time_q75": _quantile(ct, 0.75),
         "converged": int(np.isfinite(ct).sum()),
         "n_traj": int(x.shape[0]),
     }
@@ -365,10 +378,11 @@ def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt:
                          floor: float = 1e-10) -> dict:
     """Contraction of the latent dynamics observed along trajectories, vs the certified rate.
 
-    Two latent trajectories ``z_a, z_b`` driven by the same ``y`` (``observer.simulate_latent(
-    y, z0, dt) -> (B, K+1, nz)``).  With the certificate ``(P, rate)`` of eq:contraction_latent
-    _dynamics (``P ∂φ/∂z + ∂φ/∂zᵀ P ⪯ -2 rate P``), the distance ``d(t) = |z_a - z_b|_P``
-    satisfies ``d(t) <= d(0) e^{-rate t}``.  The measured decay rate of a trajectory is
+    Two latent trajectories ``z_a, z_b`` driven by the same ``y``
+    (``observer.simulate_latent(y, z0, dt) -> (B, K+1, nz)``).  With the certificate
+    ``(P, rate)`` of eq:contraction_latent_dynamics (``P dφ/dz + dφ/dzᵀ P <= -2 rate P``), the
+    distance ``d(t) = |z_a - z_b|_P`` satisfies ``d(t) <= d(0) e^{-rate t}``.  The measured decay
+    rate of a trajectory is
     ``-(log d(t_end) - log d(t_start)) / (t_end - t_start)`` (``t_end``: last sample before
     ``d`` falls below ``floor * d(0)``).
 

@@ -261,7 +261,8 @@ class PGain(_ModelObserver):
     Parameters
     ----------
     system : SymbolicSystem (or torch model with ``f, h, C`` and ``nx, ny``)
-    info_inv : callable / ``nn.Module`` mapping ``x (..., nx)`` to ``P̂⁻¹(x) (..., nx, nx)``
+    info_inv : callable / ``nn.Module`` mapping ``x (..., nx)`` to ``P̂⁻¹(x) (..., nx, nx)``;
+        it must accept the dtype/device of ``xhat0`` (e.g. call ``.double()`` on a module)
     R : scalar, diagonal or ``(ny, ny)`` matrix, positive definite (the R used in stage 1)
     name : str, default ``"pgain"``
     """

@@ -1,0 +1,70 @@
+"""The main job's numbers (issue 6): the metrics table for VdP and reverse Duffing.
+
+Runs ``kkl_casadi.pipeline.run`` (resuming from ``runs/bench_<system>_<preset>`` when present)
+and prints, side by side, Test-M / Test-W RMSE with bootstrap intervals, convergence time,
+divergences, and the ratios the paper's claims are about:
+``kkl_opt / kkl_contract``, ``kkl_opt / kkl_heuristic`` (effect of ℓ_opt), and
+``min(kkl_opt, kkl_opt_latent) / ekf`` (our target: ≤ 1.15).
+
+Run:  python benchmarks/bench_pipeline.py [--preset quick] [--systems vdp duffing] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from kkl_casadi import pipeline
+
+
+def _f(v, nd=4):
+    return "  —   " if v is None else f"{v:.{nd}f}"
+
+
+def table(m: dict) -> None:
+    ev = m["evaluation"]
+    print(f"\n== {m['system']}  preset={m['preset']}  seed={m['seed']}  "
+          f"(total {m.get('total_seconds', 0):.0f} s)")
+    print(f"  {'observer':15s} {'RMSE M':>8s} {'95% CI M':>17s} {'conv M':>7s} {'div M':>5s} "
+          f"{'RMSE W':>8s} {'div W':>5s}")
+    for name, r in ev["M"].items():
+        w = ev["W"][name]
+        ci = r.get("rmse_ci") or [None, None]
+        print(f"  {name:15s} {_f(r['rmse']):>8s} [{_f(ci[0])}, {_f(ci[1])}] "
+              f"{_f(r['conv_time_median'], 2):>7s} {r['diverged']:5d} {_f(w['rmse']):>8s} "
+              f"{w['diverged']:5d}")
+    M = {k: v["rmse"] for k, v in ev["M"].items()}
+    best = min(M["kkl_opt"], M["kkl_opt_latent"])
+    print(f"  ratios (Test M RMSE): kkl_opt/kkl_contract = {M['kkl_opt'] / M['kkl_contract']:.3f}"
+          f", kkl_opt/kkl_heuristic = {M['kkl_opt'] / M['kkl_heuristic']:.3f}, "
+          f"best(kkl_opt, kkl_opt_latent)/ekf = {best / M['ekf']:.3f} (target <= 1.15), "
+          f"pgain/ekf = {M['pgain'] / M['ekf']:.3f}")
+    s1 = m["stage1"]
+    print(f"  stage 1: residual MSE {s1['pdre_residual_mse']:.3g}, lambda_min "
+          f"{s1['lambda_min_pinv']:.3g}, equilibrium ARE rel. err "
+          f"{s1['equilibrium_are_rel_err']}, {s1['train_seconds']:.0f} s")
+    for name, b in m["stage2"]["variants"].items():
+        print(f"  stage 2 {name:15s} l_pde {b['l_pde']:.3g}  l_inv {b['l_inv']:.3g}  "
+              f"l_opt {b.get('l_opt')}  l_opt_rel {b.get('l_opt_rel')}  "
+              f"{b['train_seconds']:.0f} s")
+    c = ev.get("contraction", {})
+    print(f"  latent contraction: certified {c.get('certified_rate')}, observed median "
+          f"{c.get('observed_rate_median')}, bound holds {c.get('bound_holds')}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
+    ap.add_argument("--systems", nargs="+", default=["vdp", "duffing"])
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    for name in args.systems:
+        t0 = time.perf_counter()
+        m = pipeline.run(name, preset=args.preset, seed=args.seed,
+                         out=f"runs/bench_{name}_{args.preset}", progress=False)
+        m.setdefault("total_seconds", time.perf_counter() - t0)
+        table(m)
+
+
+if __name__ == "__main__":
+    main()

@@ -88,6 +88,7 @@ def _dispatch(args, progress: bool) -> int:
 
     from . import pipeline
     from .systems import get_system
+    from .weights import check_weights
 
     if args.cmd == "run":
         m = pipeline.run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=args.seed,
@@ -100,8 +101,7 @@ def _dispatch(args, progress: bool) -> int:
         _summary(m)
         return 0
     system = get_system(args.system)
-    Q = pipeline.weight_matrix(1.0 if args.Q is None else args.Q, system.nx, "Q")
-    R = pipeline.weight_matrix(args.R, system.ny, "R")
+    Q, R = check_weights(1.0 if args.Q is None else args.Q, args.R, system.nx, system.ny)
     if args.cmd == "train-info":
         from .info import train_info
         out = Path(args.out or f"runs/{system.name}_info")

@@ -31,6 +31,7 @@ from . import __version__
 from ._io import atomic_write_json, atomic_write_text
 from .errors import CheckpointError, ConfigError
 from .systems import get_system
+from .weights import check_weights
 
 log = logging.getLogger(__name__)
 
@@ -39,34 +40,6 @@ VARIANTS = {"kkl_opt": "opt", "kkl_opt_latent": "opt_latent", "kkl_contract": "c
 #: evaluation budget per preset (the protocol's dt and horizon are fixed; only the number of
 #: Monte-Carlo trajectories changes for the smoke test)
 EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
-
-
-def weight_matrix(W: Any, n: int, name: str) -> np.ndarray:
-    """Scalar → W·I, vector → diag, matrix as is; checks symmetry and definiteness.
-
-    ``Q`` must be symmetric positive semidefinite, ``R`` symmetric positive definite.
-    """
-    try:
-        M = np.asarray(W, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name} must be a number or a matrix, got {W!r}") from exc
-    if M.ndim == 0:
-        M = float(M) * np.eye(n)
-    elif M.ndim == 1:
-        M = np.diag(M)
-    if M.shape != (n, n):
-        raise ConfigError(f"{name} must be {n}x{n} (or a scalar), got shape {M.shape}")
-    if not np.all(np.isfinite(M)):
-        raise ConfigError(f"{name} has non-finite entries")
-    if np.max(np.abs(M - M.T)) > 1e-12 * max(1.0, np.max(np.abs(M))):
-        raise ConfigError(f"{name} must be symmetric")
-    M = 0.5 * (M + M.T)
-    lam = np.linalg.eigvalsh(M)
-    if name == "R" and lam[0] <= 0:
-        raise ConfigError(f"R must be positive definite (smallest eigenvalue {lam[0]:.3g})")
-    if name == "Q" and lam[0] < -1e-12 * max(1.0, lam[-1]):
-        raise ConfigError(f"Q must be positive semidefinite (smallest eigenvalue {lam[0]:.3g})")
-    return M
 
 
 def _versions() -> dict:
@@ -151,8 +124,7 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
         raise ConfigError("--device cuda was asked but no CUDA device is available")
     spec = spec if spec is not None else (system if isinstance(system, str) else None)
     system = get_system(system)
-    Qm = weight_matrix(np.eye(system.nx) if Q is None else Q, system.nx, "Q")
-    Rm = weight_matrix(R, system.ny, "R")
+    Qm, Rm = check_weights(1.0 if Q is None else Q, R, system.nx, system.ny)
     out = _out_dir(out, system.name, preset)
     atomic_write_json(out / "run.json", {"system": spec, "system_name": system.name,
                                          "fingerprint": system.fingerprint, "preset": preset,

@@ -144,16 +144,18 @@ def test_broken_or_foreign_checkpoints_are_refused(vdp_run, tmp_path, capsys):
 
 
 def test_weight_matrix_checks():
-    np.testing.assert_array_equal(pipeline.weight_matrix(2.0, 2, "Q"), 2 * np.eye(2))
-    np.testing.assert_array_equal(pipeline.weight_matrix([1, 3], 2, "Q"), np.diag([1, 3]))
+    from kkl_casadi.weights import check_weights, weight_matrix
+    np.testing.assert_array_equal(weight_matrix(2.0, 2, "Q", definite=False), 2 * np.eye(2))
+    np.testing.assert_array_equal(weight_matrix([1, 3], 2, "Q", definite=False),
+                                  np.diag([1, 3]))
     with pytest.raises(ConfigError, match="symmetric"):
-        pipeline.weight_matrix([[1, 2], [0, 1]], 2, "Q")
+        check_weights([[1, 2], [0, 1]], 1.0, 2, 1)
     with pytest.raises(ConfigError, match="semidefinite"):
-        pipeline.weight_matrix([[1, 0], [0, -1]], 2, "Q")
+        check_weights([[1, 0], [0, -1]], 1.0, 2, 1)
     with pytest.raises(ConfigError, match="positive definite"):
-        pipeline.weight_matrix(0.0, 1, "R")
+        check_weights(1.0, 0.0, 2, 1)
     with pytest.raises(ConfigError, match="1x1"):
-        pipeline.weight_matrix(np.eye(2), 1, "R")
+        check_weights(1.0, np.eye(2), 2, 1)
 
 
 def test_console_script_help():

@@ -44,7 +44,7 @@ many times with fixed parameters calls :meth:`NodeREN.matrices` once and then
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -54,8 +54,15 @@ from .errors import ConfigError, DataError
 
 Tensor = torch.Tensor
 
-__all__ = ["NodeREN", "LinearLatent", "ren_matrices", "ren_apply", "contraction_margin",
-           "hurwitz_poles", "block_diagonal_from_poles"]
+__all__ = [
+    "LinearLatent",
+    "NodeREN",
+    "block_diagonal_from_poles",
+    "contraction_margin",
+    "hurwitz_poles",
+    "ren_apply",
+    "ren_matrices",
+]
 
 
 def _check_dim(name: str, value, minimum: int = 1) -> int:
@@ -98,7 +105,6 @@ def ren_matrices(Pstar: Tensor, X: Tensor, Y1: Tensor, U: Tensor, *, rate: float
     """
     nz = Pstar.shape[-1]
     n = X.shape[-1]
-    nq = n - nz
     eye_z = torch.eye(nz, dtype=Pstar.dtype, device=Pstar.device)
     eye_n = torch.eye(n, dtype=X.dtype, device=X.device)
     P = 0.5 * Pstar @ Pstar.transpose(-1, -2) + eps * eye_z
@@ -335,6 +341,34 @@ class LinearLatent(nn.Module):
         self.register_buffer("F", torch.as_tensor(F, dtype=dtype))
         self._rate = float(-p.real.max())
 
+    @classmethod
+    def from_matrices(cls, D, F, *, dtype: torch.dtype = torch.float64) -> LinearLatent:
+        """``φ(z, y) = D z + F y`` for a given Hurwitz ``D`` (nz×nz) and ``F`` (nz×ny).
+
+        The certificate is the Lyapunov solution ``DᵀP + PD = −I`` with
+        ``rate = 1 / (2 λ_max(P))`` (then ``PD + DᵀP = −I ⪯ −2·rate·P``).
+        """
+        from scipy import linalg
+
+        D = np.asarray(D, dtype=float)
+        F = np.asarray(F, dtype=float)
+        if D.ndim != 2 or D.shape[0] != D.shape[1] or F.ndim != 2 or F.shape[0] != D.shape[0]:
+            raise ConfigError(f"D must be square and F have as many rows, got {D.shape}, "
+                              f"{F.shape}")
+        if np.linalg.eigvals(D).real.max() >= 0:
+            raise ConfigError("D must be Hurwitz")
+        obj = cls.__new__(cls)
+        nn.Module.__init__(obj)
+        obj.nz, obj.ny = D.shape[0], F.shape[1]
+        obj.poles_spec = {"D": D.tolist(), "F": F.tolist()}
+        obj.register_buffer("D", torch.as_tensor(D, dtype=dtype))
+        obj.register_buffer("F", torch.as_tensor(F, dtype=dtype))
+        P = linalg.solve_continuous_lyapunov(D.T, -np.eye(D.shape[0]))
+        P = 0.5 * (P + P.T)
+        obj._P = torch.as_tensor(P, dtype=dtype)
+        obj._rate = float(1.0 / (2.0 * np.linalg.eigvalsh(P).max()))
+        return obj
+
     def matrices(self) -> dict[str, Tensor]:
         return {"D": self.D, "F": self.F}
 
@@ -349,7 +383,10 @@ class LinearLatent(nn.Module):
         return self.apply(self.matrices(), z, y)
 
     def certificate(self) -> tuple[Tensor, float]:
-        return torch.eye(self.nz, dtype=self.D.dtype, device=self.D.device), self._rate
+        P = getattr(self, "_P", None)
+        if P is None:
+            P = torch.eye(self.nz, dtype=self.D.dtype, device=self.D.device)
+        return P.to(self.D), self._rate
 
     def architecture(self) -> dict:
         return {"type": "linear", "nz": self.nz, "ny": self.ny, "poles": self.poles_spec}

@@ -1,0 +1,270 @@
+"""Stage-2 benchmarks: step time, measurement injection, the linear oracle, losses reached.
+
+Run (one heavy job at a time on shared machines)::
+
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py step
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py injection [--preset quick]
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py oracle [--preset quick]
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py losses [--preset quick]
+        [--stage1 const|smoke|quick|paper]
+
+``injection``: VdP, variant ``opt`` trained with affine injection (D₁₂ = 0) and with y through
+the nonlinearity (D₁₂ free, the authors' choice); Test M (v ~ N(0, 0.5²), 100 trajectories,
+30 s, RMSE over t ∈ [15, 30] s) at dt = 0.01 and 0.001, with an EKF (same Q, R, S(0) = I) as a
+yardstick. ``oracle``: a linear plant with nz = 4; for both ℓ_opt forms, the relative error of
+Ψ̂_KKL against K_opt C (linear_check's K_opt = P⁻¹CᵀR⁻¹ from the ARE), the transversal leak
+|ψ̂ (I − ∂T̂/∂x ∂τ̂/∂z)| / |ψ̂ ∂T̂/∂x ∂τ̂/∂z| and the local steady-state error covariance of
+the observer (Lyapunov equation of the linearised latent error) against Kalman's S.
+The stage-1 P̂⁻¹ is, by default (``--stage1 const``), the constant ARE solution at the
+equilibrium (exact for the linear plant, a proxy for VdP); ``--stage1 smoke|quick|paper`` trains
+it with ``kkl_casadi.info.train_info``. Numbers are printed; nothing is timed in tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+
+import numpy as np
+import torch
+from scipy import linalg
+from torch import nn
+
+from kkl_casadi import systems
+from kkl_casadi.integrate import rk4_step
+from kkl_casadi.kkl import PRESETS, KKLObserver, build_model, train_observer
+
+D64 = torch.float64
+
+
+class ConstInfo(nn.Module):
+    def __init__(self, S):
+        super().__init__()
+        self.register_buffer("S", torch.as_tensor(np.asarray(S, float)))
+
+    def forward(self, x):
+        return self.S.to(x).expand(*x.shape[:-1], *self.S.shape)
+
+
+def are_S(A, C, Q, R):
+    return linalg.solve_continuous_are(A.T, C.T, Q, R)
+
+
+def stage1(sysm, R, how):
+    if how == "const":
+        A0, C0 = sysm.linearize(np.zeros(sysm.nx))
+        return ConstInfo(are_S(A0, C0, np.eye(sysm.nx), np.atleast_2d(R)))
+    from kkl_casadi.info import train_info
+    net, _ = train_info(sysm, 1.0, R, preset=how, seed=0, progress=False)
+    return net
+
+
+# --------------------------------------------------------------------------------------------
+def bench_step(args):
+    sysm = systems.van_der_pol()
+    for preset in ("quick", "paper"):
+        cfg = dict(PRESETS[preset])
+        g = torch.Generator().manual_seed(0)
+        model = build_model(2, 1, sysm.domain, cfg, "noderen", g,
+                            x_ref=torch.rand(256, 2, generator=g))
+        obs = KKLObserver(model, "kkl_opt", system=sysm)
+        B = 1000
+        z = model.T(torch.rand(B, 2, generator=g)).detach()
+        y = torch.randn(B, 1, generator=g)
+        fun = obs._fun()
+        with torch.no_grad():
+            for _ in range(20):
+                rk4_step(fun, z, y, 0.01)
+            n = 200
+            t = time.perf_counter()
+            for _ in range(n):
+                z = rk4_step(fun, z, y, 0.01)
+            step = (time.perf_counter() - t) / n
+            # full observer step incl. x̂ = τ̂(z)
+            t = time.perf_counter()
+            yy = torch.randn(B, 100, 1, generator=g)
+            obs.simulate(yy, torch.rand(B, 2, generator=g), 0.01)
+            sim = (time.perf_counter() - t) / 100
+        xh = torch.rand(B, 2, generator=g) * 2 - 1
+        t = time.perf_counter()
+        obs.psi_kkl(xh)
+        tpsi = time.perf_counter() - t
+        print(f"[step] preset={preset} nz={obs.nz} nq={cfg['nq']} hidden={cfg['hidden']}x"
+              f"{cfg['layers']} batch={B} threads={torch.get_num_threads()}: RK4 step "
+              f"{step * 1e3:.2f} ms, simulate per step {sim * 1e3:.2f} ms (target <= 25 ms, "
+              f"authors' ~50 ms), psi_kkl(1000) {tpsi * 1e3:.1f} ms")
+
+
+# --------------------------------------------------------------------------------------------
+def vdp_plant(B, dt, horizon, seed, sig_v=0.5):
+    """RK4 VdP plant, Test M: y_k = x1(t_k) + v_k (closed form f, independent of the export)."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor([-2.0, -3.0], dtype=D64), torch.tensor([2.0, 3.0], dtype=D64)
+    x = lo + (hi - lo) * torch.rand(B, 2, generator=g, dtype=D64)
+    xh0 = lo + (hi - lo) * torch.rand(B, 2, generator=g, dtype=D64)
+
+    def f(x, u):
+        return torch.stack([x[:, 1], (1 - x[:, 0] ** 2) * x[:, 1] - x[:, 0]], -1)
+    K = int(round(horizon / dt))
+    xs, ys = [x], []
+    for _ in range(K):
+        ys.append(x[:, :1] + sig_v * torch.randn(B, 1, generator=g, dtype=D64))
+        x = rk4_step(f, x, None, dt)
+        xs.append(x)
+    return torch.stack(xs, 1), torch.stack(ys, 1), xh0
+
+
+def ekf(y, xh0, dt, R):
+    """Continuous-time EKF for VdP (Q = I, R, S(0) = I), RK4 on (x̂, S), y held per step."""
+    B = y.shape[0]
+    Rinv = 1.0 / R
+
+    def fun(s, yk):
+        x, S = s[:, :2], s[:, 2:].reshape(B, 2, 2)
+        A = torch.zeros(B, 2, 2, dtype=D64)
+        A[:, 0, 1] = 1.0
+        A[:, 1, 0] = -2 * x[:, 0] * x[:, 1] - 1
+        A[:, 1, 1] = 1 - x[:, 0] ** 2
+        C = torch.tensor([[1.0, 0.0]], dtype=D64)
+        fx = torch.stack([x[:, 1], (1 - x[:, 0] ** 2) * x[:, 1] - x[:, 0]], -1)
+        K = S @ C.T * Rinv
+        dx = fx + (K @ (yk - x[:, :1]).unsqueeze(-1)).squeeze(-1)
+        dS = A @ S + S @ A.transpose(1, 2) + torch.eye(2, dtype=D64) - K @ C @ S
+        return torch.cat([dx, dS.reshape(B, 4)], -1)
+    s = torch.cat([xh0, torch.eye(2, dtype=D64).reshape(1, 4).expand(B, 4)], -1)
+    out = [s[:, :2]]
+    for k in range(y.shape[1]):
+        s = rk4_step(fun, s, y[:, k], dt)
+        out.append(s[:, :2])
+    return torch.stack(out, 1)
+
+
+def rmse(xh, x, dt):
+    k0 = int(round(15.0 / dt))
+    err = ((xh[:, k0:] - x[:, k0:]) ** 2).sum(-1)
+    return float(torch.sqrt(torch.nan_to_num(err, nan=1e6).mean()))
+
+
+def bench_injection(args):
+    sysm = systems.van_der_pol()
+    info = stage1(sysm, 1.0, args.stage1)
+    obs = {}
+    for aff in (True, False):
+        t = time.perf_counter()
+        o, m = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset=args.preset, seed=0,
+                              progress=False, config={"affine_injection": aff})
+        obs[aff] = o
+        print(f"[injection] trained affine_injection={aff}: l_pde={m['l_pde']:.3e} "
+              f"l_inv={m['l_inv']:.3e} l_opt={m['l_opt']:.3e} l_opt_rel={m['l_opt_rel']:.3f} "
+              f"({time.perf_counter() - t:.0f} s)")
+    res = {}
+    for dt in (0.01, 0.001):
+        x, y, xh0 = vdp_plant(100, dt, 30.0, seed=1)
+        row = {"ekf": rmse(ekf(y, xh0, dt, 1.0), x, dt)}
+        for aff, o in obs.items():
+            row["affine" if aff else "D12"] = rmse(o.simulate(y.float(), xh0.float(), dt)
+                                                   .double(), x, dt)
+        res[dt] = row
+        print(f"[injection] Test M dt={dt}: RMSE " + ", ".join(f"{k}={v:.4f}"
+                                                             for k, v in row.items()))
+    print("[injection] " + json.dumps({str(k): v for k, v in res.items()}))
+
+
+# --------------------------------------------------------------------------------------------
+def bench_oracle(args):
+    A = np.array([[0.0, 1.0], [-1.0, -0.5]])
+    C = np.array([[1.0, 0.0]])
+    Q, R = np.eye(2), np.array([[1.0]])
+    sysm = systems.linear(A, C)
+    S = are_S(A, C, Q, R)
+    K = S @ C.T @ np.linalg.inv(R)
+    try:  # linear_check's K_opt (python-control based) against scipy's
+        from linear_check.riccati import solve_filter_are
+        sol = solve_filter_are(A, C, Q, R)
+        print(f"[oracle] linear_check K_opt vs scipy: {np.abs(sol.K_opt - K).max():.2e}")
+        K, S = np.asarray(sol.K_opt, float), np.asarray(sol.S, float)
+    except ImportError as exc:  # pragma: no cover
+        print(f"[oracle] linear_check not available ({exc}); using scipy")
+    KC = K @ C
+    print(f"[oracle] A-KC eigenvalues {np.linalg.eigvals(A - KC).round(4).tolist()}, "
+          f"K_opt={K.ravel().round(5).tolist()}, Kalman S trace={np.trace(S):.4f}")
+    g = torch.Generator().manual_seed(9)
+    xs = (torch.rand(500, 2, generator=g, dtype=D64) * 2 - 1) * 1.6
+    for variant in ("opt", "opt_latent", "contract", "heuristic"):
+        t = time.perf_counter()
+        o, m = train_observer(sysm, ConstInfo(S), Q, R, variant=variant, preset=args.preset,
+                              seed=0, progress=False, config={"nz": 4, "dtype": "float64"})
+        Psi = o.psi_kkl(xs).detach().numpy()
+        rel = np.linalg.norm(Psi - KC, axis=(1, 2)) / np.linalg.norm(KC)
+        # leak and local covariance at the equilibrium
+        x0 = torch.zeros(1, 2, dtype=D64)
+        from kkl_casadi.kkl_losses import psi_latent
+        ts = sysm.to_torch()
+        mats = o.model.phi.matrices()
+
+        def phi(z, y, mats=mats, o=o):
+            return o.model.phi.apply(mats, z, y)
+        psi, parts = psi_latent(o.model.T, o.model.tau, phi, ts.A, ts.h, x0, return_parts=True)
+        psi = psi[0].detach().numpy()
+        JT, Jtau = parts["JT"][0].detach().numpy(), parts["Jtau"][0].detach().numpy()
+        Pt = JT @ Jtau
+        leak = np.linalg.norm(psi @ (np.eye(4) - Pt)) / np.linalg.norm(psi @ Pt)
+        z0 = parts["z0"][0].detach()
+        y0 = torch.zeros(1, dtype=D64)
+        Jz = torch.autograd.functional.jacobian(lambda z, y0=y0: phi(z, y0), z0).numpy()
+        Jy = torch.autograd.functional.jacobian(lambda y, z0=z0: phi(z0, y), y0).numpy()
+        W = Jy @ R @ Jy.T + JT @ Q @ JT.T
+        Sig = linalg.solve_continuous_lyapunov(Jz, -W)
+        cov = Jtau @ Sig @ Jtau.T
+        ratio = np.trace(cov) / np.trace(S)
+        print(f"[oracle] {variant:10s} nz=4: |Psi_KKL - K C|/|K C| mean={rel.mean():.4f} "
+              f"max={rel.max():.4f}; leak={leak:.4f}; tr(cov)/tr(S_kalman)={ratio:.4f} "
+              f"(cov eig {np.linalg.eigvalsh(cov).round(4).tolist()} vs S eig "
+              f"{np.linalg.eigvalsh(S).round(4).tolist()}); l_pde={m['l_pde']:.2e} "
+              f"l_inv={m['l_inv']:.2e} l_opt_rel={m['l_opt_rel']:.4f} "
+              f"({time.perf_counter() - t:.0f} s)")
+
+
+# --------------------------------------------------------------------------------------------
+def bench_losses(args):
+    for name, mk in (("vdp", systems.van_der_pol), ("duffing", systems.reverse_duffing)):
+        sysm = mk()
+        for R in (1.0, 1e-2):
+            how = args.stage1
+            if how == "const" and name == "duffing":
+                how = "smoke"  # linearisation at 0 not detectable: no ARE proxy
+            try:
+                info = stage1(sysm, R, how)
+            except Exception as exc:  # pragma: no cover
+                print(f"[losses] {name} R={R}: stage 1 failed ({exc})")
+                continue
+            for variant in args.variants.split(","):
+                t = time.perf_counter()
+                _, m = train_observer(sysm, info, 1.0, R, variant=variant,
+                                      preset=args.preset, seed=0, progress=False)
+                print(f"[losses] {name} R={R:g} stage1={how} {variant}: l_pde={m['l_pde']:.3e} "
+                      f"l_inv={m['l_inv']:.3e} l_opt={m['l_opt']:.3e} "
+                      f"l_opt_rel={m['l_opt_rel']:.4f} train={m['train_seconds']:.0f} s "
+                      f"({time.perf_counter() - t:.0f} s)")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "all"])
+    ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    ap.add_argument("--stage1", default="const", choices=["const", "smoke", "quick", "paper"])
+    ap.add_argument("--variants", default="opt,opt_latent")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    logging.basicConfig(level=logging.WARNING)
+    parts = ["step", "injection", "oracle", "losses"] if args.part == "all" else [args.part]
+    for p in parts:
+        {"step": bench_step, "injection": bench_injection, "oracle": bench_oracle,
+         "losses": bench_losses}[p](args)
+
+
+if __name__ == "__main__":
+    main()

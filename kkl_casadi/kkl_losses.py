@@ -1,0 +1,189 @@
+"""Stage-2 building blocks: scaled MLP maps, the effective gains Ψ̂_KKL / ψ̂, and the losses.
+
+Notation (paper §3–§5): observer ``ż = φ̂(z, y)``, ``x̂ = τ̂(z)``; immersion ``T̂``.
+
+* Prop. 2 (eq:dyn_obs_exact_e): latent gain, ``nx × nz``::
+
+      ψ(x̂) = −A(x̂) ∂τ̂/∂z(T̂(x̂)) + ∂τ̂/∂z(T̂(x̂)) ∂φ̂/∂z(T̂(x̂), h(x̂))
+             + ∂²τ̂/∂z²(T̂(x̂)) · φ̂(T̂(x̂), h(x̂)),
+
+  and the effective gain ``Ψ̂_KKL(x̂) = −ψ(x̂) ∂T̂/∂x(x̂)`` (eq:kkl_local_dynamics_Psi).
+  The second-order term is the directional derivative of the Jacobian ∂τ̂/∂z in the direction
+  φ̂: ``jvp(jacrev(τ̂), (z,), (φ̂,))`` — the Hessian is never materialised.
+* Optimal gain (§4.2): ``Ψ̂_opt(x̂) = P̂⁻¹(x̂) C(x̂)ᵀ R⁻¹ C(x̂)``.
+* Losses (eq:loss_L): ``ℓ_pde = |∂T̂/∂x f − φ̂(T̂(x), h(x))|²``, ``ℓ_inv = |τ̂(T̂(x)) − x|²``,
+  ``ℓ_opt`` (paper) ``= |(Ψ̂_opt(x̂) − Ψ̂_KKL(x̂))(x − x̂)|²`` with ``x̂ = τ̂(z_pert)``,
+  ``z_pert`` uniform in the ball ``B_r(T̂(x))``; ``ℓ_opt`` (latent, beyond the paper)
+  ``= |(ψ̂(x̂) + Ψ̂_opt(x̂) ∂τ̂/∂z(T̂(x̂))) e|²`` with ``x̂ = τ̂(T̂(x) + e)``, e in the same ball:
+  the full condition ψ = −Ψ_opt ∂τ̂/∂z on every latent direction (also the transversal ones).
+
+All functions are batched over a leading sample dimension and vectorised with ``torch.func``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+
+import torch
+from torch import nn
+from torch.func import jacrev, jvp, vmap
+
+from .errors import ConfigError
+
+Tensor = torch.Tensor
+
+__all__ = ["ScaledMLP", "kkl_losses", "psi_kkl", "psi_latent", "psi_opt", "sample_ball"]
+
+
+class ScaledMLP(nn.Module):
+    """MLP with affine input/output scaling: ``y = c_out + s_out ⊙ N((x − c_in) / s_in)``.
+
+    ``N`` is a tanh MLP (smooth, so τ̂ has the three bounded derivatives of Assumption 3).
+    The scalings are buffers (saved in the state dict, not trained).
+    """
+
+    def __init__(self, n_in: int, n_out: int, hidden: int, layers: int, *,
+                 in_center, in_scale, out_center=None, out_scale=None,
+                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32):
+        super().__init__()
+        if layers < 1 or hidden < 1:
+            raise ConfigError(f"MLP needs layers >= 1 and hidden >= 1, got {layers}, {hidden}")
+        dims = [n_in] + [hidden] * layers + [n_out]
+        self.linears = nn.ModuleList()
+        for a, b in itertools.pairwise(dims):
+            lin = nn.Linear(a, b, dtype=dtype)
+            with torch.no_grad():
+                lin.weight.copy_(torch.randn(b, a, generator=generator, dtype=dtype)
+                                 * math.sqrt(1.0 / a))
+                lin.bias.zero_()
+            self.linears.append(lin)
+
+        def buf(v, n, default):
+            t = torch.full((n,), default, dtype=dtype) if v is None else \
+                torch.as_tensor(v, dtype=dtype).reshape(n).clone()
+            return t
+
+        self.register_buffer("in_center", buf(in_center, n_in, 0.0))
+        self.register_buffer("in_scale", buf(in_scale, n_in, 1.0))
+        self.register_buffer("out_center", buf(out_center, n_out, 0.0))
+        self.register_buffer("out_scale", buf(out_scale, n_out, 1.0))
+        if torch.any(self.in_scale <= 0) or torch.any(self.out_scale <= 0):
+            raise ConfigError("MLP scalings must be positive")
+        self.n_in, self.n_out, self.hidden, self.layers = n_in, n_out, hidden, layers
+
+    def forward(self, x: Tensor) -> Tensor:
+        u = (x - self.in_center) / self.in_scale
+        for lin in self.linears[:-1]:
+            u = torch.tanh(lin(u))
+        return self.out_center + self.out_scale * self.linears[-1](u)
+
+
+def _mv(M: Tensor, v: Tensor) -> Tensor:
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callable,
+               xhat: Tensor, *, return_parts: bool = False):
+    """Latent gain ψ̂(x̂) of Prop. 2 (eq:dyn_obs_exact_e), batched.
+
+    Parameters
+    ----------
+    T : callable ``(nx,) -> (nz,)`` (and batched), the immersion T̂
+    tau : callable ``(nz,) -> (nx,)``, the left inverse τ̂
+    phi : callable ``(z (nz,), y (ny,)) -> (nz,)``, the latent dynamics φ̂
+    A : callable ``(B, nx) -> (B, nx, nx)``, ∂f/∂x
+    h : callable ``(B, nx) -> (B, ny)``
+    xhat : Tensor ``(B, nx)``
+
+    Returns
+    -------
+    psi : Tensor ``(B, nx, nz)``; with ``return_parts`` also a dict holding ``JT``
+    (∂T̂/∂x(x̂), ``(B, nz, nx)``), ``Jtau`` (∂τ̂/∂z(T̂(x̂)), ``(B, nx, nz)``), ``z0``.
+    """
+    z0 = T(xhat)
+    y0 = h(xhat)
+    Ax = A(xhat)
+    JT = vmap(jacrev(T))(xhat)
+    phi0 = phi(z0, y0)
+    Jphi = vmap(jacrev(phi, argnums=0))(z0, y0)
+
+    def jac_and_dir(z, v):
+        return jvp(jacrev(tau), (z,), (v,))
+
+    Jtau, dJtau = vmap(jac_and_dir)(z0, phi0)
+    psi = -Ax @ Jtau + Jtau @ Jphi + dJtau
+    if return_parts:
+        return psi, {"JT": JT, "Jtau": Jtau, "z0": z0}
+    return psi
+
+
+def psi_kkl(T, tau, phi, A, h, xhat: Tensor) -> Tensor:
+    """Effective gain ``Ψ̂_KKL(x̂) = −ψ̂(x̂) ∂T̂/∂x(x̂)`` (eq:kkl_local_dynamics_Psi), ``(B, nx, nx)``."""
+    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True)
+    return -psi @ parts["JT"]
+
+
+def psi_opt(info_inv: Callable, C: Callable, R_inv: Tensor, xhat: Tensor) -> Tensor:
+    """Optimal gain ``Ψ̂_opt(x̂) = P̂⁻¹(x̂) C(x̂)ᵀ R⁻¹ C(x̂)`` (§4.2), ``(B, nx, nx)``."""
+    Cx = C(xhat)
+    return info_inv(xhat) @ Cx.transpose(-1, -2) @ R_inv.to(Cx) @ Cx
+
+
+def sample_ball(n: int, dim: int, radius: float, generator: torch.Generator | None,
+                dtype=torch.float64) -> Tensor:
+    """``n`` points uniform in the Euclidean ball of radius ``radius`` in ℝ^dim."""
+    g = torch.randn(n, dim, generator=generator, dtype=dtype)
+    g = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    r = radius * torch.rand(n, 1, generator=generator, dtype=dtype) ** (1.0 / dim)
+    return g * r
+
+
+def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
+               l_opt: str | None, with_diagnostics: bool = False) -> dict[str, Tensor]:
+    """Per-batch means of ℓ_pde, ℓ_inv and ℓ_opt (eq:loss_L).
+
+    Parameters
+    ----------
+    T, tau, phi : callables as in :func:`psi_latent` (T and tau also batched)
+    f, h, A, C : system callables (batched)
+    info_inv : callable ``(B, nx) -> (B, nx, nx)``, the frozen P̂⁻¹
+    R_inv : Tensor ``(ny, ny)``
+    x : Tensor ``(B, nx)``, samples of the domain
+    e : Tensor ``(B, nz)``, latent perturbations (uniform in the ball B_r(0))
+    l_opt : ``"paper"``, ``"latent"`` or None (ℓ_opt not computed)
+    with_diagnostics : bool
+        Also return both ℓ_opt forms and the two means of ``l_opt_rel`` (DESIGN.md):
+        ``opt_num = mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|²``, ``opt_den = mean |Ψ̂_opt(x − x̂)|²``.
+
+    Returns
+    -------
+    dict with ``l_pde``, ``l_inv`` and (when asked) ``l_opt``, ``l_opt_paper``,
+    ``l_opt_latent``, ``opt_num``, ``opt_den``.
+    """
+    if l_opt not in (None, "paper", "latent"):
+        raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
+    z, dTf = jvp(T, (x,), (f(x),))
+    res_pde = dTf - phi(z, h(x))
+    out = {"l_pde": (res_pde ** 2).sum(-1).mean(),
+           "l_inv": ((tau(z) - x) ** 2).sum(-1).mean()}
+    if l_opt is None and not with_diagnostics:
+        return out
+    xhat = tau(z + e)
+    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True)
+    Popt = psi_opt(info_inv, C, R_inv, xhat)
+    dx = x - xhat
+    Pkkl = -psi @ parts["JT"]
+    r_paper = _mv(Popt - Pkkl, dx)
+    paper = (r_paper ** 2).sum(-1).mean()
+    r_lat = _mv(psi + Popt @ parts["Jtau"], e)
+    latent = (r_lat ** 2).sum(-1).mean()
+    if l_opt is not None:
+        out["l_opt"] = paper if l_opt == "paper" else latent
+    if with_diagnostics:
+        out["l_opt_paper"] = paper
+        out["l_opt_latent"] = latent
+        out["opt_num"] = paper
+        out["opt_den"] = (_mv(Popt, dx) ** 2).sum(-1).mean()
+    return out

@@ -1,0 +1,291 @@
+"""Stage 2: Ψ̂_KKL (Prop. 2), the losses (eq:loss_L), the observer object, training/checkpoints."""
+
+import numpy as np
+import pytest
+import torch
+from scipy import linalg
+from torch import nn
+
+import kkl_casadi.kkl as kkl
+from kkl_casadi import systems
+from kkl_casadi.errors import CheckpointError, ConfigError, DataError
+from kkl_casadi.integrate import rk4_step
+from kkl_casadi.kkl import (PRESETS, VARIANTS, KKLModel, KKLObserver, build_model,
+                            load_observer, train_observer)
+from kkl_casadi.kkl_losses import kkl_losses, sample_ball
+from kkl_casadi.noderen import LinearLatent
+
+D64 = torch.float64
+
+
+class ConstInfo(nn.Module):
+    """A constant SPD P̂⁻¹ (stands in for the frozen stage-1 network)."""
+
+    def __init__(self, S):
+        super().__init__()
+        self.register_buffer("S", torch.as_tensor(np.asarray(S, float)))
+
+    def forward(self, x):
+        return self.S.to(x).expand(*x.shape[:-1], *self.S.shape)
+
+
+class Affine(nn.Module):
+    def __init__(self, M, c=None):
+        super().__init__()
+        M = np.asarray(M, float)
+        self.register_buffer("M", torch.as_tensor(M))
+        self.register_buffer("c", torch.zeros(M.shape[0], dtype=D64) if c is None
+                             else torch.as_tensor(c))
+        self.n_in, self.n_out = M.shape[1], M.shape[0]
+
+    def forward(self, x):
+        return x @ self.M.T + self.c
+
+
+def _smoke_model(sysm, latent="noderen", affine=False, seed=0):
+    cfg = dict(PRESETS["smoke"], affine_injection=affine)
+    g = torch.Generator().manual_seed(seed)
+    x = kkl._uniform(64, sysm.domain, g, D64)
+    model = build_model(sysm.nx, sysm.ny, sysm.domain, cfg, latent, g, x_ref=x)
+    with torch.no_grad():  # move away from the initial values (non-trivial curvature)
+        for p in model.phi.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=g, dtype=D64))
+    return model
+
+
+def _reference_psi(obs: KKLObserver, sysm, xhat):
+    """Slow reference: per-sample torch.autograd Jacobians and full Hessians, A from CasADi."""
+    F = torch.autograd.functional
+    m = obs.model
+    out = []
+    for xi in xhat:
+        A = torch.as_tensor(np.array(sysm.A(xi.numpy())), dtype=D64)
+        y0 = torch.as_tensor(np.array(sysm.h(xi.numpy())).ravel(), dtype=D64)
+        JT = F.jacobian(m.T, xi)
+        z0 = m.T(xi).detach()
+        phi0 = m.phi(z0, y0).detach()
+        Jphi = F.jacobian(lambda z: m.phi(z, y0), z0)
+        Jtau = F.jacobian(m.tau, z0)
+        dJ = torch.stack([F.hessian(lambda z, i=i: m.tau(z)[i], z0) @ phi0
+                          for i in range(obs.nx)])
+        psi = -A @ Jtau + Jtau @ Jphi + dJ
+        out.append(-psi @ JT)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("sysname", ["vdp", "duffing"])
+def test_psi_kkl_matches_slow_autograd_reference(sysname):
+    sysm = systems.van_der_pol() if sysname == "vdp" else systems.reverse_duffing()
+    model = _smoke_model(sysm, affine=False)
+    obs = KKLObserver(model, "kkl_opt", system=sysm)
+    g = torch.Generator().manual_seed(5)
+    xhat = kkl._uniform(6, sysm.domain, g, D64)
+    got = obs.psi_kkl(xhat).detach()
+    ref = _reference_psi(obs, sysm, xhat)
+    assert got.shape == (6, 2, 2)
+    assert torch.allclose(got, ref, atol=1e-10, rtol=0), float((got - ref).abs().max())
+    assert float(ref.abs().max()) > 1e-3  # non-trivial
+
+
+@pytest.mark.parametrize("nz", [2, 4])
+def test_affine_maps_give_T_pinv_G_C(nz):
+    """T linear from the Sylvester equation TA = FT + GC, τ = T⁺: Ψ̂_KKL = T⁺GC exactly."""
+    A = np.array([[0.0, 1.0], [-2.0, -0.5]])
+    C = np.array([[1.0, 0.0]])
+    sysm = systems.linear(A, C)
+    rng = np.random.default_rng(nz)
+    Fm = -np.diag(np.arange(1.0, nz + 1)) + 0.3 * np.triu(rng.standard_normal((nz, nz)), 1)
+    G = rng.standard_normal((nz, 1))
+    T = linalg.solve_sylvester(-Fm, A, G @ C)
+    assert np.allclose(T @ A, Fm @ T + G @ C, atol=1e-12)
+    Tp = np.linalg.pinv(T)
+    model = KKLModel(Affine(T), Affine(Tp), LinearLatent.from_matrices(Fm, G))
+    obs = KKLObserver(model, "kkl_heuristic", system=sysm)
+    xhat = torch.randn(5, 2, dtype=D64)
+    got = obs.psi_kkl(xhat).detach().numpy()
+    want = Tp @ G @ C
+    assert np.allclose(got, np.broadcast_to(want, got.shape), atol=1e-10, rtol=0)
+
+
+def test_linear_oracle_losses_vanish_for_the_optimal_observer():
+    """Linear plant: T = I, τ = I, φ = (A − K_opt C) z + K_opt y, P̂⁻¹ = S (ARE) gives
+    ℓ_pde = ℓ_inv = ℓ_opt = 0 in both forms; a heuristic Bessel KKL has ℓ_opt > 0."""
+    A = np.array([[0.0, 1.0], [-1.0, -0.3]])
+    C = np.array([[1.0, 0.0]])
+    Q, R = np.eye(2), np.array([[0.5]])
+    sysm = systems.linear(A, C)
+    S = linalg.solve_continuous_are(A.T, C.T, Q, R)
+    K = S @ C.T @ np.linalg.inv(R)
+    from linear_check.riccati import solve_filter_are
+    sol = solve_filter_are(A, C, Q, R)  # linear_check's K_opt (python-control)
+    assert np.allclose(sol.K_opt, K, atol=1e-9) and np.allclose(sol.S, S, atol=1e-9)
+    K = np.asarray(sol.K_opt)
+    # independent check of the ARE through the information form P = S⁻¹ (App. A)
+    P = np.linalg.inv(S)
+    assert np.allclose(P @ A + A.T @ P + P @ Q @ P - C.T @ np.linalg.inv(R) @ C, 0, atol=1e-10)
+    ts = sysm.to_torch()
+    R_inv = torch.as_tensor(np.linalg.inv(R))
+    g = torch.Generator().manual_seed(0)
+    x = kkl._uniform(50, sysm.domain, g, D64)
+    e = sample_ball(50, 2, 0.1, g)
+
+    def losses(T, tau, lat):
+        mats = lat.matrices()
+        return kkl_losses(T, tau, lambda z, y: lat.apply(mats, z, y), ts.f, ts.h, ts.A, ts.C,
+                          ConstInfo(S), R_inv, x, e, l_opt="paper", with_diagnostics=True)
+    out = losses(Affine(np.eye(2)), Affine(np.eye(2)), LinearLatent.from_matrices(A - K @ C, K))
+    for k in ("l_pde", "l_inv", "l_opt_paper", "l_opt_latent"):
+        assert float(out[k]) < 1e-24, (k, float(out[k]))
+    assert float(out["opt_den"]) > 1e-4
+    # heuristic: Bessel D, T from Sylvester, τ = T⁻¹ -> exact KKL (ℓ_pde = ℓ_inv = 0) but
+    # its gain T⁻¹FC is not K_opt C
+    lat = LinearLatent(2, 1, poles="bessel", dtype=D64)
+    Dm, Fm = lat.D.numpy(), lat.F.numpy()
+    T = linalg.solve_sylvester(-Dm, A, Fm @ C)
+    out = losses(Affine(T), Affine(np.linalg.inv(T)), lat)
+    assert float(out["l_pde"]) < 1e-20 and float(out["l_inv"]) < 1e-20
+    rel = float(out["opt_num"] / out["opt_den"])
+    gain = np.linalg.inv(T) @ Fm
+    assert rel > 0.05 and not np.allclose(gain, K, rtol=0.05)
+
+
+def test_observer_simulate_is_rk4_zero_order_hold_and_causal():
+    sysm = systems.van_der_pol()
+    model = _smoke_model(sysm, affine=False)
+    obs = KKLObserver(model, "kkl_opt", system=sysm)
+    g = torch.Generator().manual_seed(1)
+    y = torch.randn(3, 20, 1, generator=g, dtype=D64)
+    x0 = kkl._uniform(3, sysm.domain, g, D64)
+    xh = obs.simulate(y, x0, 0.01)
+    assert xh.shape == (3, 21, 2)
+    # manual RK4, z0 = T̂(x̂0)
+    with torch.no_grad():
+        z = model.T(x0)
+        ref = [model.tau(z)]
+        for k in range(20):
+            z = rk4_step(model.phi, z, y[:, k], 0.01)
+            ref.append(model.tau(z))
+    assert torch.allclose(xh, torch.stack(ref, 1), atol=1e-13, rtol=0)
+    assert torch.allclose(xh[:, 0], model.tau(model.T(x0)).detach(), atol=1e-14, rtol=0)
+    # x̂(t_{k+1}) depends on y_0..y_k only
+    y2 = y.clone()
+    y2[:, 10:] += 5.0
+    xh2 = obs.simulate(y2, x0, 0.01)
+    assert torch.equal(xh[:, :11], xh2[:, :11]) and not torch.allclose(xh[:, 12], xh2[:, 12])
+    zz = obs.simulate_latent(y, model.T(x0).detach(), 0.01)
+    assert torch.allclose(model.tau(zz).detach(), xh, atol=1e-13, rtol=0)
+    with pytest.raises(DataError):
+        obs.simulate(y[:, :, 0], x0, 0.01)
+    with pytest.raises(DataError):
+        obs.simulate(y, x0[:2], 0.01)
+
+
+def test_train_smoke_all_variants_metrics_and_certificate(tmp_path):
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    for variant, spec in VARIANTS.items():
+        obs, m = train_observer(sysm, info, 1.0, 1.0, variant=variant, preset="smoke",
+                                progress=False)
+        assert obs.name == spec["name"]
+        for k in ("l_pde", "l_inv", "l_opt", "l_opt_rel", "contraction_rate", "train_seconds"):
+            assert np.isfinite(m[k]), (variant, k)
+        P, rate = obs.certificate()
+        assert rate == pytest.approx(m["contraction_rate"])
+        if spec["latent"] == "noderen":
+            assert rate == PRESETS["smoke"]["rate"]
+            from kkl_casadi.noderen import contraction_margin
+            z = torch.randn(50, obs.nz, dtype=D64) * 3
+            y = torch.randn(50, 1, dtype=D64) * 3
+            assert contraction_margin(obs.model.phi, z, y) < 0
+    with pytest.raises(ConfigError):
+        train_observer(sysm, info, 1.0, 1.0, variant="nope", preset="smoke")
+    with pytest.raises(ConfigError):
+        train_observer(sysm, info, 1.0, -1.0, variant="opt", preset="smoke")
+    with pytest.raises(ConfigError):
+        train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="huge")
+    with pytest.raises(ConfigError):
+        train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke",
+                       config={"no_such_option": 1})
+
+
+def test_training_reduces_losses_and_seed_reproducible():
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    cfg = {"iters": 60, "val_every": 60}
+    _, m1 = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke", seed=3,
+                           progress=False, config=cfg)
+    _, m2 = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke", seed=3,
+                           progress=False, config=cfg)
+    for k in ("l_pde", "l_inv", "l_opt", "l_opt_rel"):
+        assert m1[k] == m2[k]
+    _, m0 = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke", seed=3,
+                           progress=False, config={"iters": 1, "val_every": 1})
+    total = lambda m: m["l_pde"] + m["l_inv"] + m["l_opt"]  # noqa: E731
+    assert total(m1) < 0.7 * total(m0)
+
+
+def test_checkpoint_roundtrip_resume_and_refusals(tmp_path, monkeypatch):
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    a, b = tmp_path / "a", tmp_path / "b"
+    obs_a, m_a = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                                out=a, progress=False)
+    assert (a / "observer_opt_latent.pt").is_file() and (a / "stage2_opt_latent.json").is_file()
+    # interrupted run: the loss raises after 20 calls; the checkpoint of iteration 15 survives
+    calls = {"n": 0}
+    real = kkl.kkl_losses
+
+    def flaky(*args, **kw):
+        calls["n"] += 1
+        if calls["n"] > 20:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+    monkeypatch.setattr(kkl, "kkl_losses", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke", out=b,
+                       progress=False)
+    from kkl_casadi import _io
+    meta, st = _io.load_checkpoint(b / "observer_opt_latent.pt", "kkl_observer")
+    assert st["iteration"] == 15 and meta["done"] is False
+    calls["n"] = -10_000  # count the calls of the resumed run
+
+    def counting(*args, **kw):
+        calls["n"] += 1
+        return real(*args, **kw)
+    monkeypatch.setattr(kkl, "kkl_losses", counting)
+    obs_b, m_b = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                                out=b, progress=False)
+    assert calls["n"] + 10_000 == 15 + 1 + 1  # 15 iterations, validation at 30, final
+    monkeypatch.setattr(kkl, "kkl_losses", real)
+    sa, sb = obs_a.model.state_dict(), obs_b.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert m_a["l_opt"] == m_b["l_opt"]
+    # reload: same trajectories bit for bit
+    obs_l = load_observer(a / "observer_opt_latent.pt", sysm)
+    y = torch.randn(2, 15, 1, dtype=D64)
+    x0 = torch.randn(2, 2, dtype=D64)
+    assert torch.equal(obs_l.simulate(y, x0, 0.01), obs_a.simulate(y, x0, 0.01))
+    assert obs_l.name == "kkl_opt_latent"
+    assert torch.allclose(obs_l.psi_kkl(x0), obs_a.psi_kkl(x0), atol=0, rtol=0)
+    assert load_observer(a, sysm, variant="opt_latent").name == "kkl_opt_latent"
+    # completed checkpoint: returned without training again
+    _, m_again = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                                out=a, progress=False)
+    assert m_again["train_seconds"] == pytest.approx(m_a["train_seconds"])
+    # refusals: other system, other R, other P̂⁻¹, foreign kind, directory without variant
+    with pytest.raises(CheckpointError):
+        load_observer(a / "observer_opt_latent.pt", systems.reverse_duffing())
+    with pytest.raises(CheckpointError):
+        train_observer(sysm, info, 1.0, 0.01, variant="opt_latent", preset="smoke", out=a,
+                       progress=False)
+    with pytest.raises(CheckpointError):
+        train_observer(sysm, ConstInfo(2 * np.eye(2)), 1.0, 1.0, variant="opt_latent",
+                       preset="smoke", out=a, progress=False)
+    _io.save_checkpoint(tmp_path / "other.pt", "info_inv", {"x": 1}, {})
+    with pytest.raises(CheckpointError):
+        load_observer(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError):
+        load_observer(a)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_observer(tmp_path / "junk.pt")

@@ -29,7 +29,7 @@ import torch
 
 from kkl_casadi import systems
 from kkl_casadi.characteristics import compare_to_characteristics
-from kkl_casadi.info import train_info
+from kkl_casadi.info import pdre_residual, train_info
 
 VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
                        [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])
@@ -46,6 +46,15 @@ def _linear_err(model, sys_, Q, R, n=21):
     return float((np.linalg.norm(P - S, axis=(1, 2)) / np.linalg.norm(S)).max())
 
 
+def _residual_away(model, sys_, Q, R, frac=0.2, n=20000):
+    """mean ‖ϱ‖²/‖Q‖² over uniform samples outside the box of relative size ``frac`` about 0."""
+    lo, hi = (np.asarray(b, float) for b in sys_.domain)
+    x = np.random.default_rng(11).uniform(lo, hi, size=(n, sys_.nx))
+    x = x[np.abs(x / (0.5 * (hi - lo))).max(1) > frac]
+    r = pdre_residual(model, sys_.to_torch(), torch.as_tensor(x), Q, R)
+    return float(r.detach().square().sum((-1, -2)).mean()) / float(np.sum(np.asarray(Q) ** 2))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="quick")
@@ -54,8 +63,11 @@ def main(argv=None):
                     help="subset of: vdp duffing lin2 lin3")
     ap.add_argument("--R", type=float, nargs="+", default=[1.0, 1e-2])
     ap.add_argument("--json", default=None, help="also write all rows to this JSON file")
+    ap.add_argument("--set", default=None, metavar="JSON",
+                    help='preset overrides, e.g. \'{"sup_weight": 0, "res_norm": 0}\'')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    overrides = json.loads(args.set) if args.set else None
     cases = {
         "vdp": systems.van_der_pol(),
         "duffing": systems.reverse_duffing(),
@@ -76,7 +88,7 @@ def main(argv=None):
             for seed in args.seeds:
                 t0 = time.perf_counter()
                 model, met = train_info(sys_, Q, R, preset=args.preset, seed=seed,
-                                        progress=False)
+                                        progress=False, overrides=overrides)
                 wall = time.perf_counter() - t0
                 if name == "vdp":
                     cmp = compare_to_characteristics(model, sys_, VDP_POINTS, Q, R)
@@ -91,11 +103,12 @@ def main(argv=None):
                        "lambda_min_pinv": met["lambda_min_pinv"],
                        "equilibrium_are_rel_err": eq, "interior_max_rel_err": interior,
                        "train_seconds": met["train_seconds"], "wall_seconds": wall,
-                       "epochs_run": met["epochs_run"]}
+                       "epochs_run": met["epochs_run"], "overrides": overrides}
                 if name == "duffing":
                     rec = met["equilibria"][0]
                     row["pinv_eigs_at_0"] = rec["pinv_eigs_at_eq"]
                     row["near_0"] = rec["near_box_0.05"]
+                    row["res_rel_away_from_0"] = _residual_away(model, sys_, Q, R)
                 rows.append(row)
                 print(f"{name:8s} {R:6.0e} {seed:4d} {met['pdre_residual_rel']:9.2e} "
                       f"{met['lambda_min_pinv']:9.2e} "
@@ -105,7 +118,8 @@ def main(argv=None):
                 if name == "duffing":
                     print(f"{'':8s} P_inv(0) eigenvalues {np.round(rec['pinv_eigs_at_eq'], 3)}; "
                           f"near 0 (box 5%): lambda_max {row['near_0']['lambda_max_pinv']:.3g}, "
-                          f"residual {row['near_0']['residual_mse']:.3g}", flush=True)
+                          f"residual {row['near_0']['residual_mse']:.3g}; res_rel outside the "
+                          f"20% box {row['res_rel_away_from_0']:.2e}", flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

@@ -14,13 +14,19 @@ of ``f``.  Where all of them come out of an equilibrium (inside the Van der Pol 
 ``P⁻¹`` is fixed by its value there, which a uniform least-squares residual pins down only
 weakly.  At an equilibrium with a detectable linearization the PDRE reduces to the ARE, so this
 module (i) initialises the network at the ARE solution ``S`` of the first such equilibrium
-(:class:`InfoInvNet` is parametrised around a reference matrix) and (ii) adds the penalty
-``w_eq · ‖P̂⁻¹(x_eq) − S‖_F² / ‖S‖_F²`` for every detectable equilibrium.  Non-detectable
+(:class:`InfoInvNet` is parametrised around a reference matrix) and pins it there exactly (hard
+anchor), (ii) adds the penalty ``w_eq · ‖P̂⁻¹(x_eq) − S‖_F² / ‖S‖_F²`` for every detectable
+equilibrium, (iii) adds a supervised term on values of ``Π = P⁻¹`` integrated along the
+characteristics by a batched torch RK4 (:func:`riccati_targets`: from ``S`` where the backward
+flow reaches the equilibrium, from inflow points of the domain boundary elsewhere, kept only
+where the Riccati flow has measurably forgotten its start) and (iv) weights the residual per
+sample by the size of its terms (``res_norm``) so that the large-|A| corners do not pull
+``P̂⁻¹`` towards 0.  Non-detectable
 equilibria (reverse Duffing at 0: the exact ``P⁻¹`` is unbounded there) get no ARE term; they
 are reported with a note and with the behaviour of ``P̂⁻¹`` next to them.
 
-Public API: :class:`InfoInvNet`, :func:`pdre_residual`, :func:`train_info`,
-:func:`load_info_inv`, :func:`stage1_metrics`, :data:`PRESETS`.
+Public API: :class:`InfoInvNet`, :func:`pdre_residual`, :func:`riccati_targets`,
+:func:`train_info`, :func:`load_info_inv`, :func:`stage1_metrics`, :data:`PRESETS`.
 """
 
 from __future__ import annotations
@@ -43,8 +49,8 @@ from .errors import CheckpointError, ConfigError, DataError
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
-__all__ = ["InfoInvNet", "pdre_residual", "train_info", "load_info_inv", "stage1_metrics",
-           "PRESETS", "CHECKPOINT_NAME", "METRICS_NAME", "KIND"]
+__all__ = ["InfoInvNet", "pdre_residual", "riccati_targets", "train_info", "load_info_inv",
+           "stage1_metrics", "PRESETS", "CHECKPOINT_NAME", "METRICS_NAME", "KIND"]
 
 KIND = "info_inv"
 CHECKPOINT_NAME = "info_inv.pt"
@@ -57,12 +63,21 @@ METRICS_NAME = "stage1.json"
 #: first detectable equilibrium (see :class:`InfoInvNet`); ``ref_are``: parametrise around that
 #: S; ``grow``: fraction of the iterations over which the sampled box grows from 10 % to 100 %
 #: about the equilibrium (curriculum that follows the characteristics outward); ``hidden``:
-#: MLP widths; ``dtype``: training dtype; ``grid``: points per axis for λ_min.
-_COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.5,
-               dtype="float64")
+#: MLP widths; ``dtype``: training dtype; ``grid``: points per axis for λ_min;
+#: ``res_norm``: exponent p of the per-sample weight ``(1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ +
+#: ‖L_f P̂⁻¹‖)/‖Q‖)^(−2p)`` (detached) on ‖ϱ‖² (0: plain mean square, 1: relative residual), so
+#: that the large-|A| corners do not dominate; ``sup_weight``: weight of the supervised term
+#: ``‖P̂⁻¹ − Π‖²/‖Π‖²`` on ``sup_n`` targets Π from :func:`riccati_targets` (``sup_T``,
+#: ``sup_dt``, ``sup_tol`` its ``T``, ``dt``, ``tol``).  Measured on VdP (quick, R = 1, seed 0;
+#: benchmarks/bench_stage1.py): without supervision the interior error against the
+#: characteristics oracle was 18–22 %, with it 1–6 %.
+_COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
+               dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
+               sup_dt=0.02, sup_tol=1e-2)
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
-                  patience=50, hidden=(32, 32), grid=41, ckpt_every=1),
+                  patience=50, hidden=(32, 32), grid=41, ckpt_every=1, sup_n=128, sup_T=8.0,
+                  sup_dt=0.1),
     "quick": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=150, batch=1000, patience=40,
                   hidden=(64, 64, 64), grid=201, ckpt_every=5),
     "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=400, batch=1000, patience=80,
@@ -281,6 +296,147 @@ def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
     return (rho, Pi) if return_value else rho
 
 
+def _riccati_rhs(system_torch, x: Tensor, Pi: Tensor, Qm: Tensor, Rm: Tensor) -> Tensor:
+    Ax, Cx = system_torch.A(x), system_torch.C(x)
+    PiAt = Pi @ Ax.transpose(-1, -2)
+    CtRinvC = Cx.transpose(-1, -2) @ torch.linalg.solve(Rm, Cx)
+    return PiAt + PiAt.transpose(-1, -2) + Qm - Pi @ CtRinvC @ Pi
+
+
+def riccati_targets(system_torch, x: Tensor, Q: Any, R: Any, *, domain,
+                    equilibria: Sequence = (), pi0: Any = None, T: float = 20.0,
+                    dt: float = 0.02, dx: float = 0.02, tol: float = 1e-2,
+                    eq_radius: float = 1e-3) -> dict:
+    """Supervision for stage 1: ``Π = P⁻¹`` along characteristics, batched torch RK4.
+
+    Along every trajectory of ``f``, ``Π(t) = P⁻¹(x(t))`` obeys the forward Riccati ODE
+    (eq:P_residual with ϱ = 0 read along ``f``)
+
+    .. math::  \\dot Π = A(x) Π + Π A(x)^T + Q - Π C(x)^T R^{-1} C(x) Π .
+
+    For every sample: (1) integrate ``ẋ = −f`` backward for up to ``T`` seconds, stopping where
+    the trajectory would leave ``domain`` (an inflow point); (2) from the end point integrate
+    ``(x, Π)`` forward for the same number of steps, starting from ``Π = S_e`` if the end point is
+    within ``eq_radius`` (relative to the domain half-widths) of a detectable equilibrium ``x_e``
+    with ARE solution ``S_e`` (then the value is exact), else from two starts ``pi0/2`` and
+    ``2·pi0``.  The Riccati flow forgets its start exponentially and is monotone, so where the two
+    runs agree to ``tol`` (relative Frobenius) the start has been forgotten (a measured burn-in)
+    and their mean is kept; elsewhere (short history next to an inflow boundary, slow flow near a
+    non-detectable equilibrium) the sample is marked invalid.  Both passes use the time change
+    ``dt/ds = τ(x) = dt/(1 + dt·‖f(x)/w‖/dx)``
+    (``w`` the domain half-widths), an exact reparametrisation that keeps each RK4 step below a
+    fraction ``dx`` of the box where ``f`` is fast.  The forward pass ends where the discrete
+    flow takes it (close to, not exactly at, the sample), and the pair is taken there.
+
+    Parameters
+    ----------
+    system_torch : object with ``f``, ``A``, ``C`` (``SymbolicSystem.to_torch()``)
+    x : Tensor ``(N, nx)``
+        Samples (float64 recommended).
+    Q, R : ``(nx, nx)``, ``(ny, ny)`` tensors or arrays (already validated).
+    domain : (lower, upper)
+    equilibria : sequence of ``(x_e, S_e)`` pairs
+        Detectable equilibria and their ARE solutions.
+    pi0 : ``(nx, nx)``, optional
+        Start value on inflow points (default: the first ``S_e``, else ``I``).
+    T : float
+        Longest backward time (s).
+    dt, dx : float
+        Largest time step; largest step relative to the domain half-widths.
+    tol : float
+        Agreement required between the two starts.
+    eq_radius : float
+        Distance (relative to the half-widths) at which a backward end point counts as "at"
+        the equilibrium.
+
+    Returns
+    -------
+    dict with ``x`` ``(N, nx)`` (end points), ``Pi`` ``(N, nx, nx)``, ``valid`` ``(N,)`` bool
+    (exact start at an equilibrium, or start forgotten, and inside the domain), ``spread``
+    ``(N,)`` (relative gap between the two starts), ``elapsed`` ``(N,)`` backward time,
+    ``from_eq`` ``(N,)`` bool.
+    """
+    if not (T > 0 and dt > 0 and dx > 0 and tol > 0 and eq_radius > 0):
+        raise ConfigError("riccati_targets needs T, dt, dx, tol, eq_radius > 0")
+    if not isinstance(x, Tensor) or x.ndim != 2:
+        raise DataError("x must be a (N, nx) tensor")
+    if not torch.all(torch.isfinite(x)):
+        raise DataError("x contains NaN or inf")
+    nx = x.shape[1]
+    lower, upper = _as_domain(domain, nx)
+    lo = torch.as_tensor(lower, dtype=x.dtype, device=x.device)
+    hi = torch.as_tensor(upper, dtype=x.dtype, device=x.device)
+    half = 0.5 * (hi - lo)
+    Qm = _as_matrix(Q, nx, x, "Q")
+    eqs = [(torch.as_tensor(np.asarray(e), dtype=x.dtype, device=x.device),
+            torch.as_tensor(np.asarray(S), dtype=x.dtype, device=x.device))
+           for e, S in equilibria]
+    if pi0 is None:
+        pi0 = eqs[0][1] if eqs else torch.eye(nx, dtype=x.dtype, device=x.device)
+    pi0 = _as_matrix(pi0, nx, x, "pi0")
+    f = system_torch.f
+    Rm = _as_matrix(R, system_torch.C(x[:1]).shape[-2], x, "R")
+
+    def tau(s):
+        return dt / (1.0 + dt * torch.linalg.vector_norm(f(s) / half, dim=-1) / dx)
+
+    def inside(s):
+        return torch.all((s >= lo) & (s <= hi), dim=-1)
+
+    def rk4(fun, y):
+        k1 = fun(y)
+        k2 = fun([a + 0.5 * b for a, b in zip(y, k1)])
+        k3 = fun([a + 0.5 * b for a, b in zip(y, k2)])
+        k4 = fun([a + b for a, b in zip(y, k3)])
+        return [a + (b1 + 2 * b2 + 2 * b3 + b4) / 6
+                for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4)]
+
+    def back(y):
+        s = y[0]
+        ts = tau(s)
+        return [-f(s) * ts[:, None], ts]
+
+    def fwd(y):
+        s, P = y
+        ts = tau(s)
+        rhs = _riccati_rhs(system_torch, s[:, None], P, Qm, Rm)  # two starts share the path
+        return [f(s) * ts[:, None], rhs * ts[:, None, None, None]]
+
+    K = int(math.ceil(T / dt))
+    with torch.no_grad():
+        s, t = x.clone(), torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
+        steps = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+        active = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+        for _ in range(K):
+            s_new, t_new = rk4(back, [s, t])
+            upd = active & inside(s_new) & torch.all(torch.isfinite(s_new), -1)
+            s = torch.where(upd[:, None], s_new, s)
+            t = torch.where(upd, t_new, t)
+            steps += upd.long()
+            active = upd & (t < T)
+            if not bool(active.any()):
+                break
+        P = torch.stack([0.5 * pi0, 2.0 * pi0]).expand(x.shape[0], 2, nx, nx).clone()
+        from_eq = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+        for xe, Se in eqs:
+            near = torch.linalg.vector_norm((s - xe) / half, dim=-1) <= eq_radius
+            P = torch.where(near[:, None, None, None], Se, P)
+            from_eq |= near
+        n_max = int(steps.max()) if steps.numel() else 0
+        for k in range(n_max):
+            go = steps >= n_max - k
+            s_new, P_new = rk4(fwd, [s, P])
+            s = torch.where(go[:, None], s_new, s)
+            P = torch.where(go[:, None, None, None], P_new, P)
+        P = 0.5 * (P + P.transpose(-1, -2))
+        spread = (torch.linalg.matrix_norm(P[:, 1] - P[:, 0])
+                  / torch.linalg.matrix_norm(P[:, 1]).clamp_min(1e-300))
+        P = 0.5 * (P[:, 0] + P[:, 1])
+        ok = torch.all(torch.isfinite(P.reshape(P.shape[0], -1)), -1) & inside(s)
+        valid = ok & (from_eq | (spread <= tol))
+    return {"x": s, "Pi": P, "valid": valid, "spread": spread, "elapsed": t, "from_eq": from_eq}
+
+
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
@@ -427,6 +583,12 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None) -> dict:
         raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg['dtype']!r}")
     if not (cfg["lr"] > 0 and cfg["lr_min"] >= 0 and cfg["eq_weight"] >= 0):
         raise ConfigError("lr must be > 0, lr_min and eq_weight >= 0")
+    if not (cfg["res_norm"] >= 0 and cfg["sup_weight"] >= 0 and 0 <= cfg["grow"] <= 1):
+        raise ConfigError("res_norm and sup_weight must be >= 0 and grow in [0, 1]")
+    cfg["sup_n"] = int(cfg["sup_n"])
+    if cfg["sup_weight"] > 0 and (cfg["sup_n"] < 1 or not (cfg["sup_T"] > 0 and cfg["sup_dt"] > 0
+                                                           and cfg["sup_tol"] > 0)):
+        raise ConfigError("with sup_weight > 0, sup_n must be >= 1 and sup_T, sup_dt, sup_tol > 0")
     cfg["hidden"] = [int(h) for h in cfg["hidden"]]
     return cfg
 
@@ -462,12 +624,18 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                resume: bool = True, equilibria: Sequence | None = None,
                overrides: Mapping | None = None, stop_after: int | None = None
                ) -> tuple[InfoInvNet, dict]:
-    """Train ``P̂⁻¹(x; θ_P)`` by minimising eq:optimization_P (+ the ARE penalty).
+    """Train ``P̂⁻¹(x; θ_P)`` by minimising eq:optimization_P (+ ARE and supervised terms).
 
-    Loss per mini-batch ``B``:
+    Loss per mini-batch ``B`` (``B_s`` a batch of Riccati targets, :func:`riccati_targets`):
 
-    .. math::  \\frac{1}{|B| \\|Q\\|_F^2} \\sum_{x \\in B} \\|ϱ(x)\\|_F^2
+    .. math::  \\frac{1}{|B| \\|Q\\|_F^2} \\sum_{x \\in B} ω(x)^{-2p} \\|ϱ(x)\\|_F^2
                + w_{eq} \\sum_{x_e} \\frac{\\|\\hat P^{-1}(x_e) - S_e\\|_F^2}{\\|S_e\\|_F^2}
+               + \\frac{w_{sup}}{|B_s|} \\sum_{(x, Π) \\in B_s}
+                 \\frac{\\|\\hat P^{-1}(x) - Π\\|_F^2}{\\|Π\\|_F^2}
+
+    with the detached scale ``ω = 1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ + ‖L_f P̂⁻¹‖)/‖Q‖`` and
+    ``p = res_norm``.  Early stopping uses the plain mean ``‖ϱ‖²/‖Q‖²`` (+ ARE term) on the
+    validation set, the quantity reported as ``pdre_residual_rel``.
 
     over ``n_train`` uniform samples of ``system.domain`` (eq:dataset), Adam, cosine learning
     rate per iteration, early stopping on a fresh validation set (best weights kept).
@@ -529,6 +697,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     st = system.to_torch()
     dev = torch.device(device)
 
+    t_setup = time.perf_counter()
     # ---- data (eq:dataset), seeded; regenerated identically on resume
     g = torch.Generator().manual_seed(int(seed))
     lo, hi = torch.as_tensor(lower), torch.as_tensor(upper)
@@ -587,12 +756,54 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     Se_n = Se_t.square().sum((-1, -2)) if fit else None
     x_tr_d, x_va_d = x_tr.to(dev, tdt), x_va.to(dev, tdt)
 
-    def loss_fn(xb):
-        r = pdre_residual(model, st, xb, Qt, Rt)
-        loss = r.square().sum((-1, -2)).mean() / qn
+    # ---- supervision from Riccati integration along characteristics (riccati_targets)
+    sup_x = sup_P = None
+    sup_info = {"n": 0, "valid": 0, "from_eq": 0}
+    if cfg["sup_weight"] > 0:
+        gs = torch.Generator().manual_seed(int(seed) + 31337)
+        xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], nx, generator=gs, dtype=torch.float64)
+        tg = riccati_targets(st, xs0, Qn, Rn, domain=(lower, upper),
+                             equilibria=[(e.x, e.S) for e in fit], pi0=ref, T=cfg["sup_T"],
+                             dt=cfg["sup_dt"], tol=cfg["sup_tol"])
+        keep = tg["valid"]
+        sup_info = {"n": cfg["sup_n"], "valid": int(keep.sum()),
+                    "from_eq": int((keep & tg["from_eq"]).sum())}
+        log.info("stage 1: %d of %d Riccati targets valid (%d from an equilibrium)",
+                 int(keep.sum()), cfg["sup_n"], int(tg["from_eq"].sum()))
+        if bool(keep.any()):
+            sup_x = tg["x"][keep].to(dev, tdt)
+            sup_P = tg["Pi"][keep].to(dev, tdt)
+            sup_n2 = sup_P.square().sum((-1, -2))
+            sup_bs = max(1, math.ceil(sup_x.shape[0] / n_it))
+    setup_seconds = time.perf_counter() - t_setup
+
+    def res_loss(xb):
+        r, Pi = pdre_residual(model, st, xb, Qt, Rt, return_value=True)
+        r2 = r.square().sum((-1, -2))
+        if cfg["res_norm"] > 0:
+            # per-sample relative residual: divide by the size of the terms of ϱ (detached)
+            with torch.no_grad():
+                A_, C_ = st.A(xb), st.C(xb)
+                PiAt = Pi @ A_.transpose(-1, -2)
+                PiGPi = Pi @ C_.transpose(-1, -2) @ torch.linalg.solve(Rt, C_) @ Pi
+                LfPi = PiAt + PiAt.transpose(-1, -2) - PiGPi + Qt - r
+                fro = torch.linalg.matrix_norm
+                scale = (1.0 + (2 * fro(PiAt) + fro(PiGPi) + fro(LfPi)) / math.sqrt(qn)) ** 2
+            return (r2 / scale ** cfg["res_norm"]).mean() / qn
+        return r2.mean() / qn
+
+    def eq_loss():
+        d = (model(xe_t) - Se_t).square().sum((-1, -2)) / Se_n
+        return cfg["eq_weight"] * d.sum()
+
+    def loss_fn(xb, it_in_ep, sperm):
+        loss = res_loss(xb)
         if fit and cfg["eq_weight"] > 0:
-            d = (model(xe_t) - Se_t).square().sum((-1, -2)) / Se_n
-            loss = loss + cfg["eq_weight"] * d.sum()
+            loss = loss + eq_loss()
+        if sup_x is not None:
+            idx = sperm[(it_in_ep * sup_bs) % sup_x.shape[0]:][:sup_bs]
+            d = (model(sup_x[idx]) - sup_P[idx]).square().sum((-1, -2)) / sup_n2[idx]
+            loss = loss + cfg["sup_weight"] * d.mean()
         return loss
 
     def val_loss():
@@ -601,8 +812,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                           .square().sum((-1, -2)), x_va_d)
             v = float(r2.mean()) / qn
             if fit and cfg["eq_weight"] > 0:
-                d = (model(xe_t) - Se_t).square().sum((-1, -2)) / Se_n
-                v += cfg["eq_weight"] * float(d.sum())
+                v += float(eq_loss())
         return v
 
     def save(completed: bool):
@@ -620,6 +830,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     stop_early = state["completed"]
     bar = tqdm(total=cfg["epochs"], initial=state["epoch"], disable=not progress,
                desc=f"stage1 {getattr(system, 'name', '')}", unit="ep")
+    state["seconds"] += setup_seconds
     t_start = time.perf_counter()
     ep_done = 0
     while not stop_early and ep_done < run_epochs:
@@ -627,6 +838,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
         model.train()
         perm = torch.randperm(cfg["n_train"],
                               generator=torch.Generator().manual_seed(int(seed) * 100003 + ep))
+        sperm = None if sup_x is None else torch.randperm(
+            sup_x.shape[0], generator=torch.Generator().manual_seed(int(seed) * 7919 + ep))
         tot = 0.0
         for i in range(n_it):
             it = ep * n_it + i
@@ -641,7 +854,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                 alpha = 0.1 + 0.9 * it / grow_it
                 xb = grow_c + alpha * (xb - grow_c)
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(xb)
+            loss = loss_fn(xb, i, sperm)
             if not torch.isfinite(loss):
                 raise DataError(f"stage-1 loss became {loss.item()} at epoch {ep}: the residual "
                                 "overflowed (f or the weights too large for this domain?)")
@@ -681,7 +894,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                     "best_epoch": state["best_epoch"], "best_val_loss": state["best_val"],
                     "completed": bool(completed), "preset": cfg["name"], "seed": int(seed),
                     "dtype": cfg["dtype"], "Q": Qn.tolist(), "R": Rn.tolist(),
-                    "system": meta["system"], "n_train": cfg["n_train"]})
+                    "system": meta["system"], "n_train": cfg["n_train"],
+                    "riccati_targets": sup_info})
     if out is not None:
         atomic_write_json(Path(out) / METRICS_NAME, metrics)
     return final, metrics

@@ -13,7 +13,9 @@ import kkl_casadi
 from kkl_casadi import systems
 from kkl_casadi._io import save_checkpoint
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
-from kkl_casadi.info import PRESETS, InfoInvNet, load_info_inv, pdre_residual, train_info
+from kkl_casadi.characteristics import equilibrium_info, exact_info_inv
+from kkl_casadi.info import (PRESETS, InfoInvNet, load_info_inv, pdre_residual, riccati_targets,
+                             train_info)
 
 VDP_DOMAIN = ([-2.5, -3.5], [2.5, 3.5])
 
@@ -248,3 +250,74 @@ def test_bad_inputs():
         train_info(blow, np.eye(2), 1.0, preset="smoke", progress=False)
     with pytest.raises(DataError):
         InfoInvNet(2, ([0, 0], [0, 1]))  # empty box
+
+
+# ---- supervision from Riccati integration along characteristics
+A_FOCUS = np.array([[0.3, 1.0], [-1.0, 0.2]])      # unstable focus: characteristics leave 0
+A_SLOW = np.array([[-0.1, 1.0], [-1.0, -0.1]])     # slowly stable: characteristics enter
+
+
+def test_riccati_targets_linear_exact_from_equilibrium():
+    Q, R = np.eye(2), np.array([[0.3]])
+    C = np.array([[1.0, 0.0]])
+    S = scipy.linalg.solve_continuous_are(A_FOCUS.T, C.T, Q, R)
+    lin = systems.linear(A_FOCUS, C, domain=([-2, -2], [2, 2]))
+    x = torch.tensor([[0.3, 0.1], [-0.5, 0.4], [1.0, -1.2]], dtype=torch.float64)
+    out = riccati_targets(lin.to_torch(), x, Q, R, domain=lin.domain,
+                          equilibria=[(np.zeros(2), S)], T=40.0, dt=0.08)
+    assert out["from_eq"].all() and out["valid"].all()
+    assert (out["x"] - x).abs().max() < 1e-5  # the forward pass ends next to the sample
+    assert np.abs(out["Pi"].numpy() - S).max() < 1e-9 * np.abs(S).max()
+
+
+def test_riccati_targets_inflow_forgets_start():
+    Q, R = np.eye(2), np.array([[1.0]])
+    C = np.array([[1.0, 0.0]])
+    S = scipy.linalg.solve_continuous_are(A_SLOW.T, C.T, Q, R)
+    lin = systems.linear(A_SLOW, C, domain=([-2, -2], [2, 2]))
+    # deep inside: ≥ 20 s of history from the inflow boundary; at the boundary: none
+    x = torch.tensor([[0.1, 0.0], [0.0, -0.15], [1.99, 0.0]], dtype=torch.float64)
+    out = riccati_targets(lin.to_torch(), x, Q, R, domain=lin.domain, pi0=5 * np.eye(2),
+                          T=25.0, dt=0.1, tol=1e-3)
+    assert not out["from_eq"].any()
+    assert out["valid"].tolist() == [True, True, False]
+    err = np.abs(out["Pi"][:2].numpy() - S).max() / np.abs(S).max()
+    assert err < 1e-4 and out["spread"][2] > 0.1
+
+
+def test_riccati_targets_match_vdp_characteristics_oracle():
+    vdp = systems.van_der_pol()
+    Q, R = np.eye(2), 1.0
+    eq = equilibrium_info(vdp, [0.0, 0.0], Q, R)
+    x = torch.tensor([[0.3, 0.1], [-0.2, 0.4]], dtype=torch.float64)
+    out = riccati_targets(vdp.to_torch(), x, Q, R * np.eye(1), domain=vdp.domain,
+                          equilibria=[(eq.x, eq.S)], T=16.0, dt=0.04)
+    assert out["valid"].all() and out["from_eq"].all()
+    ex = exact_info_inv(vdp, out["x"].numpy(), Q, R)
+    rel = np.linalg.norm(out["Pi"].numpy() - ex, axis=(1, 2)) / np.linalg.norm(ex, axis=(1, 2))
+    assert rel.max() < 1e-6
+
+
+def test_riccati_targets_bad_input():
+    vdp = systems.van_der_pol()
+    with pytest.raises(DataError):
+        riccati_targets(vdp.to_torch(), torch.tensor([[np.inf, 0.0]], dtype=torch.float64),
+                        np.eye(2), np.eye(1), domain=vdp.domain)
+    with pytest.raises(ConfigError):
+        riccati_targets(vdp.to_torch(), torch.zeros(1, 2, dtype=torch.float64), np.eye(2),
+                        np.eye(1), domain=vdp.domain, T=-1.0)
+
+
+def test_training_uses_riccati_targets_and_validates_options():
+    vdp = systems.van_der_pol()
+    _, met = train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
+                        overrides={"epochs": 1})
+    tg = met["riccati_targets"]
+    assert tg["n"] == PRESETS["smoke"]["sup_n"] and 0 <= tg["from_eq"] <= tg["valid"] <= tg["n"]
+    assert tg["valid"] > 0
+    _, off = train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
+                        overrides={"epochs": 1, "sup_weight": 0.0, "res_norm": 0.0})
+    assert off["riccati_targets"]["n"] == 0
+    for bad in ({"sup_weight": -1.0}, {"res_norm": -0.5}, {"grow": 2.0}, {"sup_T": 0.0}):
+        with pytest.raises(ConfigError):
+            train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)

@@ -24,6 +24,12 @@ def vdp_run(tmp_path_factory):
     return out
 
 
+def _numbers(block):
+    """Evaluation metrics without wall-clock timings (which differ between runs)."""
+    return {k: {n: {m: v for m, v in r.items() if m != "sim_seconds"} for n, r in b.items()}
+            for k, b in block.items() if k in ("M", "W")}
+
+
 def _is_png(path):
     data = path.read_bytes()
     return data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
@@ -74,8 +80,8 @@ def test_evaluate_reproduces_the_metrics_from_saved_models(vdp_run, tmp_path):
     before = json.loads((copy / "metrics.json").read_text())
     assert cli.main(["evaluate", str(copy), "--quiet"]) == 0
     after = json.loads((copy / "metrics.json").read_text())
-    assert after["evaluation"]["M"] == before["evaluation"]["M"]   # bit-reproducible on CPU
-    assert after["evaluation"]["W"] == before["evaluation"]["W"]
+    # bit-reproducible on CPU
+    assert _numbers(after["evaluation"]) == _numbers(before["evaluation"])
 
 
 def test_run_resumes_from_checkpoints(vdp_run, tmp_path):
@@ -83,8 +89,9 @@ def test_run_resumes_from_checkpoints(vdp_run, tmp_path):
     shutil.copytree(vdp_run, copy)
     before = json.loads((copy / "metrics.json").read_text())
     (copy / "metrics.json").unlink()
-    m = pipeline.run("vdp", preset="smoke", seed=3, out=copy, progress=False)
-    assert m["evaluation"]["M"] == before["evaluation"]["M"]
+    pipeline.run("vdp", preset="smoke", seed=3, out=copy, progress=False)
+    m = json.loads((copy / "metrics.json").read_text())
+    assert _numbers(m["evaluation"]) == _numbers(before["evaluation"])
     assert m["stage1"]["pdre_residual_mse"] == before["stage1"]["pdre_residual_mse"]
 
 

@@ -34,7 +34,8 @@ import numpy as np
 import scipy.integrate
 import scipy.linalg
 
-from .errors import ConfigError, DataError, KKLError
+from .weights import check_weights  # noqa: F401 (re-exported)
+from .errors import DataError, KKLError
 
 log = logging.getLogger(__name__)
 
@@ -54,56 +55,6 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # weights, detectability, ARE
 # --------------------------------------------------------------------------------------------
-def check_weights(Q: Any, R: Any, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
-    """Validate the process/measurement weights and return them as float64 matrices.
-
-    Parameters
-    ----------
-    Q : array_like or scalar
-        Process weight, ``(nx, nx)`` symmetric positive semidefinite (a scalar means ``q·I``).
-    R : array_like or scalar
-        Measurement weight, ``(ny, ny)`` symmetric positive definite (a scalar means ``r·I``).
-    nx, ny : int
-        State and output dimensions.
-
-    Returns
-    -------
-    Q, R : ndarray
-        Symmetric float64 matrices.
-
-    Raises
-    ------
-    ConfigError
-        Wrong shape, non-finite entries, asymmetry, Q not ⪰ 0 or R not ≻ 0.
-    """
-    out = []
-    for name, M, n, strict in (("Q", Q, nx, False), ("R", R, ny, True)):
-        try:
-            M = np.asarray(M, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{name} must be a number or a matrix, got {M!r}") from exc
-        if M.ndim == 0:
-            M = float(M) * np.eye(n)
-        if M.shape != (n, n):
-            raise ConfigError(f"{name} must be a scalar or a {n}x{n} matrix, got shape {M.shape}")
-        if not np.all(np.isfinite(M)):
-            raise ConfigError(f"{name} has non-finite entries: {M.tolist()}")
-        scale = max(1.0, float(np.max(np.abs(M))))
-        if np.max(np.abs(M - M.T)) > 1e-12 * scale:
-            raise ConfigError(f"{name} must be symmetric, got {M.tolist()}")
-        M = 0.5 * (M + M.T)
-        lam = np.linalg.eigvalsh(M)
-        if strict and lam.min() <= 1e-14 * scale:
-            raise ConfigError(
-                f"{name} must be positive definite (smallest eigenvalue {lam.min():.3g}); "
-                f"the measurement weight R is inverted in the Riccati equation")
-        if not strict and lam.min() < -1e-12 * scale:
-            raise ConfigError(
-                f"{name} must be positive semidefinite (smallest eigenvalue {lam.min():.3g})")
-        out.append(M)
-    return out[0], out[1]
-
-
 def is_detectable(A0: np.ndarray, C0: np.ndarray, tol: float = 1e-9) -> tuple[bool, str]:
     """PBH test: ``(A0, C0)`` is detectable iff ``rank [λI − A0; C0] = n`` for Re λ ≥ 0.
 

@@ -47,6 +47,7 @@ import torch
 from torch import nn
 
 from . import _io
+from .weights import check_weights, weight_matrix
 from .errors import CheckpointError, ConfigError, DataError
 from .integrate import rollout
 from .kkl_losses import ScaledMLP, kkl_losses, psi_kkl, psi_latent, sample_ball
@@ -61,7 +62,6 @@ __all__ = [
     "VARIANTS",
     "KKLModel",
     "KKLObserver",
-    "as_weight_matrix",
     "build_model",
     "evaluate_losses",
     "load_observer",
@@ -106,27 +106,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 _ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
               "pole_scale", "dtype", "init_scale")
-
-
-def as_weight_matrix(W, n: int, name: str) -> np.ndarray:
-    """A scalar, vector (diagonal) or ``n × n`` matrix as a symmetric positive definite array."""
-    try:
-        a = np.asarray(W, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a number or an {n}x{n} matrix, got {W!r}") from None
-    if a.ndim == 0:
-        a = float(a) * np.eye(n)
-    elif a.ndim == 1 and a.size == n:
-        a = np.diag(a)
-    if a.shape != (n, n) or not np.all(np.isfinite(a)):
-        raise ConfigError(f"{name} must be a scalar, a length-{n} diagonal or an {n}x{n} "
-                          f"finite matrix, got shape {a.shape}")
-    if not np.allclose(a, a.T, rtol=0, atol=1e-12 * max(1.0, np.abs(a).max())):
-        raise ConfigError(f"{name} must be symmetric")
-    if np.linalg.eigvalsh(a).min() <= 0:
-        raise ConfigError(f"{name} must be positive definite (eigenvalues "
-                          f"{np.linalg.eigvalsh(a).tolist()})")
-    return a
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -365,7 +344,7 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
         raise ConfigError("evaluate_losses needs observer.system")
     tsys = sysm.to_torch()
     d = observer.dtype
-    R_inv = torch.as_tensor(np.linalg.inv(as_weight_matrix(R, sysm.ny, "R")), dtype=d)
+    R_inv = torch.as_tensor(np.linalg.inv(weight_matrix(R, sysm.ny, "R", definite=True)), dtype=d)
     ctx = _Ctx(observer.model, tsys, _Cast(info_inv), R_inv, None)
     gen = torch.Generator().manual_seed(int(seed) + 7919)
     e_all = sample_ball(x.shape[0], observer.nz, radius, gen).to(d)
@@ -453,8 +432,7 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     if not isinstance(info_inv, nn.Module):
         raise ConfigError("info_inv must be an nn.Module x (..., nx) -> P̂⁻¹ (..., nx, nx)")
     cfg = _resolve_cfg(preset, config)
-    Qm = as_weight_matrix(Q, system.nx, "Q")
-    Rm = as_weight_matrix(R, system.ny, "R")
+    Qm, Rm = check_weights(Q, R, system.nx, system.ny)
     spec = VARIANTS[variant]
     dt = _dtype(cfg["dtype"])
     dev = torch.device(device)

@@ -33,6 +33,7 @@ from scipy import linalg
 from torch import nn
 
 from kkl_casadi import systems
+from linear_check import solve_filter_are
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import PRESETS, KKLObserver, build_model, train_observer
 
@@ -49,7 +50,8 @@ class ConstInfo(nn.Module):
 
 
 def are_S(A, C, Q, R):
-    return linalg.solve_continuous_are(A.T, C.T, Q, R)
+    """Kalman covariance S of the filter ARE (linear_check, python-control)."""
+    return solve_filter_are(A, C, Q, R).S
 
 
 def stage1(sysm, R, how):

@@ -64,6 +64,12 @@ def _other_R(R: np.ndarray) -> np.ndarray:
     return R * 1e-2 if np.allclose(R, np.eye(len(R))) else np.eye(len(R))
 
 
+def compare_name(R: np.ndarray) -> str:
+    """Metrics key of the kkl_opt observer trained with the comparison weight R."""
+    return "kkl_opt_R" + (f"{R[0, 0]:g}" if np.allclose(R, R[0, 0] * np.eye(len(R)))
+                          else "other")
+
+
 def _r_label(R: np.ndarray) -> str:
     if np.allclose(R, R[0, 0] * np.eye(len(R))):
         return f"R = {R[0, 0]:g}"
@@ -183,6 +189,8 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
     from .metrics import evaluate_observers, observed_contraction
     observers = dict(kkl)
     observers.update(_baselines(system, info, Qm, Rm))
+    if extra:  # §6.3: the same observer trained with the other R, on the same data
+        observers[compare_name(extra["R"])] = extra["observer"]
     ev = evaluate_observers(system, observers, test=("M", "W"), seed=seed,
                             device=device, progress=progress, **EVAL[preset])
     figs = figures_from_evaluation(ev, out, system_name=system.name,

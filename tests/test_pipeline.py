@@ -54,7 +54,7 @@ def test_metrics_json_follows_the_schema(vdp_run):
     ev = m["evaluation"]
     assert "protocol" in ev
     for test in ("M", "W"):
-        assert set(ev[test]) == OBSERVERS
+        assert set(ev[test]) == OBSERVERS | {"kkl_opt_R0.01"}   # §6.3 comparison observer
         for r in ev[test].values():
             assert {"rmse", "conv_time_median", "diverged"} <= set(r)
             assert isinstance(r["diverged"], int)

@@ -9,10 +9,10 @@ three ways, on the same work:
   * ``casadi``: CasADi ``map(N)`` built once, called on a DM input.
 Forward, and forward + backward (vector-Jacobian product with a fixed seed; for CasADi the
 value and the gradient come from one symbolic function mapped over N).
-Median of 30 timed runs after 20 warm-up runs (and one untimed pass over all cases first:
-the first calls of any torch code pay for fresh allocations).  Prints the times and the ratios.
+Median of 100 timed runs (round-robin) after 20 warm-up runs, and one untimed pass over all
+cases first (the first calls of any torch code pay for fresh allocations). Prints ratios.
 
-Run:  python benchmarks/bench_export.py  [--n 50000] [--repeat 30]
+Run:  python benchmarks/bench_export.py  [--n 50000] [--repeat 100]
 """
 
 from __future__ import annotations
@@ -27,15 +27,19 @@ import torch
 from kkl_casadi import systems, to_torch
 
 
-def median_time(fn, repeat, warmup=20):
+def median_times(fns: dict, repeat, warmup=20):
+    """Median wall time of each callable; the callables run round-robin in every repetition,
+    so slow drifts of the machine affect all of them alike."""
     for _ in range(warmup):
-        fn()
-    ts = []
+        for fn in fns.values():
+            fn()
+    ts = {k: [] for k in fns}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in ts.items()}
 
 
 def vdp_hand_f(x):
@@ -107,12 +111,10 @@ def bench_case(name, fun, hand, n, nx, repeat, rng):
     g_ref = np.array(VG(XD)[1]).T
     np.testing.assert_allclose(g_exp.numpy(), g_ref, rtol=1e-10, atol=1e-10)
     res = {
-        "fwd": {"exported": median_time(lambda: mod(X), repeat),
-                "hand": median_time(lambda: hand(X), repeat),
-                "casadi": median_time(lambda: F(XD), repeat)},
-        "fwd+bwd": {"exported": median_time(fb(mod), repeat),
-                    "hand": median_time(fb(hand), repeat),
-                    "casadi": median_time(lambda: VG(XD), repeat)},
+        "fwd": median_times({"exported": lambda: mod(X), "hand": lambda: hand(X),
+                             "casadi": lambda: F(XD)}, repeat),
+        "fwd+bwd": median_times({"exported": fb(mod), "hand": fb(hand),
+                                 "casadi": lambda: VG(XD)}, repeat),
     }
     print(f"\n{name}  (N = {n}, {fun.n_instructions()} CasADi instructions, float64, CPU, "
           f"{torch.get_num_threads()} torch threads)")
@@ -138,7 +140,7 @@ def _silent(fn):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=50_000)
-    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--repeat", type=int, default=100)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     vdp = systems.van_der_pol()

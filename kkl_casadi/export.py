@@ -22,6 +22,7 @@ from __future__ import annotations
 import itertools
 import linecache
 import math
+import re
 from dataclasses import dataclass
 
 import casadi as ca
@@ -173,6 +174,32 @@ def _walk(fun: ca.Function, ins: list[_Port], outs: list[_Port]):
     return lines, out_elems, consts, deps
 
 
+_SSA = re.compile(r"\bv\d+\b")
+
+
+def _free_dead(lines: list[str], keep: set[str]) -> list[str]:
+    """Insert ``del`` after the last use of each SSA value (liveness).
+
+    Straight-line code would otherwise keep every intermediate tensor alive until the function
+    returns; freeing them lets the allocator reuse memory (large functions run much faster).
+    Values needed by autograd stay alive through the graph regardless.
+    """
+    last: dict[str, int] = {}
+    for i, ln in enumerate(lines):
+        for name in _SSA.findall(ln.split(" = ", 1)[1]):
+            last[name] = i
+    dead_at: dict[int, list[str]] = {}
+    for name, i in last.items():
+        if name not in keep:
+            dead_at.setdefault(i, []).append(name)
+    out = []
+    for i, ln in enumerate(lines):
+        out.append(ln)
+        if i in dead_at:
+            out.append("del " + ", ".join(sorted(dead_at[i], key=lambda v: int(v[1:]))))
+    return out
+
+
 def _generate(fun: ca.Function, ins: list[_Port], outs: list[_Port]):
     """Generate the source of ``_fn(x0, ..., _k)`` returning a tuple of output tensors."""
     lines, out_elems, consts, deps = _walk(fun, ins, outs)
@@ -188,7 +215,8 @@ def _generate(fun: ca.Function, ins: list[_Port], outs: list[_Port]):
         body.append("_shape, _dt, _dev = (), torch.get_default_dtype(), None")
     if any("_zero" in ln for ln in lines):
         body.append("_zero = torch.zeros((), dtype=_dt, device=_dev)")
-    body += lines
+    keep = {e for elems in out_elems for e in elems if isinstance(e, str)}
+    body += _free_dead(lines, keep)
     ret = []
     for o, (port, elems) in enumerate(zip(outs, out_elems)):
         # elements in row-major dense order (structural zeros -> 0.0)

@@ -9,8 +9,8 @@ three ways, on the same work:
   * ``casadi``: CasADi ``map(N)`` built once, called on a DM input.
 Forward, and forward + backward (vector-Jacobian product with a fixed seed; for CasADi the
 value and the gradient come from one symbolic function mapped over N).
-Median of 100 timed runs (round-robin) after 20 warm-up runs, and one untimed pass over all
-cases first (the first calls of any torch code pay for fresh allocations). Prints ratios.
+Median of 100 timed runs (interleaved, shuffled order) after 20 warm-up runs, one untimed pass
+over all cases first (first calls of torch code pay for fresh allocations). Prints ratios.
 
 Run:  python benchmarks/bench_export.py  [--n 50000] [--repeat 100]
 """
@@ -28,14 +28,18 @@ from kkl_casadi import systems, to_torch
 
 
 def median_times(fns: dict, repeat, warmup=20):
-    """Median wall time of each callable; the callables run round-robin in every repetition,
-    so slow drifts of the machine affect all of them alike."""
+    """Median wall time of each callable; every repetition runs all of them in a shuffled
+    order, so slow drifts of the machine and cache effects affect all of them alike."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     ts = {k: [] for k in fns}
+    order = list(fns)
+    rng = np.random.default_rng(0)
     for _ in range(repeat):
-        for k, fn in fns.items():
+        rng.shuffle(order)  # no callable always runs right after another one's cache churn
+        for k in order:
+            fn = fns[k]
             t0 = time.perf_counter()
             fn()
             ts[k].append(time.perf_counter() - t0)

@@ -30,23 +30,14 @@ import time
 import numpy as np
 import torch
 from scipy import linalg
-from torch import nn
 
 from kkl_casadi import systems
+from kkl_casadi.info import ConstantInfoInv as ConstInfo
 from linear_check import solve_filter_are
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import PRESETS, KKLObserver, build_model, train_observer
 
 D64 = torch.float64
-
-
-class ConstInfo(nn.Module):
-    def __init__(self, S):
-        super().__init__()
-        self.register_buffer("S", torch.as_tensor(np.asarray(S, float)))
-
-    def forward(self, x):
-        return self.S.to(x).expand(*x.shape[:-1], *self.S.shape)
 
 
 def are_S(A, C, Q, R):

@@ -938,3 +938,23 @@ def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) 
     net.eval()
     net.meta = meta
     return net
+
+
+class ConstantInfoInv(nn.Module):
+    """A constant SPD ``P⁻¹(x) ≡ S`` (exact for a linear plant: the Kalman covariance of the ARE).
+
+    Stands in for a trained :class:`InfoInvNet` wherever a frozen stage-1 model is expected,
+    e.g. ``train_observer(linear_system, ConstantInfoInv(S), Q, R, ...)``.
+    """
+
+    def __init__(self, S):
+        super().__init__()
+        S = np.asarray(S, dtype=float)
+        if S.ndim != 2 or S.shape[0] != S.shape[1] or not np.allclose(S, S.T):
+            raise ConfigError(f"S must be a symmetric square matrix, got shape {S.shape}")
+        if np.linalg.eigvalsh(S).min() <= 0:
+            raise ConfigError("S must be positive definite")
+        self.register_buffer("S", torch.as_tensor(S))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.S.to(x).expand(*x.shape[:-1], *self.S.shape)

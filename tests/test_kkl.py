@@ -8,6 +8,7 @@ from torch import nn
 
 import kkl_casadi.kkl as kkl
 from kkl_casadi import systems
+from kkl_casadi.info import ConstantInfoInv as ConstInfo
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import (PRESETS, VARIANTS, KKLModel, KKLObserver, build_model,
@@ -16,17 +17,6 @@ from kkl_casadi.kkl_losses import kkl_losses, sample_ball
 from kkl_casadi.noderen import LinearLatent
 
 D64 = torch.float64
-
-
-class ConstInfo(nn.Module):
-    """A constant SPD P̂⁻¹ (stands in for the frozen stage-1 network)."""
-
-    def __init__(self, S):
-        super().__init__()
-        self.register_buffer("S", torch.as_tensor(np.asarray(S, float)))
-
-    def forward(self, x):
-        return self.S.to(x).expand(*x.shape[:-1], *self.S.shape)
 
 
 class Affine(nn.Module):

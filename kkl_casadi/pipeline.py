@@ -90,7 +90,7 @@ def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants
     return info, s1, observers, s2
 
 
-def _load_all(system, Q, R, out: Path, variants):
+def _load_all(system, out: Path, variants):
     from .info import load_info_inv
     from .kkl import load_observer
     info = load_info_inv(out / "stage1")
@@ -168,14 +168,14 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
         raise CheckpointError(f"{out} was trained for another model of {system.name} "
                               "(fingerprint mismatch)")
     Qm, Rm = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
-    info, kkl = _load_all(system, Qm, Rm, out, list(VARIANTS))
+    info, kkl = _load_all(system, out, list(VARIANTS))
     s1 = json.loads((out / "stage1" / "stage1.json").read_text())
     s2 = {n: json.loads((out / "stage2" / f"stage2_{v}.json").read_text())
           for n, v in VARIANTS.items()}
     extra = {}
     if cfg.get("compare_R") and (out / "compare_R").is_dir():
         R2 = _other_R(Rm)
-        _, kkl2 = _load_all(system, Qm, R2, out / "compare_R", ["kkl_opt"])
+        _, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"])
         extra = {"R": R2, "observer": kkl2["kkl_opt"]}
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
                         extra, out, device, progress)

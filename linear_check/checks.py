@@ -41,12 +41,12 @@ from scipy.optimize import linear_sum_assignment
 
 from . import _validate as V
 from .covariance import kkl_error_covariance, observer_error_covariance
-from .errors import (LinearCheckError, NotControllableError, NotEquilibriumError, ShapeError,
+from .errors import (LinearCheckError, NotEquilibriumError, ShapeError,
                      SystemFileError)
 from .latent import (left_inverse, lifted_observer, transversal_injection, transversal_leak)
 from .riccati import (filter_are_residual, info_are_residual, lyapunov_identity_residual,
                       solve_filter_are, solve_filter_are_hamiltonian, solve_filter_are_scipy)
-from .sylvester import (check_conditioning, controllability_rank, intertwiner,
+from .sylvester import (check_conditioning, controllable_injection, intertwiner,
                         random_well_conditioned, solve_kkl_sylvester, spectral_separation,
                         sylvester_residual)
 
@@ -272,12 +272,7 @@ def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None
             G = T @ K
             mode = "matched"
         else:
-            if G is None:
-                G = np.random.default_rng(seed).standard_normal((nzF, ny))
-            G = V.as_matrix(G, "G", shape=(nzF, ny))
-            if controllability_rank(F, G) < nzF:
-                raise NotControllableError("(F, G) is not controllable: some latent mode "
-                                           "receives no output injection; change G")
+            G = controllable_injection(F, G, ny, seed=seed)
             T = solve_kkl_sylvester(F, G, A, C)
             mode = "heuristic"
         T = np.asarray(T, float)

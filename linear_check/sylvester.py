@@ -205,13 +205,25 @@ def heuristic_observer(nz: int, ny: int, *, poles=None, kind: str = "bessel",
     F = poles_to_real_matrix(heuristic_poles(nz, kind, omega) if poles is None else poles)
     if F.shape[0] != nz:
         raise ShapeError(f"{F.shape[0]} poles given for nz = {nz}")
+    return F, controllable_injection(F, G, ny, seed=seed)
+
+
+def controllable_injection(F, G, ny: int, *, seed: int = 0) -> np.ndarray:
+    """Check (or, for ``G=None``, draw a seeded) output injection G with (F, G) controllable.
+
+    Raises
+    ------
+    NotControllableError
+        A mode of F receives no output injection.
+    """
+    nz = F.shape[0]
     if G is None:
         G = np.random.default_rng(seed).standard_normal((nz, ny))
     G = V.as_matrix(G, "G", shape=(nz, ny))
     if controllability_rank(F, G) < nz:
         raise NotControllableError("(F, G) is not controllable: some latent mode receives no "
                                    "output injection; choose a different G")
-    return F, G
+    return G
 
 
 def intertwiner(F: np.ndarray, M: np.ndarray, *, seed: int = 0, tries: int = 8) -> np.ndarray:

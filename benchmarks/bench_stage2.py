@@ -6,7 +6,8 @@ Run (one heavy job at a time on shared machines)::
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py injection [--preset quick]
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py oracle [--preset quick]
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py losses [--preset quick]
-        [--stage1 const|smoke|quick|paper]
+        [--stage1 const|smoke|quick|paper|'runs/bench_{system}_quick'] [--R 1 0.01]
+        [--variants opt,opt_latent] [--set '{"iters": 4000}']
 
 ``injection``: VdP, variant ``opt`` trained with affine injection (D₁₂ = 0) and with y through
 the nonlinearity (D₁₂ free, the authors' choice); Test M (v ~ N(0, 0.5²), 100 trajectories,
@@ -17,7 +18,10 @@ yardstick. ``oracle``: a linear plant with nz = 4; for both ℓ_opt forms, the r
 the observer (Lyapunov equation of the linearised latent error) against Kalman's S.
 The stage-1 P̂⁻¹ is, by default (``--stage1 const``), the constant ARE solution at the
 equilibrium (exact for the linear plant, a proxy for VdP); ``--stage1 smoke|quick|paper`` trains
-it with ``kkl_casadi.info.train_info``. Numbers are printed; nothing is timed in tests.
+it with ``kkl_casadi.info.train_info``; a directory pattern containing ``{system}`` reuses
+the P̂⁻¹ of a pipeline run (``DIR/stage1`` for R = 1, ``DIR/compare_R/stage1`` for R = 10⁻²).
+``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
+1 000. Numbers are printed; nothing is timed in tests.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import argparse
 import json
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -46,6 +51,15 @@ def are_S(A, C, Q, R):
 
 
 def stage1(sysm, R, how):
+    if "{system}" in how:  # stage-1 networks of a pipeline run: DIR/stage1 (R = 1) and
+        # DIR/compare_R/stage1 (the §6.3 comparison weight)
+        from kkl_casadi import load_info_inv
+        run = Path(how.format(system=sysm.name))
+        for sub in ("stage1", "compare_R/stage1"):
+            net = load_info_inv(run / sub / "info_inv.pt")
+            if np.allclose(np.asarray(net.meta["R"], float), np.atleast_2d(R)):
+                return net
+        raise FileNotFoundError(f"no stage-1 network with R={R} under {run}")
     if how == "const":
         A0, C0 = sysm.linearize(np.zeros(sysm.nx))
         return ConstInfo(are_S(A0, C0, np.eye(sysm.nx), np.atleast_2d(R)))
@@ -84,10 +98,32 @@ def bench_step(args):
         t = time.perf_counter()
         obs.psi_kkl(xh)
         tpsi = time.perf_counter() - t
+        # one training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at the same batch, with a
+        # stage-1 network of the default size as the frozen P̂⁻¹
+        from kkl_casadi.info import InfoInvNet
+        from kkl_casadi.kkl import _Cast, _Ctx
+        from kkl_casadi.kkl_losses import sample_ball
+        ts = sysm.to_torch()
+        ctx = _Ctx(model, ts, _Cast(InfoInvNet(2, sysm.domain)), torch.eye(1), "paper")
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+        xb = (torch.rand(B, 2, generator=g) * 2 - 1) * 2
+        e = sample_ball(B, obs.nz, 0.1, g).float()
+        times = {}
+        for lo in ("paper", None):
+            for k in range(13):
+                if k == 3:
+                    t = time.perf_counter()
+                ls = ctx.losses(xb, e, l_opt=lo)
+                loss = sum(ls.values())
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            times[lo] = (time.perf_counter() - t) / 10
         print(f"[step] preset={preset} nz={obs.nz} nq={cfg['nq']} hidden={cfg['hidden']}x"
               f"{cfg['layers']} batch={B} threads={torch.get_num_threads()}: RK4 step "
               f"{step * 1e3:.2f} ms, simulate per step {sim * 1e3:.2f} ms (target <= 25 ms, "
-              f"authors' ~50 ms), psi_kkl(1000) {tpsi * 1e3:.1f} ms")
+              f"authors' ~50 ms), psi_kkl(1000) {tpsi * 1e3:.1f} ms; training step "
+              f"with l_opt {times['paper'] * 1e3:.1f} ms, without {times[None] * 1e3:.1f} ms")
 
 
 # --------------------------------------------------------------------------------------------
@@ -188,7 +224,8 @@ def bench_oracle(args):
     for variant in ("opt", "opt_latent", "contract", "heuristic"):
         t = time.perf_counter()
         o, m = train_observer(sysm, ConstInfo(S), Q, R, variant=variant, preset=args.preset,
-                              seed=0, progress=False, config={"nz": 4, "dtype": "float64"})
+                              seed=0, progress=False,
+                              config={"nz": 4, "dtype": "float64", **args.overrides})
         Psi = o.psi_kkl(xs).detach().numpy()
         rel = np.linalg.norm(Psi - KC, axis=(1, 2)) / np.linalg.norm(KC)
         # leak and local covariance at the equilibrium
@@ -222,9 +259,9 @@ def bench_oracle(args):
 
 # --------------------------------------------------------------------------------------------
 def bench_losses(args):
-    for name, mk in (("vdp", systems.van_der_pol), ("duffing", systems.reverse_duffing)):
-        sysm = mk()
-        for R in (1.0, 1e-2):
+    for name in args.systems:
+        sysm = systems.get_system(name)
+        for R in args.R:
             how = args.stage1
             if how == "const" and name == "duffing":
                 how = "smoke"  # linearisation at 0 not detectable: no ARE proxy
@@ -236,7 +273,8 @@ def bench_losses(args):
             for variant in args.variants.split(","):
                 t = time.perf_counter()
                 _, m = train_observer(sysm, info, 1.0, R, variant=variant,
-                                      preset=args.preset, seed=0, progress=False)
+                                      preset=args.preset, seed=0, progress=False,
+                                      config=args.overrides or None)
                 print(f"[losses] {name} R={R:g} stage1={how} {variant}: l_pde={m['l_pde']:.3e} "
                       f"l_inv={m['l_inv']:.3e} l_opt={m['l_opt']:.3e} "
                       f"l_opt_rel={m['l_opt_rel']:.4f} train={m['train_seconds']:.0f} s "
@@ -247,10 +285,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "all"])
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
-    ap.add_argument("--stage1", default="const", choices=["const", "smoke", "quick", "paper"])
+    ap.add_argument("--stage1", default="const",
+                    help="const | smoke | quick | paper (train it), or a run directory pattern "
+                         "such as 'runs/bench_{system}_quick' (reuse a pipeline run's P̂⁻¹)")
+    ap.add_argument("--R", type=float, nargs="+", default=[1.0, 1e-2], help="losses: weights")
+    ap.add_argument("--systems", nargs="+", default=["vdp", "duffing"], help="losses: systems")
     ap.add_argument("--variants", default="opt,opt_latent")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", default=None, metavar="JSON",
+                    help="stage-2 config overrides for oracle/losses, e.g. '{\"iters\": 4000}'")
     args = ap.parse_args()
+    args.overrides = json.loads(args.set) if args.set else {}
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
     parts = ["step", "injection", "oracle", "losses"] if args.part == "all" else [args.part]

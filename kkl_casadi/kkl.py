@@ -16,8 +16,9 @@ heuristic  kkl_heuristic  fixed ż = Dz + Fy (Bessel/Butterworth)   ℓ_pde + �
 ========== ============== ======================================== ==========================
 
 Measurement injection (default ``affine_injection=True``, chosen by numbers):
-``benchmarks/bench_stage2.py injection`` (VdP, variant ``opt``, quick preset, P̂⁻¹ = constant ARE
-solution at the origin as stage-1 proxy, Test M, 100 trajectories, RMSE over t ∈ [15, 30] s):
+``benchmarks/bench_stage2.py injection`` (VdP, variant ``opt``, the quick preset as it was then,
+1500 iterations, P̂⁻¹ = constant ARE solution at the origin as stage-1 proxy, Test M,
+100 trajectories, RMSE over t ∈ [15, 30] s):
 
 =================== ========== ==========
 RMSE                dt = 0.01  dt = 0.001
@@ -89,23 +90,27 @@ _COMMON = {
     "lr_min_ratio": 0.05,    # cosine decay to lr * lr_min_ratio
     "warmup": 0.05,          # linear lr warm-up over this fraction of the iterations
     "init_scale": 0.5,
+    "skip": True,            # linear skip path in T̂ and τ̂ (ScaledMLP)
     "grad_clip": 10.0,
 }
 
 #: Training presets. ``smoke``: seconds (tests); ``quick``: VdP, all four variants within a
-#: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain.
+#: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain, ~5 CPU minutes per
+#: variant with ℓ_opt on 2 cores.  Measured on VdP (R = 1, stage 1 quick, Test M RMSE of
+#: kkl_opt_latent / kkl_opt, EKF 0.064): quick with 1500 iterations 0.184 / 0.234, with 4000
+#: 0.091 / 0.166; the paper architecture with 6000 iterations at batch 512: 0.067 / 0.121.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=256, n_val=128, iters=30, batch=64, lr=3e-3, hidden=16,
                   layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64"),
-    "quick": dict(_COMMON, n_train=5000, n_val=1000, iters=1500, batch=256, lr=3e-3,
-                  hidden=32, layers=2, nq=16, val_every=250, ckpt_every=250, dtype="float32"),
-    "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=20000, batch=1024, lr=1e-3,
-                  hidden=64, layers=3, nq=32, val_every=1000, ckpt_every=1000,
+    "quick": dict(_COMMON, n_train=5000, n_val=1000, iters=4000, batch=256, lr=3e-3,
+                  hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32"),
+    "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=6000, batch=512, lr=1e-3,
+                  hidden=64, layers=3, nq=32, val_every=1000, ckpt_every=500,
                   dtype="float32"),
 }
 
 _ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
-              "pole_scale", "dtype", "init_scale")
+              "pole_scale", "dtype", "init_scale", "skip")
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -138,8 +143,9 @@ def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
     lo = torch.as_tensor(np.asarray(domain[0], float), dtype=dt)
     hi = torch.as_tensor(np.asarray(domain[1], float), dtype=dt)
     c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    skip = bool(cfg.get("skip", False))  # checkpoints from before the option: no skip path
     T = ScaledMLP(nx, nz, cfg["hidden"], cfg["layers"], in_center=c, in_scale=r,
-                  generator=generator, dtype=dt)
+                  generator=generator, dtype=dt, skip=skip)
     if x_ref is not None:
         with torch.no_grad():
             zr = T(x_ref.to(dt))
@@ -147,7 +153,7 @@ def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
     else:
         zc, zs = None, None
     tau = ScaledMLP(nz, nx, cfg["hidden"], cfg["layers"], in_center=zc, in_scale=zs,
-                    out_center=c, out_scale=r, generator=generator, dtype=dt)
+                    out_center=c, out_scale=r, generator=generator, dtype=dt, skip=skip)
     if latent == "noderen":
         phi = NodeREN(nz, ny, cfg["nq"], rate=cfg["rate"], eps=cfg["eps"],
                       affine_injection=cfg["affine_injection"], init_scale=cfg["init_scale"],
@@ -247,20 +253,22 @@ class KKLObserver(Observer):
 
     def _phi_single(self):
         mats = self.model.phi.matrices()
-        apply = self.model.phi.apply
-        return lambda z, y: apply(mats, z, y)
+        apply, apply_jac = self.model.phi.apply, self.model.phi.apply_jac
+        return (lambda z, y: apply(mats, z, y)), (lambda z, y: apply_jac(mats, z, y))
 
     def psi_latent(self, xhat: Tensor) -> Tensor:
         """ψ̂(x̂) of Prop. 2, ``(B, nx, nz)``."""
         s = self._sys()
         xhat = xhat.to(self.dtype)
-        return psi_latent(self.model.T, self.model.tau, self._phi_single(), s.A, s.h, xhat)
+        phi, phi_jac = self._phi_single()
+        return psi_latent(self.model.T, self.model.tau, phi, s.A, s.h, xhat, phi_jac=phi_jac)
 
     def psi_kkl(self, xhat: Tensor) -> Tensor:
         """Ψ̂_KKL(x̂) = −ψ̂(x̂) ∂T̂/∂x(x̂) (eq:kkl_local_dynamics_Psi), ``(B, nx, nx)``."""
         s = self._sys()
         xhat = xhat.to(self.dtype)
-        return psi_kkl(self.model.T, self.model.tau, self._phi_single(), s.A, s.h, xhat)
+        phi, phi_jac = self._phi_single()
+        return psi_kkl(self.model.T, self.model.tau, phi, s.A, s.h, xhat, phi_jac=phi_jac)
 
     def certificate(self) -> tuple[Tensor, float]:
         """``(P, rate)`` of the latent dynamics (NodeREN or fixed linear)."""
@@ -324,11 +332,14 @@ class _Ctx:
     def losses(self, x: Tensor, e: Tensor, *, l_opt, diagnostics: bool = False):
         m = self.model
         mats = m.phi.matrices()
-        apply = m.phi.apply
+        apply, apply_jac = m.phi.apply, m.phi.apply_jac
         s = self.tsys
-        return kkl_losses(m.T, m.tau, lambda z, y: apply(mats, z, y), s.f, s.h, s.A, s.C,
-                          self.info, self.R_inv, x, e, l_opt=l_opt,
-                          with_diagnostics=diagnostics)
+        # φ̂ is differentiated once in the parameters here (∂φ̂/∂z in closed form), so the
+        # neuron loop runs without autograd (implicit-function gradient, see ren_apply)
+        return kkl_losses(m.T, m.tau, lambda z, y: apply(mats, z, y, implicit_grad=True),
+                          s.f, s.h, s.A, s.C, self.info, self.R_inv, x, e, l_opt=l_opt,
+                          with_diagnostics=diagnostics,
+                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True))
 
 
 def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,

@@ -38,15 +38,20 @@ __all__ = ["ScaledMLP", "kkl_losses", "psi_kkl", "psi_latent", "psi_opt", "sampl
 
 
 class ScaledMLP(nn.Module):
-    """MLP with affine input/output scaling: ``y = c_out + s_out ⊙ N((x − c_in) / s_in)``.
+    """MLP with affine input/output scaling: ``y = c_out + s_out ⊙ (N(u) + W u)``,
+    ``u = (x − c_in) / s_in``.
 
-    ``N`` is a tanh MLP (smooth, so τ̂ has the three bounded derivatives of Assumption 3).
-    The scalings are buffers (saved in the state dict, not trained).
+    ``N`` is a tanh MLP (smooth, so τ̂ has the three bounded derivatives of Assumption 3);
+    ``W u`` is an optional linear skip path (``skip=True``, initialised at zero) so that an
+    affine map — the exact T and τ of a linear plant — is representable exactly, and a
+    nearly linear one needs the MLP only for its nonlinear part.  The scalings are buffers
+    (saved in the state dict, not trained).
     """
 
     def __init__(self, n_in: int, n_out: int, hidden: int, layers: int, *,
                  in_center, in_scale, out_center=None, out_scale=None,
-                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32):
+                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32,
+                 skip: bool = False):
         super().__init__()
         if layers < 1 or hidden < 1:
             raise ConfigError(f"MLP needs layers >= 1 and hidden >= 1, got {layers}, {hidden}")
@@ -59,6 +64,10 @@ class ScaledMLP(nn.Module):
                                  * math.sqrt(1.0 / a))
                 lin.bias.zero_()
             self.linears.append(lin)
+        self.skip = nn.Linear(n_in, n_out, bias=False, dtype=dtype) if skip else None
+        if self.skip is not None:
+            with torch.no_grad():
+                self.skip.weight.zero_()
 
         def buf(v, n, default):
             t = torch.full((n,), default, dtype=dtype) if v is None else \
@@ -75,9 +84,13 @@ class ScaledMLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         u = (x - self.in_center) / self.in_scale
+        v = u
         for lin in self.linears[:-1]:
-            u = torch.tanh(lin(u))
-        return self.out_center + self.out_scale * self.linears[-1](u)
+            v = torch.tanh(lin(v))
+        v = self.linears[-1](v)
+        if self.skip is not None:
+            v = v + self.skip(u)
+        return self.out_center + self.out_scale * v
 
 
 def _mv(M: Tensor, v: Tensor) -> Tensor:
@@ -85,7 +98,7 @@ def _mv(M: Tensor, v: Tensor) -> Tensor:
 
 
 def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callable,
-               xhat: Tensor, *, return_parts: bool = False):
+               xhat: Tensor, *, return_parts: bool = False, phi_jac: Callable | None = None):
     """Latent gain ψ̂(x̂) of Prop. 2 (eq:dyn_obs_exact_e), batched.
 
     Parameters
@@ -96,6 +109,8 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     A : callable ``(B, nx) -> (B, nx, nx)``, ∂f/∂x
     h : callable ``(B, nx) -> (B, ny)``
     xhat : Tensor ``(B, nx)``
+    phi_jac : callable ``(z (B, nz), y (B, ny)) -> (φ̂ (B, nz), ∂φ̂/∂z (B, nz, nz))``, optional
+        Closed-form Jacobian of φ̂ (e.g. :meth:`NodeREN.apply_jac`); default: ``vmap(jacrev)``.
 
     Returns
     -------
@@ -106,8 +121,11 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     y0 = h(xhat)
     Ax = A(xhat)
     JT = vmap(jacrev(T))(xhat)
-    phi0 = phi(z0, y0)
-    Jphi = vmap(jacrev(phi, argnums=0))(z0, y0)
+    if phi_jac is not None:
+        phi0, Jphi = phi_jac(z0, y0)
+    else:
+        phi0 = phi(z0, y0)
+        Jphi = vmap(jacrev(phi, argnums=0))(z0, y0)
 
     def jac_and_dir(z, v):
         return jvp(jacrev(tau), (z,), (v,))
@@ -119,9 +137,9 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     return psi
 
 
-def psi_kkl(T, tau, phi, A, h, xhat: Tensor) -> Tensor:
+def psi_kkl(T, tau, phi, A, h, xhat: Tensor, *, phi_jac: Callable | None = None) -> Tensor:
     """Effective gain ``Ψ̂_KKL(x̂) = −ψ̂(x̂) ∂T̂/∂x(x̂)`` (eq:kkl_local_dynamics_Psi), ``(B, nx, nx)``."""
-    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True)
+    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True, phi_jac=phi_jac)
     return -psi @ parts["JT"]
 
 
@@ -141,7 +159,8 @@ def sample_ball(n: int, dim: int, radius: float, generator: torch.Generator | No
 
 
 def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
-               l_opt: str | None, with_diagnostics: bool = False) -> dict[str, Tensor]:
+               l_opt: str | None, with_diagnostics: bool = False,
+               phi_jac: Callable | None = None) -> dict[str, Tensor]:
     """Per-batch means of ℓ_pde, ℓ_inv and ℓ_opt (eq:loss_L).
 
     Parameters
@@ -153,6 +172,8 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     x : Tensor ``(B, nx)``, samples of the domain
     e : Tensor ``(B, nz)``, latent perturbations (uniform in the ball B_r(0))
     l_opt : ``"paper"``, ``"latent"`` or None (ℓ_opt not computed)
+    phi_jac : callable, optional
+        Closed-form ``(φ̂, ∂φ̂/∂z)``, passed to :func:`psi_latent`.
     with_diagnostics : bool
         Also return both ℓ_opt forms and the two means of ``l_opt_rel`` (DESIGN.md):
         ``opt_num = mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|²``, ``opt_den = mean |Ψ̂_opt(x − x̂)|²``.
@@ -171,7 +192,7 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     if l_opt is None and not with_diagnostics:
         return out
     xhat = tau(z + e)
-    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True)
+    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True, phi_jac=phi_jac)
     Popt = psi_opt(info_inv, C, R_inv, xhat)
     dx = x - xhat
     Pkkl = -psi @ parts["JT"]

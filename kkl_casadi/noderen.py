@@ -132,13 +132,44 @@ def _bmv(M: Tensor, v: Tensor) -> Tensor:
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
+def _forward_substitution(v0: Tensor, D11: Tensor) -> Tensor:
+    """Solve ``w = tanh(v0 + D₁₁ w)`` (D₁₁ strictly lower triangular) neuron by neuron."""
+    nq = v0.shape[-1]
+    ws: list[Tensor] = []
+    acc = v0
+    for i in range(nq):
+        wi = torch.tanh(acc[..., i])
+        ws.append(wi)
+        if i + 1 < nq:
+            acc = acc + wi.unsqueeze(-1) * D11[..., :, i]
+    return torch.stack(ws, dim=-1)
+
+
 def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
               B2: Tensor | None = None, D12: Tensor | None = None,
-              bx: Tensor | None = None, bv: Tensor | None = None) -> Tensor:
+              bx: Tensor | None = None, bv: Tensor | None = None, *,
+              return_jac: bool = False, implicit_grad: bool = False):
     """Evaluate ``φ̂(z, y) = A z + B₁ w + B₂ y + b_x``, ``w = tanh(C₁ z + D₁₁ w + D₁₂ y + b_v)``.
 
-    ``w`` is solved exactly by forward substitution (D₁₁ strictly lower triangular). All
-    arguments broadcast over leading dimensions; ``None`` means the term is absent.
+    ``w`` is solved exactly by forward substitution (D₁₁ strictly lower triangular): after
+    ``w_i`` is known its contribution ``D₁₁[:, i] w_i`` is added to the pre-activations of the
+    later neurons, one vector operation per neuron. All arguments broadcast over leading
+    dimensions; ``None`` means the term is absent.
+
+    With ``return_jac`` also the Jacobian ``∂φ̂/∂z`` ``(..., nz, nz)`` in closed form: from
+    ``dw = Σ (C₁ dz + D₁₁ dw)``, ``Σ = diag(1 − w²)``,
+
+    .. math::  ∂φ̂/∂z = A + B₁ (I − Σ D₁₁)^{-1} Σ C₁ ,
+
+    a unit lower-triangular solve (no per-direction autograd pass through the neuron loop).
+
+    With ``implicit_grad`` the neuron loop runs without autograd and ``w`` gets its gradient
+    from the implicit function theorem instead, ``dw = (I − Σ D₁₁)⁻¹ Σ (dv₀ + dD₁₁ w)``, via
+    ``w = w* + (I − ΣD₁₁)⁻¹ Σ (v(w*) − v(w*)|detached)`` (a correction that is exactly zero in
+    value). Values and **first** derivatives (in z, y and the parameters) are exact; second
+    derivatives of ``w`` are not, so use it only where ``w`` is differentiated once — the
+    stage-2 loss, where ∂φ̂/∂z comes from ``return_jac`` and is then differentiated in the
+    parameters (checked against the plain loop in tests/test_noderen.py).
     """
     A, B1, C1, D11 = mats["A"], mats["B1"], mats["C1"], mats["D11"]
     v0 = _bmv(C1, z)
@@ -147,19 +178,36 @@ def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
     if D12 is not None and y is not None:
         v0 = v0 + _bmv(D12, y)
     nq = C1.shape[-2]
-    ws: list[Tensor] = []
-    for i in range(nq):
-        vi = v0[..., i]
-        if i > 0:
-            vi = vi + (D11[..., i, :i] * torch.stack(ws, dim=-1)).sum(-1)
-        ws.append(torch.tanh(vi))
-    w = torch.stack(ws, dim=-1)
+    if implicit_grad and torch.is_grad_enabled():
+        with torch.no_grad():
+            w_star = _forward_substitution(v0, D11)
+        v = v0 + _bmv(D11, w_star)
+        sig = 1.0 - w_star * w_star
+        M = torch.eye(nq, dtype=w_star.dtype, device=w_star.device) - sig.unsqueeze(-1) * D11
+        batch = torch.broadcast_shapes(M.shape[:-2], v.shape[:-1])
+        corr = torch.linalg.solve_triangular(
+            M.detach().expand(*batch, nq, nq),
+            (sig * (v - v.detach())).unsqueeze(-1).expand(*batch, nq, 1),
+            upper=False, unitriangular=True).squeeze(-1)
+        w = w_star + corr
+    else:
+        w = _forward_substitution(v0, D11)
     out = _bmv(A, z) + _bmv(B1, w)
     if B2 is not None and y is not None:
         out = out + _bmv(B2, y)
     if bx is not None:
         out = out + bx
-    return out
+    if not return_jac:
+        return out
+    sig = 1.0 - w * w                                      # tanh'(v), (..., nq)
+    eye = torch.eye(nq, dtype=w.dtype, device=w.device)
+    M = eye - sig.unsqueeze(-1) * D11                      # I − Σ D₁₁, unit lower triangular
+    rhs = sig.unsqueeze(-1) * C1                           # Σ C₁
+    batch = torch.broadcast_shapes(M.shape[:-2], rhs.shape[:-2])
+    dw = torch.linalg.solve_triangular(M.expand(*batch, nq, nq),
+                                       rhs.expand(*batch, *rhs.shape[-2:]),
+                                       upper=False, unitriangular=True)
+    return out, A + B1 @ dw
 
 
 class NodeREN(nn.Module):
@@ -223,10 +271,24 @@ class NodeREN(nn.Module):
         return mats
 
     @staticmethod
-    def apply(mats: dict[str, Tensor], z: Tensor, y: Tensor) -> Tensor:
-        """φ̂(z, y) with precomputed :meth:`matrices` (batched over leading dims)."""
+    def apply(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
+              implicit_grad: bool = False) -> Tensor:
+        """φ̂(z, y) with precomputed :meth:`matrices` (batched over leading dims).
+
+        ``implicit_grad``: see :func:`ren_apply` (first derivatives only; training loss).
+        """
         return ren_apply(mats, z, y, B2=mats["B2"], D12=mats["D12"], bx=mats["bx"],
-                         bv=mats["bv"])
+                         bv=mats["bv"], implicit_grad=implicit_grad)
+
+    @staticmethod
+    def apply_jac(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
+                  implicit_grad: bool = False) -> tuple[Tensor, Tensor]:
+        """``(φ̂(z, y), ∂φ̂/∂z)`` with precomputed :meth:`matrices`; Jacobian in closed form.
+
+        ``implicit_grad``: see :func:`ren_apply` (first derivatives only; training loss).
+        """
+        return ren_apply(mats, z, y, B2=mats["B2"], D12=mats["D12"], bx=mats["bx"],
+                         bv=mats["bv"], return_jac=True, implicit_grad=implicit_grad)
 
     def forward(self, z: Tensor, y: Tensor) -> Tensor:
         """ż = φ̂(z, y); ``z (..., nz)``, ``y (..., ny)`` -> ``(..., nz)``."""
@@ -373,8 +435,16 @@ class LinearLatent(nn.Module):
         return {"D": self.D, "F": self.F}
 
     @staticmethod
-    def apply(mats: dict[str, Tensor], z: Tensor, y: Tensor) -> Tensor:
+    def apply(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
+              implicit_grad: bool = False) -> Tensor:
         return _bmv(mats["D"], z) + _bmv(mats["F"], y)
+
+    @staticmethod
+    def apply_jac(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
+                  implicit_grad: bool = False) -> tuple[Tensor, Tensor]:
+        """``(φ(z, y), ∂φ/∂z = D)`` (D broadcast over the batch)."""
+        out = _bmv(mats["D"], z) + _bmv(mats["F"], y)
+        return out, mats["D"].expand(*out.shape[:-1], *mats["D"].shape)
 
     def forward(self, z: Tensor, y: Tensor) -> Tensor:
         if z.shape[-1] != self.nz or y.shape[-1] != self.ny:

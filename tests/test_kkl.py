@@ -13,7 +13,7 @@ from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import (PRESETS, VARIANTS, KKLModel, KKLObserver, build_model,
                             load_observer, train_observer)
-from kkl_casadi.kkl_losses import kkl_losses, sample_ball
+from kkl_casadi.kkl_losses import ScaledMLP, kkl_losses, sample_ball
 from kkl_casadi.noderen import LinearLatent
 
 D64 = torch.float64
@@ -95,6 +95,41 @@ def test_affine_maps_give_T_pinv_G_C(nz):
     got = obs.psi_kkl(xhat).detach().numpy()
     want = Tp @ G @ C
     assert np.allclose(got, np.broadcast_to(want, got.shape), atol=1e-10, rtol=0)
+
+
+def test_skip_path_represents_affine_maps_exactly():
+    """ScaledMLP(skip=True) holds the exact affine T, τ = T⁺ of a linear plant (MLP part zero):
+    Ψ̂_KKL = T⁺GC as with plain affine maps; without the key (old checkpoints) no skip path."""
+    A = np.array([[0.0, 1.0], [-2.0, -0.5]])
+    C = np.array([[1.0, 0.0]])
+    sysm = systems.linear(A, C)
+    Fm = np.array([[-1.0, 0.4, 0.0, 0.1], [0.0, -2.0, 0.3, 0.0], [0.0, 0.0, -3.0, 0.2],
+                   [0.0, 0.0, 0.0, -4.0]])
+    G = np.array([[1.0], [-0.5], [0.25], [2.0]])
+    T = linalg.solve_sylvester(-Fm, A, G @ C)
+    Tp = np.linalg.pinv(T)
+
+    def affine_mlp(M, n_in, n_out, in_scale):
+        net = ScaledMLP(n_in, n_out, 8, 2, in_center=np.zeros(n_in), in_scale=in_scale,
+                        dtype=D64, skip=True)
+        with torch.no_grad():
+            net.linears[-1].weight.zero_()
+            net.skip.weight.copy_(torch.as_tensor(M * np.asarray(in_scale)[None, :]))
+        return net
+    Tn = affine_mlp(T, 2, 4, [2.0, 3.0])
+    taun = affine_mlp(Tp, 4, 2, [0.5, 1.0, 1.5, 2.0])
+    x = torch.randn(7, 2, dtype=D64)
+    assert torch.allclose(Tn(x), x @ torch.as_tensor(T).T, atol=1e-14, rtol=0)
+    obs = KKLObserver(KKLModel(Tn, taun, LinearLatent.from_matrices(Fm, G)), "kkl_heuristic",
+                      system=sysm)
+    got = obs.psi_kkl(x).detach().numpy()
+    assert np.allclose(got, np.broadcast_to(Tp @ G @ C, got.shape), atol=1e-12, rtol=0)
+    cfg = {k: v for k, v in PRESETS["smoke"].items() if k != "skip"}
+    old = build_model(2, 1, sysm.domain, cfg, "noderen", torch.Generator().manual_seed(0))
+    assert old.T.skip is None and old.tau.skip is None
+    new = build_model(2, 1, sysm.domain, PRESETS["smoke"], "noderen",
+                      torch.Generator().manual_seed(0))
+    assert new.T.skip is not None and float(new.T.skip.weight.abs().max()) == 0.0
 
 
 def test_linear_oracle_losses_vanish_for_the_optimal_observer():

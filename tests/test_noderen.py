@@ -197,3 +197,58 @@ def test_linear_latent_from_matrices_certificate():
     M = P.numpy() @ D + D.T @ P.numpy() + 2 * rate * P.numpy()
     assert np.linalg.eigvalsh(M).max() <= 1e-12
     assert rate > 0
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_closed_form_jacobian_matches_autograd(affine):
+    """∂φ̂/∂z = A + B₁(I − ΣD₁₁)⁻¹ΣC₁ (ren_apply return_jac) against vmap(jacrev) of the loop."""
+    gen = torch.Generator().manual_seed(11)
+    B, nz, nq, ny = 400, 3, 7, 2
+    p = _draw(gen, B, nz, nq, ny, lo=-2.0, hi=1.0)
+    mats = ren_matrices(p["Pstar"], p["X"], p["Y1"], p["U"], rate=0.5, eps=1e-3)
+    d12 = None if affine else p["D12"]
+    amp = 10.0 ** (-1 + 2 * torch.rand(B, 1, generator=gen, dtype=D64))
+    z = amp * torch.randn(B, nz, generator=gen, dtype=D64)
+    y = torch.randn(B, ny, generator=gen, dtype=D64)
+
+    def phi(mm, zz, yy, b2, d, bx, bv):
+        return ren_apply(mm, zz, yy, B2=b2, D12=d, bx=bx, bv=bv)
+    dims = (0, 0, 0, 0, None if affine else 0, 0, 0)
+    J_ref = vmap(jacrev(phi, argnums=1), in_dims=dims)(mats, z, y, p["B2"], d12, p["bx"],
+                                                        p["bv"])
+    out, J = ren_apply(mats, z, y, B2=p["B2"], D12=d12, bx=p["bx"], bv=p["bv"],
+                       return_jac=True)
+    assert torch.equal(out, phi(mats, z, y, p["B2"], d12, p["bx"], p["bv"]))
+    scale = torch.linalg.matrix_norm(J_ref, ord=2).clamp_min(1.0)
+    err = torch.linalg.matrix_norm(J - J_ref, ord=2) / scale
+    assert float(err.max()) < 1e-12
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_implicit_gradient_equals_the_loop(affine):
+    """implicit_grad: same values; first derivatives in z, y and every parameter (also through
+    the closed-form Jacobian, as in the stage-2 loss) equal autograd through the loop."""
+    m = NodeREN(4, 2, 9, rate=0.2, affine_injection=affine, init_scale=1.5, dtype=D64,
+                generator=torch.Generator().manual_seed(5))
+    gen = torch.Generator().manual_seed(6)
+    z0 = 2 * torch.randn(64, 4, generator=gen, dtype=D64)
+    y0 = torch.randn(64, 2, generator=gen, dtype=D64)
+    wz = torch.randn(64, 4, generator=gen, dtype=D64)
+    wj = torch.randn(64, 4, 4, generator=gen, dtype=D64)
+
+    def grads(implicit):
+        m.zero_grad()
+        z, y = z0.clone().requires_grad_(True), y0.clone().requires_grad_(True)
+        mats = m.matrices()
+        phi = m.apply(mats, z, y, implicit_grad=implicit)
+        phi_j, J = m.apply_jac(mats, z, y, implicit_grad=implicit)
+        loss = (wz * phi).sum() + (wz * phi_j).sum() + (wj * J).sum() ** 2
+        loss.backward()
+        gp = torch.cat([q.grad.reshape(-1) for q in m.parameters()])
+        return phi.detach(), J.detach(), torch.cat([gp, z.grad.reshape(-1), y.grad.reshape(-1)])
+
+    phi1, J1, g1 = grads(True)
+    phi0, J0, g0 = grads(False)
+    assert torch.equal(phi1, phi0)
+    assert torch.allclose(J1, J0, rtol=0, atol=1e-14 * float(J0.abs().max()))
+    assert float((g1 - g0).abs().max()) <= 1e-12 * float(g0.abs().max())

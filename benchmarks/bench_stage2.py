@@ -95,6 +95,7 @@ def bench_step(args):
             obs.simulate(yy, torch.rand(B, 2, generator=g), 0.01)
             sim = (time.perf_counter() - t) / 100
         xh = torch.rand(B, 2, generator=g) * 2 - 1
+        obs.psi_kkl(xh)  # warm-up (first torch.func call)
         t = time.perf_counter()
         obs.psi_kkl(xh)
         tpsi = time.perf_counter() - t
@@ -108,22 +109,35 @@ def bench_step(args):
         opt = torch.optim.Adam(model.parameters(), lr=1e-4)
         xb = (torch.rand(B, 2, generator=g) * 2 - 1) * 2
         e = sample_ball(B, obs.nz, 0.1, g).float()
+        from kkl_casadi.kkl_losses import kkl_losses
+
+        def reference_losses(x, e, l_opt, m=model, ts=ts, ctx=ctx):
+            """The same loss through plain autograd: vmap(jacrev) of the neuron loop."""
+            mats = m.phi.matrices()
+
+            def phi(zz, y_in):
+                return m.phi.apply(mats, zz, y_in)
+            return kkl_losses(m.T, m.tau, phi, ts.f, ts.h, ts.A, ts.C, ctx.info, ctx.R_inv,
+                              x, e, l_opt=l_opt)
         times = {}
-        for lo in ("paper", None):
+        for key, fn, lo in (("opt", ctx.losses, "paper"), ("plain", ctx.losses, None),
+                            ("ref", reference_losses, "paper")):
             for k in range(13):
                 if k == 3:
                     t = time.perf_counter()
-                ls = ctx.losses(xb, e, l_opt=lo)
+                ls = fn(xb, e, l_opt=lo)
                 loss = sum(ls.values())
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-            times[lo] = (time.perf_counter() - t) / 10
+            times[key] = (time.perf_counter() - t) / 10
         print(f"[step] preset={preset} nz={obs.nz} nq={cfg['nq']} hidden={cfg['hidden']}x"
               f"{cfg['layers']} batch={B} threads={torch.get_num_threads()}: RK4 step "
               f"{step * 1e3:.2f} ms, simulate per step {sim * 1e3:.2f} ms (target <= 25 ms, "
               f"authors' ~50 ms), psi_kkl(1000) {tpsi * 1e3:.1f} ms; training step "
-              f"with l_opt {times['paper'] * 1e3:.1f} ms, without {times[None] * 1e3:.1f} ms")
+              f"with l_opt {times['opt'] * 1e3:.1f} ms (plain-autograd reference "
+              f"{times['ref'] * 1e3:.1f} ms, ratio {times['opt'] / times['ref']:.2f}), without "
+              f"l_opt {times['plain'] * 1e3:.1f} ms")
 
 
 # --------------------------------------------------------------------------------------------

@@ -96,9 +96,9 @@ _COMMON = {
 
 #: Training presets. ``smoke``: seconds (tests); ``quick``: VdP, all four variants within a
 #: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain, ~5 CPU minutes per
-#: variant with ℓ_opt on 2 cores.  Measured on VdP (R = 1, stage 1 quick, Test M RMSE of
-#: kkl_opt_latent / kkl_opt, EKF 0.064): quick with 1500 iterations 0.184 / 0.234, with 4000
-#: 0.091 / 0.166; the paper architecture with 6000 iterations at batch 512: 0.067 / 0.121.
+#: variant with ℓ_opt on 2 cores.  Measured on VdP (R = 1, benchmarks/bench_pipeline.py, Test M
+#: RMSE of kkl_opt_latent / kkl_opt, EKF 0.064): quick with 1500 iterations 0.184 / 0.234, with
+#: 4000 0.091 / 0.166; paper (6000 iterations at batch 512, paper stage 1) 0.068 / 0.106.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=256, n_val=128, iters=30, batch=64, lr=3e-3, hidden=16,
                   layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64"),
@@ -251,7 +251,7 @@ class KKLObserver(Observer):
                               "load_observer or to KKLObserver")
         return self.system.to_torch()
 
-    def _phi_single(self):
+    def _phi_fns(self):
         mats = self.model.phi.matrices()
         apply, apply_jac = self.model.phi.apply, self.model.phi.apply_jac
         return (lambda z, y: apply(mats, z, y)), (lambda z, y: apply_jac(mats, z, y))
@@ -260,14 +260,14 @@ class KKLObserver(Observer):
         """ψ̂(x̂) of Prop. 2, ``(B, nx, nz)``."""
         s = self._sys()
         xhat = xhat.to(self.dtype)
-        phi, phi_jac = self._phi_single()
+        phi, phi_jac = self._phi_fns()
         return psi_latent(self.model.T, self.model.tau, phi, s.A, s.h, xhat, phi_jac=phi_jac)
 
     def psi_kkl(self, xhat: Tensor) -> Tensor:
         """Ψ̂_KKL(x̂) = −ψ̂(x̂) ∂T̂/∂x(x̂) (eq:kkl_local_dynamics_Psi), ``(B, nx, nx)``."""
         s = self._sys()
         xhat = xhat.to(self.dtype)
-        phi, phi_jac = self._phi_single()
+        phi, phi_jac = self._phi_fns()
         return psi_kkl(self.model.T, self.model.tau, phi, s.A, s.h, xhat, phi_jac=phi_jac)
 
     def certificate(self) -> tuple[Tensor, float]:

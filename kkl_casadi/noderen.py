@@ -145,6 +145,14 @@ def _forward_substitution(v0: Tensor, D11: Tensor) -> Tensor:
     return torch.stack(ws, dim=-1)
 
 
+def _unit_lower_solve(M: Tensor, rhs: Tensor) -> Tensor:
+    """``M⁻¹ rhs`` for unit lower-triangular ``M (..., n, n)``, ``rhs (..., n, k)``, broadcast."""
+    batch = torch.broadcast_shapes(M.shape[:-2], rhs.shape[:-2])
+    return torch.linalg.solve_triangular(M.expand(*batch, *M.shape[-2:]),
+                                         rhs.expand(*batch, *rhs.shape[-2:]),
+                                         upper=False, unitriangular=True)
+
+
 def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
               B2: Tensor | None = None, D12: Tensor | None = None,
               bx: Tensor | None = None, bv: Tensor | None = None, *,
@@ -184,12 +192,8 @@ def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
         v = v0 + _bmv(D11, w_star)
         sig = 1.0 - w_star * w_star
         M = torch.eye(nq, dtype=w_star.dtype, device=w_star.device) - sig.unsqueeze(-1) * D11
-        batch = torch.broadcast_shapes(M.shape[:-2], v.shape[:-1])
-        corr = torch.linalg.solve_triangular(
-            M.detach().expand(*batch, nq, nq),
-            (sig * (v - v.detach())).unsqueeze(-1).expand(*batch, nq, 1),
-            upper=False, unitriangular=True).squeeze(-1)
-        w = w_star + corr
+        w = w_star + _unit_lower_solve(M.detach(),
+                                       (sig * (v - v.detach())).unsqueeze(-1)).squeeze(-1)
     else:
         w = _forward_substitution(v0, D11)
     out = _bmv(A, z) + _bmv(B1, w)
@@ -202,11 +206,7 @@ def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
     sig = 1.0 - w * w                                      # tanh'(v), (..., nq)
     eye = torch.eye(nq, dtype=w.dtype, device=w.device)
     M = eye - sig.unsqueeze(-1) * D11                      # I − Σ D₁₁, unit lower triangular
-    rhs = sig.unsqueeze(-1) * C1                           # Σ C₁
-    batch = torch.broadcast_shapes(M.shape[:-2], rhs.shape[:-2])
-    dw = torch.linalg.solve_triangular(M.expand(*batch, nq, nq),
-                                       rhs.expand(*batch, *rhs.shape[-2:]),
-                                       upper=False, unitriangular=True)
+    dw = _unit_lower_solve(M, sig.unsqueeze(-1) * C1)      # (I − ΣD₁₁)⁻¹ Σ C₁
     return out, A + B1 @ dw
 
 

@@ -70,18 +70,28 @@ METRICS_NAME = "stage1.json"
 #: ``‖P̂⁻¹ − Π‖²/‖Π‖²`` on ``sup_n`` targets Π from :func:`riccati_targets` (``sup_T``,
 #: ``sup_dt``, ``sup_tol`` its ``T``, ``dt``, ``tol``).  Measured on VdP (quick, R = 1, seed 0;
 #: benchmarks/bench_stage1.py): without supervision the interior error against the
-#: characteristics oracle was 18–22 %, with it 1–6 %.
+#: characteristics oracle was 18–22 %, with it 1–6 %.  ``polish_iters``: L-BFGS function
+#: evaluations after Adam (0: none) — full batch on the first ``polish_n`` training samples, in
+#: float64 whatever ``dtype``, strong-Wolfe line search, ``polish_history`` curvature pairs,
+#: validated and checkpointed every ``polish_chunk`` evaluations — on the *plain* mean ‖ϱ‖²/‖Q‖²
+#: (the reported metric, eq:optimization_P) + the ARE term + ``polish_sup`` × the supervised term.
+#: Adam with the relative weight finds the shape of the solution (interior, λ_min); the
+#: polish removes the residual where |A| is large, which mini-batch Adam on the plain mean does
+#: not do without spoiling the interior (see benchmarks/bench_stage1.py and the README).
 _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
-               sup_dt=0.02, sup_tol=1e-2)
+               sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
+               polish_chunk=100, polish_history=50)
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
                   patience=50, hidden=(32, 32), grid=41, ckpt_every=1, sup_n=128, sup_T=8.0,
-                  sup_dt=0.1),
+                  sup_dt=0.1, polish_iters=30, polish_n=512, polish_chunk=10),
     "quick": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=150, batch=1000, patience=40,
-                  hidden=(64, 64, 64), grid=201, ckpt_every=5),
-    "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=400, batch=1000, patience=80,
-                  hidden=(64, 64, 64), grid=201, ckpt_every=5),
+                  hidden=(64, 64, 64), grid=201, ckpt_every=5, dtype="float32",
+                  polish_iters=1000, polish_n=5000),
+    "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=350, batch=1000, patience=80,
+                  hidden=(64, 64, 64), grid=201, ckpt_every=5, dtype="float32",
+                  polish_iters=3500, polish_n=5000),
 }
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -210,6 +220,17 @@ class InfoInvNet(nn.Module):
         """Constructor arguments (JSON-able) to rebuild this network."""
         return copy.deepcopy(self._config)
 
+    def restore_buffers(self) -> "InfoInvNet":
+        """Recompute the constant buffers (scaling, ``M``, anchor) from :meth:`config` in the
+        module's dtype: after a float32 → float64 round trip they would otherwise stay rounded
+        to float32 (and the anchor would be exact only to ~1e-8)."""
+        fresh = InfoInvNet(**self._config)
+        with torch.no_grad():
+            for name, buf in fresh.named_buffers():
+                mine = getattr(self, name)
+                mine.copy_(buf.to(mine.dtype) if mine.is_floating_point() else buf)
+        return self
+
     def cholesky_factor(self, x: Tensor) -> Tensor:
         """``M L(s)`` so that ``P̂⁻¹ = (M L)(M L)ᵀ + εI``; shape ``(..., nx, nx)``."""
         if not isinstance(x, Tensor):
@@ -248,8 +269,25 @@ def _as_matrix(M: Any, n: int, like: Tensor, name: str) -> Tensor:
     return M
 
 
+def pdre_terms(system_torch, x: Tensor, R: Any) -> tuple[Tensor, Tensor, Tensor]:
+    """The state-only factors of eq:P_residual at ``x``: ``f(x)``, ``A(x)``,
+    ``C(x)ᵀR⁻¹C(x)``; pass them as ``terms=`` to :func:`pdre_residual` to evaluate the residual
+    on a fixed sample many times (the L-BFGS polish) without re-evaluating the model."""
+    if not isinstance(x, Tensor):
+        raise DataError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if not torch.all(torch.isfinite(x)):
+        raise DataError("x contains NaN or inf")
+    fx, Ax, Cx = system_torch.f(x), system_torch.A(x), system_torch.C(x)
+    nx = x.shape[-1]
+    if fx.shape != x.shape or Ax.shape[-2:] != (nx, nx):
+        raise DataError(f"system shapes do not match x {tuple(x.shape)}: f {tuple(fx.shape)}, "
+                        f"A {tuple(Ax.shape)}")
+    Rm = _as_matrix(R, Cx.shape[-2], x, "R")
+    return fx, Ax, Cx.transpose(-1, -2) @ torch.linalg.solve(Rm, Cx)
+
+
 def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
-                  return_value: bool = False):
+                  return_value: bool = False, terms: tuple | None = None):
     """Residual of the inverse PDRE, eq:P_residual, at states ``x``.
 
     .. math::  ϱ(x) = -L_f \\hat P^{-1}(x) + \\hat P^{-1} A(x)^T + A(x) \\hat P^{-1}
@@ -270,27 +308,16 @@ def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
         :func:`kkl_casadi.characteristics.check_weights`).
     return_value : bool
         Also return ``P̂⁻¹(x)``.
+    terms : tuple, optional
+        ``pdre_terms(system_torch, x, R)`` computed once for this ``x`` (then ``R`` is unused).
 
     Returns
     -------
     rho : Tensor ``(..., nx, nx)`` (and ``P̂⁻¹(x)`` if ``return_value``).
     """
-    if not isinstance(x, Tensor):
-        raise DataError(f"x must be a torch.Tensor, got {type(x).__name__}")
-    if not torch.all(torch.isfinite(x)):
-        raise DataError("x contains NaN or inf")
-    fx = system_torch.f(x)
-    Ax = system_torch.A(x)
-    Cx = system_torch.C(x)
-    nx = x.shape[-1]
-    if fx.shape != x.shape or Ax.shape[-2:] != (nx, nx):
-        raise DataError(f"system shapes do not match x {tuple(x.shape)}: f {tuple(fx.shape)}, "
-                        f"A {tuple(Ax.shape)}")
-    ny = Cx.shape[-2]
-    Qm = _as_matrix(Q, nx, x, "Q")
-    Rm = _as_matrix(R, ny, x, "R")
+    fx, Ax, CtRinvC = pdre_terms(system_torch, x, R) if terms is None else terms
+    Qm = _as_matrix(Q, x.shape[-1], x, "Q")
     Pi, LfPi = torch.func.jvp(info_inv, (x,), (fx,))
-    CtRinvC = Cx.transpose(-1, -2) @ torch.linalg.solve(Rm, Cx)
     PiAt = Pi @ Ax.transpose(-1, -2)
     rho = -LfPi + PiAt + PiAt.transpose(-1, -2) - Pi @ CtRinvC @ Pi + Qm
     return (rho, Pi) if return_value else rho
@@ -589,6 +616,16 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None) -> dict:
     if cfg["sup_weight"] > 0 and (cfg["sup_n"] < 1 or not (cfg["sup_T"] > 0 and cfg["sup_dt"] > 0
                                                            and cfg["sup_tol"] > 0)):
         raise ConfigError("with sup_weight > 0, sup_n must be >= 1 and sup_T, sup_dt, sup_tol > 0")
+    for k in ("polish_iters", "polish_n", "polish_chunk", "polish_history"):
+        if int(cfg[k]) != cfg[k] or int(cfg[k]) < (0 if k == "polish_iters" else 1):
+            raise ConfigError(f"{k} must be an integer >= {0 if k == 'polish_iters' else 1}, "
+                              f"got {cfg[k]!r}")
+        cfg[k] = int(cfg[k])
+    if cfg["polish_n"] > cfg["n_train"]:
+        raise ConfigError(f"polish_n={cfg['polish_n']} exceeds n_train={cfg['n_train']}: the "
+                          "polish runs on a subset of the training samples")
+    if not cfg["polish_sup"] >= 0:
+        raise ConfigError(f"polish_sup must be >= 0, got {cfg['polish_sup']!r}")
     cfg["hidden"] = [int(h) for h in cfg["hidden"]]
     return cfg
 
@@ -634,8 +671,10 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                  \\frac{\\|\\hat P^{-1}(x) - Π\\|_F^2}{\\|Π\\|_F^2}
 
     with the detached scale ``ω = 1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ + ‖L_f P̂⁻¹‖)/‖Q‖`` and
-    ``p = res_norm``.  Early stopping uses the plain mean ``‖ϱ‖²/‖Q‖²`` (+ ARE term) on the
-    validation set, the quantity reported as ``pdre_residual_rel``.
+    ``p = res_norm``; then, with ``polish_iters > 0``, full-batch L-BFGS in float64 on the same
+    loss with ``p = 0`` and ``w_sup = polish_sup`` (:data:`PRESETS`).  Early stopping (and the
+    choice of the best weights in the polish) uses the plain mean ``‖ϱ‖²/‖Q‖²`` (+ ARE term)
+    on the validation set, the quantity reported as ``pdre_residual_rel``.
 
     over ``n_train`` uniform samples of ``system.domain`` (eq:dataset), Adam, cosine learning
     rate per iteration, early stopping on a fresh validation set (best weights kept).
@@ -729,7 +768,9 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     grow_c = (torch.as_tensor(fit[0].x, dtype=tdt, device=dev)
               if (fit and grow_it > 0) else None)
     state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
-             "seconds": 0.0, "history": [], "completed": False}
+             "seconds": 0.0, "history": [], "completed": False, "adam_done": False,
+             "polish_evals": 0, "polish_done": False, "polish_history": []}
+    lbfgs_state = None
     best_sd = copy.deepcopy(model.state_dict())
 
     ckpt = Path(out) / CHECKPOINT_NAME if out is not None else None
@@ -738,26 +779,39 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                                        "preset", "seed")}
         _, saved = load_checkpoint(ckpt, KIND, expect=expect)
         try:
-            model.load_state_dict(saved["train"]["model_current"])
-            opt.load_state_dict(saved["train"]["optimizer"])
             state.update(saved["train"]["state"])
+            if state["adam_done"]:
+                model.double()  # the polish runs in float64 (see _polish)
+            model.load_state_dict(saved["train"]["model_current"])
+            model.restore_buffers()
+            opt.load_state_dict(saved["train"]["optimizer"])
+            lbfgs_state = saved["train"].get("lbfgs")
             best_sd = saved["model"]
         except (KeyError, RuntimeError, ValueError) as exc:
             raise CheckpointError(f"{ckpt} cannot be resumed: {exc}") from exc
         log.info("resumed stage 1 from %s at epoch %d", ckpt, state["epoch"])
 
     qn = float(np.sum(Qn ** 2)) or 1.0
-    Qt = torch.as_tensor(Qn, dtype=tdt, device=dev)
-    Rt = torch.as_tensor(Rn, dtype=tdt, device=dev)
-    xe_t = torch.as_tensor(np.stack([e.x for e in fit]) if fit else np.zeros((0, nx)),
-                           dtype=tdt, device=dev)
-    Se_t = torch.as_tensor(np.stack([e.S for e in fit]) if fit else np.zeros((0, nx, nx)),
-                           dtype=tdt, device=dev)
-    Se_n = Se_t.square().sum((-1, -2)) if fit else None
-    x_tr_d, x_va_d = x_tr.to(dev, tdt), x_va.to(dev, tdt)
+    sup_x = sup_P = sup_n2 = tg = keep = None
 
+    def to_dtype(dt):
+        # (re)bind every tensor the losses use to dtype dt, from the float64 sources
+        nonlocal Qt, Rt, xe_t, Se_t, Se_n, x_tr_d, x_va_d, sup_x, sup_P, sup_n2
+        Qt = torch.as_tensor(Qn, dtype=dt, device=dev)
+        Rt = torch.as_tensor(Rn, dtype=dt, device=dev)
+        xe_t = torch.as_tensor(np.stack([e.x for e in fit]) if fit else np.zeros((0, nx)),
+                               dtype=dt, device=dev)
+        Se_t = torch.as_tensor(np.stack([e.S for e in fit]) if fit else np.zeros((0, nx, nx)),
+                               dtype=dt, device=dev)
+        Se_n = Se_t.square().sum((-1, -2)) if fit else None
+        x_tr_d, x_va_d = x_tr.to(dev, dt), x_va.to(dev, dt)
+        if tg is not None and bool(keep.any()):
+            sup_x = tg["x"][keep].to(dev, dt)
+            sup_P = tg["Pi"][keep].to(dev, dt)
+            sup_n2 = sup_P.square().sum((-1, -2))
+
+    Qt = Rt = xe_t = Se_t = Se_n = x_tr_d = x_va_d = None
     # ---- supervision from Riccati integration along characteristics (riccati_targets)
-    sup_x = sup_P = None
     sup_info = {"n": 0, "valid": 0, "from_eq": 0}
     if cfg["sup_weight"] > 0:
         gs = torch.Generator().manual_seed(int(seed) + 31337)
@@ -770,11 +824,9 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                     "from_eq": int((keep & tg["from_eq"]).sum())}
         log.info("stage 1: %d of %d Riccati targets valid (%d from an equilibrium)",
                  int(keep.sum()), cfg["sup_n"], int(tg["from_eq"].sum()))
-        if bool(keep.any()):
-            sup_x = tg["x"][keep].to(dev, tdt)
-            sup_P = tg["Pi"][keep].to(dev, tdt)
-            sup_n2 = sup_P.square().sum((-1, -2))
-            sup_bs = max(1, math.ceil(sup_x.shape[0] / n_it))
+    to_dtype(tdt)
+    if sup_x is not None:
+        sup_bs = max(1, math.ceil(sup_x.shape[0] / n_it))
     setup_seconds = time.perf_counter() - t_setup
 
     def res_loss(xb):
@@ -806,6 +858,18 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
             loss = loss + cfg["sup_weight"] * d.mean()
         return loss
 
+    def polish_loss(terms):
+        # eq:optimization_P as stated (plain mean ‖ϱ‖², no per-sample weight) on a fixed
+        # sample, + the ARE term, + polish_sup × the supervised term on all Riccati targets
+        r = pdre_residual(model, st, x_tr_d[:cfg["polish_n"]], Qt, None, terms=terms)
+        loss = r.square().sum((-1, -2)).mean() / qn
+        if fit and cfg["eq_weight"] > 0:
+            loss = loss + eq_loss()
+        if sup_x is not None and cfg["polish_sup"] > 0:
+            d = (model(sup_x) - sup_P).square().sum((-1, -2)) / sup_n2
+            loss = loss + cfg["polish_sup"] * d.mean()
+        return loss
+
     def val_loss():
         with torch.no_grad():
             r2 = _batched(lambda xb: pdre_residual(model, st, xb, Qt, Rt)
@@ -815,19 +879,20 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                 v += float(eq_loss())
         return v
 
-    def save(completed: bool):
+    def save(completed: bool, lbfgs=None):
         if ckpt is None:
             return
         state["completed"] = completed
-        save_checkpoint(ckpt, KIND, meta, {
-            "model": best_sd,
-            "train": {"model_current": model.state_dict(), "optimizer": opt.state_dict(),
-                      "state": dict(state)}})
+        train = {"model_current": model.state_dict(), "optimizer": opt.state_dict(),
+                 "state": dict(state)}
+        if lbfgs is not None:
+            train["lbfgs"] = lbfgs.state_dict()
+        save_checkpoint(ckpt, KIND, meta, {"model": best_sd, "train": train})
 
     run_epochs = cfg["epochs"] - state["epoch"]
     if stop_after is not None:
         run_epochs = min(run_epochs, int(stop_after))
-    stop_early = state["completed"]
+    stop_early = bool(state["completed"] or state["adam_done"])
     bar = tqdm(total=cfg["epochs"], initial=state["epoch"], disable=not progress,
                desc=f"stage1 {getattr(system, 'name', '')}", unit="ep")
     state["seconds"] += setup_seconds
@@ -881,11 +946,23 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
         if ckpt is not None and (state["epoch"] % cfg["ckpt_every"] == 0):
             save(False)
     bar.close()
-    completed = stop_early or state["epoch"] >= cfg["epochs"]
-    save(completed)
+    state["adam_done"] = bool(stop_early or state["epoch"] >= cfg["epochs"])
+    lbfgs = None
+    if state["adam_done"] and cfg["polish_iters"] > 0 and not state["polish_done"]:
+        units = None if stop_after is None else int(stop_after) - ep_done
+        model.double().restore_buffers()  # L-BFGS polish in float64, whatever the Adam dtype
+        to_dtype(torch.float64)
+        best_sd, lbfgs = _polish(model, best_sd, state, cfg, lbfgs_state, units, save=save,
+                          closure_loss=lambda terms: polish_loss(terms), terms_of=lambda: (
+                              pdre_terms(st, x_tr_d[:cfg["polish_n"]], Rt)),
+                          val_loss=val_loss, progress=progress,
+                          name=getattr(system, "name", ""))
+    completed = state["adam_done"] and (cfg["polish_iters"] <= 0 or state["polish_done"])
+    save(completed, None if completed else lbfgs)
 
     final = InfoInvNet(**net_cfg)
     final.load_state_dict({k: v.to(torch.float64).cpu() for k, v in best_sd.items()})
+    final.restore_buffers()
     final.eval()
     final.meta = meta
     metrics = stage1_metrics(final, system, Qn, Rn, x_val=x_va, grid=cfg["grid"],
@@ -895,7 +972,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                     "completed": bool(completed), "preset": cfg["name"], "seed": int(seed),
                     "dtype": cfg["dtype"], "Q": Qn.tolist(), "R": Rn.tolist(),
                     "system": meta["system"], "n_train": cfg["n_train"],
-                    "riccati_targets": sup_info})
+                    "riccati_targets": sup_info, "polish_evals": int(state["polish_evals"])})
     if out is not None:
         atomic_write_json(Path(out) / METRICS_NAME, metrics)
     return final, metrics
@@ -904,6 +981,73 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
 # --------------------------------------------------------------------------------------------
 # loading
 # --------------------------------------------------------------------------------------------
+def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, closure_loss, terms_of,
+            val_loss, progress, name):
+    """L-BFGS polish after Adam: full-batch on ``polish_n`` fixed samples, in chunks of
+    ``polish_chunk`` evaluations; after each chunk the validation loss is taken, the best
+    weights kept and the checkpoint (with the L-BFGS state, so a resume continues exactly)
+    written.  Returns the best state dict and the optimizer.  ``units`` limits the chunks run
+    in this call."""
+    from tqdm.auto import tqdm
+
+    if state["polish_evals"] == 0:
+        model.load_state_dict(best_sd)  # start from the best Adam weights
+        model.restore_buffers()
+    chunk = int(cfg["polish_chunk"])
+    lb = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=chunk, max_eval=chunk,
+                           history_size=int(cfg["polish_history"]), tolerance_grad=0.0,
+                           tolerance_change=0.0, line_search_fn="strong_wolfe")
+    if lbfgs_state is not None:
+        lb.load_state_dict(lbfgs_state)
+    terms = terms_of()
+    count = [0]
+
+    def closure():
+        lb.zero_grad(set_to_none=True)
+        loss = closure_loss(terms)
+        loss.backward()
+        count[0] += 1
+        return loss
+
+    bar = tqdm(total=cfg["polish_iters"], initial=state["polish_evals"], disable=not progress,
+               desc=f"stage1 polish {name}", unit="eval")
+    t0 = time.perf_counter()
+    done_units = 0
+    model.train()
+    while state["polish_evals"] < cfg["polish_iters"] and (units is None or done_units < units):
+        count[0] = 0
+        lb.param_groups[0]["max_eval"] = lb.param_groups[0]["max_iter"] = min(
+            chunk, cfg["polish_iters"] - state["polish_evals"])
+        loss = float(lb.step(closure).detach())
+        state["polish_evals"] += count[0]
+        v = val_loss()
+        state["polish_history"].append([state["polish_evals"], loss, v])
+        finite = math.isfinite(v) and all(bool(torch.all(torch.isfinite(p)))
+                                          for p in model.parameters())
+        if finite and v < state["best_val"]:
+            state.update(best_val=v, best_epoch=state["epoch"])
+            best_sd = copy.deepcopy(model.state_dict())
+        bar.update(count[0])
+        bar.set_postfix(loss=f"{loss:.3g}", val=f"{v:.3g}")
+        log.debug("polish %d evals loss %.4g val %.4g", state["polish_evals"], loss, v)
+        if not finite or count[0] == 0:
+            log.warning("stage-1 polish stopped at %d evaluations (%s); keeping the best "
+                        "weights", state["polish_evals"], "non-finite" if not finite else
+                        "no progress")
+            model.load_state_dict(best_sd)
+            state["polish_done"] = True
+        state["polish_done"] = state["polish_done"] or \
+            state["polish_evals"] >= cfg["polish_iters"]
+        done_units += 1
+        state["seconds"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        save(False, lb)
+        if state["polish_done"]:
+            break
+    bar.close()
+    return best_sd, lb
+
+
 def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) -> InfoInvNet:
     """Load a trained ``P̂⁻¹`` written by :func:`train_info`.
 

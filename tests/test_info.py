@@ -48,6 +48,12 @@ def test_anchor_is_exact_for_any_parameters():
             p.add_(torch.randn_like(p))
     P = net(torch.tensor([0.3, -0.2], dtype=torch.float64))
     assert np.abs(P.detach().numpy() - S).max() < 1e-13
+    # a float32 round trip rounds the buffers; restore_buffers makes the anchor exact again
+    net.float().double()
+    rounded = net(torch.tensor([0.3, -0.2], dtype=torch.float64)).detach().numpy()
+    assert np.abs(rounded - S).max() > 1e-10
+    P = net.restore_buffers()(torch.tensor([0.3, -0.2], dtype=torch.float64))
+    assert np.abs(P.detach().numpy() - S).max() < 1e-13
 
 
 def test_lie_term_matches_finite_difference():
@@ -319,5 +325,47 @@ def test_training_uses_riccati_targets_and_validates_options():
                         overrides={"epochs": 1, "sup_weight": 0.0, "res_norm": 0.0})
     assert off["riccati_targets"]["n"] == 0
     for bad in ({"sup_weight": -1.0}, {"res_norm": -0.5}, {"grow": 2.0}, {"sup_T": 0.0}):
+        with pytest.raises(ConfigError):
+            train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)
+
+
+def test_precomputed_terms_give_the_same_residual():
+    vdp = systems.van_der_pol()
+    st = vdp.to_torch()
+    net = InfoInvNet(2, VDP_DOMAIN, hidden=(8,))
+    x = torch.as_tensor(np.random.default_rng(4).uniform(-2, 2, size=(50, 2)))
+    R = np.array([[0.3]])
+    terms = kkl_casadi.info.pdre_terms(st, x, R)
+    assert torch.equal(pdre_residual(net, st, x, np.eye(2), R, terms=terms),
+                       pdre_residual(net, st, x, np.eye(2), R))
+    with pytest.raises(DataError):
+        kkl_casadi.info.pdre_terms(st, torch.full((2, 2), float("nan"), dtype=torch.float64), R)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype):
+    # float32: Adam in float32, the polish in float64 (also across the resume)
+    vdp = systems.van_der_pol()
+    adam, m_adam = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
+                              overrides={"polish_iters": 0}, dtype=dtype)
+    full, m_full = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
+                              dtype=dtype)
+    n = PRESETS["smoke"]["polish_iters"]
+    assert m_adam["polish_evals"] == 0 and m_full["polish_evals"] == n
+    # L-BFGS on the plain mean square of eq:P_residual: a real decrease, not only "no worse"
+    assert m_full["pdre_residual_rel"] < 0.7 * m_adam["pdre_residual_rel"]
+    # stop inside the polish (4 Adam epochs + 1 chunk), then resume: bit-identical result
+    _, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+                           progress=False, stop_after=PRESETS["smoke"]["epochs"] + 1,
+                           dtype=dtype)
+    assert not m_part["completed"] and 0 < m_part["polish_evals"] < n
+    res, m_res = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+                            progress=False, dtype=dtype)
+    assert m_res["completed"] and m_res["polish_evals"] == n
+    x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
+    assert torch.equal(res(x), full(x))
+    assert m_res["pdre_residual_mse"] == m_full["pdre_residual_mse"]
+    for bad in ({"polish_iters": -1}, {"polish_n": 10 ** 7}, {"polish_chunk": 0},
+                {"polish_sup": -1.0}, {"polish_iters": 2.5}):
         with pytest.raises(ConfigError):
             train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)

@@ -129,7 +129,7 @@ def test_skip_path_represents_affine_maps_exactly():
     assert old.T.skip is None and old.tau.skip is None
     new = build_model(2, 1, sysm.domain, PRESETS["smoke"], "noderen",
                       torch.Generator().manual_seed(0))
-    assert new.T.skip is not None and float(new.T.skip.weight.abs().max()) == 0.0
+    assert new.T.skip is not None and float(new.T.skip.weight.detach().abs().max()) == 0.0
 
 
 def test_linear_oracle_losses_vanish_for_the_optimal_observer():

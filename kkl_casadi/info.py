@@ -223,7 +223,7 @@ class InfoInvNet(nn.Module):
     def restore_buffers(self) -> "InfoInvNet":
         """Recompute the constant buffers (scaling, ``M``, anchor) from :meth:`config` in the
         module's dtype: after a float32 → float64 round trip they would otherwise stay rounded
-        to float32 (and the anchor would be exact only to ~1e-8)."""
+        to float32 (the VdP anchor was then off by 5.6e-8 relative, bench_stage1.py)."""
         fresh = InfoInvNet(**self._config)
         with torch.no_grad():
             for name, buf in fresh.named_buffers():
@@ -858,10 +858,10 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
             loss = loss + cfg["sup_weight"] * d.mean()
         return loss
 
-    def polish_loss(terms):
+    def polish_loss(x_po, terms):
         # eq:optimization_P as stated (plain mean ‖ϱ‖², no per-sample weight) on a fixed
         # sample, + the ARE term, + polish_sup × the supervised term on all Riccati targets
-        r = pdre_residual(model, st, x_tr_d[:cfg["polish_n"]], Qt, None, terms=terms)
+        r = pdre_residual(model, st, x_po, Qt, None, terms=terms)
         loss = r.square().sum((-1, -2)).mean() / qn
         if fit and cfg["eq_weight"] > 0:
             loss = loss + eq_loss()
@@ -952,11 +952,11 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
         units = None if stop_after is None else int(stop_after) - ep_done
         model.double().restore_buffers()  # L-BFGS polish in float64, whatever the Adam dtype
         to_dtype(torch.float64)
+        x_po = x_tr_d[:cfg["polish_n"]]
+        terms = pdre_terms(st, x_po, Rt)  # fixed sample: f, A, CᵀR⁻¹C once
         best_sd, lbfgs = _polish(model, best_sd, state, cfg, lbfgs_state, units, save=save,
-                          closure_loss=lambda terms: polish_loss(terms), terms_of=lambda: (
-                              pdre_terms(st, x_tr_d[:cfg["polish_n"]], Rt)),
-                          val_loss=val_loss, progress=progress,
-                          name=getattr(system, "name", ""))
+                                 loss_fn=lambda: polish_loss(x_po, terms), val_loss=val_loss,
+                                 progress=progress, name=getattr(system, "name", ""))
     completed = state["adam_done"] and (cfg["polish_iters"] <= 0 or state["polish_done"])
     save(completed, None if completed else lbfgs)
 
@@ -979,15 +979,15 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
 
 
 # --------------------------------------------------------------------------------------------
-# loading
+# L-BFGS polish (after Adam, in train_info)
 # --------------------------------------------------------------------------------------------
-def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, closure_loss, terms_of,
-            val_loss, progress, name):
+def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, loss_fn, val_loss,
+            progress, name):
     """L-BFGS polish after Adam: full-batch on ``polish_n`` fixed samples, in chunks of
     ``polish_chunk`` evaluations; after each chunk the validation loss is taken, the best
     weights kept and the checkpoint (with the L-BFGS state, so a resume continues exactly)
-    written.  Returns the best state dict and the optimizer.  ``units`` limits the chunks run
-    in this call."""
+    written.  ``loss_fn()`` is the full-batch loss.  Returns the best state dict and the
+    optimizer.  ``units`` limits the chunks run in this call."""
     from tqdm.auto import tqdm
 
     if state["polish_evals"] == 0:
@@ -999,12 +999,11 @@ def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, closure_los
                            tolerance_change=0.0, line_search_fn="strong_wolfe")
     if lbfgs_state is not None:
         lb.load_state_dict(lbfgs_state)
-    terms = terms_of()
     count = [0]
 
     def closure():
         lb.zero_grad(set_to_none=True)
-        loss = closure_loss(terms)
+        loss = loss_fn()
         loss.backward()
         count[0] += 1
         return loss
@@ -1048,6 +1047,10 @@ def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, closure_los
     return best_sd, lb
 
 
+
+# --------------------------------------------------------------------------------------------
+# loading
+# --------------------------------------------------------------------------------------------
 def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) -> InfoInvNet:
     """Load a trained ``P̂⁻¹`` written by :func:`train_info`.
 

@@ -97,8 +97,9 @@ _COMMON = {
 #: Training presets. ``smoke``: seconds (tests); ``quick``: VdP, all four variants within a
 #: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain, ~5 CPU minutes per
 #: variant with ℓ_opt on 2 cores.  Measured on VdP (R = 1, benchmarks/bench_pipeline.py, Test M
-#: RMSE of kkl_opt_latent / kkl_opt, EKF 0.064): quick with 1500 iterations 0.184 / 0.234, with
-#: 4000 0.091 / 0.166; paper (6000 iterations at batch 512, paper stage 1) 0.068 / 0.106.
+#: RMSE of kkl_opt_latent / kkl_opt, EKF 0.064), with the Adam-only stage 1 of that time: quick
+#: with 1500 iterations 0.184 / 0.234, with 4000 0.091 / 0.166; paper (6000 iterations at batch
+#: 512, paper stage 1) 0.068 / 0.106.  With the Adam + L-BFGS stage 1, quick: 0.097 / 0.148.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=256, n_val=128, iters=30, batch=64, lr=3e-3, hidden=16,
                   layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64"),

@@ -39,11 +39,12 @@ def table(m: dict) -> None:
           f", kkl_opt/kkl_heuristic = {M['kkl_opt'] / M['kkl_heuristic']:.3f}, "
           f"best(kkl_opt, kkl_opt_latent)/ekf = {best / M['ekf']:.3f} (target <= 1.15), "
           f"pgain/ekf = {M['pgain'] / M['ekf']:.3f}")
-    Rc = [k for k in ev["W"] if k.startswith("kkl_opt_R")]
-    if Rc:
-        W = {k: v["rmse"] for k, v in ev["W"].items()}
-        print(f"  §6.3 (Test W RMSE): kkl_opt trained with R = {m['R']} -> {W['kkl_opt']:.4f}, "
-              f"{Rc[0]} -> {W[Rc[0]]:.4f} (ratio {W[Rc[0]] / W['kkl_opt']:.3f})")
+    W = {k: v["rmse"] for k, v in ev["W"].items()}
+    for base in ("kkl_opt", "pgain", "ekf"):
+        Rc = [k for k in W if k.startswith(base + "_R")]
+        if Rc:
+            print(f"  §6.3 (Test W RMSE): {base} with R = {m['R']} -> {W[base]:.4f}, "
+                  f"{Rc[0]} -> {W[Rc[0]]:.4f} (ratio {W[Rc[0]] / W[base]:.3f})")
     s1 = m["stage1"]
     print(f"  stage 1: residual MSE {s1['pdre_residual_mse']:.3g}, lambda_min "
           f"{s1['lambda_min_pinv']:.3g}, equilibrium ARE rel. err "

@@ -4,6 +4,9 @@ Run (one heavy job at a time on shared machines)::
 
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage1.py --preset quick
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage1.py --preset quick --seeds 0 1 2
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage1.py --preset paper --from-pipeline
+
+(``time_s`` is the training time recorded in the checkpoint, also when it was resumed.)
 
 For VdP and reverse Duffing at R = 1 and R = 1e-2 (Q = I), plus 2- and 3-state linear plants
 (where the exact P⁻¹ is the constant Kalman covariance S), it trains ``P̂⁻¹`` and prints
@@ -22,6 +25,7 @@ import argparse
 import json
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 import scipy.linalg
@@ -63,6 +67,11 @@ def main(argv=None):
                     help="subset of: vdp duffing lin2 lin3")
     ap.add_argument("--R", type=float, nargs="+", default=[1.0, 1e-2])
     ap.add_argument("--json", default=None, help="also write all rows to this JSON file")
+    ap.add_argument("--from-pipeline", action="store_true",
+                    help="train into (or resume from) the stage-1 directories of "
+                         "bench_pipeline.py's runs/bench_<system>_<preset> (R = 1: stage1/, "
+                         "R = 1e-2: compare_R/stage1/), so that one training serves both "
+                         "benchmarks (same preset and seed: the same numbers)")
     ap.add_argument("--set", default=None, metavar="JSON",
                     help='preset overrides, e.g. \'{"sup_weight": 0, "res_norm": 0}\'')
     args = ap.parse_args(argv)
@@ -87,8 +96,13 @@ def main(argv=None):
             Q = np.eye(sys_.nx)
             for seed in args.seeds:
                 t0 = time.perf_counter()
+                out = None
+                if args.from_pipeline and name in ("vdp", "duffing") and seed == 0 \
+                        and overrides is None and R in (1.0, 1e-2):
+                    run = Path("runs") / f"bench_{name}_{args.preset}"
+                    out = run / ("stage1" if R == 1.0 else "compare_R/stage1")
                 model, met = train_info(sys_, Q, R, preset=args.preset, seed=seed,
-                                        progress=False, overrides=overrides)
+                                        progress=False, overrides=overrides, out=out)
                 wall = time.perf_counter() - t0
                 if name == "vdp":
                     cmp = compare_to_characteristics(model, sys_, VDP_POINTS, Q, R)

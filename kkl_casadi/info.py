@@ -70,18 +70,25 @@ METRICS_NAME = "stage1.json"
 #: ``‖P̂⁻¹ − Π‖²/‖Π‖²`` on ``sup_n`` targets Π from :func:`riccati_targets` (``sup_T``,
 #: ``sup_dt``, ``sup_tol`` its ``T``, ``dt``, ``tol``).  Measured on VdP (quick, R = 1, seed 0;
 #: benchmarks/bench_stage1.py): without supervision the interior error against the
-#: characteristics oracle was 18–22 %, with it 1–6 %.  ``polish_iters``: L-BFGS function
-#: evaluations after Adam (0: none) — full batch on the first ``polish_n`` training samples, in
-#: float64 whatever ``dtype``, strong-Wolfe line search, ``polish_history`` curvature pairs,
-#: validated and checkpointed every ``polish_chunk`` evaluations — on the *plain* mean ‖ϱ‖²/‖Q‖²
-#: (the reported metric, eq:optimization_P) + the ARE term + ``polish_sup`` × the supervised term.
-#: Adam with the relative weight finds the shape of the solution (interior, λ_min); the
-#: polish removes the residual where |A| is large, which mini-batch Adam on the plain mean does
-#: not do without spoiling the interior (see benchmarks/bench_stage1.py and the README).
+#: characteristics oracle was 18–22 %, with it 1–6 %.  Polish after Adam (in float64 whatever
+#: ``dtype``) on the *plain* mean ‖ϱ‖²/‖Q‖² over the first ``polish_n`` training samples (the
+#: reported metric, eq:optimization_P) + the ARE term + ``polish_sup`` × the supervised term,
+#: validated and checkpointed every ``polish_chunk`` iterations; ``polish_iters`` iterations
+#: (0: none) of ``polish_method``: ``"lbfgs"`` — full-batch L-BFGS function evaluations,
+#: strong-Wolfe line search, ``polish_history`` curvature pairs; ``"lm"`` — Levenberg–Marquardt
+#: steps (:mod:`kkl_casadi.least_squares`), each on ``lm_rows`` random polish samples and
+#: ``lm_sup_rows`` random Riccati targets, damping from ``lm_mu``, the Gram matrix J Jᵀ formed in
+#: ``lm_gram``.  Adam with the relative weight finds the shape of the solution (interior,
+#: λ_min); the polish removes the residual where |A| is large, which mini-batch Adam on the
+#: plain mean does not do without spoiling the interior.  Gauss–Newton uses the least-squares
+#: structure that L-BFGS sees only through the gradient: on the VdP paper network (R = 1,
+#: after the same Adam phase) 60 LM steps reached residual 1.7e-3 in ~300 s where 3500 L-BFGS
+#: evaluations had reached 3.0e-3 (benchmarks/bench_stage1.py and the README).
 _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
-               polish_chunk=100, polish_history=50)
+               polish_chunk=100, polish_history=50, polish_method="lbfgs", lm_mu=1e-3,
+               lm_rows=1000, lm_sup_rows=500, lm_gram="float64")
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
                   patience=50, hidden=(32, 32), grid=41, ckpt_every=1, sup_n=128, sup_T=8.0,
@@ -91,7 +98,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   polish_iters=1000, polish_n=5000),
     "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=350, batch=1000, patience=80,
                   hidden=(64, 64, 64), grid=201, ckpt_every=5, dtype="float32",
-                  polish_iters=3500, polish_n=5000),
+                  polish_method="lm", polish_iters=60, polish_chunk=10, polish_n=5000,
+                  lm_rows=1000, lm_sup_rows=500, lm_gram="float32"),
 }
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -626,6 +634,16 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None) -> dict:
                           "polish runs on a subset of the training samples")
     if not cfg["polish_sup"] >= 0:
         raise ConfigError(f"polish_sup must be >= 0, got {cfg['polish_sup']!r}")
+    if cfg["polish_method"] not in ("lbfgs", "lm"):
+        raise ConfigError(f"polish_method must be 'lbfgs' or 'lm', got {cfg['polish_method']!r}")
+    for k in ("lm_rows", "lm_sup_rows"):
+        if int(cfg[k]) != cfg[k] or int(cfg[k]) < 1:
+            raise ConfigError(f"{k} must be an integer >= 1, got {cfg[k]!r}")
+        cfg[k] = int(cfg[k])
+    if cfg["lm_gram"] not in _DTYPES:
+        raise ConfigError(f"lm_gram must be one of {sorted(_DTYPES)}, got {cfg['lm_gram']!r}")
+    if not (cfg["lm_mu"] > 0 and math.isfinite(cfg["lm_mu"])):
+        raise ConfigError(f"lm_mu must be a positive finite float, got {cfg['lm_mu']!r}")
     cfg["hidden"] = [int(h) for h in cfg["hidden"]]
     return cfg
 
@@ -671,13 +689,14 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                  \\frac{\\|\\hat P^{-1}(x) - Π\\|_F^2}{\\|Π\\|_F^2}
 
     with the detached scale ``ω = 1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ + ‖L_f P̂⁻¹‖)/‖Q‖`` and
-    ``p = res_norm``; then, with ``polish_iters > 0``, full-batch L-BFGS in float64 on the same
-    loss with ``p = 0`` and ``w_sup = polish_sup`` (:data:`PRESETS`).  Early stopping (and the
-    choice of the best weights in the polish) uses the plain mean ``‖ϱ‖²/‖Q‖²`` (+ ARE term)
-    on the validation set, the quantity reported as ``pdre_residual_rel``.
-
-    over ``n_train`` uniform samples of ``system.domain`` (eq:dataset), Adam, cosine learning
-    rate per iteration, early stopping on a fresh validation set (best weights kept).
+    ``p = res_norm``, over ``n_train`` uniform samples of ``system.domain`` (eq:dataset),
+    Adam, cosine learning rate per iteration, early stopping on a fresh validation set (best
+    weights kept); then, with ``polish_iters > 0``, a float64 polish of the same loss with
+    ``p = 0`` and ``w_sup = polish_sup``: full-batch L-BFGS (``polish_method="lbfgs"``) or
+    subsampled Levenberg–Marquardt steps (``"lm"``, the paper preset; :data:`PRESETS`).  Early
+    stopping (and the choice of the best weights in the polish) uses the plain mean
+    ``‖ϱ‖²/‖Q‖²`` (+ ARE term) on the validation set, the quantity reported as
+    ``pdre_residual_rel``.
 
     Parameters
     ----------
@@ -702,7 +721,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     overrides : dict, optional
         Preset entries to change (e.g. ``{"epochs": 10}``).
     stop_after : int, optional
-        Run at most this many epochs in this call, then checkpoint and return (resumable).
+        Run at most this many units in this call (Adam epochs, then polish chunks of
+        ``polish_chunk`` iterations), then checkpoint and return (resumable).
 
     Returns
     -------
@@ -769,7 +789,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
               if (fit and grow_it > 0) else None)
     state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
              "seconds": 0.0, "history": [], "completed": False, "adam_done": False,
-             "polish_evals": 0, "polish_done": False, "polish_history": []}
+             "polish_evals": 0, "polish_done": False, "polish_history": [], "lm_mu": None}
     lbfgs_state = None
     best_sd = copy.deepcopy(model.state_dict())
 
@@ -870,6 +890,38 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
             loss = loss + cfg["polish_sup"] * d.mean()
         return loss
 
+    # Levenberg–Marquardt rows: the loss of polish_loss as a sum of squares — upper triangles
+    # (off-diagonal entries × √2, so that ‖·‖² is the Frobenius norm²) of ϱ(x) on a random
+    # subset of the polish sample, of P̂⁻¹ − Π on a subset of the Riccati targets, and of
+    # P̂⁻¹(x_e) − S_e; the subsets of step k are drawn from (seed, k), so a resume is exact
+    iu = torch.triu_indices(nx, nx)
+    iu_w = torch.where(iu[0] == iu[1], 1.0, math.sqrt(2.0)).to(torch.float64)
+
+    def _fn_model(p, b):
+        return lambda xx: torch.func.functional_call(model, (p, b), (xx,))
+
+    def res_row(p, b, x, fx, Ax, G):
+        rho = pdre_residual(_fn_model(p, b), None, x, Qt, None, terms=(fx, Ax, G))
+        return rho[iu[0], iu[1]] * iu_w
+
+    def value_row(p, b, x, target, norm):
+        return (_fn_model(p, b)(x) - target)[iu[0], iu[1]] * iu_w / norm
+
+    def lm_blocks(k, x_po, terms):
+        from .least_squares import ResidualBlock
+        gk = torch.Generator().manual_seed(int(seed) * 1_000_033 + int(k))
+        ir = torch.randperm(x_po.shape[0], generator=gk)[:cfg["lm_rows"]].to(dev)
+        blocks = [ResidualBlock(res_row, (x_po[ir],) + tuple(t[ir] for t in terms),
+                                1.0 / math.sqrt(ir.numel() * qn))]
+        if sup_x is not None and cfg["polish_sup"] > 0:
+            js = torch.randperm(sup_x.shape[0], generator=gk)[:cfg["lm_sup_rows"]].to(dev)
+            blocks.append(ResidualBlock(value_row, (sup_x[js], sup_P[js], sup_n2[js].sqrt()),
+                                        math.sqrt(cfg["polish_sup"] / js.numel())))
+        if fit and cfg["eq_weight"] > 0:
+            blocks.append(ResidualBlock(value_row, (xe_t, Se_t, Se_n.sqrt()),
+                                        math.sqrt(cfg["eq_weight"])))
+        return blocks
+
     def val_loss():
         with torch.no_grad():
             r2 = _batched(lambda xb: pdre_residual(model, st, xb, Qt, Rt)
@@ -950,13 +1002,22 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     lbfgs = None
     if state["adam_done"] and cfg["polish_iters"] > 0 and not state["polish_done"]:
         units = None if stop_after is None else int(stop_after) - ep_done
-        model.double().restore_buffers()  # L-BFGS polish in float64, whatever the Adam dtype
+        model.double().restore_buffers()  # the polish runs in float64, whatever the Adam dtype
         to_dtype(torch.float64)
         x_po = x_tr_d[:cfg["polish_n"]]
         terms = pdre_terms(st, x_po, Rt)  # fixed sample: f, A, CᵀR⁻¹C once
-        best_sd, lbfgs = _polish(model, best_sd, state, cfg, lbfgs_state, units, save=save,
-                                 loss_fn=lambda: polish_loss(x_po, terms), val_loss=val_loss,
-                                 progress=progress, name=getattr(system, "name", ""))
+        if state["polish_evals"] == 0:
+            model.load_state_dict(best_sd)  # start from the best Adam weights
+            model.restore_buffers()
+            state["lm_mu"] = cfg["lm_mu"]
+        if cfg["polish_method"] == "lm":
+            run = _lm_chunks(model, state, lambda k: lm_blocks(k, x_po, terms), cfg["lm_gram"])
+        else:
+            run, lbfgs = _lbfgs_chunks(model, cfg, lbfgs_state,
+                                       lambda: polish_loss(x_po, terms))
+        best_sd = _polish(model, best_sd, state, cfg, units, run=run,
+                          save=lambda: save(False, lbfgs), val_loss=val_loss,
+                          progress=progress, name=getattr(system, "name", ""))
     completed = state["adam_done"] and (cfg["polish_iters"] <= 0 or state["polish_done"])
     save(completed, None if completed else lbfgs)
 
@@ -979,46 +1040,69 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
 
 
 # --------------------------------------------------------------------------------------------
-# L-BFGS polish (after Adam, in train_info)
+# polish (after Adam, in train_info): L-BFGS or Levenberg–Marquardt
 # --------------------------------------------------------------------------------------------
-def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, loss_fn, val_loss,
-            progress, name):
-    """L-BFGS polish after Adam: full-batch on ``polish_n`` fixed samples, in chunks of
-    ``polish_chunk`` evaluations; after each chunk the validation loss is taken, the best
-    weights kept and the checkpoint (with the L-BFGS state, so a resume continues exactly)
-    written.  ``loss_fn()`` is the full-batch loss.  Returns the best state dict and the
-    optimizer.  ``units`` limits the chunks run in this call."""
-    from tqdm.auto import tqdm
-
-    if state["polish_evals"] == 0:
-        model.load_state_dict(best_sd)  # start from the best Adam weights
-        model.restore_buffers()
-    chunk = int(cfg["polish_chunk"])
-    lb = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=chunk, max_eval=chunk,
+def _lbfgs_chunks(model, cfg, lbfgs_state, loss_fn):
+    """``run(n)``: at most ``n`` L-BFGS evaluations of the full-batch ``loss_fn()``; the
+    optimizer (its state goes into the checkpoint)."""
+    lb = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=1, max_eval=1,
                            history_size=int(cfg["polish_history"]), tolerance_grad=0.0,
                            tolerance_change=0.0, line_search_fn="strong_wolfe")
     if lbfgs_state is not None:
         lb.load_state_dict(lbfgs_state)
-    count = [0]
 
-    def closure():
-        lb.zero_grad(set_to_none=True)
-        loss = loss_fn()
-        loss.backward()
-        count[0] += 1
-        return loss
+    def run(n):
+        count = [0]
 
+        def closure():
+            lb.zero_grad(set_to_none=True)
+            loss = loss_fn()
+            loss.backward()
+            count[0] += 1
+            return loss
+
+        lb.param_groups[0]["max_eval"] = lb.param_groups[0]["max_iter"] = n
+        loss = float(lb.step(closure).detach())
+        return count[0], loss, count[0] > 0
+
+    return run, lb
+
+
+def _lm_chunks(model, state, blocks_at, gram):
+    """``run(n)``: ``n`` Levenberg–Marquardt steps (:func:`~kkl_casadi.least_squares.lm_step`)
+    on the rows ``blocks_at(k)`` of step ``k``; the damping is carried in ``state``."""
+    from .least_squares import lm_step
+
+    def run(n):
+        accepted, loss = 0, math.nan
+        for i in range(n):
+            res = lm_step(model, blocks_at(state["polish_evals"] + i), state["lm_mu"],
+                          gram_dtype=_DTYPES[gram])
+            state["lm_mu"] = res["mu"]
+            accepted += res["accepted"]
+            loss = res["loss_after"]
+        return n, loss, accepted > 0
+
+    return run
+
+
+def _polish(model, best_sd, state, cfg, units, *, run, save, val_loss, progress, name):
+    """Polish after Adam in chunks of ``polish_chunk`` units (L-BFGS evaluations or LM steps,
+    ``run(n) -> (done, loss, progressed)``); after each chunk the validation loss is taken,
+    the best weights kept and the checkpoint written (``save()``, with the optimizer state, so
+    a resume continues exactly).  ``units`` limits the chunks run in this call.  Returns the
+    best state dict."""
+    from tqdm.auto import tqdm
+
+    chunk = int(cfg["polish_chunk"])
     bar = tqdm(total=cfg["polish_iters"], initial=state["polish_evals"], disable=not progress,
-               desc=f"stage1 polish {name}", unit="eval")
+               desc=f"stage1 polish ({cfg['polish_method']}) {name}", unit="it")
     t0 = time.perf_counter()
     done_units = 0
     model.train()
     while state["polish_evals"] < cfg["polish_iters"] and (units is None or done_units < units):
-        count[0] = 0
-        lb.param_groups[0]["max_eval"] = lb.param_groups[0]["max_iter"] = min(
-            chunk, cfg["polish_iters"] - state["polish_evals"])
-        loss = float(lb.step(closure).detach())
-        state["polish_evals"] += count[0]
+        done, loss, progressed = run(min(chunk, cfg["polish_iters"] - state["polish_evals"]))
+        state["polish_evals"] += done
         v = val_loss()
         state["polish_history"].append([state["polish_evals"], loss, v])
         finite = math.isfinite(v) and all(bool(torch.all(torch.isfinite(p)))
@@ -1026,13 +1110,12 @@ def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, loss_fn, va
         if finite and v < state["best_val"]:
             state.update(best_val=v, best_epoch=state["epoch"])
             best_sd = copy.deepcopy(model.state_dict())
-        bar.update(count[0])
+        bar.update(done)
         bar.set_postfix(loss=f"{loss:.3g}", val=f"{v:.3g}")
-        log.debug("polish %d evals loss %.4g val %.4g", state["polish_evals"], loss, v)
-        if not finite or count[0] == 0:
-            log.warning("stage-1 polish stopped at %d evaluations (%s); keeping the best "
-                        "weights", state["polish_evals"], "non-finite" if not finite else
-                        "no progress")
+        log.debug("polish %d loss %.4g val %.4g", state["polish_evals"], loss, v)
+        if not finite or not progressed:
+            log.warning("stage-1 polish stopped after %d (%s); keeping the best weights",
+                        state["polish_evals"], "non-finite" if not finite else "no progress")
             model.load_state_dict(best_sd)
             state["polish_done"] = True
         state["polish_done"] = state["polish_done"] or \
@@ -1040,12 +1123,11 @@ def _polish(model, best_sd, state, cfg, lbfgs_state, units, *, save, loss_fn, va
         done_units += 1
         state["seconds"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        save(False, lb)
+        save()
         if state["polish_done"]:
             break
     bar.close()
-    return best_sd, lb
-
+    return best_sd
 
 
 # --------------------------------------------------------------------------------------------

@@ -64,10 +64,11 @@ def _other_R(R: np.ndarray) -> np.ndarray:
     return R * 1e-2 if np.allclose(R, np.eye(len(R))) else np.eye(len(R))
 
 
-def compare_name(R: np.ndarray) -> str:
-    """Metrics key of the kkl_opt observer trained with the comparison weight R."""
-    return "kkl_opt_R" + (f"{R[0, 0]:g}" if np.allclose(R, R[0, 0] * np.eye(len(R)))
-                          else "other")
+def compare_name(R: np.ndarray, observer: str = "kkl_opt") -> str:
+    """Metrics key of ``observer`` (kkl_opt, or the pgain / ekf references) run with the
+    comparison weight R."""
+    return observer + "_R" + (f"{R[0, 0]:g}" if np.allclose(R, R[0, 0] * np.eye(len(R)))
+                              else "other")
 
 
 def _r_label(R: np.ndarray) -> str:
@@ -143,9 +144,9 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     extra = {}
     if compare_R:
         R2 = _other_R(Rm)
-        _, _, kkl2, _ = _train_all(system, Qm, R2, preset, seed, out / "compare_R", device,
-                                   progress, ["kkl_opt"])
-        extra = {"R": R2, "observer": kkl2["kkl_opt"]}
+        info2, _, kkl2, _ = _train_all(system, Qm, R2, preset, seed, out / "compare_R",
+                                       device, progress, ["kkl_opt"])
+        extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
     metrics = _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out,
                         device, progress)
     metrics["total_seconds"] = time.perf_counter() - t0
@@ -175,8 +176,8 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
     extra = {}
     if cfg.get("compare_R") and (out / "compare_R").is_dir():
         R2 = _other_R(Rm)
-        _, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"])
-        extra = {"R": R2, "observer": kkl2["kkl_opt"]}
+        info2, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"])
+        extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
                         extra, out, device, progress)
     atomic_write_json(out / "metrics.json", metrics)
@@ -191,6 +192,11 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
     observers.update(_baselines(system, info, Qm, Rm))
     if extra:  # §6.3: the same observer trained with the other R, on the same data
         observers[compare_name(extra["R"])] = extra["observer"]
+        # ... and the optimal-filter references with that R, to tell whether a lower R helps
+        # on Test W at all (a property of the protocol) or only our learned observer does not
+        from .observers import EKF, PGain
+        observers[compare_name(extra["R"], "pgain")] = PGain(system, extra["info"], extra["R"])
+        observers[compare_name(extra["R"], "ekf")] = EKF(system, Qm, extra["R"])
     ev = evaluate_observers(system, observers, test=("M", "W"), seed=seed,
                             device=device, progress=progress, **EVAL[preset])
     figs = figures_from_evaluation(ev, out, system_name=system.name,

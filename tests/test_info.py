@@ -342,30 +342,39 @@ def test_precomputed_terms_give_the_same_residual():
         kkl_casadi.info.pdre_terms(st, torch.full((2, 2), float("nan"), dtype=torch.float64), R)
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
-def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype):
+_LM = {"polish_method": "lm", "polish_iters": 6, "polish_chunk": 2, "lm_rows": 200,
+       "lm_sup_rows": 64}
+
+
+@pytest.mark.parametrize("dtype,method", [("float64", "lbfgs"), ("float32", "lbfgs"),
+                                          ("float64", "lm")])
+def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype, method):
     # float32: Adam in float32, the polish in float64 (also across the resume)
     vdp = systems.van_der_pol()
+    ov = dict(_LM) if method == "lm" else {}
     adam, m_adam = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
-                              overrides={"polish_iters": 0}, dtype=dtype)
+                              overrides=dict(ov, polish_iters=0), dtype=dtype)
     full, m_full = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
-                              dtype=dtype)
-    n = PRESETS["smoke"]["polish_iters"]
+                              dtype=dtype, overrides=ov)
+    n = ov.get("polish_iters", PRESETS["smoke"]["polish_iters"])
     assert m_adam["polish_evals"] == 0 and m_full["polish_evals"] == n
-    # L-BFGS on the plain mean square of eq:P_residual: a real decrease, not only "no worse"
-    assert m_full["pdre_residual_rel"] < 0.7 * m_adam["pdre_residual_rel"]
+    # the polish on the plain mean square of eq:P_residual: a real decrease, not "no worse"
+    # (measured: L-BFGS 30 evaluations 2992 -> 19.7, LM 20 steps -> 0.16)
+    assert m_full["pdre_residual_rel"] < (0.7 if method == "lbfgs" else 0.1) * \
+        m_adam["pdre_residual_rel"]
     # stop inside the polish (4 Adam epochs + 1 chunk), then resume: bit-identical result
     _, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
                            progress=False, stop_after=PRESETS["smoke"]["epochs"] + 1,
-                           dtype=dtype)
+                           dtype=dtype, overrides=ov)
     assert not m_part["completed"] and 0 < m_part["polish_evals"] < n
     res, m_res = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
-                            progress=False, dtype=dtype)
+                            progress=False, dtype=dtype, overrides=ov)
     assert m_res["completed"] and m_res["polish_evals"] == n
     x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
     assert torch.equal(res(x), full(x))
     assert m_res["pdre_residual_mse"] == m_full["pdre_residual_mse"]
     for bad in ({"polish_iters": -1}, {"polish_n": 10 ** 7}, {"polish_chunk": 0},
-                {"polish_sup": -1.0}, {"polish_iters": 2.5}):
+                {"polish_sup": -1.0}, {"polish_iters": 2.5}, {"polish_method": "newton"},
+                {"lm_rows": 0}, {"lm_mu": -1.0}):
         with pytest.raises(ConfigError):
             train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)

@@ -54,7 +54,8 @@ def test_metrics_json_follows_the_schema(vdp_run):
     ev = m["evaluation"]
     assert "protocol" in ev
     for test in ("M", "W"):
-        assert set(ev[test]) == OBSERVERS | {"kkl_opt_R0.01"}   # §6.3 comparison observer
+        # §6.3 comparison: kkl_opt trained with R = 1e-2, and the references with that R
+        assert set(ev[test]) == OBSERVERS | {"kkl_opt_R0.01", "pgain_R0.01", "ekf_R0.01"}
         for r in ev[test].values():
             assert {"rmse", "conv_time_median", "diverged"} <= set(r)
             assert isinstance(r["diverged"], int)

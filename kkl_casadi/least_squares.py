@@ -1,0 +1,138 @@
+"""Levenberg–Marquardt steps for a torch module fitted to a sum of squared residual rows.
+
+Stage 1's objective (eq:optimization_P plus its ARE and supervised terms) is a nonlinear
+least-squares problem ``min_θ ‖r(θ)‖²`` whose residual vector stacks a few entries per sample
+(the upper triangle of ``ϱ(x)``, of ``P̂⁻¹(x) − Π``).  A Gauss–Newton method uses that
+structure, which a first-order or quasi-Newton method (Adam, L-BFGS) only sees through the
+gradient ``2Jᵀr``.  :func:`lm_step` takes one damped Gauss–Newton (Levenberg) step
+
+.. math::  δ = -(J^T J + λ I)^{-1} J^T r = -J^T (J J^T + λ I)^{-1} r ,
+           \\qquad λ = μ \\, \\overline{\\operatorname{diag}(J J^T)} ,
+
+on the rows given (a random subset of the samples in stage 1), in the *row* (dual) form
+``J Jᵀ`` when there are fewer rows than parameters and in the parameter form otherwise; the
+per-row Jacobian ``J`` comes from ``torch.func.vmap(torch.func.jacrev(·))`` over the rows.
+``μ`` follows the gain ratio ``ρ = (actual decrease) / (decrease of the linear model)``
+(Nielsen's rule: accepted steps shrink ``μ`` by ``max(1/3, 1 − (2ρ − 1)³)``, rejected ones
+grow it by a doubling factor).
+
+Public API: :func:`lm_step`, :class:`ResidualBlock`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import nn
+from torch.func import jacrev, vmap
+
+Tensor = torch.Tensor
+
+__all__ = ["ResidualBlock", "lm_step"]
+
+
+@dataclass
+class ResidualBlock:
+    """Rows ``scale · fun(params, buffers, *row)`` for every row of ``args``.
+
+    ``fun(params, buffers, *row) -> (k,)`` evaluates the module functionally
+    (:func:`torch.func.functional_call`) on one row (the leading dimension of every tensor in
+    ``args`` indexes the rows); the block contributes ``n_rows · k`` entries to ``r``.
+    """
+
+    fun: Callable
+    args: tuple
+    scale: float = 1.0
+
+    def values(self, params, buffers) -> Tensor:
+        r = vmap(self.fun, in_dims=(None, None) + (0,) * len(self.args))(
+            params, buffers, *self.args)
+        return self.scale * r.reshape(-1)
+
+    def jacobian(self, params, buffers, names) -> Tensor:
+        jac = vmap(jacrev(self.fun), in_dims=(None, None) + (0,) * len(self.args))(
+            params, buffers, *self.args)
+        n = self.args[0].shape[0]
+        per_row = jac[names[0]].shape[1]
+        return self.scale * torch.cat([jac[k].reshape(n * per_row, -1) for k in names], 1)
+
+
+def _residual(blocks, params, buffers) -> Tensor:
+    return torch.cat([b.values(params, buffers) for b in blocks])
+
+
+def lm_step(model: nn.Module, blocks: list[ResidualBlock], mu: float, *, max_tries: int = 8,
+            mu_bounds: tuple[float, float] = (1e-12, 1e6),
+            gram_dtype: torch.dtype | None = None) -> dict:
+    """One Levenberg–Marquardt step on ``‖r(θ)‖²``, ``r`` the stacked ``blocks``.
+
+    The parameters of ``model`` are updated in place if a step with gain ratio ``ρ > 10⁻³``
+    is found within ``max_tries`` damping values; otherwise they are left unchanged.
+
+    Parameters
+    ----------
+    model : nn.Module
+        Its trainable parameters are the unknowns (float64 recommended).
+    blocks : list of ResidualBlock
+    mu : float
+        Relative damping (``λ = μ · mean diag(J Jᵀ)``), carried from step to step.
+    max_tries : int
+        Damping increases tried before the step is given up.
+    mu_bounds : (float, float)
+    gram_dtype : torch dtype, optional
+        Form ``J Jᵀ`` (or ``JᵀJ``) in this dtype (``torch.float32``: ~1.5× faster on CPU,
+        the step is then inexact; the gain ratio, in the residual's dtype, still decides).
+
+    Returns
+    -------
+    dict with ``mu`` (for the next step), ``loss_before``, ``loss_after`` (``‖r‖²`` on these
+    rows), ``accepted``, ``tries``, ``rows``.
+    """
+    named = [(k, p) for k, p in model.named_parameters() if p.requires_grad]
+    names = [k for k, _ in named]
+    params = {k: p.detach() for k, p in named}
+    buffers = {k: b for k, b in model.named_buffers()}
+    sizes = [p.numel() for _, p in named]
+    with torch.no_grad():
+        r = _residual(blocks, params, buffers)
+        J = torch.cat([b.jacobian(params, buffers, names) for b in blocks], 0)
+        m, n = J.shape
+        dual = m <= n
+        Jg = J if gram_dtype is None else J.to(gram_dtype)
+        K = (Jg @ Jg.T if dual else Jg.T @ Jg).to(J.dtype)
+        del Jg
+        g = None if dual else J.T @ r
+        f0 = float(r.square().sum())
+        scale = float(K.diagonal().mean()) or 1.0
+        eye = torch.eye(K.shape[0], dtype=K.dtype, device=K.device)
+        nu, out = 2.0, {"accepted": False, "loss_before": f0, "loss_after": f0, "rows": m}
+        tries = 0
+        while tries < max_tries:
+            tries += 1
+            L, info = torch.linalg.cholesky_ex(K + (mu * scale) * eye)
+            if int(info) != 0:
+                mu = min(mu * nu, mu_bounds[1])
+                nu *= 2
+                continue
+            if dual:
+                d = -(J.T @ torch.cholesky_solve(r[:, None], L)[:, 0])
+            else:
+                d = -torch.cholesky_solve(g[:, None], L)[:, 0]
+            steps = dict(zip(names, torch.split(d, sizes)))
+            trial = {k: params[k] + steps[k].reshape(params[k].shape) for k in names}
+            f1 = float(_residual(blocks, trial, buffers).square().sum())
+            pred = f0 - float((r + J @ d).square().sum())
+            rho = (f0 - f1) / pred if pred > 0 else -1.0
+            if math.isfinite(f1) and rho > 1e-3:
+                for k, p in named:
+                    p.copy_(trial[k])
+                mu = max(mu * max(1 / 3, 1 - (2 * rho - 1) ** 3), mu_bounds[0])
+                out.update(accepted=True, loss_after=f1)
+                break
+            mu = min(mu * nu, mu_bounds[1])
+            nu *= 2
+        out.update(mu=mu, tries=tries)
+    return out

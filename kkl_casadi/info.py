@@ -81,9 +81,9 @@ METRICS_NAME = "stage1.json"
 #: ``lm_gram``.  Adam with the relative weight finds the shape of the solution (interior,
 #: λ_min); the polish removes the residual where |A| is large, which mini-batch Adam on the
 #: plain mean does not do without spoiling the interior.  Gauss–Newton uses the least-squares
-#: structure that L-BFGS sees only through the gradient: on the VdP paper network (R = 1,
-#: after the same Adam phase) 60 LM steps reached residual 1.7e-3 in ~300 s where 3500 L-BFGS
-#: evaluations had reached 3.0e-3 (benchmarks/bench_stage1.py and the README).
+#: structure that L-BFGS sees only through the gradient: VdP R = 1, paper preset, residual
+#: 1.66e-3 with 60 LM steps against 2.97e-3 with the previous 3500 L-BFGS evaluations
+#: (benchmarks/bench_stage1.py, README).
 _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,

@@ -359,7 +359,6 @@ def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype, m
     n = ov.get("polish_iters", PRESETS["smoke"]["polish_iters"])
     assert m_adam["polish_evals"] == 0 and m_full["polish_evals"] == n
     # the polish on the plain mean square of eq:P_residual: a real decrease, not "no worse"
-    # (measured: L-BFGS 30 evaluations 2992 -> 19.7, LM 20 steps -> 0.16)
     assert m_full["pdre_residual_rel"] < (0.7 if method == "lbfgs" else 0.1) * \
         m_adam["pdre_residual_rel"]
     # stop inside the polish (4 Adam epochs + 1 chunk), then resume: bit-identical result

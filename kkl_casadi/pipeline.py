@@ -194,9 +194,9 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
         observers[compare_name(extra["R"])] = extra["observer"]
         # ... and the optimal-filter references with that R, to tell whether a lower R helps
         # on Test W at all (a property of the protocol) or only our learned observer does not
-        from .observers import EKF, PGain
-        observers[compare_name(extra["R"], "pgain")] = PGain(system, extra["info"], extra["R"])
-        observers[compare_name(extra["R"], "ekf")] = EKF(system, Qm, extra["R"])
+        refs = _baselines(system, extra["info"], Qm, extra["R"])
+        for name in ("pgain", "ekf"):
+            observers[compare_name(extra["R"], name)] = refs[name]
     ev = evaluate_observers(system, observers, test=("M", "W"), seed=seed,
                             device=device, progress=progress, **EVAL[preset])
     figs = figures_from_evaluation(ev, out, system_name=system.name,

@@ -250,13 +250,70 @@ class InfoInvNet(nn.Module):
         raw = self.mlp(s)
         if self._has_anchor:
             raw = raw - self.mlp(self._anchor_s)
+        return self._factor_from_raw(raw)
+
+    def _factor_from_raw(self, raw: Tensor) -> Tensor:
         vals = torch.where(self._is_diag, nn.functional.softplus(raw + self._SP_SHIFT), raw)
-        L = (vals @ self._scatter).reshape(*x.shape[:-1], self.nx, self.nx)
+        L = (vals @ self._scatter).reshape(*raw.shape[:-1], self.nx, self.nx)
         return self._ref_chol @ L
+
+    def from_raw(self, raw: Tensor) -> Tensor:
+        """``P̂⁻¹`` from the (anchor-shifted) MLP output ``raw (..., nx(nx+1)/2)``; the head of
+        :meth:`forward` (used by :mod:`kkl_casadi.info_gram`)."""
+        ML = self._factor_from_raw(raw)
+        return ML @ ML.transpose(-1, -2) + self.eps * self._eye
 
     def forward(self, x: Tensor) -> Tensor:
         ML = self.cholesky_factor(x)
         return ML @ ML.transpose(-1, -2) + self.eps * self._eye
+
+    def jvp(self, x: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        """``P̂⁻¹(x)`` and its directional derivative ``D P̂⁻¹(x)[v]`` (``L_f P̂⁻¹`` for ``v = f``).
+
+        Forward mode: the tangent of the MLP is propagated by hand next to its value
+        (``ż = W ȧ``, ``ȧ' = (1 − tanh²z) ż``), the head by :func:`torch.func.jvp`; equal to
+        ``torch.func.jvp(self, (x,), (v,))`` (tests/test_info.py) and ~1.4× faster to train
+        through.  Used by :func:`pdre_residual`.
+        """
+        dt = self._half.dtype
+        raw, rawd, _ = self.mlp_with_tangent(None, (x.to(dt) - self._centre) / self._half,
+                                             v.to(dt) / self._half)
+        return torch.func.jvp(self.from_raw, (raw,), (rawd,))
+
+    def mlp_with_tangent(self, params, s, ds=None, probes=None):
+        """The MLP at scaled inputs ``s`` with tangent ``ds`` (or None), anchor-shifted.
+
+        ``params``: a dict of parameters to use instead of the module's (functional use);
+        ``probes[j] = (e, ė, e_a)`` are added to the pre-activations ``z, ż, z_a`` (at ``s``,
+        its tangent, the anchor) of linear layer ``j`` (see :mod:`kkl_casadi.info_gram`).
+        Returns ``raw``, ``raw_dot`` (None without ``ds``) and the inputs ``(a, ȧ, a_a)`` of
+        every linear layer.
+        """
+        lin = [m for m in self.mlp if isinstance(m, nn.Linear)]
+        a, ad = s, ds
+        aa = self._anchor_s if self._has_anchor else None
+        inputs = []
+        for j, i in enumerate(range(0, 2 * len(lin) - 1, 2)):
+            if params is None:
+                W, b = lin[j].weight, lin[j].bias
+            else:
+                W, b = params[f"mlp.{i}.weight"], params[f"mlp.{i}.bias"]
+            inputs.append((a, ad, aa))
+            z = a @ W.T + b
+            zd = None if ad is None else ad @ W.T
+            za = None if aa is None else aa @ W.T + b
+            if probes is not None:
+                e, ed, ea = probes[j]
+                z = z + e
+                zd = None if zd is None else zd + ed
+                za = None if za is None else za + ea
+            if j < len(lin) - 1:
+                a = torch.tanh(z)
+                ad = None if ad is None else (1 - a * a) * zd
+                aa = None if aa is None else torch.tanh(za)
+            else:
+                a, ad, aa = z, zd, za
+        return (a if aa is None else a - aa), ad, inputs
 
 
 # --------------------------------------------------------------------------------------------
@@ -302,7 +359,8 @@ def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
                      - \\hat P^{-1} C(x)^T R^{-1} C(x) \\hat P^{-1} + Q
 
     ``L_f P̂⁻¹(x) = d/dt P̂⁻¹(x + t f(x))|_{t=0}`` is one forward-mode directional derivative
-    (``torch.func.jvp`` with tangent ``f(x)``), never a full Jacobian or finite difference.
+    (``torch.func.jvp`` with tangent ``f(x)``; :meth:`InfoInvNet.jvp` for an InfoInvNet), never
+    a full Jacobian or finite difference.
 
     Parameters
     ----------
@@ -325,10 +383,18 @@ def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
     """
     fx, Ax, CtRinvC = pdre_terms(system_torch, x, R) if terms is None else terms
     Qm = _as_matrix(Q, x.shape[-1], x, "Q")
-    Pi, LfPi = torch.func.jvp(info_inv, (x,), (fx,))
-    PiAt = Pi @ Ax.transpose(-1, -2)
-    rho = -LfPi + PiAt + PiAt.transpose(-1, -2) - Pi @ CtRinvC @ Pi + Qm
+    if isinstance(info_inv, InfoInvNet):
+        Pi, LfPi = info_inv.jvp(x, fx)
+    else:
+        Pi, LfPi = torch.func.jvp(info_inv, (x,), (fx,))
+    rho = pdre_rho(Pi, LfPi, Ax, CtRinvC, Qm)
     return (rho, Pi) if return_value else rho
+
+
+def pdre_rho(Pi: Tensor, LfPi: Tensor, Ax: Tensor, CtRinvC: Tensor, Qm: Tensor) -> Tensor:
+    """eq:P_residual from its parts: ``−L_f Π + ΠAᵀ + AΠ − ΠCᵀR⁻¹CΠ + Q``."""
+    PiAt = Pi @ Ax.transpose(-1, -2)
+    return -LfPi + PiAt + PiAt.transpose(-1, -2) - Pi @ CtRinvC @ Pi + Qm
 
 
 def _riccati_rhs(system_torch, x: Tensor, Pi: Tensor, Qm: Tensor, Rm: Tensor) -> Tensor:
@@ -893,34 +959,32 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     # Levenberg–Marquardt rows: the loss of polish_loss as a sum of squares — upper triangles
     # (off-diagonal entries × √2, so that ‖·‖² is the Frobenius norm²) of ϱ(x) on a random
     # subset of the polish sample, of P̂⁻¹ − Π on a subset of the Riccati targets, and of
-    # P̂⁻¹(x_e) − S_e; the subsets of step k are drawn from (seed, k), so a resume is exact
+    # P̂⁻¹(x_e) − S_e; the subsets of step k are drawn from (seed, k), so a resume is exact.
+    # J Jᵀ is formed from the layer factors of the MLP (kkl_casadi.info_gram)
     iu = torch.triu_indices(nx, nx)
     iu_w = torch.where(iu[0] == iu[1], 1.0, math.sqrt(2.0)).to(torch.float64)
 
-    def _fn_model(p, b):
-        return lambda xx: torch.func.functional_call(model, (p, b), (xx,))
+    def res_row(P, LfP, Ax, G):
+        return pdre_rho(P, LfP, Ax, G, Qt)[iu[0], iu[1]] * iu_w
 
-    def res_row(p, b, x, fx, Ax, G):
-        rho = pdre_residual(_fn_model(p, b), None, x, Qt, None, terms=(fx, Ax, G))
-        return rho[iu[0], iu[1]] * iu_w
+    def value_row(P, _, target, norm):
+        return (P - target)[iu[0], iu[1]] * iu_w / norm
 
-    def value_row(p, b, x, target, norm):
-        return (_fn_model(p, b)(x) - target)[iu[0], iu[1]] * iu_w / norm
-
-    def lm_blocks(k, x_po, terms):
-        from .least_squares import ResidualBlock
+    def lm_rows(k, x_po, terms):
+        from .info_gram import FactoredBlock, FactoredRows
         gk = torch.Generator().manual_seed(int(seed) * 1_000_033 + int(k))
         ir = torch.randperm(x_po.shape[0], generator=gk)[:cfg["lm_rows"]].to(dev)
-        blocks = [ResidualBlock(res_row, (x_po[ir],) + tuple(t[ir] for t in terms),
+        fx, Ax, G = (t[ir] for t in terms)
+        blocks = [FactoredBlock(res_row, x_po[ir], fx, (Ax, G),
                                 1.0 / math.sqrt(ir.numel() * qn))]
         if sup_x is not None and cfg["polish_sup"] > 0:
             js = torch.randperm(sup_x.shape[0], generator=gk)[:cfg["lm_sup_rows"]].to(dev)
-            blocks.append(ResidualBlock(value_row, (sup_x[js], sup_P[js], sup_n2[js].sqrt()),
+            blocks.append(FactoredBlock(value_row, sup_x[js], None, (sup_P[js], sup_n2[js].sqrt()),
                                         math.sqrt(cfg["polish_sup"] / js.numel())))
         if fit and cfg["eq_weight"] > 0:
-            blocks.append(ResidualBlock(value_row, (xe_t, Se_t, Se_n.sqrt()),
+            blocks.append(FactoredBlock(value_row, xe_t, None, (Se_t, Se_n.sqrt()),
                                         math.sqrt(cfg["eq_weight"])))
-        return blocks
+        return FactoredRows(model, blocks)
 
     def val_loss():
         with torch.no_grad():
@@ -1011,7 +1075,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
             model.restore_buffers()
             state["lm_mu"] = cfg["lm_mu"]
         if cfg["polish_method"] == "lm":
-            run = _lm_chunks(model, state, lambda k: lm_blocks(k, x_po, terms), cfg["lm_gram"])
+            run = _lm_chunks(model, state, lambda k: lm_rows(k, x_po, terms), cfg["lm_gram"])
         else:
             run, lbfgs = _lbfgs_chunks(model, cfg, lbfgs_state,
                                        lambda: polish_loss(x_po, terms))
@@ -1068,15 +1132,15 @@ def _lbfgs_chunks(model, cfg, lbfgs_state, loss_fn):
     return run, lb
 
 
-def _lm_chunks(model, state, blocks_at, gram):
+def _lm_chunks(model, state, rows_at, gram):
     """``run(n)``: ``n`` Levenberg–Marquardt steps (:func:`~kkl_casadi.least_squares.lm_step`)
-    on the rows ``blocks_at(k)`` of step ``k``; the damping is carried in ``state``."""
+    on the rows ``rows_at(k)`` of step ``k``; the damping is carried in ``state``."""
     from .least_squares import lm_step
 
     def run(n):
         accepted, loss = 0, math.nan
         for i in range(n):
-            res = lm_step(model, blocks_at(state["polish_evals"] + i), state["lm_mu"],
+            res = lm_step(model, rows_at(state["polish_evals"] + i), state["lm_mu"],
                           gram_dtype=_DTYPES[gram])
             state["lm_mu"] = res["mu"]
             accepted += res["accepted"]

@@ -10,13 +10,16 @@ gradient ``2Jᵀr``.  :func:`lm_step` takes one damped Gauss–Newton (Levenberg
            \\qquad λ = μ \\, \\overline{\\operatorname{diag}(J J^T)} ,
 
 on the rows given (a random subset of the samples in stage 1), in the *row* (dual) form
-``J Jᵀ`` when there are fewer rows than parameters and in the parameter form otherwise; the
-per-row Jacobian ``J`` comes from ``torch.func.vmap(torch.func.jacrev(·))`` over the rows.
+``J Jᵀ`` when there are fewer rows than parameters and in the parameter form otherwise.  The
+rows come as an object with ``values`` and ``linearize`` (:class:`DenseRows`: the per-row
+Jacobian ``J`` from ``torch.func.vmap(torch.func.jacrev(·))`` over the rows; stage 1 uses
+:class:`kkl_casadi.info_gram.FactoredRows`, which forms ``J Jᵀ`` from the layer factors).
 ``μ`` follows the gain ratio ``ρ = (actual decrease) / (decrease of the linear model)``
 (Nielsen's rule: accepted steps shrink ``μ`` by ``max(1/3, 1 − (2ρ − 1)³)``, rejected ones
 grow it by a doubling factor).
 
-Public API: :func:`lm_step`, :class:`ResidualBlock`.
+Public API: :func:`lm_step`, :class:`ResidualBlock`, :class:`DenseRows`,
+:class:`Linearization`.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from torch.func import jacrev, vmap
 
 Tensor = torch.Tensor
 
-__all__ = ["ResidualBlock", "lm_step"]
+__all__ = ["ResidualBlock", "DenseRows", "Linearization", "lm_step"]
 
 
 @dataclass
@@ -60,14 +63,59 @@ class ResidualBlock:
         return self.scale * torch.cat([jac[k].reshape(n * per_row, -1) for k in names], 1)
 
 
-def _residual(blocks, params, buffers) -> Tensor:
-    return torch.cat([b.values(params, buffers) for b in blocks])
+class DenseRows:
+    """Stacked :class:`ResidualBlock` rows with their full per-row Jacobian ``J``.
+
+    ``rows`` object of :func:`lm_step`: ``values(params, buffers) -> r`` and
+    ``linearize(params, buffers, names, gram_dtype) -> Linearization``.  Any object with these
+    two methods can replace it, e.g. one that forms ``J Jᵀ`` from a factored Jacobian
+    (:class:`kkl_casadi.info_gram.FactoredRows`).
+    """
+
+    def __init__(self, blocks):
+        self.blocks = list(blocks)
+
+    def values(self, params, buffers) -> Tensor:
+        return torch.cat([b.values(params, buffers) for b in self.blocks])
+
+    def linearize(self, params, buffers, names, gram_dtype=None) -> "Linearization":
+        r = self.values(params, buffers)
+        J = torch.cat([b.jacobian(params, buffers, names) for b in self.blocks], 0)
+        m, n = J.shape
+        dual = m <= n
+        Jg = J if gram_dtype is None else J.to(gram_dtype)
+        K = (Jg @ Jg.T if dual else Jg.T @ Jg).to(J.dtype)
+        del Jg
+        if dual:
+            def solve(L):
+                d = -(J.T @ torch.cholesky_solve(r[:, None], L)[:, 0])
+                return d, J @ d
+        else:
+            g = J.T @ r
+
+            def solve(L):
+                d = -torch.cholesky_solve(g[:, None], L)[:, 0]
+                return d, J @ d
+        return Linearization(r, K, solve)
 
 
-def lm_step(model: nn.Module, blocks: list[ResidualBlock], mu: float, *, max_tries: int = 8,
+@dataclass
+class Linearization:
+    """The linear model ``r + J δ`` of the rows at the current parameters.
+
+    ``K`` is ``J Jᵀ`` (row form) or ``JᵀJ`` (parameter form); ``solve(L)``, given the Cholesky
+    factor ``L`` of ``K + λI``, returns the step ``δ`` (flat, in parameter order) and ``J δ``.
+    """
+
+    r: Tensor
+    K: Tensor
+    solve: Callable
+
+
+def lm_step(model: nn.Module, rows, mu: float, *, max_tries: int = 8,
             mu_bounds: tuple[float, float] = (1e-12, 1e6),
             gram_dtype: torch.dtype | None = None) -> dict:
-    """One Levenberg–Marquardt step on ``‖r(θ)‖²``, ``r`` the stacked ``blocks``.
+    """One Levenberg–Marquardt step on ``‖r(θ)‖²``, ``r`` the stacked rows.
 
     The parameters of ``model`` are updated in place if a step with gain ratio ``ρ > 10⁻³``
     is found within ``max_tries`` damping values; otherwise they are left unchanged.
@@ -76,39 +124,37 @@ def lm_step(model: nn.Module, blocks: list[ResidualBlock], mu: float, *, max_tri
     ----------
     model : nn.Module
         Its trainable parameters are the unknowns (float64 recommended).
-    blocks : list of ResidualBlock
+    rows : list of ResidualBlock, or an object like :class:`DenseRows`
+        A list is wrapped in :class:`DenseRows` (full per-row Jacobian).
     mu : float
-        Relative damping (``λ = μ · mean diag(J Jᵀ)``), carried from step to step.
+        Relative damping (``λ = μ · mean diag(K)``), carried from step to step.
     max_tries : int
         Damping increases tried before the step is given up.
     mu_bounds : (float, float)
     gram_dtype : torch dtype, optional
-        Form ``J Jᵀ`` (or ``JᵀJ``) in this dtype (``torch.float32``: ~1.5× faster on CPU,
-        the step is then inexact; the gain ratio, in the residual's dtype, still decides).
+        Form ``K`` in this dtype (``torch.float32``: ~1.5× faster on CPU, the step is then
+        inexact; the gain ratio, in the residual's dtype, still decides).
 
     Returns
     -------
     dict with ``mu`` (for the next step), ``loss_before``, ``loss_after`` (``‖r‖²`` on these
     rows), ``accepted``, ``tries``, ``rows``.
     """
+    if isinstance(rows, (list, tuple)):
+        rows = DenseRows(rows)
     named = [(k, p) for k, p in model.named_parameters() if p.requires_grad]
     names = [k for k, _ in named]
     params = {k: p.detach() for k, p in named}
     buffers = {k: b for k, b in model.named_buffers()}
     sizes = [p.numel() for _, p in named]
     with torch.no_grad():
-        r = _residual(blocks, params, buffers)
-        J = torch.cat([b.jacobian(params, buffers, names) for b in blocks], 0)
-        m, n = J.shape
-        dual = m <= n
-        Jg = J if gram_dtype is None else J.to(gram_dtype)
-        K = (Jg @ Jg.T if dual else Jg.T @ Jg).to(J.dtype)
-        del Jg
-        g = None if dual else J.T @ r
+        lin = rows.linearize(params, buffers, names, gram_dtype)
+        r, K = lin.r, lin.K
         f0 = float(r.square().sum())
         scale = float(K.diagonal().mean()) or 1.0
         eye = torch.eye(K.shape[0], dtype=K.dtype, device=K.device)
-        nu, out = 2.0, {"accepted": False, "loss_before": f0, "loss_after": f0, "rows": m}
+        nu, out = 2.0, {"accepted": False, "loss_before": f0, "loss_after": f0,
+                        "rows": r.numel()}
         tries = 0
         while tries < max_tries:
             tries += 1
@@ -117,14 +163,11 @@ def lm_step(model: nn.Module, blocks: list[ResidualBlock], mu: float, *, max_tri
                 mu = min(mu * nu, mu_bounds[1])
                 nu *= 2
                 continue
-            if dual:
-                d = -(J.T @ torch.cholesky_solve(r[:, None], L)[:, 0])
-            else:
-                d = -torch.cholesky_solve(g[:, None], L)[:, 0]
+            d, Jd = lin.solve(L)
             steps = dict(zip(names, torch.split(d, sizes)))
             trial = {k: params[k] + steps[k].reshape(params[k].shape) for k in names}
-            f1 = float(_residual(blocks, trial, buffers).square().sum())
-            pred = f0 - float((r + J @ d).square().sum())
+            f1 = float(rows.values(trial, buffers).square().sum())
+            pred = f0 - float((r + Jd).square().sum())
             rho = (f0 - f1) / pred if pred > 0 else -1.0
             if math.isfinite(f1) and rho > 1e-3:
                 for k, p in named:

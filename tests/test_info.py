@@ -73,6 +73,24 @@ def test_lie_term_matches_finite_difference():
     assert (pdre_residual(net, st, x, np.eye(2), 1.0) - manual).abs().max() < 1e-7
 
 
+@pytest.mark.parametrize("anchor", [None, [0.3, -0.2]])
+def test_hand_written_tangent_equals_torch_func_jvp(anchor):
+    S = np.array([[2.0, 0.5], [0.5, 1.0]])
+    net = InfoInvNet(2, VDP_DOMAIN, hidden=(9, 7), ref=S, anchor=anchor)
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+    x = 3 * torch.randn(40, 2, generator=g, dtype=torch.float64)
+    v = torch.randn(40, 2, generator=g, dtype=torch.float64)
+    P_ref, D_ref = torch.func.jvp(net, (x,), (v,))
+    P, D = net.jvp(x, v)
+    assert (P - P_ref).abs().max() <= 1e-13 * P_ref.abs().max()
+    assert (D - D_ref).abs().max() <= 1e-13 * D_ref.abs().max()
+    P1, D1 = net.jvp(x[3], v[3])  # unbatched
+    assert (D1 - D_ref[3]).abs().max() <= 1e-13 * D_ref.abs().max()
+
+
 class _ClosedForm(nn.Module):
     """Π(x) = [[1 + x1², x1 x2], [x1 x2, 2 + x2²]]."""
 

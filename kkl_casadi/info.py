@@ -78,12 +78,14 @@ METRICS_NAME = "stage1.json"
 #: strong-Wolfe line search, ``polish_history`` curvature pairs; ``"lm"`` — Levenberg–Marquardt
 #: steps (:mod:`kkl_casadi.least_squares`), each on ``lm_rows`` random polish samples and
 #: ``lm_sup_rows`` random Riccati targets, damping from ``lm_mu``, the Gram matrix J Jᵀ formed in
-#: ``lm_gram``.  Adam with the relative weight finds the shape of the solution (interior,
-#: λ_min); the polish removes the residual where |A| is large, which mini-batch Adam on the
-#: plain mean does not do without spoiling the interior.  Gauss–Newton uses the least-squares
-#: structure that L-BFGS sees only through the gradient: VdP R = 1, paper preset, residual
-#: 1.66e-3 with 60 LM steps against 2.97e-3 with the previous 3500 L-BFGS evaluations
-#: (benchmarks/bench_stage1.py, README).
+#: ``lm_gram`` from the layer factors (:mod:`kkl_casadi.info_gram`).  Adam with the relative
+#: weight finds the shape of the solution (interior, λ_min); the polish removes the residual
+#: where |A| is large, which mini-batch Adam on the plain mean does not do without spoiling the
+#: interior.  Gauss–Newton uses the least-squares structure that L-BFGS sees only through the
+#: gradient: VdP R = 1, paper preset, residual 1.29e-3 with 80 LM steps of 1500 + 250 rows,
+#: 1.66e-3 with 60 steps of 1000 + 500, 2.97e-3 with the earlier 3500 L-BFGS evaluations
+#: (benchmarks/bench_stage1.py, README).  The steps on random subsets plateau at a noise floor
+#: set by the subset size (more residual rows per step: lower floor).
 _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
@@ -98,8 +100,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   polish_iters=1000, polish_n=5000),
     "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=350, batch=1000, patience=80,
                   hidden=(64, 64, 64), grid=201, ckpt_every=5, dtype="float32",
-                  polish_method="lm", polish_iters=60, polish_chunk=10, polish_n=5000,
-                  lm_rows=1000, lm_sup_rows=500, lm_gram="float32"),
+                  polish_method="lm", polish_iters=80, polish_chunk=10, polish_n=5000,
+                  lm_rows=1500, lm_sup_rows=250, lm_gram="float32"),
 }
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}

@@ -274,8 +274,8 @@ class InfoInvNet(nn.Module):
 
         Forward mode: the tangent of the MLP is propagated by hand next to its value
         (``ż = W ȧ``, ``ȧ' = (1 − tanh²z) ż``), the head by :func:`torch.func.jvp`; equal to
-        ``torch.func.jvp(self, (x,), (v,))`` (tests/test_info.py) and ~1.4× faster to train
-        through.  Used by :func:`pdre_residual`.
+        ``torch.func.jvp(self, (x,), (v,))`` (tests/test_info.py) and cheaper to train through
+        (benchmarks/bench_lm_gram.py prints the ratio).  Used by :func:`pdre_residual`.
         """
         dt = self._half.dtype
         raw, rawd, _ = self.mlp_with_tangent(None, (x.to(dt) - self._centre) / self._half,

@@ -131,8 +131,12 @@ class FactoredRows:
         a_anchor = None
         for blk in self.blocks:
             fn = self._row_fn(blk, params)
-            r = self._map(fn, blk, p0)                          # (n, k)
-            jac = self._map(jacrev(fn), blk, p0)                # [j][c]: (n, k, out_j)
+
+            def fn_aux(*a, fn=fn):  # the rows ride along with their Jacobian: one forward
+                out = fn(*a)
+                return out, out
+
+            jac, r = self._map(jacrev(fn_aux, has_aux=True), blk, p0)  # [j][c]: (n, k, out_j)
             n, k = r.shape
             rs.append(r.reshape(-1))
             s = (blk.x - model._centre) / model._half
@@ -182,6 +186,11 @@ class FactoredRows:
         del C
         K = K.to(r.dtype)
 
+        missing = [nm for nm in names if not any(nm in (f"mlp.{i}.weight", f"mlp.{i}.bias")
+                                                  for i in lin)]
+        if missing:
+            raise ConfigError(f"FactoredRows: parameters outside the MLP: {missing}")
+
         def jt(y):  # Jᵀy in the order of ``names``
             grads = {}
             for j, i in enumerate(lin):
@@ -191,15 +200,10 @@ class FactoredRows:
                 if a_anchor is not None:
                     g = g + (ua.T @ y)[:, None] * a_anchor[j][None, :]
                 grads[f"mlp.{i}.weight"], grads[f"mlp.{i}.bias"] = g[:, :-1], g[:, -1]
-            missing = [nm for nm in names if nm not in grads]
-            if missing:
-                raise ConfigError(f"FactoredRows: parameters outside the MLP: {missing}")
             return torch.cat([grads[nm].reshape(-1) for nm in names])
 
         def solve(L):
             y = torch.cholesky_solve(r[:, None], L)[:, 0]
             return -jt(y), -(K @ y)
 
-        lz = Linearization(r, K, solve)
-        lz.jt = jt
-        return lz
+        return Linearization(r, K, solve, jt)

@@ -104,12 +104,14 @@ class Linearization:
     """The linear model ``r + J δ`` of the rows at the current parameters.
 
     ``K`` is ``J Jᵀ`` (row form) or ``JᵀJ`` (parameter form); ``solve(L)``, given the Cholesky
-    factor ``L`` of ``K + λI``, returns the step ``δ`` (flat, in parameter order) and ``J δ``.
+    factor ``L`` of ``K + λI``, returns the step ``δ`` (flat, in parameter order) and ``J δ``;
+    ``jt(y)``, where given, is ``Jᵀy`` (flat, in parameter order).
     """
 
     r: Tensor
     K: Tensor
     solve: Callable
+    jt: Callable | None = None
 
 
 def lm_step(model: nn.Module, rows, mu: float, *, max_tries: int = 8,

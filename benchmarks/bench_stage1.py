@@ -133,7 +133,10 @@ def main(argv=None):
                     print(f"{'':8s} P_inv(0) eigenvalues {np.round(rec['pinv_eigs_at_eq'], 3)}; "
                           f"near 0 (box 5%): lambda_max {row['near_0']['lambda_max_pinv']:.3g}, "
                           f"residual {row['near_0']['residual_mse']:.3g}; res_rel outside the "
-                          f"20% box {row['res_rel_away_from_0']:.2e}", flush=True)
+                          f"20% box {row['res_rel_away_from_0']:.2e}; relative residual at 0 "
+                          f"{rec['residual_rel_at_eq']:.3g} against the floor "
+                          f"{rec['are_residual_floor']:.3g} of every P_inv (no ARE solution)",
+                          flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

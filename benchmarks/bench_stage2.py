@@ -8,6 +8,8 @@ Run (one heavy job at a time on shared machines)::
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py losses [--preset quick]
         [--stage1 const|smoke|quick|paper|'runs/bench_{system}_quick'] [--R 1 0.01]
         [--variants opt,opt_latent] [--set '{"iters": 4000}']
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py gain --preset paper \
+        --stage1 'runs/bench_{system}_paper' --R 1 --w-gain 0 10 --seeds 0 1 --threads 2
 
 ``injection``: VdP, variant ``opt`` trained with affine injection (D₁₂ = 0) and with y through
 the nonlinearity (D₁₂ free, the authors' choice); Test M (v ~ N(0, 0.5²), 100 trajectories,
@@ -20,6 +22,9 @@ The stage-1 P̂⁻¹ is, by default (``--stage1 const``), the constant ARE solut
 equilibrium (exact for the linear plant, a proxy for VdP); ``--stage1 smoke|quick|paper`` trains
 it with ``kkl_casadi.info.train_info``; a directory pattern containing ``{system}`` reuses
 the P̂⁻¹ of a pipeline run (``DIR/stage1`` for R = 1, ``DIR/compare_R/stage1`` for R = 10⁻²).
+``gain``: ``kkl_opt_latent`` trained with each ``--w-gain`` (weight of the measurement-gain
+term of the latent ℓ_opt, :func:`kkl_casadi.kkl_losses.kkl_losses`) and stage-2 ``--seeds`` on
+one stage-1 P̂⁻¹, Test-M RMSE against the EKF and a noise-free run.
 ``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
 1 000. Numbers are printed; nothing is timed in tests.
 """
@@ -295,9 +300,43 @@ def bench_losses(args):
                       f"({time.perf_counter() - t:.0f} s)")
 
 
+def bench_gain(args):
+    """kkl_opt_latent against w_gain (the measurement-gain term of the latent ℓ_opt) and the
+    stage-2 seed, on a fixed stage-1 P̂⁻¹; Test M and a noise-free run (v = w = 0: what is left
+    is the bias of ℓ_pde / ℓ_inv and the zero-order hold), EKF and pgain as yardsticks."""
+    from kkl_casadi.metrics import evaluate_observers
+    from kkl_casadi.observers import EKF, PGain
+    from kkl_casadi.simulate import TEST_M, NoiseSpec
+    clean = NoiseSpec("N0", 0.0, 0.0, description="noise-free")
+    for name in args.systems:
+        sysm = systems.get_system(name)
+        R = args.R[0]
+        info = stage1(sysm, R, args.stage1)
+        base = {"ekf": EKF(sysm, 1.0, R), "pgain": PGain(sysm, info, R)}
+        ev = evaluate_observers(sysm, base, test=(TEST_M, clean), progress=False)
+        ekf_m = ev.block["M"]["ekf"]["rmse"]
+        print(f"[gain] {name} R={R:g} stage1={args.stage1}: ekf M {ekf_m:.4f} "
+              f"N0 {ev.block['N0']['ekf']['rmse']:.4f}; pgain M "
+              f"{ev.block['M']['pgain']['rmse']:.4f}")
+        for w in args.w_gain:
+            for seed in args.seeds:
+                t = time.perf_counter()
+                obs, m = train_observer(sysm, info, 1.0, R, variant="opt_latent",
+                                        preset=args.preset, seed=seed, progress=False,
+                                        config=dict(args.overrides, w_gain=w))
+                e = evaluate_observers(sysm, {"kkl": obs}, test=(TEST_M, clean),
+                                       progress=False).block
+                print(f"[gain] {name} w_gain={w:g} seed={seed}: Test M {e['M']['kkl']['rmse']:.4f}"
+                      f" (/ekf {e['M']['kkl']['rmse'] / ekf_m:.3f}), N0 "
+                      f"{e['N0']['kkl']['rmse']:.4f}, gain_rel {m['gain_rel']:.2e}, "
+                      f"l_pde {m['l_pde']:.2e}, l_inv {m['l_inv']:.2e}, l_opt_rel "
+                      f"{m['l_opt_rel']:.3f}, {m['train_seconds']:.0f} s "
+                      f"({time.perf_counter() - t:.0f} s)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "all"])
+    ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "gain", "all"])
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--stage1", default="const",
                     help="const | smoke | quick | paper (train it), or a run directory pattern "
@@ -305,6 +344,9 @@ def main():
     ap.add_argument("--R", type=float, nargs="+", default=[1.0, 1e-2], help="losses: weights")
     ap.add_argument("--systems", nargs="+", default=["vdp", "duffing"], help="losses: systems")
     ap.add_argument("--variants", default="opt,opt_latent")
+    ap.add_argument("--w-gain", type=float, nargs="+", default=[0.0, 10.0],
+                    help="gain: values of w_gain")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="gain: stage-2 seeds")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", default=None, metavar="JSON",
                     help="stage-2 config overrides for oracle/losses, e.g. '{\"iters\": 4000}'")
@@ -315,7 +357,7 @@ def main():
     parts = ["step", "injection", "oracle", "losses"] if args.part == "all" else [args.part]
     for p in parts:
         {"step": bench_step, "injection": bench_injection, "oracle": bench_oracle,
-         "losses": bench_losses}[p](args)
+         "losses": bench_losses, "gain": bench_gain}[p](args)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ __all__ = [
     "check_weights",
     "is_detectable",
     "filter_are",
+    "are_residual_floor",
     "EquilibriumInfo",
     "equilibrium_info",
     "detectable_equilibria",
@@ -118,6 +119,50 @@ def _linear_check_S(system, x_eq, Q, R):
     return None if S is None else np.asarray(S, float)
 
 
+def are_residual_floor(A0: np.ndarray, C0: np.ndarray, Q: np.ndarray, R: np.ndarray, *,
+                       n_starts: int = 12, seed: int = 0) -> float:
+    r"""Smallest relative ARE residual any symmetric Π can reach at an equilibrium.
+
+    .. math::  \min_{Π = Π^T} \|A_0 Π + Π A_0^T + Q − Π C_0^T R^{-1} C_0 Π\|_F^2 / \|Q\|_F^2 .
+
+    At an equilibrium ``L_f Π = 0``, so this is a lower bound of ‖ϱ(x_eq)‖²/‖Q‖² for *every*
+    P̂⁻¹ (eq:P_residual): 0 where the ARE has a solution, positive where the linearization is
+    not detectable and Q excites the undetectable mode (reverse Duffing at 0: exactly 1/2 for
+    every R, ``Π₁₁ = 0`` — derivation in tests/test_characteristics.py).  Since ϱ is continuous,
+    the mean residual over the domain then has a floor set by a neighbourhood of ``x_eq``.
+    Computed by ``scipy.optimize.least_squares`` (Levenberg–Marquardt) on the entries of Π from
+    ``n_starts`` starting points (0, multiples of I, random), the smallest value kept.
+    """
+    import scipy.optimize
+    A0, C0, Q, R = (np.atleast_2d(np.asarray(M, float)) for M in (A0, C0, Q, R))
+    n = A0.shape[0]
+    iu = np.triu_indices(n)
+    w = np.where(iu[0] == iu[1], 1.0, np.sqrt(2.0))  # Frobenius norm from the upper triangle
+    G = C0.T @ np.linalg.solve(R, C0)
+    qn = float(np.sum(Q * Q))
+    if qn == 0:
+        return 0.0
+
+    def res(p):
+        Pi = np.zeros((n, n))
+        Pi[iu] = p
+        Pi = Pi + np.triu(Pi, 1).T
+        E = A0 @ Pi + Pi @ A0.T + Q - Pi @ G @ Pi
+        return w * E[iu] / np.sqrt(qn)
+
+    rng = np.random.default_rng(seed)
+    starts = [np.zeros(len(iu[0]))] + [(10.0 ** k * np.eye(n))[iu] for k in (-1, 0, 1, 2)]
+    while len(starts) < n_starts:
+        M = rng.standard_normal((n, n))
+        starts.append((M @ M.T)[iu] * 10.0 ** rng.uniform(-1, 2))
+    best = np.inf
+    for p0 in starts:
+        sol = scipy.optimize.least_squares(res, p0, method="lm", xtol=1e-15, ftol=1e-15,
+                                           gtol=1e-15, max_nfev=20000)
+        best = min(best, float(np.sum(sol.fun ** 2)))
+    return best
+
+
 @dataclass
 class EquilibriumInfo:
     """What the linearization at an equilibrium says about Π = P⁻¹ there."""
@@ -164,10 +209,13 @@ def equilibrium_info(system, x_eq: Sequence[float], Q: Any, R: Any) -> Equilibri
         C0 = np.atleast_2d(np.asarray(system.C(x_eq), float))
     ok, why = is_detectable(A0, C0)
     if not ok:
+        floor = are_residual_floor(A0, C0, Q, R)
         return EquilibriumInfo(x_eq, A0, C0, False, None,
                                f"linearization at x_eq={x_eq.tolist()} is not detectable: {why}; "
                                "the filter ARE has no stabilizing solution and the exact P^-1 is "
-                               "unbounded near this equilibrium, so no ARE value is fitted there")
+                               "unbounded near this equilibrium, so no ARE value is fitted there; "
+                               f"no P_inv makes the residual there smaller than |rho|^2/|Q|^2 = "
+                               f"{floor:.4g}", {"are_residual_floor": floor})
     S = _linear_check_S(system, x_eq, Q, R)
     source = "linear_check"
     if S is None:

@@ -634,7 +634,12 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         if e.S is not None:
             rec["are_rel_err"] = float(np.linalg.norm(P0 - e.S) / np.linalg.norm(e.S))
         else:
-            # report how P̂⁻¹ behaves next to a non-detectable equilibrium instead of fitting it
+            # report how P̂⁻¹ behaves next to a non-detectable equilibrium instead of fitting it:
+            # its residual there against the floor no P̂⁻¹ can go below (f = 0 at x_eq)
+            with torch.no_grad():
+                r_eq = float(res_sq(torch.as_tensor(e.x)[None])[0])
+            rec["residual_rel_at_eq"] = r_eq / qn if qn > 0 else None
+            rec["are_residual_floor"] = e.extra.get("are_residual_floor")
             g = torch.Generator().manual_seed(int(seed) + 104729)
             for frac in (0.05, 0.2):
                 xb = torch.as_tensor(e.x) + torch.as_tensor(frac * half) * (

@@ -10,7 +10,8 @@ Variants (names as in DESIGN.md's metrics):
 variant    observer name  latent dynamics                          loss
 ========== ============== ======================================== ==========================
 opt        kkl_opt        NodeREN (contracting by construction)    ℓ_pde + ℓ_inv + ℓ_opt paper
-opt_latent kkl_opt_latent NodeREN                                  … + ℓ_opt latent (full)
+opt_latent kkl_opt_latent NodeREN                                  … + ℓ_opt latent (full,
+                                                                   + measurement gain)
 contract   kkl_contract   NodeREN                                  ℓ_pde + ℓ_inv
 heuristic  kkl_heuristic  fixed ż = Dz + Fy (Bessel/Butterworth)   ℓ_pde + ℓ_inv
 ========== ============== ======================================== ==========================
@@ -85,7 +86,8 @@ _COMMON = {
     "affine_injection": True,  # measured better on Test M (module docstring)
     "poles": "bessel",       # heuristic variant: "bessel", "butterworth" or a list of poles
     "pole_scale": 1.0,
-    "radius": 0.1,           # r of the ball B_r(T̂(x)) for ℓ_opt
+    "radius": 0.1,           # r of the ball B_r(T̂(x)) for ℓ_opt (and of δy, gain term)
+    "w_gain": 10.0,          # weight of the measurement-gain term of the latent ℓ_opt
     "w_pde": 1.0, "w_inv": 1.0, "w_opt": 1.0,
     "lr_min_ratio": 0.05,    # cosine decay to lr * lr_min_ratio
     "warmup": 0.05,          # linear lr warm-up over this fraction of the iterations
@@ -293,7 +295,7 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
     for k in ("lr", "radius", "rate", "eps"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
-    for k in ("w_pde", "w_inv", "w_opt", "warmup"):
+    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
             raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
     if not isinstance(cfg["poles"], str):
@@ -326,9 +328,11 @@ def _uniform(n: int, domain, gen: torch.Generator, dtype) -> Tensor:
 class _Ctx:
     """Everything the loss needs, bound once."""
 
-    def __init__(self, model: KKLModel, tsys, info_inv, R_inv: Tensor, l_opt):
+    def __init__(self, model: KKLModel, tsys, info_inv, R_inv: Tensor, l_opt, *,
+                 w_gain: float = 1.0, radius: float = 0.1):
         self.model, self.tsys, self.info, self.R_inv, self.l_opt = model, tsys, info_inv, \
             R_inv, l_opt
+        self.w_gain, self.radius = float(w_gain), float(radius)
 
     def losses(self, x: Tensor, e: Tensor, *, l_opt, diagnostics: bool = False):
         m = self.model
@@ -339,8 +343,10 @@ class _Ctx:
         # neuron loop runs without autograd (implicit-function gradient, see ren_apply)
         return kkl_losses(m.T, m.tau, lambda z, y: apply(mats, z, y, implicit_grad=True),
                           s.f, s.h, s.A, s.C, self.info, self.R_inv, x, e, l_opt=l_opt,
-                          with_diagnostics=diagnostics,
-                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True))
+                          with_diagnostics=diagnostics, w_gain=self.w_gain,
+                          y_radius=self.radius,
+                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True,
+                                                         with_y=True))
 
 
 def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
@@ -349,7 +355,9 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
 
     Returns ``l_pde``, ``l_inv``, ``l_opt`` (the variant's own form, or the paper's for the
     variants trained without ℓ_opt), ``l_opt_paper``, ``l_opt_latent``, ``l_opt_rel`` =
-    mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|² / mean |Ψ̂_opt (x − x̂)|², and ``contraction_rate``.
+    mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|² / mean |Ψ̂_opt (x − x̂)|², ``l_gain`` (the gain term of
+    the latent ℓ_opt, unweighted), ``gain_rel`` = mean ‖∂τ̂/∂z ∂φ̂/∂y − P̂⁻¹CᵀR⁻¹‖_F² /
+    mean ‖P̂⁻¹CᵀR⁻¹‖_F² (the measurement-gain mismatch) and ``contraction_rate``.
     """
     sysm = observer.system
     if sysm is None:
@@ -357,7 +365,9 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
     tsys = sysm.to_torch()
     d = observer.dtype
     R_inv = torch.as_tensor(np.linalg.inv(weight_matrix(R, sysm.ny, "R", definite=True)), dtype=d)
-    ctx = _Ctx(observer.model, tsys, _Cast(info_inv), R_inv, None)
+    w_gain = float(observer.meta.get("config", {}).get("w_gain", 0.0))  # older: no gain term
+    ctx = _Ctx(observer.model, tsys, _Cast(info_inv), R_inv, None, w_gain=w_gain,
+               radius=radius)
     gen = torch.Generator().manual_seed(int(seed) + 7919)
     e_all = sample_ball(x.shape[0], observer.nz, radius, gen).to(d)
     sums: dict[str, float] = {}
@@ -376,6 +386,8 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
         "l_opt": res["l_opt_latent"] if variant_lopt == "latent" else res["l_opt_paper"],
         "l_opt_rel": res["opt_num"] / res["opt_den"] if res["opt_den"] > 0 else float("nan"),
         "l_opt_paper": res["l_opt_paper"], "l_opt_latent": res["l_opt_latent"],
+        "l_gain": res["l_gain"],
+        "gain_rel": res["gain_num"] / res["gain_den"] if res["gain_den"] > 0 else float("nan"),
         "contraction_rate": float(observer.certificate()[1]),
     }
     return metrics
@@ -488,7 +500,8 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
 
     obs = KKLObserver(model, spec["name"], system=system, meta=meta)
     R_inv = torch.as_tensor(np.linalg.inv(Rm), dtype=dt, device=dev)
-    ctx = _Ctx(model, tsys, _Cast(info), R_inv, spec["l_opt"])
+    ctx = _Ctx(model, tsys, _Cast(info), R_inv, spec["l_opt"], w_gain=cfg["w_gain"],
+               radius=cfg["radius"])
     nz = obs.nz
     iters = cfg["iters"]
 

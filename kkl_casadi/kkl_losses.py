@@ -15,7 +15,8 @@ Notation (paper §3–§5): observer ``ż = φ̂(z, y)``, ``x̂ = τ̂(z)``; imm
   ``ℓ_opt`` (paper) ``= |(Ψ̂_opt(x̂) − Ψ̂_KKL(x̂))(x − x̂)|²`` with ``x̂ = τ̂(z_pert)``,
   ``z_pert`` uniform in the ball ``B_r(T̂(x))``; ``ℓ_opt`` (latent, beyond the paper)
   ``= |(ψ̂(x̂) + Ψ̂_opt(x̂) ∂τ̂/∂z(T̂(x̂))) e|²`` with ``x̂ = τ̂(T̂(x) + e)``, e in the same ball:
-  the full condition ψ = −Ψ_opt ∂τ̂/∂z on every latent direction (also the transversal ones).
+  the full condition ψ = −Ψ_opt ∂τ̂/∂z on every latent direction (also the transversal ones),
+  plus the measurement gain ``∂τ̂/∂z ∂φ̂/∂y = P̂⁻¹CᵀR⁻¹`` (see :func:`kkl_losses`).
 
 All functions are batched over a leading sample dimension and vectorised with ``torch.func``.
 """
@@ -109,8 +110,9 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     A : callable ``(B, nx) -> (B, nx, nx)``, ∂f/∂x
     h : callable ``(B, nx) -> (B, ny)``
     xhat : Tensor ``(B, nx)``
-    phi_jac : callable ``(z (B, nz), y (B, ny)) -> (φ̂ (B, nz), ∂φ̂/∂z (B, nz, nz))``, optional
-        Closed-form Jacobian of φ̂ (e.g. :meth:`NodeREN.apply_jac`); default: ``vmap(jacrev)``.
+    phi_jac : callable ``(z (B, nz), y (B, ny)) -> (φ̂ (B, nz), ∂φ̂/∂z (B, nz, nz)[, ∂φ̂/∂y])``
+        Closed-form Jacobian(s) of φ̂ (e.g. :meth:`NodeREN.apply_jac`), optional; default:
+        ``vmap(jacrev)``. Further outputs (e.g. ``∂φ̂/∂y``) are ignored.
 
     Returns
     -------
@@ -122,7 +124,7 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     Ax = A(xhat)
     JT = vmap(jacrev(T))(xhat)
     if phi_jac is not None:
-        phi0, Jphi = phi_jac(z0, y0)
+        phi0, Jphi = phi_jac(z0, y0)[:2]
     else:
         phi0 = phi(z0, y0)
         Jphi = vmap(jacrev(phi, argnums=0))(z0, y0)
@@ -160,7 +162,8 @@ def sample_ball(n: int, dim: int, radius: float, generator: torch.Generator | No
 
 def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
                l_opt: str | None, with_diagnostics: bool = False,
-               phi_jac: Callable | None = None) -> dict[str, Tensor]:
+               phi_jac: Callable | None = None, w_gain: float = 1.0,
+               y_radius: float = 0.1) -> dict[str, Tensor]:
     """Per-batch means of ℓ_pde, ℓ_inv and ℓ_opt (eq:loss_L).
 
     Parameters
@@ -173,15 +176,33 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     e : Tensor ``(B, nz)``, latent perturbations (uniform in the ball B_r(0))
     l_opt : ``"paper"``, ``"latent"`` or None (ℓ_opt not computed)
     phi_jac : callable, optional
-        Closed-form ``(φ̂, ∂φ̂/∂z)``, passed to :func:`psi_latent`.
+        Closed-form ``(φ̂, ∂φ̂/∂z[, ∂φ̂/∂y])``: the first two go to :func:`psi_latent`, the
+        third (if given) is the measurement Jacobian of the gain term (else ``jacrev``).
+    w_gain, y_radius : float
+        Weight and measurement-perturbation radius of the gain term of the latent ℓ_opt
+        (below).
     with_diagnostics : bool
         Also return both ℓ_opt forms and the two means of ``l_opt_rel`` (DESIGN.md):
-        ``opt_num = mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|²``, ``opt_den = mean |Ψ̂_opt(x − x̂)|²``.
+        ``opt_num = mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|²``, ``opt_den = mean |Ψ̂_opt(x − x̂)|²``,
+        and the gain term ``l_gain`` with ``gain_num = mean ‖∂τ̂/∂z ∂φ̂/∂y − K̂‖_F²`` (at z + e),
+        ``gain_den = mean ‖K̂‖_F²``.
 
-    Returns
-    -------
-    dict with ``l_pde``, ``l_inv`` and (when asked) ``l_opt``, ``l_opt_paper``,
-    ``l_opt_latent``, ``opt_num``, ``opt_den``.
+    Notes
+    -----
+    The latent ℓ_opt matches the estimate's vector field ``x̂' = ∂τ̂/∂z(z) φ̂(z, y)`` with the
+    optimal filter's ``f(x̂) + K̂(x̂)(y − h(x̂))``, ``K̂ = P̂⁻¹CᵀR⁻¹``, to first order: in z
+    about T̂(x̂) it is ψ̂ = −Ψ̂_opt ∂τ̂/∂z (every latent direction e); in y it is the
+    measurement gain ``∂τ̂/∂z ∂φ̂/∂y = K̂``, imposed at the perturbed latent point
+    ``z + e`` itself (x̂ = τ̂(z + e)), because under measurement noise the observer runs off the
+    manifold and ∂τ̂/∂z may change fast in the transversal directions::
+
+        ℓ_opt^lat = |(ψ̂ + Ψ̂_opt ∂τ̂/∂z) e|²
+                    + w_gain · E_δy |(∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, h(x)) − K̂(x̂)) δy|²,
+
+    δy uniform in the ball of radius ``y_radius`` of ℝ^ny, whose expectation is taken in
+    closed form, ``y_radius² / (ny + 2) · ‖·‖_F²``. On the manifold of an exact immersion
+    (ℓ_pde = 0 with its x-derivative) and C of full row rank the gain condition follows from
+    the one in z; off it nothing else constrains it.
     """
     if l_opt not in (None, "paper", "latent"):
         raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
@@ -193,18 +214,31 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
         return out
     xhat = tau(z + e)
     psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True, phi_jac=phi_jac)
-    Popt = psi_opt(info_inv, C, R_inv, xhat)
+    Cx = C(xhat)
+    K = info_inv(xhat) @ Cx.transpose(-1, -2) @ R_inv.to(Cx)      # K̂ = P̂⁻¹CᵀR⁻¹
+    Popt = K @ Cx                                                   # Ψ̂_opt (§4.2)
     dx = x - xhat
     Pkkl = -psi @ parts["JT"]
     r_paper = _mv(Popt - Pkkl, dx)
     paper = (r_paper ** 2).sum(-1).mean()
     r_lat = _mv(psi + Popt @ parts["Jtau"], e)
-    latent = (r_lat ** 2).sum(-1).mean()
+    # measurement gain at the latent point itself (z + e, off the manifold): the noise in y
+    # reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
+    zp, yx = z + e, h(x)
+    Jy = phi_jac(zp, yx)[2:] if phi_jac is not None else ()
+    Jy = Jy[0] if Jy else vmap(jacrev(phi, argnums=1))(zp, yx)
+    r_gain = vmap(jacrev(tau))(zp) @ Jy - K
+    gain_num = (r_gain ** 2).sum((-2, -1)).mean()
+    gain = y_radius ** 2 / (K.shape[-1] + 2) * gain_num
+    latent = (r_lat ** 2).sum(-1).mean() + w_gain * gain
     if l_opt is not None:
         out["l_opt"] = paper if l_opt == "paper" else latent
     if with_diagnostics:
         out["l_opt_paper"] = paper
         out["l_opt_latent"] = latent
+        out["l_gain"] = gain
+        out["gain_num"] = gain_num
+        out["gain_den"] = (K ** 2).sum((-2, -1)).mean()
         out["opt_num"] = paper
         out["opt_den"] = (_mv(Popt, dx) ** 2).sum(-1).mean()
     return out

@@ -156,7 +156,7 @@ def _unit_lower_solve(M: Tensor, rhs: Tensor) -> Tensor:
 def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
               B2: Tensor | None = None, D12: Tensor | None = None,
               bx: Tensor | None = None, bv: Tensor | None = None, *,
-              return_jac: bool = False, implicit_grad: bool = False):
+              return_jac: bool = False, jac_y: bool = False, implicit_grad: bool = False):
     """Evaluate ``φ̂(z, y) = A z + B₁ w + B₂ y + b_x``, ``w = tanh(C₁ z + D₁₁ w + D₁₂ y + b_v)``.
 
     ``w`` is solved exactly by forward substitution (D₁₁ strictly lower triangular): after
@@ -170,6 +170,8 @@ def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
     .. math::  ∂φ̂/∂z = A + B₁ (I − Σ D₁₁)^{-1} Σ C₁ ,
 
     a unit lower-triangular solve (no per-direction autograd pass through the neuron loop).
+    With ``return_jac`` and ``jac_y`` also ``∂φ̂/∂y = B₂ + B₁ (I − Σ D₁₁)^{-1} Σ D₁₂``
+    ``(..., nz, ny)`` (just ``B₂`` for the affine injection, D₁₂ absent).
 
     With ``implicit_grad`` the neuron loop runs without autograd and ``w`` gets its gradient
     from the implicit function theorem instead, ``dw = (I − Σ D₁₁)⁻¹ Σ (dv₀ + dD₁₁ w)``, via
@@ -207,7 +209,14 @@ def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
     eye = torch.eye(nq, dtype=w.dtype, device=w.device)
     M = eye - sig.unsqueeze(-1) * D11                      # I − Σ D₁₁, unit lower triangular
     dw = _unit_lower_solve(M, sig.unsqueeze(-1) * C1)      # (I − ΣD₁₁)⁻¹ Σ C₁
-    return out, A + B1 @ dw
+    if not jac_y:
+        return out, A + B1 @ dw
+    if y is None or B2 is None:
+        raise ConfigError("jac_y needs y and B2")
+    Jy = B2.expand(*out.shape[:-1], *B2.shape)
+    if D12 is not None:
+        Jy = Jy + B1 @ _unit_lower_solve(M, sig.unsqueeze(-1) * D12)
+    return out, A + B1 @ dw, Jy
 
 
 class NodeREN(nn.Module):
@@ -282,13 +291,15 @@ class NodeREN(nn.Module):
 
     @staticmethod
     def apply_jac(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
-                  implicit_grad: bool = False) -> tuple[Tensor, Tensor]:
+                  implicit_grad: bool = False, with_y: bool = False):
         """``(φ̂(z, y), ∂φ̂/∂z)`` with precomputed :meth:`matrices`; Jacobian in closed form.
 
+        ``with_y``: also ``∂φ̂/∂y`` ``(..., nz, ny)`` (a third output).
         ``implicit_grad``: see :func:`ren_apply` (first derivatives only; training loss).
         """
         return ren_apply(mats, z, y, B2=mats["B2"], D12=mats["D12"], bx=mats["bx"],
-                         bv=mats["bv"], return_jac=True, implicit_grad=implicit_grad)
+                         bv=mats["bv"], return_jac=True, jac_y=with_y,
+                         implicit_grad=implicit_grad)
 
     def forward(self, z: Tensor, y: Tensor) -> Tensor:
         """ż = φ̂(z, y); ``z (..., nz)``, ``y (..., ny)`` -> ``(..., nz)``."""
@@ -441,10 +452,13 @@ class LinearLatent(nn.Module):
 
     @staticmethod
     def apply_jac(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
-                  implicit_grad: bool = False) -> tuple[Tensor, Tensor]:
-        """``(φ(z, y), ∂φ/∂z = D)`` (D broadcast over the batch)."""
+                  implicit_grad: bool = False, with_y: bool = False):
+        """``(φ(z, y), ∂φ/∂z = D)`` (D broadcast over the batch); ``with_y``: also ``F``."""
         out = _bmv(mats["D"], z) + _bmv(mats["F"], y)
-        return out, mats["D"].expand(*out.shape[:-1], *mats["D"].shape)
+        Jz = mats["D"].expand(*out.shape[:-1], *mats["D"].shape)
+        if not with_y:
+            return out, Jz
+        return out, Jz, mats["F"].expand(*out.shape[:-1], *mats["F"].shape)
 
     def forward(self, z: Tensor, y: Tensor) -> Tensor:
         if z.shape[-1] != self.nz or y.shape[-1] != self.ny:

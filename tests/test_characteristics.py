@@ -5,8 +5,9 @@ import pytest
 import scipy.linalg
 
 from kkl_casadi import systems
-from kkl_casadi.characteristics import (check_weights, equilibrium_info, exact_info_inv,
-                                        filter_are, info_inv_along_characteristic, is_detectable)
+from kkl_casadi.characteristics import (are_residual_floor, check_weights, equilibrium_info,
+                                        exact_info_inv, filter_are,
+                                        info_inv_along_characteristic, is_detectable)
 from kkl_casadi.errors import ConfigError, DataError, KKLError
 
 # an unstable focus: every backward trajectory runs into 0, every characteristic starts there
@@ -74,6 +75,29 @@ def test_duffing_not_detectable():
     assert not ok
     with pytest.raises(KKLError):
         info_inv_along_characteristic(duff, [0.5, 0.5], np.eye(2), 1.0)
+
+
+@pytest.mark.parametrize("R", [1.0, 1e-2, 3.0])
+def test_are_residual_floor_closed_form(R):
+    """Reverse Duffing at 0: A₀ = [[0, 0], [−1, 0]], C₀ = [1, 0], Q = I. With Π = [[a, b], [b, c]]
+    and u = 1 + b/R the ARE residual is [[1 − a²/R, −a u], [−a u, 1 + R − R u²]] (c drops out);
+    minimising over u² gives ‖·‖²_F = 1 + 2a², so the floor is 1/‖Q‖²_F = 1/2 for every R
+    (at a = 0).  A detectable pair has floor 0 (the ARE solution)."""
+    A0, C0 = (np.asarray(M, float) for M in systems.reverse_duffing().linearize(np.zeros(2)))
+    assert np.allclose(A0, [[0.0, 0.0], [-1.0, 0.0]]) and np.allclose(C0, [[1.0, 0.0]])
+    fl = are_residual_floor(A0, C0, np.eye(2), np.array([[R]]))
+    assert abs(fl - 0.5) < 1e-10
+    # the closed-form residual at a few Π is never below the floor and reaches it at a = 0
+    for a, b, c in [(0.0, R * (np.sqrt(1 + 1 / R) - 1), 5.0), (0.3, 0.1, -2.0), (1.0, 0.0, 1.0)]:
+        Pi = np.array([[a, b], [b, c]])
+        E = A0 @ Pi + Pi @ A0.T + np.eye(2) - Pi @ C0.T @ C0 @ Pi / R
+        assert np.sum(E * E) / 2 >= fl - 1e-12
+    Pi0 = np.array([[0.0, R * (np.sqrt(1 + 1 / R) - 1)], [R * (np.sqrt(1 + 1 / R) - 1), 7.0]])
+    E0 = A0 @ Pi0 + Pi0 @ A0.T + np.eye(2) - Pi0 @ C0.T @ C0 @ Pi0 / R
+    assert abs(np.sum(E0 * E0) / 2 - 0.5) < 1e-12
+    eq = equilibrium_info(systems.reverse_duffing(), [0.0, 0.0], np.eye(2), R)
+    assert abs(eq.extra["are_residual_floor"] - 0.5) < 1e-10 and "0.5" in eq.note
+    assert are_residual_floor(A_UNST, C_UNST, np.eye(2), np.eye(1)) < 1e-20
 
 
 def test_weights_validated():

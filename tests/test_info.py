@@ -236,6 +236,9 @@ def test_duffing_equilibrium_reported_not_fitted():
     assert "not detectable" in met["equilibrium_note"]
     rec = met["equilibria"][0]
     assert rec["S"] is None and "near_box_0.05" in rec and len(rec["pinv_eigs_at_eq"]) == 2
+    # no P̂⁻¹ beats the ARE floor at the undetectable equilibrium (f = 0 there)
+    assert abs(rec["are_residual_floor"] - 0.5) < 1e-10
+    assert rec["residual_rel_at_eq"] >= rec["are_residual_floor"] - 1e-12
 
 
 def test_three_state_linear_and_matrix_weights():

@@ -159,9 +159,10 @@ def test_linear_oracle_losses_vanish_for_the_optimal_observer():
         return kkl_losses(T, tau, lambda z, y: lat.apply(mats, z, y), ts.f, ts.h, ts.A, ts.C,
                           ConstInfo(S), R_inv, x, e, l_opt="paper", with_diagnostics=True)
     out = losses(Affine(np.eye(2)), Affine(np.eye(2)), LinearLatent.from_matrices(A - K @ C, K))
-    for k in ("l_pde", "l_inv", "l_opt_paper", "l_opt_latent"):
+    for k in ("l_pde", "l_inv", "l_opt_paper", "l_opt_latent", "l_gain"):
         assert float(out[k]) < 1e-24, (k, float(out[k]))
     assert float(out["opt_den"]) > 1e-4
+    assert abs(float(out["gain_den"]) - float((K ** 2).sum())) < 1e-12
     # heuristic: Bessel D, T from Sylvester, τ = T⁻¹ -> exact KKL (ℓ_pde = ℓ_inv = 0) but
     # its gain T⁻¹FC is not K_opt C
     lat = LinearLatent(2, 1, poles="bessel", dtype=D64)
@@ -172,6 +173,62 @@ def test_linear_oracle_losses_vanish_for_the_optimal_observer():
     rel = float(out["opt_num"] / out["opt_den"])
     gain = np.linalg.inv(T) @ Fm
     assert rel > 0.05 and not np.allclose(gain, K, rtol=0.05)
+    # measurement gain of the affine observer: ∂τ/∂z ∂φ/∂y = T⁻¹F, against K_opt; the
+    # latent ℓ_opt adds w_gain · r²/(ny + 2) · ‖T⁻¹F − K_opt‖_F² (closed-form ball average)
+    gnum = float(((gain - K) ** 2).sum())
+    assert abs(float(out["gain_num"]) - gnum) <= 1e-12 * gnum
+    assert abs(float(out["l_gain"]) - 0.1 ** 2 / 3 * gnum) <= 1e-12 * gnum
+    mats = lat.matrices()
+    base = dict(l_opt="latent", with_diagnostics=True)
+    args = (Affine(T), Affine(np.linalg.inv(T)), lambda z, y: lat.apply(mats, z, y), ts.f, ts.h,
+            ts.A, ts.C, ConstInfo(S), R_inv, x, e)
+    w2 = kkl_losses(*args, **base, w_gain=2.0)
+    w0 = kkl_losses(*args, **base, w_gain=0.0)
+    assert abs(float(w2["l_opt"] - w0["l_opt"]) - 2 * float(out["l_gain"])) <= 1e-12 * gnum
+    # the closed-form ∂φ/∂y of apply_jac(with_y=True) gives the same loss as jacrev
+    cf = kkl_losses(*args, **base, w_gain=2.0,
+                    phi_jac=lambda z, y: lat.apply_jac(mats, z, y, with_y=True))
+    assert abs(float(cf["l_opt"] - w2["l_opt"])) <= 1e-13 * float(w2["l_opt"])
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_gain_term_against_central_differences(affine):
+    """Gain term of the latent ℓ_opt on a nonlinear model: ∂τ̂/∂z at z + e (off the manifold)
+    and ∂φ̂/∂y at (z + e, h(x)) by central differences in float64, against P̂⁻¹CᵀR⁻¹ at
+    x̂ = τ̂(z + e); the closed-form ∂φ̂/∂y of the training path gives the same value."""
+    sysm = systems.van_der_pol()
+    ts = sysm.to_torch()
+    model = _smoke_model(sysm, affine=affine, seed=3)
+    g = torch.Generator().manual_seed(4)
+    x = kkl._uniform(12, sysm.domain, g, D64)
+    e = sample_ball(12, 4, 0.1, g)
+    S = np.array([[2.0, 0.3], [0.3, 1.5]])
+    R_inv = torch.tensor([[2.0]], dtype=D64)
+    mats = model.phi.matrices()
+    phi = lambda z, y: model.phi.apply(mats, z, y)  # noqa: E731
+    args = (model.T, model.tau, phi, ts.f, ts.h, ts.A, ts.C, ConstInfo(S), R_inv, x, e)
+    out = kkl_losses(*args, l_opt="latent", with_diagnostics=True, y_radius=0.3)
+    cf = kkl_losses(*args, l_opt="latent", with_diagnostics=True, y_radius=0.3,
+                    phi_jac=lambda z, y: model.phi.apply_jac(mats, z, y, with_y=True))
+    with torch.no_grad():
+        zp = model.T(x) + e
+        yx = ts.h(x)
+        xh = model.tau(zp)
+        eps = 1e-5
+        Jt = torch.stack([(model.tau(zp + eps * u) - model.tau(zp - eps * u)) / (2 * eps)
+                          for u in torch.eye(4, dtype=D64)], -1)
+        Jy = ((phi(zp, yx + eps) - phi(zp, yx - eps)) / (2 * eps)).unsqueeze(-1)
+        K = torch.as_tensor(S) @ ts.C(xh).transpose(-1, -2) @ R_inv
+    ref = float(((Jt @ Jy - K) ** 2).sum((-2, -1)).mean())
+    assert abs(float(out["gain_num"]) - ref) <= 1e-8 * ref
+    assert abs(float(out["l_gain"]) - 0.3 ** 2 / 3 * ref) <= 1e-8 * ref
+    assert abs(float(cf["l_opt"]) - float(out["l_opt"])) <= 1e-12 * float(out["l_opt"])
+    # at z = T̂(x̂) instead of z + e the value differs (the term is taken off the manifold)
+    with torch.no_grad():
+        z0 = model.T(xh)
+    Jt0 = torch.func.vmap(torch.func.jacrev(model.tau))(z0).detach()
+    on = float(((Jt0 @ Jy - K) ** 2).sum((-2, -1)).mean())
+    assert abs(on - ref) > 1e-4 * ref
 
 
 def test_observer_simulate_is_rk4_zero_order_hold_and_causal():

@@ -235,16 +235,17 @@ def test_implicit_gradient_equals_the_loop(affine):
     y0 = torch.randn(64, 2, generator=gen, dtype=D64)
     wz = torch.randn(64, 4, generator=gen, dtype=D64)
     wj = torch.randn(64, 4, 4, generator=gen, dtype=D64)
+    wy = torch.randn(64, 4, 2, generator=gen, dtype=D64)
 
     def grads(implicit):
         m.zero_grad()
         z, y = z0.clone().requires_grad_(True), y0.clone().requires_grad_(True)
         mats = m.matrices()
         phi = m.apply(mats, z, y, implicit_grad=implicit)
-        phi_j, J = m.apply_jac(mats, z, y, implicit_grad=implicit)
-        loss = (wz * phi).sum() + (wz * phi_j).sum() + (wj * J).sum() ** 2
+        phi_j, J, Jy = m.apply_jac(mats, z, y, implicit_grad=implicit, with_y=True)
+        loss = (wz * phi).sum() + (wz * phi_j).sum() + (wj * J).sum() ** 2 + (wy * Jy).sum() ** 2
         loss.backward()
-        gp = torch.cat([q.grad.reshape(-1) for q in m.parameters()])
+        gp = torch.cat([q.grad.reshape(-1) for q in m.parameters() if q.grad is not None])
         return phi.detach(), J.detach(), torch.cat([gp, z.grad.reshape(-1), y.grad.reshape(-1)])
 
     phi1, J1, g1 = grads(True)
@@ -252,3 +253,26 @@ def test_implicit_gradient_equals_the_loop(affine):
     assert torch.equal(phi1, phi0)
     assert torch.allclose(J1, J0, rtol=0, atol=1e-14 * float(J0.abs().max()))
     assert float((g1 - g0).abs().max()) <= 1e-12 * float(g0.abs().max())
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_closed_form_jacobians_equal_autograd(affine):
+    """apply_jac(with_y=True): ∂φ̂/∂z and ∂φ̂/∂y (B₂ + B₁(I − ΣD₁₁)⁻¹ΣD₁₂) equal jacrev of the
+    neuron loop; LinearLatent gives (D, F)."""
+    m = NodeREN(4, 2, 9, rate=0.2, affine_injection=affine, init_scale=1.5, dtype=D64,
+                generator=torch.Generator().manual_seed(3))
+    gen = torch.Generator().manual_seed(4)
+    z = 2 * torch.randn(32, 4, generator=gen, dtype=D64)
+    y = torch.randn(32, 2, generator=gen, dtype=D64)
+    mats = m.matrices()
+    phi, Jz, Jy = m.apply_jac(mats, z, y, with_y=True)
+    f = lambda zz, yy: m.apply(mats, zz, yy)  # noqa: E731
+    Jz_ref = vmap(jacrev(f, argnums=0))(z, y)
+    Jy_ref = vmap(jacrev(f, argnums=1))(z, y)
+    assert Jy.shape == (32, 4, 2)
+    assert torch.allclose(Jz, Jz_ref, rtol=0, atol=1e-13)
+    assert torch.allclose(Jy, Jy_ref, rtol=0, atol=1e-13)
+    assert affine == torch.equal(Jy, m.B2.detach().expand(32, 4, 2))
+    lat = LinearLatent(4, 2, poles="bessel", dtype=D64)
+    _, D, F = lat.apply_jac(lat.matrices(), z, y, with_y=True)
+    assert torch.equal(D[5], lat.D) and torch.equal(F[7], lat.F)

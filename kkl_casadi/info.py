@@ -1018,7 +1018,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     stop_early = bool(state["completed"] or state["adam_done"])
     bar = tqdm(total=cfg["epochs"], initial=state["epoch"], disable=not progress,
                desc=f"stage1 {getattr(system, 'name', '')}", unit="ep")
-    state["seconds"] += setup_seconds
+    if not state["completed"]:  # reloading a finished run costs it no training time
+        state["seconds"] += setup_seconds
     t_start = time.perf_counter()
     ep_done = 0
     while not stop_early and ep_done < run_epochs:

@@ -112,6 +112,15 @@ PRESETS: dict[str, dict[str, Any]] = {
                   dtype="float32"),
 }
 
+#: ``w_gain`` (weight of the measurement-gain term of the latent ℓ_opt,
+#: :func:`~kkl_casadi.kkl_losses.kkl_losses`): VdP, paper preset, the stage 1 of
+#: runs/bench_vdp_paper, seed 0, exploratory runs of this training (the pipeline benchmark
+#: prints the chosen one): Test-M RMSE / EKF for w_gain = 0, 1, 10, 30, 100: 1.238, 1.216,
+#: 1.169, 1.177, 1.178; the RMS relative error of ∂τ̂/∂z ∂φ̂/∂y against P̂⁻¹CᵀR⁻¹ along the
+#: Test-M trajectories for w_gain = 0, 1, 10, 100: 59 %, 48 %, 25 %, 9 % (larger w_gain: ℓ_pde
+#: and ℓ_inv grow, Test W gets worse).  On Duffing the gap is the bias of ℓ_pde / ℓ_inv
+#: instead, and it moves with the stage-2 seed (``bench_stage2.py gain``: w_gain = 0, seeds 0
+#: and 1: 1.178 and 1.740).
 _ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
               "pole_scale", "dtype", "init_scale", "skip")
 

@@ -222,15 +222,17 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     r_paper = _mv(Popt - Pkkl, dx)
     paper = (r_paper ** 2).sum(-1).mean()
     r_lat = _mv(psi + Popt @ parts["Jtau"], e)
-    # measurement gain at the latent point itself (z + e, off the manifold): the noise in y
-    # reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
-    zp, yx = z + e, h(x)
-    Jy = phi_jac(zp, yx)[2:] if phi_jac is not None else ()
-    Jy = Jy[0] if Jy else vmap(jacrev(phi, argnums=1))(zp, yx)
-    r_gain = vmap(jacrev(tau))(zp) @ Jy - K
-    gain_num = (r_gain ** 2).sum((-2, -1)).mean()
-    gain = y_radius ** 2 / (K.shape[-1] + 2) * gain_num
-    latent = (r_lat ** 2).sum(-1).mean() + w_gain * gain
+    latent = (r_lat ** 2).sum(-1).mean()
+    if l_opt == "latent" or with_diagnostics:
+        # measurement gain at the latent point itself (z + e, off the manifold): the noise in
+        # y reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
+        zp, yx = z + e, h(x)
+        Jy = phi_jac(zp, yx)[2:] if phi_jac is not None else ()
+        Jy = Jy[0] if Jy else vmap(jacrev(phi, argnums=1))(zp, yx)
+        r_gain = vmap(jacrev(tau))(zp) @ Jy - K
+        gain_num = (r_gain ** 2).sum((-2, -1)).mean()
+        gain = y_radius ** 2 / (K.shape[-1] + 2) * gain_num
+        latent = latent + w_gain * gain
     if l_opt is not None:
         out["l_opt"] = paper if l_opt == "paper" else latent
     if with_diagnostics:

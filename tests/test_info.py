@@ -221,6 +221,10 @@ def test_resume_equals_uninterrupted(tmp_path):
     x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
     assert torch.equal(res(x), full(x))
     assert m_res["pdre_residual_mse"] == m_full["pdre_residual_mse"]
+    # reloading the finished run adds no training time (it used to add the setup each time)
+    _, m_again = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                            progress=False)
+    assert m_again["train_seconds"] == m_res["train_seconds"]
     # same seed -> same numbers; another seed -> other numbers
     again, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
     assert torch.equal(again(x), full(x))

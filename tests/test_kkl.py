@@ -210,6 +210,7 @@ def test_gain_term_against_central_differences(affine):
     out = kkl_losses(*args, l_opt="latent", with_diagnostics=True, y_radius=0.3)
     cf = kkl_losses(*args, l_opt="latent", with_diagnostics=True, y_radius=0.3,
                     phi_jac=lambda z, y: model.phi.apply_jac(mats, z, y, with_y=True))
+    out, cf = ({k: v.detach() for k, v in d.items()} for d in (out, cf))
     with torch.no_grad():
         zp = model.T(x) + e
         yx = ts.h(x)

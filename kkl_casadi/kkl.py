@@ -113,14 +113,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 #: ``w_gain`` (weight of the measurement-gain term of the latent ℓ_opt,
-#: :func:`~kkl_casadi.kkl_losses.kkl_losses`): VdP, paper preset, the stage 1 of
-#: runs/bench_vdp_paper, seed 0, exploratory runs of this training (the pipeline benchmark
-#: prints the chosen one): Test-M RMSE / EKF for w_gain = 0, 1, 10, 30, 100: 1.238, 1.216,
-#: 1.169, 1.177, 1.178; the RMS relative error of ∂τ̂/∂z ∂φ̂/∂y against P̂⁻¹CᵀR⁻¹ along the
-#: Test-M trajectories for w_gain = 0, 1, 10, 100: 59 %, 48 %, 25 %, 9 % (larger w_gain: ℓ_pde
-#: and ℓ_inv grow, Test W gets worse).  On Duffing the gap is the bias of ℓ_pde / ℓ_inv
-#: instead, and it moves with the stage-2 seed (``bench_stage2.py gain``: w_gain = 0, seeds 0
-#: and 1: 1.178 and 1.740).
+#: :func:`~kkl_casadi.kkl_losses.kkl_losses`): 10 was the best of 1, 10, 30, 100 on VdP
+#: (paper preset, seed 0) in exploratory runs; larger values fit ℓ_pde / ℓ_inv worse and
+#: Test W suffers.  Benchmark printouts: VdP Test-M RMSE / EKF 1.238 without the term, 1.169
+#: with it (``bench_pipeline.py``); Duffing, where the gap is the bias of ℓ_pde / ℓ_inv and moves
+#: with the stage-2 seed, 1.178 / 1.740 (seeds 0 / 1) without, 1.283 / 1.590 with
+#: (``bench_stage2.py gain``).
 _ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
               "pole_scale", "dtype", "init_scale", "skip")
 
@@ -346,7 +344,7 @@ class _Ctx:
     def losses(self, x: Tensor, e: Tensor, *, l_opt, diagnostics: bool = False):
         m = self.model
         mats = m.phi.matrices()
-        apply, apply_jac = m.phi.apply, m.phi.apply_jac
+        apply, apply_jac, apply_jac_y = m.phi.apply, m.phi.apply_jac, m.phi.apply_jac_y
         s = self.tsys
         # φ̂ is differentiated once in the parameters here (∂φ̂/∂z in closed form), so the
         # neuron loop runs without autograd (implicit-function gradient, see ren_apply)
@@ -354,8 +352,8 @@ class _Ctx:
                           s.f, s.h, s.A, s.C, self.info, self.R_inv, x, e, l_opt=l_opt,
                           with_diagnostics=diagnostics, w_gain=self.w_gain,
                           y_radius=self.radius,
-                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True,
-                                                         with_y=True))
+                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True),
+                          phi_jac_y=lambda z, y: apply_jac_y(mats, z, y, implicit_grad=True))
 
 
 def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,

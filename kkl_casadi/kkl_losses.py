@@ -110,9 +110,8 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     A : callable ``(B, nx) -> (B, nx, nx)``, ∂f/∂x
     h : callable ``(B, nx) -> (B, ny)``
     xhat : Tensor ``(B, nx)``
-    phi_jac : callable ``(z (B, nz), y (B, ny)) -> (φ̂ (B, nz), ∂φ̂/∂z (B, nz, nz)[, ∂φ̂/∂y])``
-        Closed-form Jacobian(s) of φ̂ (e.g. :meth:`NodeREN.apply_jac`), optional; default:
-        ``vmap(jacrev)``. Further outputs (e.g. ``∂φ̂/∂y``) are ignored.
+    phi_jac : callable ``(z (B, nz), y (B, ny)) -> (φ̂ (B, nz), ∂φ̂/∂z (B, nz, nz))``, optional
+        Closed-form Jacobian of φ̂ (e.g. :meth:`NodeREN.apply_jac`); default: ``vmap(jacrev)``.
 
     Returns
     -------
@@ -124,7 +123,7 @@ def psi_latent(T: Callable, tau: Callable, phi: Callable, A: Callable, h: Callab
     Ax = A(xhat)
     JT = vmap(jacrev(T))(xhat)
     if phi_jac is not None:
-        phi0, Jphi = phi_jac(z0, y0)[:2]
+        phi0, Jphi = phi_jac(z0, y0)
     else:
         phi0 = phi(z0, y0)
         Jphi = vmap(jacrev(phi, argnums=0))(z0, y0)
@@ -162,7 +161,8 @@ def sample_ball(n: int, dim: int, radius: float, generator: torch.Generator | No
 
 def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
                l_opt: str | None, with_diagnostics: bool = False,
-               phi_jac: Callable | None = None, w_gain: float = 1.0,
+               phi_jac: Callable | None = None, phi_jac_y: Callable | None = None,
+               w_gain: float = 1.0,
                y_radius: float = 0.1) -> dict[str, Tensor]:
     """Per-batch means of ℓ_pde, ℓ_inv and ℓ_opt (eq:loss_L).
 
@@ -176,8 +176,10 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     e : Tensor ``(B, nz)``, latent perturbations (uniform in the ball B_r(0))
     l_opt : ``"paper"``, ``"latent"`` or None (ℓ_opt not computed)
     phi_jac : callable, optional
-        Closed-form ``(φ̂, ∂φ̂/∂z[, ∂φ̂/∂y])``: the first two go to :func:`psi_latent`, the
-        third (if given) is the measurement Jacobian of the gain term (else ``jacrev``).
+        Closed-form ``(φ̂, ∂φ̂/∂z)``, passed to :func:`psi_latent`.
+    phi_jac_y : callable ``(z, y) -> ∂φ̂/∂y (B, nz, ny)``, optional
+        Closed-form measurement Jacobian for the gain term (e.g. :meth:`NodeREN.apply_jac_y`);
+        default: ``vmap(jacrev)``.
     w_gain, y_radius : float
         Weight and measurement-perturbation radius of the gain term of the latent ℓ_opt
         (below).
@@ -227,8 +229,8 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
         # measurement gain at the latent point itself (z + e, off the manifold): the noise in
         # y reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
         zp, yx = z + e, h(x)
-        Jy = phi_jac(zp, yx)[2:] if phi_jac is not None else ()
-        Jy = Jy[0] if Jy else vmap(jacrev(phi, argnums=1))(zp, yx)
+        Jy = phi_jac_y(zp, yx) if phi_jac_y is not None else \
+            vmap(jacrev(phi, argnums=1))(zp, yx)
         r_gain = vmap(jacrev(tau))(zp) @ Jy - K
         gain_num = (r_gain ** 2).sum((-2, -1)).mean()
         gain = y_radius ** 2 / (K.shape[-1] + 2) * gain_num

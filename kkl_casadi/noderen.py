@@ -291,15 +291,24 @@ class NodeREN(nn.Module):
 
     @staticmethod
     def apply_jac(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
-                  implicit_grad: bool = False, with_y: bool = False):
+                  implicit_grad: bool = False) -> tuple[Tensor, Tensor]:
         """``(φ̂(z, y), ∂φ̂/∂z)`` with precomputed :meth:`matrices`; Jacobian in closed form.
 
-        ``with_y``: also ``∂φ̂/∂y`` ``(..., nz, ny)`` (a third output).
         ``implicit_grad``: see :func:`ren_apply` (first derivatives only; training loss).
         """
         return ren_apply(mats, z, y, B2=mats["B2"], D12=mats["D12"], bx=mats["bx"],
-                         bv=mats["bv"], return_jac=True, jac_y=with_y,
-                         implicit_grad=implicit_grad)
+                         bv=mats["bv"], return_jac=True, implicit_grad=implicit_grad)
+
+    @staticmethod
+    def apply_jac_y(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
+                    implicit_grad: bool = False) -> Tensor:
+        """``∂φ̂/∂y`` ``(..., nz, ny)``: ``B₂`` for the affine injection (no neuron loop), else
+        ``B₂ + B₁ (I − Σ D₁₁)⁻¹ Σ D₁₂`` (:func:`ren_apply`)."""
+        B2 = mats["B2"]
+        if mats["D12"] is None:
+            return B2.expand(*torch.broadcast_shapes(z.shape[:-1], y.shape[:-1]), *B2.shape)
+        return ren_apply(mats, z, y, B2=B2, D12=mats["D12"], bx=mats["bx"], bv=mats["bv"],
+                         return_jac=True, jac_y=True, implicit_grad=implicit_grad)[2]
 
     def forward(self, z: Tensor, y: Tensor) -> Tensor:
         """ż = φ̂(z, y); ``z (..., nz)``, ``y (..., ny)`` -> ``(..., nz)``."""
@@ -452,13 +461,17 @@ class LinearLatent(nn.Module):
 
     @staticmethod
     def apply_jac(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
-                  implicit_grad: bool = False, with_y: bool = False):
-        """``(φ(z, y), ∂φ/∂z = D)`` (D broadcast over the batch); ``with_y``: also ``F``."""
+                  implicit_grad: bool = False) -> tuple[Tensor, Tensor]:
+        """``(φ(z, y), ∂φ/∂z = D)`` (D broadcast over the batch)."""
         out = _bmv(mats["D"], z) + _bmv(mats["F"], y)
-        Jz = mats["D"].expand(*out.shape[:-1], *mats["D"].shape)
-        if not with_y:
-            return out, Jz
-        return out, Jz, mats["F"].expand(*out.shape[:-1], *mats["F"].shape)
+        return out, mats["D"].expand(*out.shape[:-1], *mats["D"].shape)
+
+    @staticmethod
+    def apply_jac_y(mats: dict[str, Tensor], z: Tensor, y: Tensor, *,
+                    implicit_grad: bool = False) -> Tensor:
+        """``∂φ/∂y = F`` broadcast over the batch."""
+        F = mats["F"]
+        return F.expand(*torch.broadcast_shapes(z.shape[:-1], y.shape[:-1]), *F.shape)
 
     def forward(self, z: Tensor, y: Tensor) -> Tensor:
         if z.shape[-1] != self.nz or y.shape[-1] != self.ny:

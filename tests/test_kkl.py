@@ -185,9 +185,9 @@ def test_linear_oracle_losses_vanish_for_the_optimal_observer():
     w2 = kkl_losses(*args, **base, w_gain=2.0)
     w0 = kkl_losses(*args, **base, w_gain=0.0)
     assert abs(float(w2["l_opt"] - w0["l_opt"]) - 2 * float(out["l_gain"])) <= 1e-12 * gnum
-    # the closed-form ∂φ/∂y of apply_jac(with_y=True) gives the same loss as jacrev
+    # the closed-form ∂φ/∂y of apply_jac_y gives the same loss as jacrev
     cf = kkl_losses(*args, **base, w_gain=2.0,
-                    phi_jac=lambda z, y: lat.apply_jac(mats, z, y, with_y=True))
+                    phi_jac_y=lambda z, y: lat.apply_jac_y(mats, z, y))
     assert abs(float(cf["l_opt"] - w2["l_opt"])) <= 1e-13 * float(w2["l_opt"])
 
 
@@ -209,7 +209,7 @@ def test_gain_term_against_central_differences(affine):
     args = (model.T, model.tau, phi, ts.f, ts.h, ts.A, ts.C, ConstInfo(S), R_inv, x, e)
     out = kkl_losses(*args, l_opt="latent", with_diagnostics=True, y_radius=0.3)
     cf = kkl_losses(*args, l_opt="latent", with_diagnostics=True, y_radius=0.3,
-                    phi_jac=lambda z, y: model.phi.apply_jac(mats, z, y, with_y=True))
+                    phi_jac_y=lambda z, y: model.phi.apply_jac_y(mats, z, y))
     out, cf = ({k: v.detach() for k, v in d.items()} for d in (out, cf))
     with torch.no_grad():
         zp = model.T(x) + e

@@ -242,7 +242,8 @@ def test_implicit_gradient_equals_the_loop(affine):
         z, y = z0.clone().requires_grad_(True), y0.clone().requires_grad_(True)
         mats = m.matrices()
         phi = m.apply(mats, z, y, implicit_grad=implicit)
-        phi_j, J, Jy = m.apply_jac(mats, z, y, implicit_grad=implicit, with_y=True)
+        phi_j, J = m.apply_jac(mats, z, y, implicit_grad=implicit)
+        Jy = m.apply_jac_y(mats, z, y, implicit_grad=implicit)
         loss = (wz * phi).sum() + (wz * phi_j).sum() + (wj * J).sum() ** 2 + (wy * Jy).sum() ** 2
         loss.backward()
         gp = torch.cat([q.grad.reshape(-1) for q in m.parameters() if q.grad is not None])
@@ -257,7 +258,7 @@ def test_implicit_gradient_equals_the_loop(affine):
 
 @pytest.mark.parametrize("affine", [True, False])
 def test_closed_form_jacobians_equal_autograd(affine):
-    """apply_jac(with_y=True): ∂φ̂/∂z and ∂φ̂/∂y (B₂ + B₁(I − ΣD₁₁)⁻¹ΣD₁₂) equal jacrev of the
+    """apply_jac / apply_jac_y: ∂φ̂/∂z and ∂φ̂/∂y (B₂ + B₁(I − ΣD₁₁)⁻¹ΣD₁₂) equal jacrev of the
     neuron loop; LinearLatent gives (D, F)."""
     m = NodeREN(4, 2, 9, rate=0.2, affine_injection=affine, init_scale=1.5, dtype=D64,
                 generator=torch.Generator().manual_seed(3))
@@ -265,7 +266,8 @@ def test_closed_form_jacobians_equal_autograd(affine):
     z = 2 * torch.randn(32, 4, generator=gen, dtype=D64)
     y = torch.randn(32, 2, generator=gen, dtype=D64)
     mats = m.matrices()
-    phi, Jz, Jy = m.apply_jac(mats, z, y, with_y=True)
+    phi, Jz = m.apply_jac(mats, z, y)
+    Jy = m.apply_jac_y(mats, z, y)
     f = lambda zz, yy: m.apply(mats, zz, yy)  # noqa: E731
     Jz_ref = vmap(jacrev(f, argnums=0))(z, y)
     Jy_ref = vmap(jacrev(f, argnums=1))(z, y)
@@ -274,5 +276,6 @@ def test_closed_form_jacobians_equal_autograd(affine):
     assert torch.allclose(Jy, Jy_ref, rtol=0, atol=1e-13)
     assert affine == torch.equal(Jy, m.B2.detach().expand(32, 4, 2))
     lat = LinearLatent(4, 2, poles="bessel", dtype=D64)
-    _, D, F = lat.apply_jac(lat.matrices(), z, y, with_y=True)
+    _, D = lat.apply_jac(lat.matrices(), z, y)
+    F = lat.apply_jac_y(lat.matrices(), z, y)
     assert torch.equal(D[5], lat.D) and torch.equal(F[7], lat.F)

@@ -16,7 +16,8 @@ For VdP and reverse Duffing at R = 1 and R = 1e-2 (Q = I), plus 2- and 3-state l
 * ``eq_err`` = ‖P̂⁻¹(x_eq) − S‖_F / ‖S‖_F (``n/a`` where the linearization is not detectable),
 * ``int_max`` = max relative Frobenius error against the characteristics oracle at interior
   points (VdP: inside the limit cycle; linear plants: against S on a grid of the domain),
-* training seconds.
+* training seconds,
+* for VdP and Duffing, where the residual sits (boundary strip, worst points, worst point).
 """
 
 from __future__ import annotations
@@ -57,6 +58,26 @@ def _residual_away(model, sys_, Q, R, frac=0.2, n=20000):
     x = x[np.abs(x / (0.5 * (hi - lo))).max(1) > frac]
     r = pdre_residual(model, sys_.to_torch(), torch.as_tensor(x), Q, R)
     return float(r.detach().square().sum((-1, -2)).mean()) / float(np.sum(np.asarray(Q) ** 2))
+
+
+def _residual_where(model, sys_, Q, R, n=201, strip=0.02, top=0.01):
+    """Where the residual sits: on an ``n``-point grid per axis, the share of Σ‖ϱ‖² in the
+    boundary strip of relative width ``strip`` (and that strip's share of the area), the share
+    held by the ``top`` fraction of points with the largest residual, and the worst point."""
+    lo, hi = (np.asarray(b, float) for b in sys_.domain)
+    axes = [np.linspace(a, b, n) for a, b in zip(lo, hi)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, sys_.nx)
+    with torch.no_grad():
+        r = pdre_residual(model, sys_.to_torch(), torch.as_tensor(x), Q, R)
+    r = r.square().sum((-1, -2)).numpy()
+    u = (x - lo) / (hi - lo)
+    in_strip = np.minimum(u, 1 - u).min(-1) < strip
+    k = max(1, int(top * r.size))
+    return {"strip": strip, "strip_area": float(in_strip.mean()),
+            "strip_share": float(r[in_strip].sum() / r.sum()), "top": top,
+            "top_share": float(np.sort(r)[-k:].sum() / r.sum()),
+            "argmax": x[int(r.argmax())].tolist(),
+            "max_rel": float(r.max()) / float(np.sum(np.asarray(Q) ** 2))}
 
 
 def main(argv=None):
@@ -123,6 +144,8 @@ def main(argv=None):
                     row["pinv_eigs_at_0"] = rec["pinv_eigs_at_eq"]
                     row["near_0"] = rec["near_box_0.05"]
                     row["res_rel_away_from_0"] = _residual_away(model, sys_, Q, R)
+                if name in ("vdp", "duffing"):
+                    row["where"] = _residual_where(model, sys_, Q, R)
                 rows.append(row)
                 print(f"{name:8s} {R:6.0e} {seed:4d} {met['pdre_residual_rel']:9.2e} "
                       f"{met['lambda_min_pinv']:9.2e} "
@@ -137,6 +160,12 @@ def main(argv=None):
                           f"{rec['residual_rel_at_eq']:.3g} against the floor "
                           f"{rec['are_residual_floor']:.3g} of every P_inv (no ARE solution)",
                           flush=True)
+                if "where" in row:
+                    w = row["where"]
+                    print(f"{'':8s} residual on a 201-point grid: {w['strip_share']:.0%} in the "
+                          f"{w['strip']:.0%} boundary strip ({w['strip_area']:.0%} of the area), "
+                          f"{w['top_share']:.0%} in the worst {w['top']:.0%} of points; max "
+                          f"{w['max_rel']:.3g} at {np.round(w['argmax'], 3)}", flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

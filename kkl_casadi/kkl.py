@@ -97,28 +97,31 @@ _COMMON = {
 }
 
 #: Training presets. ``smoke``: seconds (tests); ``quick``: VdP, all four variants within a
-#: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain, ~5 CPU minutes per
+#: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain, ~10 CPU minutes per
 #: variant with ℓ_opt on 2 cores.  Measured on VdP (R = 1, benchmarks/bench_pipeline.py, Test M
 #: RMSE of kkl_opt_latent / kkl_opt, EKF 0.064), with the Adam-only stage 1 of that time: quick
 #: with 1500 iterations 0.184 / 0.234, with 4000 0.091 / 0.166; paper (6000 iterations at batch
 #: 512, paper stage 1) 0.068 / 0.106.  With the Adam + L-BFGS stage 1, quick: 0.097 / 0.148.
+#: Paper, 6000 → 12000 iterations (LM stage 1, gain term; bench_pipeline.py, Test-M RMSE of
+#: kkl_opt_latent / EKF): VdP 1.169 → 1.121, Duffing 1.283 → 1.081 — at 6000 iterations ℓ_pde
+#: and ℓ_inv were still falling and their misfit was Duffing's bias.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=256, n_val=128, iters=30, batch=64, lr=3e-3, hidden=16,
                   layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64"),
     "quick": dict(_COMMON, n_train=5000, n_val=1000, iters=4000, batch=256, lr=3e-3,
                   hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32"),
-    "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=6000, batch=512, lr=1e-3,
+    "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=12000, batch=512, lr=1e-3,
                   hidden=64, layers=3, nq=32, val_every=1000, ckpt_every=500,
                   dtype="float32"),
 }
 
 #: ``w_gain`` (weight of the measurement-gain term of the latent ℓ_opt,
 #: :func:`~kkl_casadi.kkl_losses.kkl_losses`): 10 was the best of 1, 10, 30, 100 on VdP
-#: (paper preset, seed 0) in exploratory runs; larger values fit ℓ_pde / ℓ_inv worse and
-#: Test W suffers.  Benchmark printouts: VdP Test-M RMSE / EKF 1.238 without the term, 1.169
-#: with it (``bench_pipeline.py``); Duffing, where the gap is the bias of ℓ_pde / ℓ_inv and moves
-#: with the stage-2 seed, 1.178 / 1.740 (seeds 0 / 1) without, 1.283 / 1.590 with
-#: (``bench_stage2.py gain``).
+#: (paper preset then with 6000 iterations, seed 0) in exploratory runs; larger values fit
+#: ℓ_pde / ℓ_inv worse and Test W suffers.  Benchmark printouts at 6000 iterations: VdP Test-M
+#: RMSE / EKF 1.238 without the term, 1.169 with it (``bench_pipeline.py``); Duffing, where the
+#: gap was the bias of ℓ_pde / ℓ_inv and moved with the stage-2 seed, 1.178 / 1.740 (seeds 0 / 1)
+#: without, 1.283 / 1.590 with (``bench_stage2.py gain``).
 _ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
               "pole_scale", "dtype", "init_scale", "skip")
 

@@ -34,7 +34,7 @@ import torch
 
 from kkl_casadi import systems
 from kkl_casadi.characteristics import compare_to_characteristics
-from kkl_casadi.info import pdre_residual, train_info
+from kkl_casadi.info import _grid, pdre_residual, train_info
 
 VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
                        [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])
@@ -65,15 +65,14 @@ def _residual_where(model, sys_, Q, R, n=201, strip=0.02, top=0.01):
     boundary strip of relative width ``strip`` (and that strip's share of the area), the share
     held by the ``top`` fraction of points with the largest residual, and the worst point."""
     lo, hi = (np.asarray(b, float) for b in sys_.domain)
-    axes = [np.linspace(a, b, n) for a, b in zip(lo, hi)]
-    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, sys_.nx)
+    x = _grid(lo, hi, n)
     with torch.no_grad():
         r = pdre_residual(model, sys_.to_torch(), torch.as_tensor(x), Q, R)
     r = r.square().sum((-1, -2)).numpy()
     u = (x - lo) / (hi - lo)
     in_strip = np.minimum(u, 1 - u).min(-1) < strip
     k = max(1, int(top * r.size))
-    return {"strip": strip, "strip_area": float(in_strip.mean()),
+    return {"n": n, "strip": strip, "strip_area": float(in_strip.mean()),
             "strip_share": float(r[in_strip].sum() / r.sum()), "top": top,
             "top_share": float(np.sort(r)[-k:].sum() / r.sum()),
             "argmax": x[int(r.argmax())].tolist(),
@@ -162,8 +161,9 @@ def main(argv=None):
                           flush=True)
                 if "where" in row:
                     w = row["where"]
-                    print(f"{'':8s} residual on a 201-point grid: {w['strip_share']:.0%} in the "
-                          f"{w['strip']:.0%} boundary strip ({w['strip_area']:.0%} of the area), "
+                    print(f"{'':8s} residual on a {w['n']}-point grid: "
+                          f"{w['strip_share']:.0%} in the {w['strip']:.0%} boundary strip "
+                          f"({w['strip_area']:.0%} of the area), "
                           f"{w['top_share']:.0%} in the worst {w['top']:.0%} of points; max "
                           f"{w['max_rel']:.3g} at {np.round(w['argmax'], 3)}", flush=True)
     if args.json:

@@ -209,7 +209,8 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     if l_opt not in (None, "paper", "latent"):
         raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
     z, dTf = jvp(T, (x,), (f(x),))
-    res_pde = dTf - phi(z, h(x))
+    hx = h(x)
+    res_pde = dTf - phi(z, hx)
     out = {"l_pde": (res_pde ** 2).sum(-1).mean(),
            "l_inv": ((tau(z) - x) ** 2).sum(-1).mean()}
     if l_opt is None and not with_diagnostics:
@@ -228,9 +229,9 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     if l_opt == "latent" or with_diagnostics:
         # measurement gain at the latent point itself (z + e, off the manifold): the noise in
         # y reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
-        zp, yx = z + e, h(x)
-        Jy = phi_jac_y(zp, yx) if phi_jac_y is not None else \
-            vmap(jacrev(phi, argnums=1))(zp, yx)
+        zp = z + e
+        Jy = phi_jac_y(zp, hx) if phi_jac_y is not None else \
+            vmap(jacrev(phi, argnums=1))(zp, hx)
         r_gain = vmap(jacrev(tau))(zp) @ Jy - K
         gain_num = (r_gain ** 2).sum((-2, -1)).mean()
         gain = y_radius ** 2 / (K.shape[-1] + 2) * gain_num

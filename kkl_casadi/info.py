@@ -85,7 +85,12 @@ METRICS_NAME = "stage1.json"
 #: gradient: VdP R = 1, paper preset, residual 1.29e-3 with 80 LM steps of 1500 + 250 rows,
 #: 1.66e-3 with 60 steps of 1000 + 500, 2.97e-3 with the earlier 3500 L-BFGS evaluations
 #: (benchmarks/bench_stage1.py, README).  The steps on random subsets plateau at a noise floor
-#: set by the subset size (more residual rows per step: lower floor).
+#: set by the subset size (more residual rows per step: lower floor).  A step has fewer rows
+#: than weights, so it nearly interpolates its subset: drawn from only 5000 polish samples the
+#: polish over-fitted them (polish-set residual half the validation residual), and with
+#: ``polish_sup`` = 10 the few supervised rows per step held the residual back; the paper
+#: preset draws from 20 000 samples with ``polish_sup`` = 1 (VdP / Duffing R = 1: 1.29e-3 /
+#: 1.63e-3 before, see README for after; the interior error stays below 1 %).
 _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
@@ -100,8 +105,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   polish_iters=1000, polish_n=5000),
     "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=350, batch=1000, patience=80,
                   hidden=(64, 64, 64), grid=201, ckpt_every=5, dtype="float32",
-                  polish_method="lm", polish_iters=80, polish_chunk=10, polish_n=5000,
-                  lm_rows=1500, lm_sup_rows=250, lm_gram="float32"),
+                  polish_method="lm", polish_iters=80, polish_chunk=10, polish_n=20_000,
+                  polish_sup=1.0, lm_rows=1500, lm_sup_rows=250, lm_gram="float32"),
 }
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}

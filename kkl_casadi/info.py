@@ -86,11 +86,11 @@ METRICS_NAME = "stage1.json"
 #: 1.66e-3 with 60 steps of 1000 + 500, 2.97e-3 with the earlier 3500 L-BFGS evaluations
 #: (benchmarks/bench_stage1.py, README).  The steps on random subsets plateau at a noise floor
 #: set by the subset size (more residual rows per step: lower floor).  A step has fewer rows
-#: than weights, so it nearly interpolates its subset (its rows' residual after the step about
-#: half the validation residual): drawn from only 5000 polish samples the steps kept re-fitting
-#: the same points, and with ``polish_sup`` = 10 the supervised rows held the residual back;
-#: the paper preset draws from 20 000 samples with ``polish_sup`` = 1 (VdP / Duffing R = 1:
-#: 1.29e-3 / 1.63e-3 before, 8.87e-4 / 9.71e-4 after; the interior error stays below 1 %).
+#: than weights, so it nearly interpolates its subset: drawn from only 5000 polish samples the
+#: steps kept re-fitting the same points, and with ``polish_sup`` = 10 the supervised rows held
+#: the residual back; the paper preset draws from 20 000 samples with ``polish_sup`` = 1
+#: (VdP / Duffing R = 1: 1.29e-3 / 1.63e-3 before, 8.87e-4 / 9.71e-4 after; the interior
+#: error stays below 1 %).
 _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, grow=0.0,
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,

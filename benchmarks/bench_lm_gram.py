@@ -26,8 +26,8 @@ import torch
 from torch.func import functional_call
 
 from kkl_casadi import systems
-from kkl_casadi.info import InfoInvNet, pdre_rho, pdre_terms
-from kkl_casadi.info_gram import FactoredBlock, FactoredRows
+from kkl_casadi.riccati import InfoInvNet, pdre_rho, pdre_terms
+from kkl_casadi.riccati.gram import FactoredBlock, FactoredRows
 from kkl_casadi.least_squares import DenseRows, ResidualBlock
 
 S_VDP = [[2.8612, 3.5933], [3.5933, 9.5490]]  # ARE solution at 0 (R = 1), 4 digits

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from kkl_casadi import pipeline
+from kkl_casadi.job import pipeline
 
 
 def _f(v, nd=4):

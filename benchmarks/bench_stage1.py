@@ -33,8 +33,8 @@ import scipy.linalg
 import torch
 
 from kkl_casadi import systems
-from kkl_casadi.characteristics import compare_to_characteristics
-from kkl_casadi.info import _grid, pdre_residual, train_info
+from kkl_casadi.riccati import compare_to_characteristics
+from kkl_casadi.riccati.metrics import _grid, pdre_residual, train_info
 
 VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
                        [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])

@@ -42,7 +42,7 @@ import torch
 from scipy import linalg
 
 from kkl_casadi import systems
-from kkl_casadi.info import ConstantInfoInv as ConstInfo
+from kkl_casadi.riccati import ConstantInfoInv as ConstInfo
 from linear_check import solve_filter_are
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import PRESETS, KKLObserver, build_model, train_observer
@@ -68,7 +68,7 @@ def stage1(sysm, R, how):
     if how == "const":
         A0, C0 = sysm.linearize(np.zeros(sysm.nx))
         return ConstInfo(are_S(A0, C0, np.eye(sysm.nx), np.atleast_2d(R)))
-    from kkl_casadi.info import train_info
+    from kkl_casadi.riccati import train_info
     net, _ = train_info(sysm, 1.0, R, preset=how, seed=0, progress=False)
     return net
 
@@ -106,15 +106,16 @@ def bench_step(args):
         tpsi = time.perf_counter() - t
         # one training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at the same batch, with a
         # stage-1 network of the default size as the frozen P̂⁻¹
-        from kkl_casadi.info import InfoInvNet
-        from kkl_casadi.kkl import _Cast, _Ctx
-        from kkl_casadi.kkl_losses import sample_ball
+        from kkl_casadi.riccati import InfoInvNet
+        from kkl_casadi.kkl.model import _Cast
+        from kkl_casadi.kkl.train import _Ctx
+        from kkl_casadi.kkl import sample_ball
         ts = sysm.to_torch()
         ctx = _Ctx(model, ts, _Cast(InfoInvNet(2, sysm.domain)), torch.eye(1), "paper")
         opt = torch.optim.Adam(model.parameters(), lr=1e-4)
         xb = (torch.rand(B, 2, generator=g) * 2 - 1) * 2
         e = sample_ball(B, obs.nz, 0.1, g).float()
-        from kkl_casadi.kkl_losses import kkl_losses
+        from kkl_casadi.kkl import kkl_losses
 
         def reference_losses(x, e, l_opt, m=model, ts=ts, ctx=ctx):
             """The same loss through plain autograd: vmap(jacrev) of the neuron loop."""
@@ -249,7 +250,7 @@ def bench_oracle(args):
         rel = np.linalg.norm(Psi - KC, axis=(1, 2)) / np.linalg.norm(KC)
         # leak and local covariance at the equilibrium
         x0 = torch.zeros(1, 2, dtype=D64)
-        from kkl_casadi.kkl_losses import psi_latent
+        from kkl_casadi.kkl import psi_latent
         ts = sysm.to_torch()
         mats = o.model.phi.matrices()
 
@@ -304,9 +305,9 @@ def bench_gain(args):
     """kkl_opt_latent against w_gain (the measurement-gain term of the latent ℓ_opt) and the
     stage-2 seed, on a fixed stage-1 P̂⁻¹; Test M and a noise-free run (v = w = 0: what is left
     is the bias of ℓ_pde / ℓ_inv and the zero-order hold), EKF and pgain as yardsticks."""
-    from kkl_casadi.metrics import evaluate_observers
-    from kkl_casadi.observers import EKF, PGain
-    from kkl_casadi.simulate import TEST_M, NoiseSpec
+    from kkl_casadi.evaluation.metrics import evaluate_observers
+    from kkl_casadi.evaluation.baselines import EKF, PGain
+    from kkl_casadi.evaluation.plant import TEST_M, NoiseSpec
     clean = NoiseSpec("N0", 0.0, 0.0, description="noise-free")
     for name in args.systems:
         sysm = systems.get_system(name)

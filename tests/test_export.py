@@ -9,7 +9,7 @@ import torch
 
 from kkl_casadi import to_torch
 from kkl_casadi.errors import ExportError
-from kkl_casadi.export_ops import OPS
+from kkl_casadi.export.ops import OPS
 
 torch.set_default_dtype(torch.float64)
 

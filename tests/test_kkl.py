@@ -6,15 +6,15 @@ import torch
 from scipy import linalg
 from torch import nn
 
-import kkl_casadi.kkl as kkl
+import kkl_casadi.kkl.train as kkl
 from kkl_casadi import systems
-from kkl_casadi.info import ConstantInfoInv as ConstInfo
+from kkl_casadi.riccati import ConstantInfoInv as ConstInfo
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import (PRESETS, VARIANTS, KKLModel, KKLObserver, build_model,
                             load_observer, train_observer)
-from kkl_casadi.kkl_losses import ScaledMLP, kkl_losses, sample_ball
-from kkl_casadi.noderen import LinearLatent
+from kkl_casadi.kkl import ScaledMLP, kkl_losses, sample_ball
+from kkl_casadi.kkl.noderen import LinearLatent
 
 D64 = torch.float64
 
@@ -276,7 +276,7 @@ def test_train_smoke_all_variants_metrics_and_certificate(tmp_path):
         assert rate == pytest.approx(m["contraction_rate"])
         if spec["latent"] == "noderen":
             assert rate == PRESETS["smoke"]["rate"]
-            from kkl_casadi.noderen import contraction_margin
+            from kkl_casadi.kkl.noderen import contraction_margin
             z = torch.randn(50, obs.nz, dtype=D64) * 3
             y = torch.randn(50, 1, dtype=D64) * 3
             assert contraction_margin(obs.model.phi, z, y) < 0
@@ -327,7 +327,7 @@ def test_checkpoint_roundtrip_resume_and_refusals(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke", out=b,
                        progress=False)
-    from kkl_casadi import _io
+    from kkl_casadi import storage as _io
     meta, st = _io.load_checkpoint(b / "observer_opt_latent.pt", "kkl_observer")
     assert st["iteration"] == 15 and meta["done"] is False
     calls["n"] = -10_000  # count the calls of the resumed run

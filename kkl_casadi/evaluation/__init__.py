@@ -1,0 +1,21 @@
+"""Stage 3 — evaluation: the noisy plant (Test M / Test W), the baselines, the metrics, the
+figures and the report.
+
+=============  ==============================================================================
+module         what it computes
+=============  ==============================================================================
+``plant``      :func:`simulate_plant` under :data:`TEST_M` / :data:`TEST_W`, initial states
+``baselines``  :class:`EKF`, :class:`PGain`, :class:`OpenLoop`
+``metrics``    RMSE, convergence time, divergences, bootstrap intervals,
+               :func:`evaluate_observers`
+``figures``    the paper's figures (PNG; imports matplotlib, so it is not loaded here)
+``report``     ``report.md`` of a run
+=============  ==============================================================================
+"""
+
+from .baselines import EKF, OpenLoop, PGain
+from .metrics import evaluate_observers, observer_metrics
+from .plant import TEST_M, TEST_W, NoiseSpec, draw_initial_states, simulate_plant
+
+__all__ = ["EKF", "NoiseSpec", "OpenLoop", "PGain", "TEST_M", "TEST_W", "draw_initial_states",
+           "evaluate_observers", "observer_metrics", "simulate_plant"]

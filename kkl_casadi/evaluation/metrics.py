@@ -1,0 +1,449 @@
+"""Monte-Carlo metrics of the standard evaluation protocol (DESIGN.md).
+
+* **RMSE** ``= sqrt(mean_{i, k: t_k in [15, 30]} |x̂_i(t_k) - x_i(t_k)|^2)`` over trajectories
+  ``i`` and steps ``k`` in the window, plus a seeded percentile-bootstrap interval obtained by
+  resampling whole trajectories.
+* **Convergence time** of a trajectory: the first ``t_k`` after which ``|x̂ - x| < 0.5`` holds at
+  every later sample (``inf`` if the error is not below 0.5 at the end); the metric is the
+  median over trajectories (``inf``, written ``null`` in JSON, when most never converge).
+* **Diverged**: number of trajectories with a non-finite ``x̂`` or ``|x̂| > 100`` at some sample.
+
+:func:`evaluate_observers` simulates the plant once per test and runs every observer on the same
+measurements; :func:`observed_contraction` measures how fast two latent trajectories of a KKL
+observer driven by the same ``y`` approach each other, against the certified rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, DataError
+from ..observer import torch_model
+from .plant import (
+    NoiseSpec,
+    PlantTrajectory,
+    draw_initial_states,
+    noise_seed,
+    simulate_plant,
+    stack_tests,
+)
+
+Tensor = torch.Tensor
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "DEFAULT_PROTOCOL",
+    "EvaluationResult",
+    "TestRun",
+    "bootstrap_rmse_ci",
+    "convergence_time_median",
+    "convergence_times",
+    "diverged_count",
+    "diverged_mask",
+    "error_norm",
+    "evaluate_observers",
+    "observed_contraction",
+    "observer_metrics",
+    "per_trajectory_mse",
+    "rmse",
+    "window_mask",
+]
+
+#: Defaults of the standard protocol.
+DEFAULT_PROTOCOL = {"dt": 0.01, "horizon": 30.0, "n_traj": 100, "t_window": (15.0, 30.0),
+                    "conv_threshold": 0.5, "div_bound": 100.0, "n_boot": 1000, "ci_level": 0.95}
+
+
+def _np(a: Any) -> np.ndarray:
+    if isinstance(a, torch.Tensor):
+        return a.detach().cpu().to(torch.float64).numpy()
+    return np.asarray(a, dtype=np.float64)
+
+
+def _check_pair(x: Any, xhat: Any, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    x, xhat, t = _np(x), _np(xhat), _np(t).reshape(-1)
+    if x.ndim != 3 or xhat.shape != x.shape:
+        raise DataError(f"x and xhat must both have shape (B, K+1, nx); got {x.shape} and "
+                        f"{xhat.shape}")
+    if t.shape[0] != x.shape[1]:
+        raise DataError(f"t has {t.shape[0]} samples but x has {x.shape[1]}")
+    if not np.all(np.isfinite(x)):
+        raise DataError("the true state x contains NaN or inf")
+    return x, xhat, t
+
+
+def error_norm(x: Any, xhat: Any) -> np.ndarray:
+    """``|x̂(t_k) - x(t_k)|`` (Euclidean), shape ``(B, K+1)``; NaN where x̂ is not finite."""
+    x, xhat = _np(x), _np(xhat)
+    if x.shape != xhat.shape:
+        raise DataError(f"x {x.shape} and xhat {xhat.shape} differ in shape")
+    with np.errstate(over="ignore", invalid="ignore"):
+        e = np.sqrt(np.sum((xhat - x) ** 2, axis=-1))
+    return np.where(np.isfinite(e), e, np.nan)
+
+
+def window_mask(t: Any, t_window: Sequence[float] = (15.0, 30.0)) -> np.ndarray:
+    """Boolean mask of the samples with ``t_window[0] <= t_k <= t_window[1]`` (1e-9 slack)."""
+    t = _np(t).reshape(-1)
+    lo, hi = (float(v) for v in t_window)
+    if not lo <= hi:
+        raise ConfigError(f"t_window must be (start, end) with start <= end, got {t_window}")
+    eps = 1e-9 * max(1.0, abs(hi))
+    m = (t >= lo - eps) & (t <= hi + eps)
+    if not m.any():
+        raise ConfigError(f"no sample falls in the RMSE window {tuple(t_window)} "
+                          f"(t spans [{t[0]:g}, {t[-1]:g}])")
+    return m
+
+
+def per_trajectory_mse(x: Any, xhat: Any, t: Any,
+                       t_window: Sequence[float] = (15.0, 30.0)) -> np.ndarray:
+    """Mean over the window of ``|x̂ - x|^2`` for each trajectory, shape ``(B,)``.
+
+    ``inf`` for a trajectory whose estimate is not finite in the window.
+    """
+    x, xhat, t = _check_pair(x, xhat, t)
+    m = window_mask(t, t_window)
+    with np.errstate(over="ignore", invalid="ignore"):
+        se = np.sum((xhat[:, m] - x[:, m]) ** 2, axis=-1)
+    se = np.where(np.isfinite(se), se, np.inf)
+    return se.mean(axis=1)
+
+
+def rmse(x: Any, xhat: Any, t: Any, t_window: Sequence[float] = (15.0, 30.0)) -> float:
+    """RMSE of DESIGN.md: ``sqrt(mean over trajectories and window samples of |x̂ - x|^2)``.
+
+    Every trajectory has the same samples in the window, so this is the square root of the
+    mean of :func:`per_trajectory_mse`.  ``inf`` if any estimate is not finite in the window.
+    """
+    return float(np.sqrt(np.mean(per_trajectory_mse(x, xhat, t, t_window))))
+
+
+def convergence_times(x: Any, xhat: Any, t: Any, threshold: float = 0.5) -> np.ndarray:
+    """First time after which ``|x̂ - x| < threshold`` stays true, per trajectory ``(B,)``.
+
+    ``t_j`` with ``j`` the smallest index such that ``|e(t_k)| < threshold`` for all ``k >= j``
+    (``t_0`` if the error is always below); ``inf`` if the error at the last sample is not
+    below the threshold (or not finite).
+    """
+    x, xhat, t = _check_pair(x, xhat, t)
+    if not (isinstance(threshold, (int, float)) and threshold > 0):
+        raise ConfigError(f"threshold must be a positive number, got {threshold!r}")
+    e = error_norm(x, xhat)
+    bad = ~(e < threshold)          # NaN counts as bad
+    K1 = bad.shape[1]
+    any_bad = bad.any(axis=1)
+    last_bad = K1 - 1 - np.argmax(bad[:, ::-1], axis=1)
+    out = np.zeros(bad.shape[0])
+    idx = last_bad + 1
+    conv = any_bad & (idx < K1)
+    out[conv] = t[idx[conv]]
+    out[any_bad & (idx >= K1)] = np.inf
+    return out
+
+
+def convergence_time_median(x: Any, xhat: Any, t: Any, threshold: float = 0.5) -> float:
+    """Median over trajectories of :func:`convergence_times` (``inf`` counts as largest)."""
+    return _quantile(convergence_times(x, xhat, t, threshold), 0.5)
+
+
+def diverged_mask(xhat: Any, bound: float = 100.0) -> np.ndarray:
+    """True for the trajectories with a non-finite ``x̂`` or ``|x̂(t_k)| > bound`` somewhere."""
+    xhat = _np(xhat)
+    if xhat.ndim != 3:
+        raise DataError(f"xhat must have shape (B, K+1, nx), got {xhat.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        nrm = np.sqrt(np.sum(xhat ** 2, axis=-1))
+    return (~np.isfinite(xhat).all(axis=(1, 2))) | (np.nan_to_num(nrm, nan=np.inf) > bound
+                                                    ).any(axis=1)
+
+
+def diverged_count(xhat: Any, bound: float = 100.0) -> int:
+    """Number of diverged trajectories (see :func:`diverged_mask`)."""
+    return int(diverged_mask(xhat, bound).sum())
+
+
+def bootstrap_rmse_ci(mse: Any, *, n_boot: int = 1000, level: float = 0.95,
+                      seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap interval of the RMSE, resampling whole trajectories.
+
+    For ``b = 1 .. n_boot``, draw ``B`` trajectory indices with replacement (seeded
+    :class:`numpy.random.Generator`), compute ``sqrt(mean(mse[idx]))``, and return the
+    ``(1 - level)/2`` and ``(1 + level)/2`` quantiles.
+
+    Parameters
+    ----------
+    mse : array ``(B,)`` from :func:`per_trajectory_mse`
+    n_boot : int, level : float in (0, 1), seed : int
+    """
+    mse = _np(mse).reshape(-1)
+    if mse.size == 0:
+        raise DataError("bootstrap needs at least one trajectory")
+    if not (0 < level < 1):
+        raise ConfigError(f"level must be in (0, 1), got {level!r}")
+    if isinstance(n_boot, bool) or not isinstance(n_boot, (int, np.integer)) or n_boot < 1:
+        raise ConfigError(f"n_boot must be a positive integer, got {n_boot!r}")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, mse.size, size=(int(n_boot), mse.size))
+    stats = np.sqrt(mse[idx].mean(axis=1))
+    return _quantile(stats, (1 - level) / 2), _quantile(stats, (1 + level) / 2)
+
+
+def _quantile(a: np.ndarray, q: float) -> float:
+    """Linear-interpolation quantile where ``inf`` entries count as the largest values.
+
+    An interpolation that touches an ``inf`` entry returns ``inf`` (numpy would give NaN).
+    """
+    a = np.sort(np.asarray(a, dtype=np.float64).reshape(-1))
+    pos = q * (a.size - 1)
+    lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+    if not np.isfinite(a[hi]):
+        return math.inf
+    return float(a[lo] + (pos - lo) * (a[hi] - a[lo]))
+
+
+def observer_metrics(x: Any, xhat: Any, t: Any, *, t_window: Sequence[float] = (15.0, 30.0),
+                     threshold: float = 0.5, div_bound: float = 100.0, n_boot: int = 1000,
+                     ci_level: float = 0.95, seed: int = 0) -> dict:
+    """All metrics of one observer on one Monte-Carlo set.
+
+    Returns
+    -------
+    dict with ``rmse``, ``rmse_ci`` ([lo, hi]), ``conv_time_median``, ``diverged`` (the
+    DESIGN.md fields) and ``rmse_finite`` (RMSE over the non-diverged trajectories, None if
+    none), ``conv_time_q25``/``conv_time_q75``, ``converged`` (count with finite convergence
+    time), ``n_traj``.
+    """
+    x, xhat, t = _check_pair(x, xhat, t)
+    mse = per_trajectory_mse(x, xhat, t, t_window)
+    ct = convergence_times(x, xhat, t, threshold)
+    div = diverged_mask(xhat, div_bound)
+    ok = ~div & np.isfinite(mse)
+    out = {
+        "rmse": float(np.sqrt(mse.mean())),
+        "conv_time_median": _quantile(ct, 0.5),
+        "diverged": int(div.sum()),
+        "rmse_ci": list(bootstrap_rmse_ci(mse, n_boot=n_boot, level=ci_level, seed=seed)),
+        "rmse_finite": float(np.sqrt(mse[ok].mean())) if ok.any() else None,
+        "conv_time_q25": _quantile(ct, 0.25),
+        "conv_time_q75": _quantile(ct, 0.75),
+        "converged": int(np.isfinite(ct).sum()),
+        "n_traj": int(x.shape[0]),
+    }
+    return out
+
+
+class TestRun(NamedTuple):
+    """The trajectories of one test: the plant and every observer's estimate."""
+
+    __test__ = False
+    plant: PlantTrajectory
+    estimates: dict
+    xhat0: Tensor
+
+
+class EvaluationResult(NamedTuple):
+    """``block``: the DESIGN.md ``evaluation`` block; ``runs``: ``{test name: TestRun}``."""
+
+    block: dict
+    runs: dict
+
+
+def evaluate_observers(system: Any, observers: Mapping[str, Any],
+                       test: NoiseSpec | str | Sequence[NoiseSpec | str] = ("M", "W"),
+                       n_traj: int = 100, seed: int = 0, dt: float = 0.01,
+                       horizon: float = 30.0, *, t_window: Sequence[float] = (15.0, 30.0),
+                       threshold: float = 0.5, div_bound: float = 100.0, n_boot: int = 1000,
+                       ci_level: float = 0.95, dtype: torch.dtype = torch.float64,
+                       device: str | torch.device | None = None, x0: Tensor | None = None,
+                       xhat0: Tensor | None = None, progress: bool = True,
+                       keep_trajectories: bool = True) -> EvaluationResult:
+    """Monte-Carlo evaluation of several observers on the same noisy plant data.
+
+    For each test (Test M / Test W, :mod:`kkl_casadi.simulate`): draw ``x0`` and ``x̂0``
+    (:func:`draw_initial_states` with ``seed``; the same for every test), simulate the plant
+    once (noise seed :func:`noise_seed` ``(seed, test)``), run every observer on the same
+    ``y`` from the same ``x̂0`` and compute :func:`observer_metrics`.
+
+    Parameters
+    ----------
+    system : SymbolicSystem
+    observers : mapping name -> :class:`~kkl_casadi.observers.Observer` (anything with
+        ``simulate(y, xhat0, dt)``)
+    test : a test, its name, or a sequence of them (default both ``"M"`` and ``"W"``)
+    n_traj, seed, dt, horizon : protocol parameters (DESIGN.md defaults)
+    t_window, threshold, div_bound : RMSE window, convergence threshold, divergence bound
+    n_boot, ci_level : bootstrap of the RMSE interval
+    dtype, device : where the simulation runs
+    x0, xhat0 : optional explicit initial states ``(B, nx)`` (override the draw)
+    progress : show a tqdm bar over (test, observer)
+    keep_trajectories : keep the estimates in ``runs`` (for figures)
+
+    Returns
+    -------
+    EvaluationResult ``(block, runs)``: ``block = {"protocol": {...}, "M": {name: metrics},
+    "W": {...}}``; ``runs = {"M": TestRun(plant, estimates, xhat0), ...}``.
+    """
+    from tqdm.auto import tqdm
+
+    tests = stack_tests(test)
+    if not isinstance(observers, Mapping) or not observers:
+        raise ConfigError("observers must be a non-empty mapping name -> Observer")
+    for name, obs in observers.items():
+        if not callable(getattr(obs, "simulate", None)):
+            raise ConfigError(f"observer {name!r} has no simulate(y, xhat0, dt) method")
+    if (x0 is None) != (xhat0 is None):
+        raise ConfigError("give both x0 and xhat0, or neither")
+    if x0 is None:
+        x0, xhat0 = draw_initial_states(system, n_traj, seed, dtype=dtype, device=device)
+    else:
+        for key, val in (("x0", x0), ("xhat0", xhat0)):
+            if not isinstance(val, torch.Tensor) or val.ndim != 2 or val.shape[1] != system.nx:
+                raise DataError(f"{key} must be a tensor (B, nx={system.nx})")
+        if x0.shape != xhat0.shape:
+            raise DataError(f"x0 {tuple(x0.shape)} and xhat0 {tuple(xhat0.shape)} differ")
+        x0 = x0.to(dtype=dtype, device=device)
+        xhat0 = xhat0.to(dtype=dtype, device=device)
+        n_traj = x0.shape[0]
+    model = torch_model(system)
+    block: dict = {"protocol": {
+        "dt": dt, "horizon": horizon, "n_traj": int(n_traj), "seed": seed,
+        "t_window": list(t_window), "conv_threshold": threshold, "div_bound": div_bound,
+        "bootstrap": {"n_boot": n_boot, "level": ci_level},
+        "integrator": "RK4, measurement held over each step (y_k on [t_k, t_{k+1}])",
+        "x0": "uniform in init_box, x̂0 independent uniform in init_box",
+        "tests": {s.name: s.to_dict() for s in tests}}}
+    runs: dict = {}
+    bar = tqdm(total=len(tests) * len(observers), desc="evaluate", disable=not progress,
+               leave=False)
+    try:
+        for spec in tests:
+            t0 = time.perf_counter()
+            plant = simulate_plant(system, x0, spec, dt=dt, horizon=horizon,
+                                   seed=noise_seed(seed, spec), model=model)
+            log.info("test %s: plant simulated (%d traj x %d steps) in %.2f s, %d left domain",
+                     spec.name, plant.n_traj, plant.n_steps, time.perf_counter() - t0,
+                     int(plant.left_domain.sum()))
+            res: dict = {}
+            estimates: dict = {}
+            for name, obs in observers.items():
+                bar.set_postfix_str(f"{spec.name}/{name}")
+                t1 = time.perf_counter()
+                xh = obs.simulate(plant.y, xhat0, dt)
+                secs = time.perf_counter() - t1
+                if not isinstance(xh, torch.Tensor) or tuple(xh.shape) != tuple(plant.x.shape):
+                    raise DataError(f"observer {name!r} returned shape "
+                                    f"{tuple(getattr(xh, 'shape', ()))}, expected "
+                                    f"{tuple(plant.x.shape)}")
+                m = observer_metrics(plant.x, xh, plant.t, t_window=t_window,
+                                     threshold=threshold, div_bound=div_bound, n_boot=n_boot,
+                                     ci_level=ci_level, seed=seed)
+                m["sim_seconds"] = secs
+                res[name] = m
+                if keep_trajectories:
+                    estimates[name] = xh.detach()
+                log.info("test %s %-15s rmse %.4f [%.4f, %.4f] conv %.2f s diverged %d "
+                         "(%.2f s)", spec.name, name, m["rmse"], *m["rmse_ci"],
+                         m["conv_time_median"], m["diverged"], secs)
+                bar.update(1)
+            res_plant = plant.summary()
+            block[spec.name] = res
+            block["protocol"].setdefault("left_domain", {})[spec.name] = res_plant["left_domain"]
+            runs[spec.name] = TestRun(plant=plant, estimates=estimates, xhat0=xhat0)
+    finally:
+        bar.close()
+    return EvaluationResult(block=block, runs=runs)
+
+
+def _certificate(observer: Any, certificate: Any):
+    if certificate is not None:
+        return certificate
+    for obj in (observer, getattr(observer, "phi", None)):
+        fn = getattr(obj, "certificate", None)
+        if callable(fn):
+            return fn()
+    rate = getattr(observer, "certified_rate", None)
+    return (None, rate) if rate is not None else (None, None)
+
+
+def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt: float, *,
+                         certificate: Any = None, t_skip: float = 0.0,
+                         floor: float = 1e-10) -> dict:
+    """Contraction of the latent dynamics observed along trajectories, vs the certified rate.
+
+    Two latent trajectories ``z_a, z_b`` driven by the same ``y``
+    (``observer.simulate_latent(y, z0, dt) -> (B, K+1, nz)``).  With the certificate
+    ``(P, rate)`` of eq:contraction_latent_dynamics (``P dφ/dz + dφ/dzᵀ P <= -2 rate P``), the
+    distance ``d(t) = |z_a - z_b|_P`` satisfies ``d(t) <= d(0) e^{-rate t}``.  The measured decay
+    rate of a trajectory is
+    ``-(log d(t_end) - log d(t_start)) / (t_end - t_start)`` (``t_end``: last sample before
+    ``d`` falls below ``floor * d(0)``).
+
+    Parameters
+    ----------
+    observer : has ``simulate_latent``; ``certificate()`` (on itself or ``.phi``) gives
+        ``(P, rate)`` unless ``certificate`` is passed
+    y : Tensor ``(B, K, ny)``; z0a, z0b : Tensor ``(B, nz)``
+    dt : float; t_skip : ignore ``t < t_skip`` for the fitted rate; floor : relative floor
+
+    Returns
+    -------
+    dict with ``certified_rate``, ``observed_rate_min`` / ``observed_rate_median`` (over
+    trajectories), ``bound_holds`` (``d(t_k) <= d(0) e^{-rate t_k}`` up to 1e-6 relative at
+    every sample, None without a rate), ``max_bound_ratio`` and ``d`` (numpy ``(B, K+1)``).
+    """
+    if not callable(getattr(observer, "simulate_latent", None)):
+        raise ConfigError(f"{observer!r} has no simulate_latent(y, z0, dt) method")
+    for key, val in (("z0a", z0a), ("z0b", z0b)):
+        if not isinstance(val, torch.Tensor) or val.ndim != 2:
+            raise DataError(f"{key} must be a tensor (B, nz)")
+    if z0a.shape != z0b.shape:
+        raise DataError(f"z0a {tuple(z0a.shape)} and z0b {tuple(z0b.shape)} differ")
+    if not isinstance(y, torch.Tensor) or y.ndim != 3 or y.shape[0] != z0a.shape[0]:
+        raise DataError("y must be a tensor (B, K, ny) with the batch size of z0a")
+    if not torch.isfinite(y).all():
+        raise DataError("y contains NaN or inf")
+    P, rate = _certificate(observer, certificate)
+    with torch.no_grad():
+        za = observer.simulate_latent(y, z0a, dt)
+        zb = observer.simulate_latent(y, z0b, dt)
+    dz = _np(za - zb)
+    if P is None:
+        d = np.sqrt(np.sum(dz ** 2, axis=-1))
+    else:
+        Pn = _np(P)
+        d = np.sqrt(np.maximum(np.einsum("bki,ij,bkj->bk", dz, Pn, dz), 0.0))
+    t = np.arange(d.shape[1]) * float(dt)
+    d0 = d[:, :1]
+    if np.any(d0 <= 0):
+        raise DataError("z0a and z0b must differ for every trajectory")
+    rel = d / d0
+    start = int(np.searchsorted(t, t_skip - 1e-12))
+    rates = []
+    for i in range(d.shape[0]):
+        above = np.nonzero(rel[i, start:] > floor)[0]
+        end = start + (above[-1] if above.size else 0)
+        if end <= start:
+            rates.append(np.inf)
+            continue
+        rates.append(-(np.log(d[i, end]) - np.log(d[i, start])) / (t[end] - t[start]))
+    rates = np.asarray(rates)
+    out = {"certified_rate": None if rate is None else float(rate),
+           "observed_rate_min": float(np.min(rates)),
+           "observed_rate_median": float(np.median(rates)),
+           "metric": "P" if P is not None else "euclidean", "d": d}
+    if rate is not None:
+        ratio = rel / np.exp(-float(rate) * t)[None, :]
+        out["max_bound_ratio"] = float(np.max(ratio))
+        out["bound_holds"] = bool(np.all(ratio <= 1.0 + 1e-6))
+    else:
+        out["max_bound_ratio"] = None
+        out["bound_holds"] = None
+    return out

@@ -1,0 +1,349 @@
+"""Noisy plant simulation for the standard evaluation protocol (DESIGN.md).
+
+The plant is the paper's eq:sys,
+
+.. math::
+
+    \\dot x = f(x) + w, \\qquad y = h(x) + v,
+
+sampled on the grid ``t_k = k dt``, ``k = 0 .. K``.  The drift is integrated with classical RK4
+(:func:`kkl_casadi.integrate.rk4_step`); the process noise ``w_k ~ N(0, sigma_w^2 I)`` is held
+constant over the step ``t_k -> t_{k+1}`` and added to the drift; the measurements are
+``y_k = h(x(t_k)) + v_k`` with ``v_k ~ N(0, sigma_v^2 I)`` i.i.d.  Everything is batched over
+trajectories in torch.  The noise is drawn from a seeded CPU :class:`torch.Generator` in float64
+and only then moved to the target device/dtype, so a seed gives the same noise on CPU and GPU and
+bit-identical trajectories on CPU.
+
+Two noise scenarios are predefined, :data:`TEST_M` (measurement noise, sigma_v = 0.5) and
+:data:`TEST_W` (process noise, sigma_w = 0.25).  Trajectories that leave the system's domain are
+*flagged* (:attr:`PlantTrajectory.left_domain`), never dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import zlib
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, DataError, SystemDefinitionError
+from ..integrate import rk4_step
+from ..observer import torch_model
+
+Tensor = torch.Tensor
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "TESTS",
+    "TEST_M",
+    "TEST_W",
+    "NoiseSpec",
+    "PlantTrajectory",
+    "TestSpec",
+    "draw_initial_states",
+    "get_test",
+    "n_steps_for",
+    "noise_seed",
+    "simulate_plant",
+    "time_grid",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseSpec:
+    """A noise scenario of the evaluation protocol.
+
+    Parameters
+    ----------
+    name : str
+        Short name used as key in ``metrics.json`` (``"M"``, ``"W"``...).
+    sigma_v : float
+        Standard deviation of the measurement noise ``v_k ~ N(0, sigma_v^2 I)`` (eq:sys_y).
+    sigma_w : float
+        Standard deviation of the process noise ``w_k ~ N(0, sigma_w^2 I)``, held over each
+        step and added to the drift (eq:sys_x).
+    description : str
+        Human-readable description (goes into the ``protocol`` block).
+    """
+
+    __test__ = False  # not a pytest test class, despite the TestSpec alias
+
+    name: str
+    sigma_v: float = 0.0
+    sigma_w: float = 0.0
+    description: str = ""
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError(f"NoiseSpec.name must be a non-empty string, got {self.name!r}")
+        for key in ("sigma_v", "sigma_w"):
+            val = getattr(self, key)
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not (
+                    math.isfinite(val) and val >= 0):
+                raise ConfigError(
+                    f"NoiseSpec.{key} must be a finite number >= 0, got {val!r}")
+
+    def to_dict(self) -> dict:
+        """JSON-able description ``{"name", "sigma_v", "sigma_w", "description"}``."""
+        return dataclasses.asdict(self)
+
+
+#: Alias: a test of the protocol *is* its noise specification.
+TestSpec = NoiseSpec
+
+#: Test M of DESIGN.md: measurement noise only, v_k ~ N(0, 0.5^2), w = 0.
+TEST_M = NoiseSpec("M", sigma_v=0.5, sigma_w=0.0,
+                   description="measurement noise: w = 0, v_k ~ N(0, 0.5^2) i.i.d.")
+#: Test W of DESIGN.md: process noise only, w_k ~ N(0, 0.25^2 I) held per step, v = 0.
+TEST_W = NoiseSpec("W", sigma_v=0.0, sigma_w=0.25,
+                   description="process noise: v = 0, w_k ~ N(0, 0.25^2 I) held over each step")
+#: The predefined tests by name.
+TESTS = {"M": TEST_M, "W": TEST_W}
+
+
+def get_test(test: NoiseSpec | str) -> NoiseSpec:
+    """Return the :class:`NoiseSpec` for ``test`` (a spec, or the name ``"M"`` / ``"W"``)."""
+    if isinstance(test, NoiseSpec):
+        return test
+    if isinstance(test, str) and test.upper() in TESTS:
+        return TESTS[test.upper()]
+    raise ConfigError(f"unknown test {test!r}: use 'M', 'W' or a NoiseSpec(...)")
+
+
+def _box(system: Any, attr: str) -> tuple[np.ndarray, np.ndarray]:
+    box = getattr(system, attr, None)
+    if box is None and attr == "init_box":
+        lo, hi = _box(system, "domain")
+        c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        return c - 0.8 * r, c + 0.8 * r
+    if box is None:
+        raise SystemDefinitionError(f"system {getattr(system, 'name', system)!r} has no {attr}")
+    lo = np.asarray(box[0], dtype=np.float64).reshape(-1)
+    hi = np.asarray(box[1], dtype=np.float64).reshape(-1)
+    if lo.shape != hi.shape or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)) \
+            or not np.all(hi > lo):
+        raise SystemDefinitionError(f"{attr} {box!r} is not a finite box with lower < upper")
+    return lo, hi
+
+
+def _check_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def noise_seed(seed: int, test: NoiseSpec | str) -> int:
+    """Seed of the noise stream of ``test`` derived from the run seed (stable across runs)."""
+    name = get_test(test).name
+    ss = np.random.SeedSequence([_check_seed(seed), zlib.crc32(name.encode())])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+def draw_initial_states(system: Any, n: int, seed: int, *, dtype: torch.dtype = torch.float64,
+                        device: str | torch.device | None = None) -> tuple[Tensor, Tensor]:
+    """Draw true initial states and observer guesses, independent and uniform in the init box.
+
+    ``x0, xhat0 ~ U(init_box)`` independently (DESIGN.md protocol; the init box is
+    ``system.init_box``, or the domain shrunk by 0.8 about its centre when the system has none).
+
+    Parameters
+    ----------
+    system : SymbolicSystem
+    n : int
+        Number of trajectories.
+    seed : int
+        Seed of a CPU :class:`torch.Generator`; same seed -> same numbers.
+    dtype, device : torch dtype and device of the result (drawn in float64 on CPU first).
+
+    Returns
+    -------
+    x0, xhat0 : Tensor ``(n, nx)``
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigError(f"n (number of trajectories) must be a positive integer, got {n!r}")
+    lo, hi = _box(system, "init_box")
+    gen = torch.Generator().manual_seed(_check_seed(seed))
+    lo_t, hi_t = torch.from_numpy(lo), torch.from_numpy(hi)
+    u = torch.rand((2, int(n), lo.size), generator=gen, dtype=torch.float64)
+    pts = lo_t + (hi_t - lo_t) * u
+    pts = pts.to(dtype=dtype, device=device)
+    return pts[0], pts[1]
+
+
+def n_steps_for(dt: float, horizon: float) -> int:
+    """Number of steps K with ``K dt = horizon`` (``horizon`` must be a multiple of ``dt``)."""
+    for key, val in (("dt", dt), ("horizon", horizon)):
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (
+                math.isfinite(val) and val > 0):
+            raise ConfigError(f"{key} must be a positive finite number, got {val!r}")
+    k = round(horizon / dt)
+    if k < 1 or abs(k * dt - horizon) > 1e-9 * max(1.0, horizon):
+        raise ConfigError(f"horizon={horizon} is not a whole number of steps dt={dt}")
+    return int(k)
+
+
+def time_grid(n_steps: int, dt: float, *, dtype=torch.float64, device=None) -> Tensor:
+    """``t_k = k dt`` for ``k = 0 .. n_steps`` (computed as products, no accumulated drift)."""
+    return torch.arange(n_steps + 1, dtype=torch.float64).mul(dt).to(dtype=dtype, device=device)
+
+
+@dataclasses.dataclass
+class PlantTrajectory:
+    """A batch of simulated plant trajectories.
+
+    Attributes
+    ----------
+    t : Tensor ``(K+1,)``, the times ``t_k = k dt``.
+    x : Tensor ``(B, K+1, nx)``, the true states ``x(t_0) ... x(t_K)``.
+    y : Tensor ``(B, K, ny)``, the measurements ``y_0 ... y_{K-1}`` (observer input: the step
+        ``t_k -> t_{k+1}`` uses ``y_k``).
+    y_clean : Tensor ``(B, K, ny)``, ``h(x(t_k))`` without noise.
+    w : Tensor ``(B, K, nx)``, the process noise held over each step.
+    v : Tensor ``(B, K, ny)``, the measurement noise.
+    left_domain : Tensor ``(B,)`` bool, True where ``x`` left ``system.domain`` (or became
+        non-finite) at some ``t_k``.
+    exit_time : Tensor ``(B,)``, first time outside the domain (``inf`` if never).
+    test : NoiseSpec, dt : float, seed : int or None.
+    """
+
+    t: Tensor
+    x: Tensor
+    y: Tensor
+    y_clean: Tensor
+    w: Tensor
+    v: Tensor
+    left_domain: Tensor
+    exit_time: Tensor
+    test: NoiseSpec
+    dt: float
+    seed: int | None = None
+
+    @property
+    def n_traj(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def n_steps(self) -> int:
+        return self.y.shape[1]
+
+    def summary(self) -> dict:
+        """JSON-able summary: number of trajectories and how many left the domain."""
+        return {"n_traj": self.n_traj, "n_steps": self.n_steps, "dt": self.dt,
+                "left_domain": int(self.left_domain.sum().item()), "test": self.test.name}
+
+
+def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: float = 0.01,
+                   horizon: float = 30.0, n_steps: int | None = None, seed: int = 0,
+                   generator: torch.Generator | None = None,
+                   model: Any = None) -> PlantTrajectory:
+    """Simulate eq:sys with held process noise and sampled noisy measurements.
+
+    RK4 on ``x' = f(x) + w_k`` over ``[t_k, t_{k+1}]`` with ``w_k`` held (zero-order hold), and
+    ``y_k = h(x(t_k)) + v_k``:
+
+    .. math::
+
+        x_{k+1} = \\mathrm{RK4}(f(\\cdot) + w_k, x_k, dt), \\quad
+        w_k \\sim N(0, \\sigma_w^2 I), \\quad y_k = h(x_k) + v_k, \\quad
+        v_k \\sim N(0, \\sigma_v^2 I).
+
+    Parameters
+    ----------
+    system : SymbolicSystem (or a torch model with ``f``, ``h``; then ``domain`` is optional)
+    x0 : Tensor ``(B, nx)``; its dtype/device are used throughout.
+    test : NoiseSpec or ``"M"`` / ``"W"``
+    dt, horizon : float
+        Step and horizon (``horizon`` a multiple of ``dt``); or give ``n_steps`` directly.
+    seed : int
+        Seed of the noise generator (ignored when ``generator`` is given). Standard normals for
+        ``w`` (``(B, K, nx)``) then ``v`` (``(B, K, ny)``) are always drawn in that order, so
+        the streams do not depend on the sigmas (common random numbers across tests).
+    generator : torch.Generator, optional (CPU)
+    model : the torch model to use instead of ``system.to_torch()`` (saves re-exporting).
+
+    Returns
+    -------
+    PlantTrajectory
+    """
+    test = get_test(test)
+    if n_steps is None:
+        n_steps = n_steps_for(dt, horizon)
+    else:
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) \
+                or n_steps < 1:
+            raise ConfigError(f"n_steps must be a positive integer, got {n_steps!r}")
+        n_steps_for(dt, dt)  # validates dt
+    n_steps = int(n_steps)
+    if not isinstance(x0, torch.Tensor):
+        raise DataError(f"x0 must be a torch.Tensor (B, nx), got {type(x0).__name__}")
+    nx = getattr(system, "nx", x0.shape[-1] if x0.ndim else None)
+    if x0.ndim != 2 or x0.shape[1] != nx:
+        raise DataError(f"x0 must have shape (B, nx={nx}), got {tuple(x0.shape)}")
+    if not torch.isfinite(x0).all():
+        raise DataError("x0 contains NaN or inf")
+    if not x0.is_floating_point():
+        raise DataError(f"x0 must be a floating-point tensor, got {x0.dtype}")
+    model = model if model is not None else torch_model(system)
+    f, h = model.f, model.h
+    B = x0.shape[0]
+    dtype, device = x0.dtype, x0.device
+
+    with torch.no_grad():
+        ny = h(x0[:1]).shape[-1]
+        if generator is None:
+            generator = torch.Generator().manual_seed(_check_seed(seed))
+        else:
+            seed = None
+        ew = torch.randn((B, n_steps, nx), generator=generator, dtype=torch.float64)
+        ev = torch.randn((B, n_steps, ny), generator=generator, dtype=torch.float64)
+        w = (test.sigma_w * ew).to(dtype=dtype, device=device)
+        v = (test.sigma_v * ev).to(dtype=dtype, device=device)
+
+        def drift(x, wk):
+            return f(x) + wk
+
+        xs = torch.empty((B, n_steps + 1, nx), dtype=dtype, device=device)
+        xs[:, 0] = x0
+        x = x0
+        for k in range(n_steps):
+            x = rk4_step(drift, x, w[:, k], dt)
+            xs[:, k + 1] = x
+        y_clean = h(xs[:, :-1])
+        y = y_clean + v
+        t = time_grid(n_steps, dt, dtype=dtype, device=device)
+
+        domain = getattr(system, "domain", None)
+        ok = torch.isfinite(xs).all(dim=-1)
+        if domain is not None:
+            lo, hi = _box(system, "domain")
+            lo_t = torch.as_tensor(lo, dtype=dtype, device=device)
+            hi_t = torch.as_tensor(hi, dtype=dtype, device=device)
+            ok = ok & ((xs >= lo_t) & (xs <= hi_t)).all(dim=-1)
+        bad = ~ok
+        left = bad.any(dim=1)
+        first = torch.argmax(bad.to(torch.int8), dim=1)
+        exit_time = torch.where(left, t[first], torch.full_like(t[first], math.inf))
+    n_left = int(left.sum().item())
+    if n_left:
+        log.warning("%s: %d of %d trajectories left the domain under test %s (flagged)",
+                    getattr(system, "name", "system"), n_left, B, test.name)
+    return PlantTrajectory(t=t, x=xs, y=y, y_clean=y_clean, w=w, v=v, left_domain=left,
+                           exit_time=exit_time, test=test, dt=float(dt), seed=seed)
+
+
+def stack_tests(tests: Sequence[NoiseSpec | str] | NoiseSpec | str) -> list[NoiseSpec]:
+    """Normalise one test or a sequence of tests to a list of :class:`NoiseSpec`."""
+    if isinstance(tests, (str, NoiseSpec)):
+        return [get_test(tests)]
+    out = [get_test(t) for t in tests]
+    names = [t.name for t in out]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"duplicate test names in {names}")
+    if not out:
+        raise ConfigError("no test given")
+    return out

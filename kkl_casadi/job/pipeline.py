@@ -1,0 +1,290 @@
+"""The main job: stage 1 → stage 2 (+ baselines) → evaluation → metrics, figures, report.
+
+``run(system, preset=..., R=..., seed=..., out=...)`` is what ``kkl-casadi run`` calls;
+``evaluate(out)`` re-runs only the evaluation from the saved models.  Every stage checkpoints
+into ``out`` and resumes from it; every file is written atomically.
+
+Layout of ``out``::
+
+    run.json                    what was asked (system spec, preset, Q, R, seed): used by evaluate
+    stage1/                     info_inv.pt, stage1.json            (main R)
+    stage2/                     observer_<variant>.pt, stage2_<variant>.json
+    compare_R/stage1, stage2    the kkl_opt observer trained with the other R (Figs 3–4)
+    metrics.json                DESIGN.md schema
+    report.md                   a short table
+    *.png                       figures
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..storage import atomic_write_json, atomic_write_text
+from ..errors import CheckpointError, ConfigError
+from ..systems import get_system
+from ..weights import check_weights
+
+log = logging.getLogger(__name__)
+
+VARIANTS = {"kkl_opt": "opt", "kkl_opt_latent": "opt_latent", "kkl_contract": "contract",
+            "kkl_heuristic": "heuristic"}
+#: evaluation budget per preset (the protocol's dt and horizon are fixed; only the number of
+#: Monte-Carlo trajectories changes for the smoke test)
+EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
+
+
+def _versions() -> dict:
+    import casadi
+    import control
+    import scipy
+    return {"kkl_casadi": __version__, "torch": torch.__version__, "casadi": casadi.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "control": control.__version__,
+            "python": platform.python_version()}
+
+
+def _out_dir(out, system_name: str, preset: str) -> Path:
+    out = Path(out) if out is not None else Path("runs") / f"{system_name}_{preset}"
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is a file; give a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _other_R(R: np.ndarray) -> np.ndarray:
+    """The weight the paper compares with (§6.3): R = 1 ↔ R = 10⁻²."""
+    return R * 1e-2 if np.allclose(R, np.eye(len(R))) else np.eye(len(R))
+
+
+def compare_name(R: np.ndarray, observer: str = "kkl_opt") -> str:
+    """Metrics key of ``observer`` (kkl_opt, or the pgain / ekf references) run with the
+    comparison weight R."""
+    return observer + "_R" + (f"{R[0, 0]:g}" if np.allclose(R, R[0, 0] * np.eye(len(R)))
+                              else "other")
+
+
+def _r_label(R: np.ndarray) -> str:
+    if np.allclose(R, R[0, 0] * np.eye(len(R))):
+        return f"R = {R[0, 0]:g}"
+    return "R = " + np.array2string(R, precision=3)
+
+
+def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants):
+    from ..riccati import train_info
+    from ..kkl import train_observer
+    info, s1 = train_info(system, Q, R, preset=preset, seed=seed, out=out / "stage1",
+                          device=device, progress=progress)
+    observers, s2 = {}, {}
+    for name in variants:
+        obs, m = train_observer(system, info, Q, R, variant=VARIANTS[name], preset=preset,
+                                seed=seed, out=out / "stage2", device=device,
+                                progress=progress)
+        observers[name], s2[name] = obs, m
+    return info, s1, observers, s2
+
+
+def _load_all(system, out: Path, variants):
+    from ..riccati import load_info_inv
+    from ..kkl import load_observer
+    info = load_info_inv(out / "stage1")
+    return info, {name: load_observer(out / "stage2" / f"observer_{VARIANTS[name]}.pt", system)
+                  for name in variants}
+
+
+def _baselines(system, info, Q, R):
+    from ..evaluation.baselines import EKF, OpenLoop, PGain
+    return {"pgain": PGain(system, info, R), "ekf": EKF(system, Q, R),
+            "open_loop": OpenLoop(system)}
+
+
+def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int = 0,
+        out=None, device: str = "cpu", progress: bool = True, compare_R: bool = True,
+        spec: str | None = None) -> dict:
+    """The whole pipeline for one system; returns the metrics dict written to metrics.json.
+
+    Parameters
+    ----------
+    system : str or SymbolicSystem
+        Catalogue name (``vdp``, ``duffing``, ...) or ``package.module:function``.
+    preset : {"smoke", "quick", "paper"}
+    R, Q : scalar or matrix
+        Measurement / process weights (default Q = I, R = 1).
+    seed : int
+    out : path-like, default ``runs/<system>_<preset>``
+    device : {"cpu", "cuda"}
+    compare_R : bool
+        Also train ``kkl_opt`` with the other weight (R = 1 ↔ 10⁻²) for Figs 3–4.
+    """
+    if preset not in EVAL:
+        raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(EVAL)}")
+    if device not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked but no CUDA device is available")
+    spec = spec if spec is not None else (system if isinstance(system, str) else None)
+    system = get_system(system)
+    Qm, Rm = check_weights(1.0 if Q is None else Q, R, system.nx, system.ny)
+    out = _out_dir(out, system.name, preset)
+    atomic_write_json(out / "run.json", {"system": spec, "system_name": system.name,
+                                         "fingerprint": system.fingerprint, "preset": preset,
+                                         "seed": seed, "Q": Qm, "R": Rm,
+                                         "compare_R": compare_R})
+    t0 = time.perf_counter()
+    log.info("run %s preset=%s seed=%d -> %s", system.name, preset, seed, out)
+    info, s1, kkl, s2 = _train_all(system, Qm, Rm, preset, seed, out, device, progress,
+                                   list(VARIANTS))
+    extra = {}
+    if compare_R:
+        R2 = _other_R(Rm)
+        info2, _, kkl2, _ = _train_all(system, Qm, R2, preset, seed, out / "compare_R",
+                                       device, progress, ["kkl_opt"])
+        extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
+    metrics = _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out,
+                        device, progress)
+    metrics["total_seconds"] = time.perf_counter() - t0
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) -> dict:
+    """Re-run only the evaluation from the models saved by :func:`run` in ``out``."""
+    out = Path(out)
+    if not (out / "run.json").is_file():
+        raise CheckpointError(f"{out} holds no run.json: run `kkl-casadi run` first")
+    cfg = json.loads((out / "run.json").read_text())
+    spec = cfg["system"]
+    if system is None:
+        if spec is None:
+            raise ConfigError("the run was made from a SymbolicSystem object; pass system=")
+        system = get_system(spec)
+    if system.fingerprint != cfg["fingerprint"]:
+        raise CheckpointError(f"{out} was trained for another model of {system.name} "
+                              "(fingerprint mismatch)")
+    Qm, Rm = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
+    info, kkl = _load_all(system, out, list(VARIANTS))
+    s1 = json.loads((out / "stage1" / "stage1.json").read_text())
+    s2 = {n: json.loads((out / "stage2" / f"stage2_{v}.json").read_text())
+          for n, v in VARIANTS.items()}
+    extra = {}
+    if cfg.get("compare_R") and (out / "compare_R").is_dir():
+        R2 = _other_R(Rm)
+        info2, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"])
+        extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
+    metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
+                        extra, out, device, progress)
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
+              device, progress) -> dict:
+    from ..evaluation.figures import (figures_from_evaluation, pick_far_trajectory,
+                                      plot_weight_comparison)
+    from ..evaluation.metrics import evaluate_observers, observed_contraction
+    observers = dict(kkl)
+    observers.update(_baselines(system, info, Qm, Rm))
+    if extra:  # §6.3: the same observer trained with the other R, on the same data
+        observers[compare_name(extra["R"])] = extra["observer"]
+        # ... and the optimal-filter references with that R, to tell whether a lower R helps
+        # on Test W at all (a property of the protocol) or only our learned observer does not
+        refs = _baselines(system, extra["info"], Qm, extra["R"])
+        for name in ("pgain", "ekf"):
+            observers[compare_name(extra["R"], name)] = refs[name]
+    ev = evaluate_observers(system, observers, test=("M", "W"), seed=seed,
+                            device=device, progress=progress, **EVAL[preset])
+    figs = figures_from_evaluation(ev, out, system_name=system.name,
+                                   trajectory_observers=["kkl_opt", "ekf"])
+    block = dict(ev.block)
+    # contraction of the learned latent dynamics observed along trajectories
+    runM = ev.runs["M"]
+    block["contraction"] = _contraction(kkl["kkl_opt"], runM.plant.y, runM,
+                                        observed_contraction)
+    if extra:
+        figs.append(_weight_figure(system, Rm, extra, seed, out, plot_weight_comparison,
+                                   pick_far_trajectory, kkl["kkl_opt"], device))
+    stage2 = dict(s2["kkl_opt"])
+    stage2["variants"] = s2
+    metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
+               "Q": Qm, "R": Rm, "versions": _versions(), "stage1": s1, "stage2": stage2,
+               "evaluation": block, "figures": [p.name for p in figs]}
+    atomic_write_text(out / "report.md", _report(metrics))
+    return metrics
+
+
+def _contraction(obs, y, run, observed_contraction) -> dict:
+    """Two latent trajectories (z₀ = T̂(x̂₀) and z₀ = T̂(x₀)) driven by the same y."""
+    with torch.no_grad():
+        za = obs.model.T(run.xhat0.to(obs.dtype))
+        zb = obs.model.T(run.plant.x[:, 0].to(obs.dtype))
+    res = observed_contraction(obs, y, za, zb, run.plant.dt)
+    res.pop("d", None)
+    return res
+
+
+def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_far, obs_main,
+                   device):
+    """Figs 3–4: the kkl_opt observer trained with R and with the other R, under Test W."""
+    from ..evaluation.plant import draw_initial_states, simulate_plant
+    x0, xhat0 = draw_initial_states(system, 8, seed + 1)
+    plant = simulate_plant(system, x0, "W", seed=seed + 1)
+    y = plant.y
+    idx = pick_far(x0, xhat0, ~plant.left_domain)
+    panels = {}
+    for label, obs in [(_r_label(Rm), obs_main), (_r_label(extra["R"]), extra["observer"])]:
+        with torch.no_grad():
+            xh = obs.simulate(y, xhat0, plant.dt)
+        panels[label] = {"t": plant.t, "x": plant.x, "xhat": {"kkl_opt": xh}, "y": plant.y}
+    path = out / "weights_R_comparison_W.png"
+    return plot_weight_comparison(path, panels, index=idx,
+                                  title=f"{system.name}: kkl_opt trained with two R, Test W")
+
+
+def _fmt(v, nd=4):
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.{nd}g}"
+    return str(v)
+
+
+def _report(m: dict) -> str:
+    ev = m["evaluation"]
+    lines = [f"# kkl-casadi run: {m['system']} ({m['preset']} preset, seed {m['seed']})", "",
+             f"Q = {np.asarray(m['Q']).tolist()}, R = {np.asarray(m['R']).tolist()}", "",
+             "## Evaluation (standard protocol)", "",
+             "| observer | RMSE M | 95 % CI M | conv. time M (s) | diverged M | RMSE W | "
+             "diverged W |", "|---|---|---|---|---|---|---|"]
+    for name in ev["M"]:
+        M, W = ev["M"][name], ev["W"].get(name, {})
+        ci = M.get("rmse_ci")
+        ci = f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}]" if ci else "—"
+        lines.append(f"| {name} | {_fmt(M['rmse'])} | {ci} | {_fmt(M['conv_time_median'], 3)}"
+                     f" | {M['diverged']} | {_fmt(W.get('rmse'))} | {W.get('diverged', '—')} |")
+    s1, s2 = m["stage1"], m["stage2"]
+    lines += ["", "## Stage 1 (P̂⁻¹)", "",
+              f"- PDRE residual MSE: {_fmt(s1.get('pdre_residual_mse'))}",
+              f"- λ_min(P̂⁻¹) over the domain: {_fmt(s1.get('lambda_min_pinv'))}",
+              f"- equilibrium ARE relative error: {_fmt(s1.get('equilibrium_are_rel_err'))} "
+              f"{s1.get('equilibrium_note') or ''}", "",
+              "## Stage 2 (KKL observers)", "",
+              "| variant | l_pde | l_inv | l_opt | l_opt_rel | rate | train s |",
+              "|---|---|---|---|---|---|---|"]
+    for name, b in s2["variants"].items():
+        lines.append(f"| {name} | {_fmt(b.get('l_pde'))} | {_fmt(b.get('l_inv'))} | "
+                     f"{_fmt(b.get('l_opt'))} | {_fmt(b.get('l_opt_rel'))} | "
+                     f"{_fmt(b.get('contraction_rate'))} | {_fmt(b.get('train_seconds'), 3)} |")
+    c = ev.get("contraction") or {}
+    if c:
+        lines += ["", f"Observed latent contraction of kkl_opt: median rate "
+                      f"{_fmt(c.get('observed_rate_median'))} vs certified "
+                      f"{_fmt(c.get('certified_rate'))} (bound holds: {c.get('bound_holds')})"]
+    lines += ["", "Figures: " + ", ".join(m.get("figures", [])), ""]
+    return "\n".join(lines)

@@ -1,0 +1,288 @@
+"""Stage 2 training: :func:`train_observer` on ``ℓ_pde + ℓ_inv + ℓ_opt`` (eq:loss_L).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import logging
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from .. import storage as _io
+from ..errors import ConfigError, DataError
+from ..weights import check_weights, weight_matrix
+from .checkpoint import CKPT_KIND, _meta_for
+from .presets import _poles_arg
+from .losses import kkl_losses, sample_ball
+from .model import KKLModel, KKLObserver, _Cast, build_model
+from .presets import PRESETS, VARIANTS, _dtype
+
+log = logging.getLogger(__name__)
+Tensor = torch.Tensor
+
+
+def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    cfg = copy.deepcopy(PRESETS[preset])
+    for k, v in (config or {}).items():
+        if k not in cfg:
+            raise ConfigError(f"unknown stage-2 option {k!r}; known: {sorted(cfg)}")
+        cfg[k] = v
+    for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq"):
+        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < 1:
+            raise ConfigError(f"{k} must be a positive integer, got {cfg[k]!r}")
+    for k in ("lr", "radius", "rate", "eps"):
+        if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
+            raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
+    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup"):
+        if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
+            raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
+    if not isinstance(cfg["poles"], str):
+        p = np.asarray(cfg["poles"], dtype=complex).ravel()
+        cfg["poles"] = [[float(a.real), float(a.imag)] for a in p]
+    return cfg
+
+
+def _state_hash(mod: nn.Module) -> str:
+    hsh = hashlib.sha256()
+    for k, v in sorted(mod.state_dict().items()):
+        hsh.update(k.encode())
+        hsh.update(v.detach().cpu().to(torch.float64).numpy().tobytes())
+    return hsh.hexdigest()[:16]
+
+
+def _uniform(n: int, domain, gen: torch.Generator, dtype) -> Tensor:
+    lo = torch.as_tensor(np.asarray(domain[0], float), dtype=torch.float64)
+    hi = torch.as_tensor(np.asarray(domain[1], float), dtype=torch.float64)
+    u = torch.rand(n, lo.numel(), generator=gen, dtype=torch.float64)
+    return (lo + (hi - lo) * u).to(dtype)
+
+
+class _Ctx:
+    """Everything the loss needs, bound once."""
+
+    def __init__(self, model: KKLModel, tsys, info_inv, R_inv: Tensor, l_opt, *,
+                 w_gain: float = 1.0, radius: float = 0.1):
+        self.model, self.tsys, self.info, self.R_inv, self.l_opt = model, tsys, info_inv, \
+            R_inv, l_opt
+        self.w_gain, self.radius = float(w_gain), float(radius)
+
+    def losses(self, x: Tensor, e: Tensor, *, l_opt, diagnostics: bool = False):
+        m = self.model
+        mats = m.phi.matrices()
+        apply, apply_jac, apply_jac_y = m.phi.apply, m.phi.apply_jac, m.phi.apply_jac_y
+        s = self.tsys
+        # φ̂ is differentiated once in the parameters here (∂φ̂/∂z in closed form), so the
+        # neuron loop runs without autograd (implicit-function gradient, see ren_apply)
+        return kkl_losses(m.T, m.tau, lambda z, y: apply(mats, z, y, implicit_grad=True),
+                          s.f, s.h, s.A, s.C, self.info, self.R_inv, x, e, l_opt=l_opt,
+                          with_diagnostics=diagnostics, w_gain=self.w_gain,
+                          y_radius=self.radius,
+                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True),
+                          phi_jac_y=lambda z, y: apply_jac_y(mats, z, y, implicit_grad=True))
+
+
+def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
+                    radius: float = 0.1, seed: int = 0, chunk: int = 2048) -> dict[str, float]:
+    """Validation metrics (DESIGN.md ``stage2`` block) of an observer on the points ``x``.
+
+    Returns ``l_pde``, ``l_inv``, ``l_opt`` (the variant's own form, or the paper's for the
+    variants trained without ℓ_opt), ``l_opt_paper``, ``l_opt_latent``, ``l_opt_rel`` =
+    mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|² / mean |Ψ̂_opt (x − x̂)|², ``l_gain`` (the gain term of
+    the latent ℓ_opt, unweighted), ``gain_rel`` = mean ‖∂τ̂/∂z ∂φ̂/∂y − P̂⁻¹CᵀR⁻¹‖_F² /
+    mean ‖P̂⁻¹CᵀR⁻¹‖_F² (the measurement-gain mismatch) and ``contraction_rate``.
+    """
+    sysm = observer.system
+    if sysm is None:
+        raise ConfigError("evaluate_losses needs observer.system")
+    tsys = sysm.to_torch()
+    d = observer.dtype
+    R_inv = torch.as_tensor(np.linalg.inv(weight_matrix(R, sysm.ny, "R", definite=True)), dtype=d)
+    w_gain = float(observer.meta.get("config", {}).get("w_gain", 0.0))  # older: no gain term
+    ctx = _Ctx(observer.model, tsys, _Cast(info_inv), R_inv, None, w_gain=w_gain,
+               radius=radius)
+    gen = torch.Generator().manual_seed(int(seed) + 7919)
+    e_all = sample_ball(x.shape[0], observer.nz, radius, gen).to(d)
+    sums: dict[str, float] = {}
+    n = 0
+    for i in range(0, x.shape[0], chunk):
+        xb = x[i:i + chunk].to(d)
+        with torch.enable_grad():  # torch.func needs autograd on; nothing is kept
+            out = ctx.losses(xb, e_all[i:i + chunk], l_opt=None, diagnostics=True)
+        for k, v in out.items():
+            sums[k] = sums.get(k, 0.0) + float(v.detach()) * xb.shape[0]
+        n += xb.shape[0]
+    res = {k: v / n for k, v in sums.items()}
+    variant_lopt = observer.meta.get("l_opt") or "paper"
+    metrics = {
+        "l_pde": res["l_pde"], "l_inv": res["l_inv"],
+        "l_opt": res["l_opt_latent"] if variant_lopt == "latent" else res["l_opt_paper"],
+        "l_opt_rel": res["opt_num"] / res["opt_den"] if res["opt_den"] > 0 else float("nan"),
+        "l_opt_paper": res["l_opt_paper"], "l_opt_latent": res["l_opt_latent"],
+        "l_gain": res["l_gain"],
+        "gain_rel": res["gain_num"] / res["gain_den"] if res["gain_den"] > 0 else float("nan"),
+        "contraction_rate": float(observer.certificate()[1]),
+    }
+    return metrics
+
+
+def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: str = "quick",
+                   seed: int = 0, out=None, device: str = "cpu", progress: bool = True,
+                   resume: bool = True, config: Mapping[str, Any] | None = None):
+    """Train a stage-2 KKL observer (eq:loss_L) with the frozen stage-1 ``P̂⁻¹``.
+
+    Parameters
+    ----------
+    system : SymbolicSystem
+    info_inv : nn.Module
+        ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``, frozen (its parameters are not trained).
+    Q, R : scalar, diagonal or matrix
+        Process / measurement weights (R enters Ψ̂_opt = P̂⁻¹CᵀR⁻¹C; both are recorded).
+    variant : {"opt", "opt_latent", "contract", "heuristic"}
+    preset : {"smoke", "quick", "paper"}
+    seed : int
+        Seeds the dataset, the initialisation and every minibatch / ball sample (the draw of
+        iteration k depends on (seed, k) only, so a resumed run reproduces an uninterrupted
+        one).
+    out : path-like, optional
+        Directory for ``observer_<variant>.pt`` (kind ``"kkl_observer"``, atomic, resumable)
+        and ``stage2_<variant>.json``.
+    device : str
+    progress : bool
+        tqdm progress bar.
+    resume : bool
+        Continue from (or return) an existing checkpoint with matching metadata.
+    config : mapping, optional
+        Overrides of the preset entries (e.g. ``{"nz": 4, "rate": 0.05, "iters": 500}``).
+
+    Returns
+    -------
+    observer : KKLObserver
+    metrics : dict
+        The DESIGN.md ``stage2`` block (``l_pde``, ``l_inv``, ``l_opt``, ``l_opt_rel``,
+        ``contraction_rate``, ``train_seconds``) on a validation set, plus ``l_opt_paper``,
+        ``l_opt_latent``, ``variant``, ``name``, ``iters``.
+    """
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown variant {variant!r}; choose from {sorted(VARIANTS)}")
+    if not isinstance(info_inv, nn.Module):
+        raise ConfigError("info_inv must be an nn.Module x (..., nx) -> P̂⁻¹ (..., nx, nx)")
+    cfg = _resolve_cfg(preset, config)
+    Qm, Rm = check_weights(Q, R, system.nx, system.ny)
+    spec = VARIANTS[variant]
+    dt = _dtype(cfg["dtype"])
+    dev = torch.device(device)
+    info = copy.deepcopy(info_inv).to(dev)
+    for p in info.parameters():
+        p.requires_grad_(False)
+    info.eval()
+    info_hash = _state_hash(info)
+    meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, info_hash)
+    tsys = system.to_torch()
+
+    # data (float64 draw, then cast: same points whatever the dtype)
+    gdata = torch.Generator().manual_seed(int(seed))
+    x_train = _uniform(cfg["n_train"], system.domain, gdata, dt).to(dev)
+    x_val = _uniform(cfg["n_val"], system.domain, gdata, dt).to(dev)
+    if not torch.isfinite(x_train).all():
+        raise DataError("non-finite training points; check the domain")
+    ginit = torch.Generator().manual_seed(int(seed) + 1)
+    cfg_b = dict(cfg, poles=_poles_arg(cfg["poles"]))
+    model = build_model(system.nx, system.ny, system.domain, cfg_b, spec["latent"], ginit,
+                        x_ref=x_train.cpu()).to(dev)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg["lr"])
+    start, elapsed, history = 0, 0.0, []
+
+    ckpt = json_path = None
+    if out is not None:
+        out = Path(out)
+        ckpt = out / f"observer_{variant}.pt"
+        json_path = out / f"stage2_{variant}.json"
+    expect = {k: meta[k] for k in ("fingerprint", "Q", "R", "variant", "preset", "seed",
+                                   "config", "info_inv_hash")}
+    if ckpt is not None and resume and ckpt.is_file():
+        m_old, st = _io.load_checkpoint(ckpt, CKPT_KIND, expect=expect, map_location=dev)
+        model.load_state_dict(st["model"])
+        start, elapsed = int(st["iteration"]), float(st["train_seconds"])
+        history = list(m_old.get("history", []))
+        if st.get("optimizer"):
+            opt.load_state_dict(st["optimizer"])
+        log.info("stage 2 %s: resuming from %s at iteration %d", variant, ckpt, start)
+
+    obs = KKLObserver(model, spec["name"], system=system, meta=meta)
+    R_inv = torch.as_tensor(np.linalg.inv(Rm), dtype=dt, device=dev)
+    ctx = _Ctx(model, tsys, _Cast(info), R_inv, spec["l_opt"], w_gain=cfg["w_gain"],
+               radius=cfg["radius"])
+    nz = obs.nz
+    iters = cfg["iters"]
+
+    def save(it: int, final: bool, secs: float):
+        if ckpt is None:
+            return
+        m = dict(meta, history=history, done=final)
+        state = {"model": model.state_dict(), "iteration": it, "train_seconds": secs,
+                 "optimizer": opt.state_dict()}
+        _io.save_checkpoint(ckpt, CKPT_KIND, m, state)
+
+    bar = None
+    if progress and start < iters:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=iters, initial=start, desc=f"stage2 {variant}", leave=False)
+    model.train()
+    t0 = time.perf_counter()
+    for it in range(start, iters):
+        g = torch.Generator().manual_seed(int(seed) * 1_000_003 + it)
+        idx = torch.randint(0, x_train.shape[0], (cfg["batch"],), generator=g)
+        xb = x_train[idx.to(dev)]
+        e = sample_ball(cfg["batch"], nz, cfg["radius"], g).to(dt).to(dev)
+        lr = cfg["lr"] * (cfg["lr_min_ratio"] + (1 - cfg["lr_min_ratio"])
+                          * 0.5 * (1 + math.cos(math.pi * it / iters)))
+        n_warm = int(cfg["warmup"] * iters)
+        if it < n_warm:
+            lr *= (it + 1) / n_warm
+        for grp in opt.param_groups:
+            grp["lr"] = lr
+        ls = ctx.losses(xb, e, l_opt=spec["l_opt"] if cfg["w_opt"] > 0 else None)
+        loss = cfg["w_pde"] * ls["l_pde"] + cfg["w_inv"] * ls["l_inv"]
+        if "l_opt" in ls:
+            loss = loss + cfg["w_opt"] * ls["l_opt"]
+        if not torch.isfinite(loss):
+            raise DataError(f"stage 2 {variant}: non-finite loss at iteration {it}; lower lr "
+                            "or check P̂⁻¹ / the system on the domain")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg["grad_clip"]:
+            torch.nn.utils.clip_grad_norm_(params, cfg["grad_clip"])
+        opt.step()
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.3e}")
+        done = it + 1
+        if done % cfg["val_every"] == 0 or done == iters:
+            vm = evaluate_losses(obs, info, Rm, x_val, radius=cfg["radius"], seed=seed)
+            history.append({"iteration": done, **{k: vm[k] for k in
+                                                  ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
+            log.info("stage 2 %s it %d: %s", variant, done, history[-1])
+        if ckpt is not None and (done % cfg["ckpt_every"] == 0 or done == iters):
+            save(done, False, elapsed + time.perf_counter() - t0)
+    if bar is not None:
+        bar.close()
+    elapsed = elapsed + (time.perf_counter() - t0 if start < iters else 0.0)
+    model.eval()
+    metrics = evaluate_losses(obs, info, Rm, x_val, radius=cfg["radius"], seed=seed)
+    metrics.update(train_seconds=elapsed, variant=variant, name=spec["name"], iters=iters,
+                   preset=preset)
+    if ckpt is not None:
+        save(iters, True, elapsed)
+        _io.atomic_write_json(json_path, metrics)
+    return obs, metrics

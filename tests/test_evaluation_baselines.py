@@ -1,0 +1,207 @@
+"""Baseline observers (kkl_casadi.observers): open loop, EKF, P̂⁻¹-gain observer."""
+
+import casadi as ca
+import control
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from kkl_casadi.errors import ConfigError, DataError
+from kkl_casadi.evaluation.baselines import EKF, OpenLoop, PGain
+from kkl_casadi.evaluation.plant import NoiseSpec, simulate_plant
+from kkl_casadi.systems import linear, van_der_pol
+
+A_LIN = np.array([[0.0, 1.0], [-2.0, -0.5]])
+C_LIN = np.array([[1.0, 0.0]])
+Q_LIN = np.diag([1.0, 0.5])
+R_LIN = np.array([[0.3]])
+
+
+@pytest.fixture(scope="module")
+def lin():
+    return linear(A_LIN, C_LIN, domain=([-5.0, -5.0], [5.0, 5.0]))
+
+
+@pytest.fixture(scope="module")
+def vdp():
+    return van_der_pol()
+
+
+def _rk4(fun, x, dt):
+    k1 = fun(x)
+    k2 = fun(x + dt / 2 * k1)
+    k3 = fun(x + dt / 2 * k2)
+    k4 = fun(x + dt * k3)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _numpy_ekf(f, h, A, C, Q, R, y, x0, dt):
+    """Hand-written continuous EKF, joint RK4 on the stacked (x, vec S)."""
+    n = x0.size
+    Ri = np.linalg.inv(R)
+
+    def rhs(z, yk):
+        x, S = z[:n], z[n:].reshape(n, n)
+        Ax, Cx = A(x), C(x)
+        dx = f(x) + S @ Cx.T @ Ri @ (yk - h(x))
+        dS = Ax @ S + S @ Ax.T + Q - S @ Cx.T @ Ri @ Cx @ S
+        return np.concatenate([dx, dS.ravel()])
+
+    z = np.concatenate([x0, np.eye(n).ravel()])
+    xs, Ss = [x0], [np.eye(n)]
+    for k in range(y.shape[0]):
+        z = _rk4(lambda zz: rhs(zz, y[k]), z, dt)
+        xs.append(z[:n])
+        Ss.append(z[n:].reshape(n, n))
+    return np.array(xs), np.array(Ss)
+
+
+def test_ekf_riccati_converges_to_are_and_kalman_gain(lin):
+    ekf = EKF(lin, Q_LIN, R_LIN)
+    y = torch.zeros(1, 2500, 1, dtype=torch.float64)
+    _, S = ekf.simulate_with_cov(y, torch.zeros(1, 2, dtype=torch.float64), 0.01)
+    S_are = scipy.linalg.solve_continuous_are(A_LIN.T, C_LIN.T, Q_LIN, R_LIN)
+    S_end = S[0, -1].numpy()
+    assert np.linalg.norm(S_end - S_are) / np.linalg.norm(S_are) < 1e-10
+    assert np.allclose(S_end, S_end.T, atol=0)
+    L, P, _ = control.lqe(A_LIN, np.eye(2), C_LIN, Q_LIN, R_LIN)
+    assert np.allclose(S_end @ C_LIN.T @ np.linalg.inv(R_LIN), L, rtol=1e-9, atol=1e-12)
+    assert np.allclose(P, S_are, rtol=1e-9)
+
+
+def test_ekf_on_linear_plant_equals_hand_written_kalman_filter(lin):
+    x0 = torch.tensor([[1.0, -1.0], [0.5, 2.0], [-2.0, 0.0]], dtype=torch.float64)
+    xh0 = torch.tensor([[-1.0, 1.0], [0.0, 0.0], [2.0, 2.0]], dtype=torch.float64)
+    plant = simulate_plant(lin, x0, NoiseSpec("MW", sigma_v=0.5, sigma_w=0.25), dt=0.01,
+                           n_steps=400, seed=5)
+    ekf = EKF(lin, Q_LIN, R_LIN)
+    xh, S = ekf.simulate_with_cov(plant.y, xh0, 0.01)
+    assert torch.equal(ekf.simulate(plant.y, xh0, 0.01), xh)
+    for i in range(3):
+        ref_x, ref_S = _numpy_ekf(lambda x: A_LIN @ x, lambda x: C_LIN @ x, lambda x: A_LIN,
+                                  lambda x: C_LIN, Q_LIN, R_LIN, plant.y[i].numpy(),
+                                  xh0[i].numpy(), 0.01)
+        assert np.max(np.abs(xh[i].numpy() - ref_x)) < 1e-10
+        assert np.max(np.abs(S[i].numpy() - ref_S)) < 1e-10
+    # the filter works: late error far below the initial one
+    assert (xh[:, -100:] - plant.x[:, -100:]).norm(dim=-1).mean() < 0.5
+
+
+def test_ekf_on_vdp_uses_the_casadi_jacobians(vdp):
+    x0 = torch.tensor([[1.0, 1.0], [-1.5, 2.0]], dtype=torch.float64)
+    xh0 = torch.tensor([[0.0, 0.0], [1.0, -2.0]], dtype=torch.float64)
+    plant = simulate_plant(vdp, x0, "M", dt=0.01, n_steps=150, seed=2)
+    ekf = EKF(vdp, 1.0, 1.0)
+    xh, S = ekf.simulate_with_cov(plant.y, xh0, 0.01)
+    xs = ca.SX.sym("x", 2)
+    fx = ca.vertcat(xs[1], (1 - xs[0] ** 2) * xs[1] - xs[0])
+    Af = ca.Function("A", [xs], [ca.jacobian(fx, xs)])
+    ff = ca.Function("f", [xs], [fx])
+    for i in range(2):
+        ref_x, ref_S = _numpy_ekf(lambda x: np.array(ff(x)).ravel(), lambda x: x[:1],
+                                  lambda x: np.array(Af(x)), lambda x: np.array([[1.0, 0.0]]),
+                                  np.eye(2), np.eye(1), plant.y[i].numpy(), xh0[i].numpy(),
+                                  0.01)
+        assert np.max(np.abs(xh[i].numpy() - ref_x)) < 1e-10
+        assert np.max(np.abs(S[i].numpy() - ref_S)) < 1e-10
+
+
+def test_open_loop_equals_noise_free_plant(vdp):
+    x0 = torch.tensor([[1.0, 1.0], [-1.5, 2.0]], dtype=torch.float64)
+    plant = simulate_plant(vdp, x0, NoiseSpec("q"), dt=0.01, n_steps=120)
+    xh = OpenLoop(vdp).simulate(plant.y, x0, 0.01)
+    assert torch.equal(xh, plant.x)
+
+
+def test_pgain_with_are_inverse_is_the_steady_state_kalman_filter(lin):
+    S_are = scipy.linalg.solve_continuous_are(A_LIN.T, C_LIN.T, Q_LIN, R_LIN)
+    S_t = torch.tensor(S_are)
+    pg = PGain(lin, lambda x: S_t.to(x.dtype).expand(*x.shape[:-1], 2, 2), R_LIN)
+    x0 = torch.tensor([[1.0, -1.0], [0.5, 2.0]], dtype=torch.float64)
+    xh0 = torch.tensor([[-1.0, 1.0], [0.0, 0.0]], dtype=torch.float64)
+    plant = simulate_plant(lin, x0, "M", dt=0.01, n_steps=300, seed=9)
+    xh = pg.simulate(plant.y, xh0, 0.01)
+    K = S_are @ C_LIN.T @ np.linalg.inv(R_LIN)
+    for i in range(2):
+        yk = plant.y[i].numpy()
+        x = xh0[i].numpy()
+        ref = [x]
+        for k in range(300):
+            x = _rk4(lambda z: A_LIN @ z + K @ (yk[k] - C_LIN @ z), x, 0.01)
+            ref.append(x)
+        assert np.max(np.abs(xh[i].numpy() - np.array(ref))) < 1e-12
+
+
+def test_pgain_state_dependent_gain_on_vdp(vdp):
+    def info_inv(x):  # SPD, state dependent
+        d = 1.0 + x[..., 0] ** 2
+        z = torch.zeros_like(d)
+        return torch.stack([torch.stack([d, 0.3 + z], -1), torch.stack([0.3 + z, 2.0 + z], -1)],
+                           -2)
+
+    x0 = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
+    xh0 = torch.tensor([[-1.0, 0.5]], dtype=torch.float64)
+    plant = simulate_plant(vdp, x0, "M", dt=0.01, n_steps=100, seed=4)
+    xh = PGain(vdp, info_inv, 0.5).simulate(plant.y, xh0, 0.01)[0].numpy()
+    yk = plant.y[0].numpy()
+
+    def rhs(x, y):
+        Pi = np.array([[1 + x[0] ** 2, 0.3], [0.3, 2.0]])
+        f = np.array([x[1], (1 - x[0] ** 2) * x[1] - x[0]])
+        return f + Pi @ np.array([1.0, 0.0]) * (y[0] - x[0]) / 0.5
+
+    x = xh0[0].numpy()
+    for k in range(100):
+        x = _rk4(lambda z: rhs(z, yk[k]), x, 0.01)
+        assert np.max(np.abs(xh[k + 1] - x)) < 1e-12
+
+
+def test_observers_are_causal(vdp):
+    """x̂(t_j) depends on y_0 ... y_{j-1} only (zero-order hold)."""
+    x0 = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
+    plant = simulate_plant(vdp, x0, "M", dt=0.01, n_steps=60, seed=1)
+    y2 = plant.y.clone()
+    y2[:, 30:] += 5.0
+    xh0 = torch.zeros(1, 2, dtype=torch.float64)
+    for obs in (EKF(vdp), PGain(vdp, lambda x: torch.eye(2, dtype=x.dtype).expand(
+            *x.shape[:-1], 2, 2))):
+        a, b = obs.simulate(plant.y, xh0, 0.01), obs.simulate(y2, xh0, 0.01)
+        assert torch.equal(a[:, :31], b[:, :31])
+        assert not torch.equal(a[:, 31], b[:, 31])
+
+
+def test_bad_input_gives_typed_errors(vdp):
+    ekf = EKF(vdp)
+    xh0 = torch.zeros(2, 2, dtype=torch.float64)
+    y = torch.zeros(2, 10, 1, dtype=torch.float64)
+    with pytest.raises(DataError):
+        ekf.simulate(torch.zeros(2, 10, 2, dtype=torch.float64), xh0, 0.01)   # ny mismatch
+    with pytest.raises(DataError):
+        ekf.simulate(torch.zeros(3, 10, 1, dtype=torch.float64), xh0, 0.01)   # batch mismatch
+    with pytest.raises(DataError):
+        ekf.simulate(y, torch.zeros(2, 3, dtype=torch.float64), 0.01)          # nx mismatch
+    with pytest.raises(DataError):
+        ekf.simulate(torch.zeros(2, 10, dtype=torch.float64), xh0, 0.01)       # 2-D y
+    bad = y.clone()
+    bad[1, 4, 0] = float("nan")
+    for obs in (ekf, OpenLoop(vdp), PGain(vdp, lambda x: torch.eye(2, dtype=x.dtype))):
+        with pytest.raises(DataError, match="NaN"):
+            obs.simulate(bad, xh0, 0.01)
+    with pytest.raises(DataError):
+        ekf.simulate(y, xh0, 0.0)
+    with pytest.raises(DataError):
+        ekf.simulate(y.float(), xh0, 0.01)                                      # dtype mismatch
+    with pytest.raises(ConfigError):
+        EKF(vdp, R=np.array([[0.0]]))                                          # R not PD
+    with pytest.raises(ConfigError):
+        EKF(vdp, Q=np.ones((3, 3)))                                            # wrong shape
+    with pytest.raises(ConfigError):
+        EKF(vdp, Q=np.array([[1.0, 2.0], [0.0, 1.0]]))                         # not symmetric
+    with pytest.raises(ConfigError):
+        EKF(vdp, Q=-1.0)
+    with pytest.raises(ConfigError):
+        PGain(vdp, "not callable")
+    with pytest.raises(ConfigError):
+        PGain(vdp, lambda x: torch.zeros(*x.shape[:-1], 3, 3, dtype=x.dtype)).simulate(
+            y, xh0, 0.01)

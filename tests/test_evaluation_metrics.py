@@ -1,0 +1,183 @@
+"""Monte-Carlo metrics (kkl_casadi.metrics)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from kkl_casadi.errors import ConfigError, DataError
+from kkl_casadi.evaluation.metrics import (bootstrap_rmse_ci, convergence_time_median,
+                                           convergence_times, diverged_count, evaluate_observers,
+                                           observed_contraction, observer_metrics,
+                                           per_trajectory_mse, rmse)
+from kkl_casadi.evaluation.baselines import EKF, Observer, OpenLoop
+from kkl_casadi.systems import van_der_pol
+
+
+def test_rmse_hand_computed():
+    t = np.arange(31.0)                      # t = 0 .. 30 s, window [15, 30] has 16 samples
+    x = np.zeros((2, 31, 2))
+    xh = np.zeros((2, 31, 2))
+    xh[0, :, :] = [3.0, 4.0]                  # |e|^2 = 25 everywhere
+    xh[1, :15] = 1e6                          # huge error, but only before t = 15
+    xh[1, 15:] = [0.0, 1.0]                   # |e|^2 = 1 in the window
+    assert per_trajectory_mse(x, xh, t).tolist() == [25.0, 1.0]
+    assert rmse(x, xh, t) == pytest.approx(math.sqrt(13.0), rel=1e-15)
+    # window boundaries are inclusive: t = 15 counts
+    xh2 = xh.copy()
+    xh2[1, 15] = [0.0, 5.0]                   # sample at exactly t = 15: |e|^2 = 25
+    assert per_trajectory_mse(x, xh2, t)[1] == pytest.approx((25.0 + 15 * 1.0) / 16, rel=1e-15)
+    assert rmse(x, xh, t, t_window=(0, 30)) == pytest.approx(
+        math.sqrt((25.0 + (15 * 2e12 + 16) / 31) / 2), rel=1e-12)
+    xh3 = xh.copy()
+    xh3[1, 20, 0] = np.nan
+    assert rmse(x, xh3, t) == math.inf
+
+
+def test_convergence_time_hand_computed():
+    t = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    e = np.array([[1.0, 0.4, 0.6, 0.3, 0.2],     # last excursion at t=2 -> converged at t=3
+                  [0.1, 0.2, 0.3, 0.4, 0.49],    # always below -> t_0 = 0
+                  [0.1, 0.1, 0.1, 0.1, 0.5],     # not below at the end (0.5 is not < 0.5)
+                  [9.0, np.nan, 0.1, 0.1, 0.1]])  # NaN counts as not converged
+    x = np.zeros((4, 5, 1))
+    xh = e[..., None]
+    ct = convergence_times(x, xh, t, 0.5)
+    assert ct.tolist() == [3.0, 0.0, math.inf, 2.0]
+    assert convergence_time_median(x, xh, t) == 2.5
+    assert convergence_time_median(x[:3], xh[:3], t) == 3.0
+    assert convergence_time_median(x[[0, 2]], xh[[0, 2]], t) == math.inf
+
+
+def test_diverged_count():
+    xh = np.zeros((4, 3, 2))
+    xh[1, 2] = [60.0, 80.0]              # |x̂| = 100: not diverged (strict)
+    xh[2, 1] = [60.0, 80.1]              # |x̂| > 100
+    xh[3, 0, 1] = np.inf
+    assert diverged_count(xh) == 2
+    m = observer_metrics(np.zeros_like(xh[..., :]), np.nan_to_num(xh, posinf=0.0),
+                         np.array([0.0, 1.0, 2.0]), t_window=(0, 2), n_boot=10)
+    assert m["diverged"] == 1
+
+
+def test_bootstrap_interval():
+    rng = np.random.default_rng(0)
+    mse = rng.lognormal(mean=-3.0, sigma=0.7, size=400)
+    lo, hi = bootstrap_rmse_ci(mse, n_boot=4000, seed=1)
+    assert (lo, hi) == bootstrap_rmse_ci(mse, n_boot=4000, seed=1)
+    assert lo < math.sqrt(mse.mean()) < hi
+    # delta method: sd(sqrt(mean)) = sd(mse) / (sqrt(B) 2 sqrt(mean))
+    se = mse.std() / math.sqrt(mse.size) / (2 * math.sqrt(mse.mean()))
+    assert (hi - lo) / (2 * 1.959964 * se) == pytest.approx(1.0, abs=0.12)
+    assert bootstrap_rmse_ci(np.full(10, 4.0), n_boot=50) == (2.0, 2.0)
+    with pytest.raises(ConfigError):
+        bootstrap_rmse_ci(mse, level=1.5)
+
+
+class _Recorder(Observer):
+    """Returns the truth-independent zero estimate and records what it was given."""
+
+    def __init__(self):
+        self.name = "recorder"
+        self.seen = []
+
+    def simulate(self, y, xhat0, dt):
+        self.seen.append(y.clone())
+        return torch.zeros(y.shape[0], y.shape[1] + 1, 2, dtype=y.dtype)
+
+
+def test_evaluate_observers_tiny():
+    vdp = van_der_pol()
+    rec = _Recorder()
+    obs = {"ekf": EKF(vdp), "open_loop": OpenLoop(vdp), "zero": rec}
+    kw = dict(n_traj=4, seed=3, dt=0.01, horizon=2.0, t_window=(1.0, 2.0), n_boot=50,
+              progress=False)
+    res = evaluate_observers(vdp, obs, ("M", "W"), **kw)
+    block, runs = res
+    assert set(block) == {"protocol", "M", "W"}
+    for k in ("M", "W"):
+        assert set(block[k]) == {"ekf", "open_loop", "zero"}
+        run = runs[k]
+        for name, m in block[k].items():
+            assert {"rmse", "conv_time_median", "diverged", "rmse_ci"} <= set(m)
+            xh = run.estimates[name]
+            assert m["rmse"] == rmse(run.plant.x, xh, run.plant.t, (1.0, 2.0))
+        # the zero estimate: RMSE = RMS of the true state over the window
+        xw = run.plant.x[:, 100:].numpy()
+        assert block[k]["zero"]["rmse"] == pytest.approx(
+            math.sqrt(np.mean(np.sum(xw ** 2, -1))), rel=1e-12)
+    # every observer saw the same y of each test
+    assert torch.equal(rec.seen[0], runs["M"].plant.y)
+    assert torch.equal(rec.seen[1], runs["W"].plant.y)
+    # same x0 and xhat0 in both tests, different noise
+    assert torch.equal(runs["M"].plant.x[:, 0], runs["W"].plant.x[:, 0])
+    assert torch.equal(runs["M"].xhat0, runs["W"].xhat0)
+    # reproducible
+    res2 = evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", **kw)
+    assert torch.equal(res2.runs["M"].estimates["ekf"], runs["M"].estimates["ekf"])
+    assert res2.block["M"]["ekf"]["rmse"] == block["M"]["ekf"]["rmse"]
+
+
+def test_evaluate_observers_bad_input():
+    vdp = van_der_pol()
+
+    class Wrong(Observer):
+        name = "wrong"
+
+        def simulate(self, y, xhat0, dt):
+            return torch.zeros(y.shape[0], y.shape[1], 2, dtype=y.dtype)  # one sample short
+
+    kw = dict(n_traj=2, horizon=0.5, t_window=(0.0, 0.5), progress=False, n_boot=10)
+    with pytest.raises(DataError):
+        evaluate_observers(vdp, {"wrong": Wrong()}, "M", **kw)
+    with pytest.raises(ConfigError):
+        evaluate_observers(vdp, {}, "M", **kw)
+    with pytest.raises(ConfigError):
+        evaluate_observers(vdp, {"x": object()}, "M", **kw)
+    with pytest.raises(ConfigError):
+        evaluate_observers(vdp, {"ekf": EKF(vdp)}, "Q", **kw)
+    with pytest.raises(ConfigError):
+        evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", n_traj=2, horizon=0.5,
+                           t_window=(15.0, 30.0), progress=False)
+    with pytest.raises(DataError):
+        rmse(np.zeros((2, 5, 2)), np.zeros((2, 4, 2)), np.arange(5.0))
+
+
+class _LinearLatent:
+    """ż = D z + b y: contracting with rate min(-eig D) in the Euclidean metric."""
+
+    def __init__(self, D):
+        self.D = torch.tensor(D, dtype=torch.float64)
+
+    def simulate_latent(self, y, z0, dt):
+        from kkl_casadi.integrate import rollout
+        return rollout(lambda z, yk: z @ self.D.T + yk, z0, y.expand(-1, -1, z0.shape[1]), dt)
+
+    def certificate(self):
+        return torch.eye(self.D.shape[0], dtype=torch.float64), 1.0
+
+
+def test_observed_contraction_linear_latent():
+    obs = _LinearLatent([[-1.0, 0.0], [0.0, -3.0]])
+    y = torch.randn(3, 400, 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    z0a = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
+    z0b = torch.zeros(3, 2, dtype=torch.float64)
+    out = observed_contraction(obs, y, z0a, z0b, 0.01)
+    assert out["certified_rate"] == 1.0
+    # first trajectory decays exactly like e^{-t}, second like e^{-3t} (RK4: rel err < 1e-8)
+    assert out["observed_rate_min"] == pytest.approx(1.0, rel=1e-8)
+    assert out["bound_holds"] is True
+    assert out["max_bound_ratio"] == pytest.approx(1.0, abs=1e-8)
+    d = out["d"]
+    assert d[1, 100] == pytest.approx(math.exp(-3.0), rel=1e-7)
+    ah = 0.03  # RK4 amplification of z' = -3 z over one step, exactly
+    g = 1 - ah + ah ** 2 / 2 - ah ** 3 / 6 + ah ** 4 / 24
+    assert d[1, 100] == pytest.approx(g ** 100, rel=1e-12)
+    # a claimed rate larger than the true one is caught
+    bad = observed_contraction(obs, y, z0a, z0b, 0.01, certificate=(None, 2.0))
+    assert bad["bound_holds"] is False
+    with pytest.raises(DataError):
+        observed_contraction(obs, y, z0a, z0a, 0.01)
+    with pytest.raises(ConfigError):
+        observed_contraction(object(), y, z0a, z0b, 0.01)

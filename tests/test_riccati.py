@@ -1,0 +1,404 @@
+"""Stage 1 (kkl_casadi.info): SPD network, inverse-PDRE residual, training, checkpoints."""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from torch import nn
+
+import kkl_casadi
+from kkl_casadi import systems
+from kkl_casadi.storage import save_checkpoint
+from kkl_casadi.errors import CheckpointError, ConfigError, DataError
+from kkl_casadi.riccati import equilibrium_info, exact_info_inv
+from kkl_casadi.riccati import (PRESETS, InfoInvNet, load_info_inv, pdre_residual, riccati_targets,
+                             train_info)
+
+VDP_DOMAIN = ([-2.5, -3.5], [2.5, 3.5])
+
+
+@pytest.mark.parametrize("nx", [1, 2, 3])
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 30.0])
+def test_spd_by_construction(nx, scale):
+    g = torch.Generator().manual_seed(nx)
+    dom = ([-1.0] * nx, [2.0] * nx)
+    net = InfoInvNet(nx, dom, hidden=(16, 16), eps=1e-3)
+    with torch.no_grad():
+        for p in net.parameters():  # extreme parameter values
+            p.copy_(scale * torch.randn(p.shape, generator=g, dtype=p.dtype))
+    x = 50 * torch.randn(500, nx, generator=g, dtype=torch.float64)  # also far outside
+    P = net(x)
+    assert P.shape == (500, nx, nx)
+    assert torch.equal(P, P.transpose(-1, -2))
+    lam = torch.linalg.eigvalsh(P)
+    # λ_min ≥ ε exactly; eigvalsh itself is accurate to ~ machine eps · λ_max
+    tol = 64 * torch.finfo(torch.float64).eps * lam[:, -1:]
+    assert torch.all(lam >= 1e-3 - tol)
+    assert torch.all(torch.isfinite(lam))
+
+
+def test_anchor_is_exact_for_any_parameters():
+    S = np.array([[2.0, 0.5], [0.5, 1.0]])
+    net = InfoInvNet(2, VDP_DOMAIN, hidden=(8,), ref=S, anchor=[0.3, -0.2])
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p))
+    P = net(torch.tensor([0.3, -0.2], dtype=torch.float64))
+    assert np.abs(P.detach().numpy() - S).max() < 1e-13
+    # a float32 round trip rounds the buffers; restore_buffers makes the anchor exact again
+    net.float().double()
+    rounded = net(torch.tensor([0.3, -0.2], dtype=torch.float64)).detach().numpy()
+    assert np.abs(rounded - S).max() > 1e-10
+    P = net.restore_buffers()(torch.tensor([0.3, -0.2], dtype=torch.float64))
+    assert np.abs(P.detach().numpy() - S).max() < 1e-13
+
+
+def test_lie_term_matches_finite_difference():
+    vdp = systems.van_der_pol()
+    st = vdp.to_torch()
+    net = InfoInvNet(2, vdp.domain, hidden=(16, 16))
+    x = torch.tensor([[0.3, -1.2], [2.0, 1.0], [-1.1, 0.4]], dtype=torch.float64)
+    fx = st.f(x)
+    _, lf = torch.func.jvp(net, (x,), (fx,))
+    h = 1e-5
+    fd = (net(x + h * fx) - net(x - h * fx)) / (2 * h)
+    assert (lf - fd).abs().max().item() < 1e-7
+    # the residual uses exactly this term: with Q, R fixed its L_f part is linear in the net
+    Pi = net(x)
+    A, C = st.A(x), st.C(x)
+    manual = -fd + Pi @ A.mT + A @ Pi - Pi @ C.mT @ C @ Pi + torch.eye(2, dtype=x.dtype)
+    assert (pdre_residual(net, st, x, np.eye(2), 1.0) - manual).abs().max() < 1e-7
+
+
+@pytest.mark.parametrize("anchor", [None, [0.3, -0.2]])
+def test_hand_written_tangent_equals_torch_func_jvp(anchor):
+    S = np.array([[2.0, 0.5], [0.5, 1.0]])
+    net = InfoInvNet(2, VDP_DOMAIN, hidden=(9, 7), ref=S, anchor=anchor)
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype))
+    x = 3 * torch.randn(40, 2, generator=g, dtype=torch.float64)
+    v = torch.randn(40, 2, generator=g, dtype=torch.float64)
+    P_ref, D_ref = torch.func.jvp(net, (x,), (v,))
+    P, D = net.jvp(x, v)
+    assert (P - P_ref).abs().max() <= 1e-13 * P_ref.abs().max()
+    assert (D - D_ref).abs().max() <= 1e-13 * D_ref.abs().max()
+    P1, D1 = net.jvp(x[3], v[3])  # unbatched
+    assert (D1 - D_ref[3]).abs().max() <= 1e-13 * D_ref.abs().max()
+
+
+class _ClosedForm(nn.Module):
+    """Π(x) = [[1 + x1², x1 x2], [x1 x2, 2 + x2²]]."""
+
+    def forward(self, x):
+        x1, x2 = x[..., 0], x[..., 1]
+        row0 = torch.stack([1 + x1 ** 2, x1 * x2], -1)
+        row1 = torch.stack([x1 * x2, 2 + x2 ** 2], -1)
+        return torch.stack([row0, row1], -2)
+
+
+def test_residual_of_closed_form_network():
+    vdp = systems.van_der_pol()
+    st = vdp.to_torch()
+    Q = np.array([[1.0, 0.2], [0.2, 0.5]])
+    R = 0.3
+    rng = np.random.default_rng(0)
+    xs = rng.uniform([-2.5, -3.5], [2.5, 3.5], size=(20, 2))
+    rho = pdre_residual(_ClosedForm(), st, torch.as_tensor(xs), Q, R).numpy()
+    for x, r in zip(xs, rho):
+        x1, x2 = x
+        f = np.array([x2, (1 - x1 ** 2) * x2 - x1])
+        dPi_dx1 = np.array([[2 * x1, x2], [x2, 0.0]])
+        dPi_dx2 = np.array([[0.0, x1], [x1, 2 * x2]])
+        LfPi = dPi_dx1 * f[0] + dPi_dx2 * f[1]
+        Pi = np.array([[1 + x1 ** 2, x1 * x2], [x1 * x2, 2 + x2 ** 2]])
+        A = np.array([[0.0, 1.0], [-2 * x1 * x2 - 1, 1 - x1 ** 2]])
+        C = np.array([[1.0, 0.0]])
+        exact = -LfPi + Pi @ A.T + A @ Pi - Pi @ C.T @ C @ Pi / R + Q
+        assert np.abs(r - exact).max() < 1e-10 * max(1.0, np.abs(exact).max())
+
+
+class _Const(nn.Module):
+    def __init__(self, S):
+        super().__init__()
+        self.register_buffer("S", torch.as_tensor(S))
+
+    def forward(self, x):
+        return self.S.expand(*x.shape[:-1], *self.S.shape) + 0 * x.sum(-1)[..., None, None]
+
+
+@pytest.mark.parametrize("nx", [2, 3])
+def test_residual_vanishes_for_linear_system_at_S(nx):
+    rng = np.random.default_rng(nx)
+    A = rng.normal(size=(nx, nx))
+    C = rng.normal(size=(1, nx))
+    Q, R = np.eye(nx) * 0.7, np.array([[0.4]])
+    S = scipy.linalg.solve_continuous_are(A.T, C.T, Q, R)
+    lin = systems.linear(A, C)
+    x = torch.as_tensor(rng.uniform(-1, 1, size=(50, nx)))
+    rho = pdre_residual(_Const(S), lin.to_torch(), x, Q, R)
+    assert rho.abs().max().item() < 1e-10 * max(1.0, np.abs(S).max())
+
+
+def test_residual_bad_inputs():
+    vdp = systems.van_der_pol()
+    net = InfoInvNet(2, vdp.domain, hidden=(4,))
+    with pytest.raises(DataError):
+        pdre_residual(net, vdp.to_torch(), torch.tensor([[np.nan, 0.0]], dtype=torch.float64),
+                      np.eye(2), 1.0)
+    with pytest.raises(DataError):
+        net(torch.zeros(3, 3, dtype=torch.float64))
+    with pytest.raises(ConfigError):
+        pdre_residual(net, vdp.to_torch(), torch.zeros(1, 2, dtype=torch.float64),
+                      np.eye(3), 1.0)
+
+
+def test_train_smoke_vdp_metrics_and_roundtrip(tmp_path):
+    vdp = systems.van_der_pol()
+    model, met = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+                            progress=False)
+    for key in ("pdre_residual_mse", "lambda_min_pinv", "equilibrium", "equilibrium_are_rel_err",
+                "train_seconds", "pdre_residual_rel", "equilibrium_note"):
+        assert key in met
+    assert met["equilibrium"] == [0.0, 0.0]
+    assert met["equilibrium_are_rel_err"] < 1e-12  # hard anchor at the ARE solution
+    assert met["lambda_min_pinv"] > 0
+    on_disk = json.loads((tmp_path / "stage1.json").read_text())
+    assert on_disk["pdre_residual_mse"] == pytest.approx(met["pdre_residual_mse"], rel=1e-12)
+    x = torch.as_tensor(np.random.default_rng(1).uniform(-2, 2, size=(30, 2)))
+    for path in (tmp_path, tmp_path / "info_inv.pt"):
+        loaded = load_info_inv(path)
+        assert torch.equal(loaded(x), model(x))
+    assert kkl_casadi.load_info_inv(tmp_path).meta["fingerprint"] == vdp.fingerprint
+    # recomputed metrics from the loaded model agree
+    from kkl_casadi.riccati import stage1_metrics
+    again = stage1_metrics(load_info_inv(tmp_path), vdp, np.eye(2), 1.0,
+                           grid=PRESETS["smoke"]["grid"], n_val=PRESETS["smoke"]["n_val"], seed=3)
+    assert again["lambda_min_pinv"] == pytest.approx(met["lambda_min_pinv"], rel=1e-12)
+
+
+def test_checkpoint_refusals(tmp_path):
+    vdp = systems.van_der_pol()
+    train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, progress=False)
+    with pytest.raises(CheckpointError):  # other Q
+        train_info(vdp, 2 * np.eye(2), 1.0, preset="smoke", out=tmp_path, progress=False)
+    with pytest.raises(CheckpointError):  # other R
+        train_info(vdp, np.eye(2), 0.01, preset="smoke", out=tmp_path, progress=False)
+    with pytest.raises(CheckpointError):  # other system
+        train_info(systems.van_der_pol(mu=2.0), np.eye(2), 1.0, preset="smoke", out=tmp_path,
+                   progress=False)
+    with pytest.raises(CheckpointError):
+        load_info_inv(tmp_path / "nothing_here")
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError):
+        load_info_inv(foreign)
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, "kkl_observer", {"x": 1}, {"model": {}})
+    with pytest.raises(CheckpointError):
+        load_info_inv(other)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_info_inv(garbage)
+    with pytest.raises(CheckpointError):
+        load_info_inv(tmp_path, expect={"fingerprint": "someone-else"})
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    vdp = systems.van_der_pol()
+    full, m_full = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
+    part, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                              progress=False, stop_after=2)
+    assert not m_part["completed"] and m_part["epochs_run"] == 2
+    res, m_res = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                            progress=False)
+    assert m_res["completed"] and m_res["epochs_run"] == PRESETS["smoke"]["epochs"]
+    x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
+    assert torch.equal(res(x), full(x))
+    assert m_res["pdre_residual_mse"] == m_full["pdre_residual_mse"]
+    # reloading the finished run adds no training time (it used to add the setup each time)
+    _, m_again = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                            progress=False)
+    assert m_again["train_seconds"] == m_res["train_seconds"]
+    # same seed -> same numbers; another seed -> other numbers
+    again, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
+    assert torch.equal(again(x), full(x))
+    other, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=6, progress=False)
+    assert not torch.equal(other(x), full(x))
+
+
+def test_duffing_equilibrium_reported_not_fitted():
+    duff = systems.reverse_duffing()
+    _, met = train_info(duff, np.eye(2), 1.0, preset="smoke", progress=False)
+    assert met["equilibrium"] == [0.0, 0.0]
+    assert met["equilibrium_are_rel_err"] is None
+    assert "not detectable" in met["equilibrium_note"]
+    rec = met["equilibria"][0]
+    assert rec["S"] is None and "near_box_0.05" in rec and len(rec["pinv_eigs_at_eq"]) == 2
+    # no P̂⁻¹ beats the ARE floor at the undetectable equilibrium (f = 0 there)
+    assert abs(rec["are_residual_floor"] - 0.5) < 1e-10
+    assert rec["residual_rel_at_eq"] >= rec["are_residual_floor"] - 1e-12
+
+
+def test_three_state_linear_and_matrix_weights():
+    A = np.array([[0.1, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, -2.0, 0.2]])
+    C = np.array([[1.0, 0.0, 0.0]])
+    lin = systems.linear(A, C)
+    Q = np.diag([1.0, 0.5, 0.2])
+    model, met = train_info(lin, Q, [[0.5]], preset="smoke", progress=False)
+    S = scipy.linalg.solve_continuous_are(A.T, C.T, Q, np.array([[0.5]]))
+    assert met["equilibrium_are_rel_err"] < 1e-12
+    assert np.allclose(met["equilibria"][0]["S"], S, rtol=1e-10, atol=1e-12)
+    assert model(torch.zeros(4, 3, dtype=torch.float64)).shape == (4, 3, 3)
+
+
+def test_bad_inputs():
+    vdp = systems.van_der_pol()
+    with pytest.raises(ConfigError):
+        train_info(vdp, np.eye(2), 0.0, preset="smoke", progress=False)      # R not PD
+    with pytest.raises(ConfigError):
+        train_info(vdp, -np.eye(2), 1.0, preset="smoke", progress=False)     # Q not PSD
+    with pytest.raises(ConfigError):
+        train_info(vdp, np.eye(3), 1.0, preset="smoke", progress=False)      # Q shape
+    with pytest.raises(ConfigError):
+        train_info(vdp, np.eye(2), 1.0, preset="nope", progress=False)
+    with pytest.raises(ConfigError):
+        train_info(vdp, np.eye(2), 1.0, preset="smoke", overrides={"epochs": 0},
+                   progress=False)
+    with pytest.raises(ConfigError):
+        train_info(vdp, np.eye(2), 1.0, preset="smoke", overrides={"lr_typo": 1},
+                   progress=False)
+    # a domain where f blows up: f = 1/x1 on a box containing x1 = 0
+    x = ca.SX.sym("x", 2)
+    blow = kkl_casadi.SymbolicSystem(x, ca.vertcat(1 / x[0], -x[1]), x[0],
+                                     domain=([-1, -1], [1, 1]), name="blowup")
+    with pytest.raises(DataError):
+        train_info(blow, np.eye(2), 1.0, preset="smoke", progress=False)
+    with pytest.raises(DataError):
+        InfoInvNet(2, ([0, 0], [0, 1]))  # empty box
+
+
+# ---- supervision from Riccati integration along characteristics
+A_FOCUS = np.array([[0.3, 1.0], [-1.0, 0.2]])      # unstable focus: characteristics leave 0
+A_SLOW = np.array([[-0.1, 1.0], [-1.0, -0.1]])     # slowly stable: characteristics enter
+
+
+def test_riccati_targets_linear_exact_from_equilibrium():
+    Q, R = np.eye(2), np.array([[0.3]])
+    C = np.array([[1.0, 0.0]])
+    S = scipy.linalg.solve_continuous_are(A_FOCUS.T, C.T, Q, R)
+    lin = systems.linear(A_FOCUS, C, domain=([-2, -2], [2, 2]))
+    x = torch.tensor([[0.3, 0.1], [-0.5, 0.4], [1.0, -1.2]], dtype=torch.float64)
+    out = riccati_targets(lin.to_torch(), x, Q, R, domain=lin.domain,
+                          equilibria=[(np.zeros(2), S)], T=40.0, dt=0.08)
+    assert out["from_eq"].all() and out["valid"].all()
+    assert (out["x"] - x).abs().max() < 1e-5  # the forward pass ends next to the sample
+    assert np.abs(out["Pi"].numpy() - S).max() < 1e-9 * np.abs(S).max()
+
+
+def test_riccati_targets_inflow_forgets_start():
+    Q, R = np.eye(2), np.array([[1.0]])
+    C = np.array([[1.0, 0.0]])
+    S = scipy.linalg.solve_continuous_are(A_SLOW.T, C.T, Q, R)
+    lin = systems.linear(A_SLOW, C, domain=([-2, -2], [2, 2]))
+    # deep inside: ≥ 20 s of history from the inflow boundary; at the boundary: none
+    x = torch.tensor([[0.1, 0.0], [0.0, -0.15], [1.99, 0.0]], dtype=torch.float64)
+    out = riccati_targets(lin.to_torch(), x, Q, R, domain=lin.domain, pi0=5 * np.eye(2),
+                          T=25.0, dt=0.1, tol=1e-3)
+    assert not out["from_eq"].any()
+    assert out["valid"].tolist() == [True, True, False]
+    err = np.abs(out["Pi"][:2].numpy() - S).max() / np.abs(S).max()
+    assert err < 1e-4 and out["spread"][2] > 0.1
+
+
+def test_riccati_targets_match_vdp_characteristics_oracle():
+    vdp = systems.van_der_pol()
+    Q, R = np.eye(2), 1.0
+    eq = equilibrium_info(vdp, [0.0, 0.0], Q, R)
+    x = torch.tensor([[0.3, 0.1], [-0.2, 0.4]], dtype=torch.float64)
+    out = riccati_targets(vdp.to_torch(), x, Q, R * np.eye(1), domain=vdp.domain,
+                          equilibria=[(eq.x, eq.S)], T=16.0, dt=0.04)
+    assert out["valid"].all() and out["from_eq"].all()
+    ex = exact_info_inv(vdp, out["x"].numpy(), Q, R)
+    rel = np.linalg.norm(out["Pi"].numpy() - ex, axis=(1, 2)) / np.linalg.norm(ex, axis=(1, 2))
+    assert rel.max() < 1e-6
+
+
+def test_riccati_targets_bad_input():
+    vdp = systems.van_der_pol()
+    with pytest.raises(DataError):
+        riccati_targets(vdp.to_torch(), torch.tensor([[np.inf, 0.0]], dtype=torch.float64),
+                        np.eye(2), np.eye(1), domain=vdp.domain)
+    with pytest.raises(ConfigError):
+        riccati_targets(vdp.to_torch(), torch.zeros(1, 2, dtype=torch.float64), np.eye(2),
+                        np.eye(1), domain=vdp.domain, T=-1.0)
+
+
+def test_training_uses_riccati_targets_and_validates_options():
+    vdp = systems.van_der_pol()
+    _, met = train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
+                        overrides={"epochs": 1})
+    tg = met["riccati_targets"]
+    assert tg["n"] == PRESETS["smoke"]["sup_n"] and 0 <= tg["from_eq"] <= tg["valid"] <= tg["n"]
+    assert tg["valid"] > 0
+    _, off = train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
+                        overrides={"epochs": 1, "sup_weight": 0.0, "res_norm": 0.0})
+    assert off["riccati_targets"]["n"] == 0
+    for bad in ({"sup_weight": -1.0}, {"res_norm": -0.5}, {"grow": 2.0}, {"sup_T": 0.0}):
+        with pytest.raises(ConfigError):
+            train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)
+
+
+def test_precomputed_terms_give_the_same_residual():
+    vdp = systems.van_der_pol()
+    st = vdp.to_torch()
+    net = InfoInvNet(2, VDP_DOMAIN, hidden=(8,))
+    x = torch.as_tensor(np.random.default_rng(4).uniform(-2, 2, size=(50, 2)))
+    R = np.array([[0.3]])
+    terms = kkl_casadi.riccati.pdre_terms(st, x, R)
+    assert torch.equal(pdre_residual(net, st, x, np.eye(2), R, terms=terms),
+                       pdre_residual(net, st, x, np.eye(2), R))
+    with pytest.raises(DataError):
+        kkl_casadi.riccati.pdre_terms(st, torch.full((2, 2), float("nan"), dtype=torch.float64), R)
+
+
+_LM = {"polish_method": "lm", "polish_iters": 6, "polish_chunk": 2, "lm_rows": 200,
+       "lm_sup_rows": 64}
+
+
+@pytest.mark.parametrize("dtype,method", [("float64", "lbfgs"), ("float32", "lbfgs"),
+                                          ("float64", "lm")])
+def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype, method):
+    # float32: Adam in float32, the polish in float64 (also across the resume)
+    vdp = systems.van_der_pol()
+    ov = dict(_LM) if method == "lm" else {}
+    adam, m_adam = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
+                              overrides=dict(ov, polish_iters=0), dtype=dtype)
+    full, m_full = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
+                              dtype=dtype, overrides=ov)
+    n = ov.get("polish_iters", PRESETS["smoke"]["polish_iters"])
+    assert m_adam["polish_evals"] == 0 and m_full["polish_evals"] == n
+    # the polish on the plain mean square of eq:P_residual: a real decrease, not "no worse"
+    assert m_full["pdre_residual_rel"] < (0.7 if method == "lbfgs" else 0.1) * \
+        m_adam["pdre_residual_rel"]
+    # stop inside the polish (4 Adam epochs + 1 chunk), then resume: bit-identical result
+    _, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+                           progress=False, stop_after=PRESETS["smoke"]["epochs"] + 1,
+                           dtype=dtype, overrides=ov)
+    assert not m_part["completed"] and 0 < m_part["polish_evals"] < n
+    res, m_res = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+                            progress=False, dtype=dtype, overrides=ov)
+    assert m_res["completed"] and m_res["polish_evals"] == n
+    x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
+    assert torch.equal(res(x), full(x))
+    assert m_res["pdre_residual_mse"] == m_full["pdre_residual_mse"]
+    for bad in ({"polish_iters": -1}, {"polish_n": 10 ** 7}, {"polish_chunk": 0},
+                {"polish_sup": -1.0}, {"polish_iters": 2.5}, {"polish_method": "newton"},
+                {"lm_rows": 0}, {"lm_mu": -1.0}):
+        with pytest.raises(ConfigError):
+            train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)

@@ -10,10 +10,15 @@ For ``x' = A x + w, y = C x + v`` with weights ``Q``, ``R`` (paper, Appendix A):
   :func:`kkl_error_covariance`: matched observers with nz > nx (oracle of stage 2);
 * :func:`simulate_error_covariances`: Monte-Carlo confirmation.
 
-Command line: ``python -m linear_check SYSTEM.json [--json]``.
+Command line: ``python -m linear_check SYSTEM.json [SYSTEM.json ...] [--json] [--seed N]``
+checks each file; exit status 0 iff every file met its expectation (every check passed,
+unless the file declares ``"expect": "fail"``), 1 if one did not, 2 if one could not be
+checked. Details of the output: :mod:`linear_check.__main__`; file keys:
+:mod:`linear_check.system_file`.
 """
 
-from .checks import Check, LinearCheckResult, check, linearize_and_check, load_system
+from .checks import (CHECK_NAMES, Check, LinearCheckResult, check, linearize_and_check,
+                     require_unique_sylvester)
 from .covariance import kkl_error_covariance, observer_error_covariance
 from .errors import (IllConditionedError, InconsistentObserverError,
                      InformationMatrixSingularError, LinearCheckError, NonFiniteError,
@@ -29,10 +34,12 @@ from .riccati import (FilterARE, filter_are_residual, info_are_residual,
                       solve_filter_are_scipy)
 from .sylvester import (heuristic_observer, heuristic_poles, intertwiner,
                         matched_square_observer, poles_to_real_matrix, random_well_conditioned,
-                        solve_kkl_sylvester, sylvester_residual)
+                        shared_eigenvalues, solve_kkl_sylvester, sylvester_residual)
+from .system_file import Outcome, SystemFile, load_system, read_system
 
 __all__ = [
-    "Check", "LinearCheckResult", "check", "linearize_and_check", "load_system",
+    "CHECK_NAMES", "Check", "LinearCheckResult", "check", "linearize_and_check",
+    "require_unique_sylvester", "Outcome", "SystemFile", "load_system", "read_system",
     "kkl_error_covariance", "observer_error_covariance",
     "LatentObserver", "left_inverse", "lifted_observer", "random_transversal",
     "transversal_basis", "transversal_injection", "transversal_leak",
@@ -40,8 +47,8 @@ __all__ = [
     "FilterARE", "filter_are_residual", "info_are_residual", "lyapunov_identity_residual",
     "solve_filter_are", "solve_filter_are_hamiltonian", "solve_filter_are_scipy",
     "heuristic_observer", "heuristic_poles", "intertwiner", "matched_square_observer",
-    "poles_to_real_matrix", "random_well_conditioned", "solve_kkl_sylvester",
-    "sylvester_residual",
+    "poles_to_real_matrix", "random_well_conditioned", "shared_eigenvalues",
+    "solve_kkl_sylvester", "sylvester_residual",
     "IllConditionedError", "InconsistentObserverError", "InformationMatrixSingularError",
     "LinearCheckError", "NonFiniteError", "NotControllableError", "NotDetectableError",
     "NotEquilibriumError", "NotHurwitzError", "NotPositiveDefiniteError",

@@ -30,9 +30,7 @@ check                           quantity (relative unless stated)
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,16 +40,27 @@ from scipy.optimize import linear_sum_assignment
 from . import _validate as V
 from .covariance import kkl_error_covariance, observer_error_covariance
 from .errors import (LinearCheckError, NotEquilibriumError, ShapeError,
-                     SystemFileError)
+                     SylvesterNotUniqueError)
 from .latent import (left_inverse, lifted_observer, transversal_injection, transversal_leak)
-from .riccati import (filter_are_residual, info_are_residual, lyapunov_identity_residual,
-                      solve_filter_are, solve_filter_are_hamiltonian, solve_filter_are_scipy)
-from .sylvester import (check_conditioning, controllable_injection, intertwiner,
-                        random_well_conditioned, solve_kkl_sylvester, spectral_separation,
-                        sylvester_residual)
+from .riccati import (PBH_RTOL, filter_are_residual, info_are_residual,
+                      lyapunov_identity_residual, solve_filter_are, solve_filter_are_hamiltonian,
+                      solve_filter_are_scipy)
+from .sylvester import (check_conditioning, controllable_injection, format_eigenvalues,
+                        intertwiner, random_well_conditioned, shared_eigenvalues,
+                        solve_kkl_sylvester, spectral_separation, sylvester_residual)
 
 #: default relative tolerance of residual checks (scaled by condition numbers, see `check`).
 RTOL = 1e-9
+
+#: names of the checks of :func:`check`, in report order (``kalman_optimality`` is left out
+#: when F is not Hurwitz).
+CHECK_NAMES = (
+    "filter_are_residual", "info_are_residual", "S_control_vs_scipy",
+    "S_control_vs_hamiltonian", "K_control_vs_scipy", "K_equals_Pinv_Ct_Rinv",
+    "closed_loop_hurwitz", "lyapunov_identity", "sylvester_residual", "T_recovered",
+    "T_control_vs_scipy", "left_inverse", "psi_equals_K_opt", "F_T_equals_T_A_KC",
+    "spectrum_F_contains_A_KC", "F_hurwitz", "covariance_equals_S", "kalman_optimality",
+)
 
 
 @dataclass
@@ -146,8 +155,9 @@ class LinearCheckResult:
         return [k for k, c in self.checks.items() if not c.passed]
 
     def to_dict(self) -> dict:
-        """JSON-able dict with the keys of DESIGN.md (S, P, K, T, F, G, checks, passed) and
-        extras (tau, Psi, Sigma, poles as [re, im] pairs, mode, diagnostics)."""
+        """JSON-able dict: the keys of the ``--json`` contract (S, P, K, T, F, G, checks as
+        ``{name: {value, tol, passed}}``, passed) and extras (tau, Psi, Sigma, poles as
+        [re, im] pairs, mode, diagnostics)."""
         def m(X):
             return np.asarray(X, dtype=float).tolist()
         return {
@@ -192,6 +202,71 @@ class LinearCheckResult:
         return "\n".join(lines)
 
 
+def _singular_T_advice(A: np.ndarray, C: np.ndarray) -> str:
+    """What to change when the T solved from a user's (F, G) is (nearly) singular."""
+    unseen = [v for v in np.linalg.eigvals(A) if _unobservable(A, C, v)]
+    if unseen:
+        return (f"A has the mode(s) {format_eigenvalues(unseen)} that y does not see, so every "
+                'T solving TA = FT + GC is singular; measure that mode (a row of "C" that sees '
+                'it) or leave it out of "A", "C", "Q"')
+    return ('choose another "G" (or "F"): a nearly uncontrollable (F, G) or eigenvalues of F '
+            "close to those of A make T nearly singular")
+
+
+def _unobservable(A: np.ndarray, C: np.ndarray, lam: complex) -> bool:
+    """PBH test: ``[A - lam I; C]`` loses rank, i.e. the mode ``lam`` of A is unseen by y."""
+    n = A.shape[0]
+    scale = max(1.0, np.linalg.norm(A, 2), np.linalg.norm(C, 2))
+    smin = np.linalg.svd(np.vstack([A - lam * np.eye(n), C]), compute_uv=False)[-1]
+    return bool(smin <= PBH_RTOL * scale)
+
+
+def require_unique_sylvester(F: np.ndarray, A: np.ndarray, C: np.ndarray, *,
+                             built: bool) -> None:
+    r"""Raise unless :math:`\sigma(F)\cap\sigma(A) = \emptyset`, with advice that fits who
+    chose F.
+
+    Parameters
+    ----------
+    F, A, C : ndarray
+        Latent dynamics and plant.
+    built : bool
+        ``True`` when :func:`check` built F itself (the matched observer, whose spectrum is
+        :math:`\sigma(A - K_{opt}C)` plus transversal poles already chosen away from
+        :math:`\sigma(A)`): the message then names the JSON keys that change the outcome.
+        ``False`` when the user gave F.
+
+    Raises
+    ------
+    SylvesterNotUniqueError
+        The spectra intersect (same criterion as :func:`solve_kkl_sylvester`).
+    """
+    shared = shared_eigenvalues(F, A)
+    if not shared.size:
+        return
+    lam = format_eigenvalues(shared)
+    spec_a = format_eigenvalues(np.linalg.eigvals(A))
+    if not built:
+        raise SylvesterNotUniqueError(
+            f'sigma(F) and sigma(A) intersect at {lam}: the Sylvester equation TA = FT + GC '
+            f'has no unique T for the given "F"; change "F" so that its eigenvalues avoid '
+            f"sigma(A) = {{{spec_a}}}")
+    unseen = [v for v in shared if _unobservable(A, C, v)]
+    if unseen:
+        raise SylvesterNotUniqueError(
+            f"sigma(A - K_opt C) and sigma(A) intersect at {lam}: A has the stable mode(s) "
+            f"{format_eigenvalues(unseen)} that y does not see, which no gain moves, so the "
+            "Sylvester equation TA = FT + GC of the optimal observer has no unique T (and any "
+            "F avoiding them gives a T that is not injective); measure that mode (a row of "
+            '"C" that sees it) or leave it out of "A", "C", "Q" (keep the observable part)')
+    raise SylvesterNotUniqueError(
+        f"sigma(A - K_opt C) and sigma(A) intersect at {lam}: the weights place an optimal "
+        "closed-loop pole on an eigenvalue of A, so the Sylvester equation TA = FT + GC of the "
+        'optimal observer has no unique T; change the shape of "Q" or "R" (not only their '
+        'scale), or check a heuristic observer instead by giving "F" (eigenvalues away from '
+        f'sigma(A) = {{{spec_a}}}) and "G"')
+
+
 def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None,
           seed: int = 0, rtol: float = RTOL) -> LinearCheckResult:
     r"""Solve the linear problem of Appendix A and verify every identity.
@@ -227,8 +302,12 @@ def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None
 
     Raises
     ------
+    SylvesterNotUniqueError
+        :math:`\sigma(F)\cap\sigma(A)\neq\emptyset`; the message says which input to
+        change (see :func:`require_unique_sylvester`).
     LinearCheckError
-        Any subclass, on bad input or an unsolvable problem (see :mod:`linear_check.errors`).
+        Any other subclass, on bad input or an unsolvable problem (see
+        :mod:`linear_check.errors`).
     """
     A, C, Q, R = V.plant(A, C, Q, R)
     nx, ny = A.shape[0], C.shape[0]
@@ -260,6 +339,7 @@ def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None
         obs = lifted_observer(A, C, K, T, tau)
         F, G, T, tau = obs.F, obs.G, obs.T, obs.tau
         mode = "matched"
+        require_unique_sylvester(F, A, C, built=True)
     else:
         F = V.square(F, "F")
         nzF = F.shape[0]
@@ -267,6 +347,7 @@ def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None
             raise ShapeError(f"F must be nz x nz with nz >= nx = {nx}, got {F.shape}")
         if T is not None:
             raise ShapeError("give T or F, not both: T is solved from (F, G)")
+        require_unique_sylvester(F, A, C, built=False)
         if G is None and spectrum_inclusion_error(Acl, F) <= 1e-8:
             T = intertwiner(F, Acl, seed=seed)
             G = T @ K
@@ -274,6 +355,7 @@ def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None
         else:
             G = controllable_injection(F, G, ny, seed=seed)
             T = solve_kkl_sylvester(F, G, A, C)
+            check_conditioning(T, advice=_singular_T_advice(A, C))
             mode = "heuristic"
         T = np.asarray(T, float)
         tau = left_inverse(T) if tau is None else V.as_matrix(tau, "tau", shape=(nx, nzF))
@@ -369,39 +451,3 @@ def linearize_and_check(system, x_eq, Q, R, *, f_tol: float = 1e-8, **kwargs
     res.diagnostics["x_eq"] = x_eq.tolist()
     res.diagnostics["f_norm"] = f_norm
     return res
-
-
-_KEYS = {"A", "C", "Q", "R", "T", "F", "G", "tau", "nz", "seed", "name", "description"}
-
-
-def load_system(path) -> dict:
-    """Read a SYSTEM.json (keys A, C, Q, R; optional T, F, G, tau, nz, seed, name,
-    description) into a dict of keyword arguments for :func:`check`.
-
-    Raises
-    ------
-    SystemFileError
-    """
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise SystemFileError(f"no such SYSTEM.json file: {path}") from exc
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SystemFileError(f"{path} is not readable JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise SystemFileError(f"{path} must hold a JSON object with keys A, C, Q, R")
-    missing = [k for k in ("A", "C", "Q", "R") if k not in data]
-    if missing:
-        raise SystemFileError(f"{path} lacks the key(s) {missing} (need A, C, Q, R)")
-    unknown = sorted(set(data) - _KEYS)
-    if unknown:
-        raise SystemFileError(f"{path} has unknown key(s) {unknown}; allowed: {sorted(_KEYS)}")
-    if "T" in data and "F" in data:
-        raise SystemFileError(f"{path}: give T or F, not both")
-    kw = {k: data[k] for k in ("A", "C", "Q", "R", "T", "F", "G", "tau") if k in data}
-    if "nz" in data:
-        kw["nz"] = int(data["nz"])
-    if "seed" in data:
-        kw["seed"] = int(data["seed"])
-    return kw

@@ -34,6 +34,28 @@ def spectral_separation(F: np.ndarray, A: np.ndarray) -> float:
     return float(np.min(np.abs(lf[:, None] - la[None, :]))) / scale
 
 
+def shared_eigenvalues(F: np.ndarray, A: np.ndarray, rtol: float = SEPARATION_RTOL
+                       ) -> np.ndarray:
+    """Eigenvalues of ``A`` within ``rtol * max(1, ||F||_2, ||A||_2)`` of an eigenvalue of ``F``.
+
+    Empty exactly when :func:`spectral_separation` ``(F, A) > rtol``, i.e. when the Sylvester
+    equation ``TA = FT + GC`` has a unique solution in the sense of :func:`solve_kkl_sylvester`.
+    """
+    lf, la = np.linalg.eigvals(F), np.linalg.eigvals(A)
+    scale = max(1.0, np.linalg.norm(F, 2), np.linalg.norm(A, 2))
+    d = np.min(np.abs(la[:, None] - lf[None, :]), axis=1)
+    return la[d <= rtol * scale]
+
+
+def format_eigenvalues(vals) -> str:
+    """``'-1, -2+3j, -2-3j'``: eigenvalues with 4 significant digits, real ones without ``j``."""
+    out = []
+    for v in np.atleast_1d(np.asarray(vals, dtype=complex)):
+        out.append(f"{v.real:.4g}" if abs(v.imag) <= 1e-12 * max(1.0, abs(v))
+                   else f"{v.real:.4g}{v.imag:+.4g}j")
+    return ", ".join(out)
+
+
 def _observer_shapes(F, G, A, C):
     A = V.square(A, "A")
     nx = A.shape[0]
@@ -61,15 +83,17 @@ def solve_kkl_sylvester(F, G, A, C, *, method: str = "control") -> np.ndarray:
     Raises
     ------
     SylvesterNotUniqueError
-        ``sigma(F)`` and ``sigma(A)`` intersect (relative separation <= 1e-10).
+        ``sigma(F)`` and ``sigma(A)`` intersect (relative separation <= 1e-10); the message
+        names the shared eigenvalues.
     """
     F, G, A, C = _observer_shapes(F, G, A, C)
-    sep = spectral_separation(F, A)
-    if sep <= SEPARATION_RTOL:
+    shared = shared_eigenvalues(F, A)
+    if shared.size:
         raise SylvesterNotUniqueError(
-            f"sigma(F) and sigma(A) intersect (relative separation {sep:.2e}): the Sylvester "
-            "equation TA = FT + GC has no unique solution. Move the poles of F away from the "
-            "eigenvalues of A")
+            f"sigma(F) and sigma(A) intersect at {format_eigenvalues(shared)}: the Sylvester "
+            "equation TA = FT + GC has no unique solution; pass an F whose eigenvalues avoid "
+            f"sigma(A) = {{{format_eigenvalues(np.linalg.eigvals(A))}}} "
+            "(heuristic_observer(..., avoid=A) picks such poles)")
     if method == "control":
         T = control.lyap(F, -A, G @ C)
     elif method == "scipy":
@@ -103,8 +127,19 @@ def random_well_conditioned(rows: int, cols: int | None = None, *, seed: int = 0
     return U[:, :k] @ np.diag(s) @ W[:, :k].T
 
 
-def check_conditioning(T: np.ndarray, name: str = "T", cond_max: float = COND_MAX) -> float:
+def check_conditioning(T: np.ndarray, name: str = "T", cond_max: float = COND_MAX, *,
+                       advice: str | None = None) -> float:
     """Return ``cond_2(T)`` (ratio of extreme singular values); raise beyond ``cond_max``.
+
+    Parameters
+    ----------
+    T : ndarray
+    name : str
+        Used in the message.
+    cond_max : float
+    advice : str, optional
+        What the caller should change, ending the message; default "choose a
+        better-conditioned ``name`` (or other latent poles)".
 
     Raises
     ------
@@ -113,10 +148,11 @@ def check_conditioning(T: np.ndarray, name: str = "T", cond_max: float = COND_MA
     s = np.linalg.svd(T, compute_uv=False)
     c = float(s[0] / s[-1]) if s[-1] > 0 else np.inf
     if not c <= cond_max:
+        if advice is None:
+            advice = f"choose a better-conditioned {name} (or other latent poles)"
         raise IllConditionedError(
             f"{name} is ill-conditioned (cond = {c:.3e} > {cond_max:.0e}); its inverse "
-            f"amplifies roundoff beyond use. Choose a better-conditioned {name} (or other "
-            "latent poles)")
+            f"amplifies roundoff beyond use: {advice}")
     return c
 
 
@@ -191,18 +227,83 @@ def controllability_rank(F: np.ndarray, G: np.ndarray) -> int:
     return worst
 
 
+#: relative distance (see :func:`heuristic_observer`) that default latent poles keep from the
+#: eigenvalues they must avoid.
+AVOID_RTOL = 1e-3
+#: factor applied to ``omega`` at each retry of :func:`heuristic_observer` with ``avoid``.
+AVOID_STEP = 1.25
+
+
+def _relative_distance(p: np.ndarray, a: np.ndarray) -> float:
+    """``min_ij |p_i - a_j| / max(|p_i|, |a_j|)`` for nonzero ``p_i`` (``inf`` if ``a`` is
+    empty)."""
+    if a.size == 0:
+        return np.inf
+    d = np.abs(p[:, None] - a[None, :])
+    return float(np.min(d / np.maximum(np.abs(p)[:, None], np.abs(a)[None, :])))
+
+
 def heuristic_observer(nz: int, ny: int, *, poles=None, kind: str = "bessel",
-                       omega: float = 1.0, G=None, seed: int = 0
+                       omega: float = 1.0, G=None, seed: int = 0, avoid=None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """A heuristic latent pair ``(F, G)``: F Hurwitz from ``poles`` (or :func:`heuristic_poles`),
     G given or seeded Gaussian, with ``(F, G)`` controllable.
+
+    Parameters
+    ----------
+    nz, ny : int
+        Latent and output dimensions.
+    poles : array_like, optional
+        Eigenvalues of F (conjugate pairs for complex ones). Default
+        ``heuristic_poles(nz, kind, omega)``.
+    kind : {'bessel', 'diagonal'}
+    omega : float
+        Scale of the default poles.
+    G : (nz, ny) array_like, optional
+        Output injection; default seeded Gaussian.
+    seed : int
+    avoid : array_like, optional
+        A square matrix (typically the plant's A) or a 1-D list of eigenvalues that the poles
+        of F must avoid, so that the Sylvester equation ``TA = FT + GC`` is uniquely solvable.
+        Default poles closer than ``AVOID_RTOL = 1e-3`` to one of them (``|p - a| <=
+        AVOID_RTOL * max(|p|, |a|)``) are rescaled: ``omega`` is multiplied by
+        ``AVOID_STEP = 1.25`` until none is (deterministic).
+
+    Returns
+    -------
+    F : (nz, nz) ndarray
+    G : (nz, ny) ndarray
 
     Raises
     ------
     NotControllableError
         The given G leaves a mode of F uncontrollable.
+    SylvesterNotUniqueError
+        Explicit ``poles`` come within ``AVOID_RTOL`` of an eigenvalue in ``avoid``.
     """
-    F = poles_to_real_matrix(heuristic_poles(nz, kind, omega) if poles is None else poles)
+    a = np.zeros(0, dtype=complex)
+    if avoid is not None:
+        arr = np.asarray(avoid, dtype=complex)
+        a = np.linalg.eigvals(arr) if arr.ndim == 2 else np.atleast_1d(arr).reshape(-1)
+    if poles is None:
+        p = heuristic_poles(nz, kind, omega)
+        # a pole p and an eigenvalue a are close for at most one scale of the geometric
+        # sequence (the window |s p - a| <= 1e-3 max(|s p|, |a|) is far narrower than a step
+        # of 1.25), so nz * len(a) rescalings always reach a free scale
+        for _ in range(nz * a.size):
+            if _relative_distance(p, a) > AVOID_RTOL:
+                break
+            omega *= AVOID_STEP
+            p = heuristic_poles(nz, kind, omega)
+        F = poles_to_real_matrix(p)
+    else:
+        F = poles_to_real_matrix(poles)
+        p = np.asarray(poles, dtype=complex).reshape(-1)
+        if _relative_distance(p, a) <= AVOID_RTOL:
+            raise SylvesterNotUniqueError(
+                f"the poles {format_eigenvalues(p)} come within {AVOID_RTOL:.0e} (relative) of "
+                f"the eigenvalues to avoid {format_eigenvalues(a)}; pass other poles= (or "
+                "poles=None to let heuristic_observer choose)")
     if F.shape[0] != nz:
         raise ShapeError(f"{F.shape[0]} poles given for nz = {nz}")
     return F, controllable_injection(F, G, ny, seed=seed)
@@ -253,5 +354,6 @@ def intertwiner(F: np.ndarray, M: np.ndarray, *, seed: int = 0, tries: int = 8) 
         c = s[0] / s[-1] if s[-1] > 0 else np.inf
         if c < best_c:
             best, best_c = T / s[0], c
-    check_conditioning(best)
+    check_conditioning(best, advice="no well-conditioned element of the intertwiner space was "
+                       f"drawn in {tries} tries; pass another seed")
     return best

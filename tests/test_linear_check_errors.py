@@ -68,11 +68,15 @@ def test_not_detectable():
     # reverse-Duffing-like marginal mode invisible in y
     with pytest.raises(lc.NotDetectableError):
         lc.check(np.zeros((2, 2)), [[1.0, 0.0]], I2, 1.0)
-    # an unmeasured stable mode is detectable: the ARE is fine ...
+    # an unmeasured stable mode is detectable: the ARE is fine. The modes decouple: the seen
+    # x1' = x1 + w1 has 2 s + 1 - s^2 = 0, s = 1 + sqrt2; the unseen x2' = -x2 + w2 keeps its
+    # open-loop variance 1/2; the cross term obeys (1 - 1) s12 - s11 s12 = 0, so s12 = 0 ...
     are = lc.solve_filter_are(np.diag([1.0, -1.0]), [[1.0, 0.0]], I2, 1.0)
-    assert np.isclose(are.S[1, 1], 0.5)  # the open-loop variance of x2' = -x2 + w2
-    # ... but -1 stays in sigma(A - K C) = sigma(F): no matched KKL T is unique
-    with pytest.raises(lc.SylvesterNotUniqueError):
+    np.testing.assert_allclose(are.S, np.diag([1.0 + np.sqrt(2.0), 0.5]), rtol=1e-14,
+                               atol=1e-15)
+    # ... but -1 stays in sigma(A - K C) = sigma(F): no matched KKL T is unique, and the
+    # message says what to change (tests/test_linear_check_poles.py has the details)
+    with pytest.raises(lc.SylvesterNotUniqueError, match='a row of "C" that sees it'):
         lc.check(np.diag([1.0, -1.0]), [[1.0, 0.0]], I2, 1.0)
 
 

@@ -33,6 +33,8 @@ import torch
 
 from ..errors import ConfigError, DataError, SystemDefinitionError
 from ..integrate import rk4_step
+from ..seeding import check_seed
+from ..seeding import generator as _seeded
 from ..observer import torch_model
 
 Tensor = torch.Tensor
@@ -131,16 +133,10 @@ def _box(system: Any, attr: str) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _check_seed(seed: Any) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
-    return int(seed)
-
-
 def noise_seed(seed: int, test: NoiseSpec | str) -> int:
     """Seed of the noise stream of ``test`` derived from the run seed (stable across runs)."""
     name = get_test(test).name
-    ss = np.random.SeedSequence([_check_seed(seed), zlib.crc32(name.encode())])
+    ss = np.random.SeedSequence([check_seed(seed), zlib.crc32(name.encode())])
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
@@ -167,7 +163,7 @@ def draw_initial_states(system: Any, n: int, seed: int, *, dtype: torch.dtype = 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"n (number of trajectories) must be a positive integer, got {n!r}")
     lo, hi = _box(system, "init_box")
-    gen = torch.Generator().manual_seed(_check_seed(seed))
+    gen = _seeded(check_seed(seed))
     lo_t, hi_t = torch.from_numpy(lo), torch.from_numpy(hi)
     u = torch.rand((2, int(n), lo.size), generator=gen, dtype=torch.float64)
     pts = lo_t + (hi_t - lo_t) * u
@@ -296,7 +292,7 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
     with torch.no_grad():
         ny = h(x0[:1]).shape[-1]
         if generator is None:
-            generator = torch.Generator().manual_seed(_check_seed(seed))
+            generator = _seeded(check_seed(seed))
         else:
             seed = None
         ew = torch.randn((B, n_steps, nx), generator=generator, dtype=torch.float64)

@@ -10,6 +10,7 @@ import torch
 
 from .. import storage as _io
 from ..errors import CheckpointError
+from ..seeding import generator as seeded
 from .model import KKLModel, KKLObserver, build_model
 from .presets import _ARCH_KEYS, VARIANTS, _poles_arg
 
@@ -37,13 +38,12 @@ def _model_from_meta(meta: dict, generator=None) -> KKLModel:
     arch = dict(meta["architecture"])
     cfg = dict(meta["config"], nz=arch["nz"])
     cfg["poles"] = _poles_arg(cfg["poles"])
-    gen = generator or torch.Generator().manual_seed(0)
+    gen = generator or seeded(0)  # the weights are overwritten by the checkpoint's
     return build_model(meta["nx"], meta["ny"], meta["domain"], cfg, arch["latent"], gen)
 
 
-
-
-def load_observer(path, system=None, *, variant: str | None = None) -> KKLObserver:
+def load_observer(path, system=None, *, variant: str | None = None,
+                  map_location: str | torch.device | None = None) -> KKLObserver:
     """Reload an observer saved by :func:`train_observer`.
 
     Parameters
@@ -53,6 +53,10 @@ def load_observer(path, system=None, *, variant: str | None = None) -> KKLObserv
     system : SymbolicSystem, optional
         If given, the checkpoint must have been trained on it (fingerprint); it is attached to
         the observer (needed for Ψ̂_KKL).
+    variant : str, optional
+        With a directory ``path``: which ``observer_<variant>.pt`` to load.
+    map_location : device, optional
+        Where the observer lives (default: CPU).
     """
     p = Path(path)
     if p.is_dir():
@@ -62,7 +66,8 @@ def load_observer(path, system=None, *, variant: str | None = None) -> KKLObserv
                                   f"{[f.name for f in found]})")
         p = p / f"observer_{variant}.pt"
     expect = {"fingerprint": system.fingerprint} if system is not None else None
-    meta, st = _io.load_checkpoint(p, CKPT_KIND, expect=expect)
+    meta, st = _io.load_checkpoint(p, CKPT_KIND, expect=expect,
+                                   map_location=map_location or "cpu")
     if variant is not None and meta.get("variant") != variant:
         raise CheckpointError(f"{p} holds variant {meta.get('variant')!r}, not {variant!r}")
     if not meta.get("done", False):
@@ -73,5 +78,5 @@ def load_observer(path, system=None, *, variant: str | None = None) -> KKLObserv
     except (RuntimeError, KeyError) as exc:
         raise CheckpointError(f"{p}: weights do not fit the recorded architecture: {exc}") \
             from exc
-    model.eval()
+    model.to(map_location or "cpu").eval()
     return KKLObserver(model, meta["name"], system=system, meta=meta)

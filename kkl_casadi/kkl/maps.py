@@ -29,9 +29,10 @@ class ScaledMLP(nn.Module):
 
     def __init__(self, n_in: int, n_out: int, hidden: int, layers: int, *,
                  in_center, in_scale, out_center=None, out_scale=None,
-                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32,
+                 generator: torch.Generator | None = None, dtype: torch.dtype | None = None,
                  skip: bool = False):
         super().__init__()
+        dtype = torch.get_default_dtype() if dtype is None else dtype
         if layers < 1 or hidden < 1:
             raise ConfigError(f"MLP needs layers >= 1 and hidden >= 1, got {layers}, {hidden}")
         dims = [n_in] + [hidden] * layers + [n_out]

@@ -13,6 +13,7 @@ from torch import nn
 
 from ..errors import ConfigError, DataError
 from ..integrate import rollout
+from ..seeding import no_global_rng
 from ..observer import Observer
 from .losses import psi_kkl, psi_latent
 from .maps import ScaledMLP
@@ -47,24 +48,26 @@ def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
     hi = torch.as_tensor(np.asarray(domain[1], float), dtype=dt)
     c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
     skip = bool(cfg.get("skip", False))  # checkpoints from before the option: no skip path
-    T = ScaledMLP(nx, nz, cfg["hidden"], cfg["layers"], in_center=c, in_scale=r,
-                  generator=generator, dtype=dt, skip=skip)
-    if x_ref is not None:
-        with torch.no_grad():
-            zr = T(x_ref.to(dt))
-            zc, zs = zr.mean(0), zr.std(0).clamp_min(1e-3)
-    else:
-        zc, zs = None, None
-    tau = ScaledMLP(nz, nx, cfg["hidden"], cfg["layers"], in_center=zc, in_scale=zs,
-                    out_center=c, out_scale=r, generator=generator, dtype=dt, skip=skip)
-    if latent == "noderen":
-        phi = NodeREN(nz, ny, cfg["nq"], rate=cfg["rate"], eps=cfg["eps"],
-                      affine_injection=cfg["affine_injection"], init_scale=cfg["init_scale"],
-                      generator=generator, dtype=dt)
-    elif latent == "linear":
-        phi = LinearLatent(nz, ny, poles=cfg["poles"], pole_scale=cfg["pole_scale"], dtype=dt)
-    else:
-        raise ConfigError(f"unknown latent dynamics {latent!r}")
+    with no_global_rng():  # every weight comes from `generator`
+        T = ScaledMLP(nx, nz, cfg["hidden"], cfg["layers"], in_center=c, in_scale=r,
+                      generator=generator, dtype=dt, skip=skip)
+        if x_ref is not None:
+            with torch.no_grad():
+                zr = T(x_ref.to(dt))
+                zc, zs = zr.mean(0), zr.std(0).clamp_min(1e-3)
+        else:
+            zc, zs = None, None
+        tau = ScaledMLP(nz, nx, cfg["hidden"], cfg["layers"], in_center=zc, in_scale=zs,
+                        out_center=c, out_scale=r, generator=generator, dtype=dt, skip=skip)
+        if latent == "noderen":
+            phi = NodeREN(nz, ny, cfg["nq"], rate=cfg["rate"], eps=cfg["eps"],
+                          affine_injection=cfg["affine_injection"],
+                          init_scale=cfg["init_scale"], generator=generator, dtype=dt)
+        elif latent == "linear":
+            phi = LinearLatent(nz, ny, poles=cfg["poles"], pole_scale=cfg["pole_scale"],
+                               dtype=dt)
+        else:
+            raise ConfigError(f"unknown latent dynamics {latent!r}")
     return KKLModel(T, tau, phi)
 
 

@@ -238,14 +238,17 @@ class NodeREN(nn.Module):
     init_scale : float
         Scale of the random initial values (P* starts at √2·I, i.e. P ≈ I).
     generator : torch.Generator, optional
-        Source of the random initialisation (seeded by the caller).
-    dtype : torch.dtype
+        Source of the random initialisation (seeded by the caller; default: torch's global
+        RNG, as ``nn.Linear``).
+    dtype : torch.dtype, optional
+        Default: ``torch.get_default_dtype()``, as ``nn.Linear``.
     """
 
     def __init__(self, nz: int, ny: int, nq: int, *, rate: float, eps: float = 1e-3,
                  affine_injection: bool = True, init_scale: float = 0.5,
-                 generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32):
+                 generator: torch.Generator | None = None, dtype: torch.dtype | None = None):
         super().__init__()
+        dtype = torch.get_default_dtype() if dtype is None else dtype
         self.nz = _check_dim("nz", nz)
         self.ny = _check_dim("ny", ny)
         self.nq = _check_dim("nq", nq)
@@ -400,14 +403,16 @@ class LinearLatent(nn.Module):
     poles : "bessel", "butterworth" or a sequence of nz poles (closed under conjugation)
     pole_scale : float
         Multiplies the prototype poles (ignored for explicit poles).
-    dtype : torch.dtype
+    dtype : torch.dtype, optional
+        Default: ``torch.get_default_dtype()``, as ``nn.Linear``.
 
     The certificate is ``(I, −max Re p)``: D is block-diagonal with normal blocks.
     """
 
     def __init__(self, nz: int, ny: int, *, poles="bessel", pole_scale: float = 1.0,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype | None = None):
         super().__init__()
+        dtype = torch.get_default_dtype() if dtype is None else dtype
         self.nz = _check_dim("nz", nz)
         self.ny = _check_dim("ny", ny)
         if isinstance(poles, str):

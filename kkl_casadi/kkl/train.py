@@ -1,4 +1,10 @@
 """Stage 2 training: :func:`train_observer` on ``ℓ_pde + ℓ_inv + ℓ_opt`` (eq:loss_L).
+
+The steps, each a function of this module: :func:`_resolve_cfg` (the options, checked),
+:func:`_check_provenance` (the frozen ``P̂⁻¹`` was trained for this system, Q, R),
+:class:`_Run` (data, model, optimizer, checkpoint: resumable), :func:`_adam_step` (one
+mini-batch of eq:loss_L), :func:`evaluate_losses` (the ``stage2`` metrics on validation
+points); :func:`train_observer` strings them together and returns a :class:`Stage2Result`.
 """
 
 from __future__ import annotations
@@ -10,20 +16,20 @@ import math
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
 from .. import storage as _io
-from ..errors import ConfigError, DataError
+from ..errors import CheckpointError, ConfigError, DataError
+from ..seeding import check_seed, generator
 from ..weights import check_weights, weight_matrix
 from .checkpoint import CKPT_KIND, _meta_for
-from .presets import _poles_arg
 from .losses import kkl_losses, sample_ball
 from .model import KKLModel, KKLObserver, _Cast, build_model
-from .presets import PRESETS, VARIANTS, _dtype
+from .presets import PRESETS, VARIANTS, _dtype, _poles_arg
 
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
@@ -93,7 +99,7 @@ class _Ctx:
 
 def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
                     radius: float = 0.1, seed: int = 0, chunk: int = 2048) -> dict[str, float]:
-    """Validation metrics (DESIGN.md ``stage2`` block) of an observer on the points ``x``.
+    """Validation metrics (the ``stage2`` block of metrics.json) of an observer on the points ``x``.
 
     Returns ``l_pde``, ``l_inv``, ``l_opt`` (the variant's own form, or the paper's for the
     variants trained without ℓ_opt), ``l_opt_paper``, ``l_opt_latent``, ``l_opt_rel`` =
@@ -110,8 +116,8 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
     w_gain = float(observer.meta.get("config", {}).get("w_gain", 0.0))  # older: no gain term
     ctx = _Ctx(observer.model, tsys, _Cast(info_inv), R_inv, None, w_gain=w_gain,
                radius=radius)
-    gen = torch.Generator().manual_seed(int(seed) + 7919)
-    e_all = sample_ball(x.shape[0], observer.nz, radius, gen).to(d)
+    gen = generator(seed, offset=7919)
+    e_all = sample_ball(x.shape[0], observer.nz, radius, gen).to(device=x.device, dtype=d)
     sums: dict[str, float] = {}
     n = 0
     for i in range(0, x.shape[0], chunk):
@@ -135,9 +141,142 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
     return metrics
 
 
+class Stage2Result(NamedTuple):
+    """What :func:`train_observer` returns (unpacks as ``observer, metrics``).
+
+    Attributes
+    ----------
+    observer : KKLObserver
+        The trained observer (eval mode, on the training device).
+    metrics : dict
+        The ``stage2`` block of metrics.json on the validation points
+        (:func:`evaluate_losses`: ``l_pde``, ``l_inv``, ``l_opt``, ``l_opt_rel``,
+        ``contraction_rate``, …) plus ``train_seconds``, ``variant``, ``name``, ``iters``,
+        ``preset``.
+    """
+
+    observer: KKLObserver
+    metrics: dict
+
+
+def _check_provenance(info_inv: nn.Module, system, Qm: np.ndarray, Rm: np.ndarray) -> None:
+    """Refuse a ``P̂⁻¹`` whose checkpoint metadata (``info_inv.meta``, set by
+    :func:`~kkl_casadi.riccati.load_info_inv`) names another system, Q or R."""
+    meta = getattr(info_inv, "meta", None)
+    if not isinstance(meta, Mapping):
+        return  # a user's own module (e.g. ConstantInfoInv): nothing recorded to check
+    fp = meta.get("fingerprint")
+    if fp and fp != system.fingerprint:
+        raise CheckpointError(
+            f"the P̂⁻¹ was trained for system {meta.get('system')!r} (fingerprint {fp}), not "
+            f"for {system.name!r} ({system.fingerprint}); train stage 1 for this system")
+    for key, want in (("Q", Qm), ("R", Rm)):
+        got = meta.get(key)
+        if got is not None and (np.shape(got) != want.shape
+                                or not np.allclose(got, want, rtol=1e-12, atol=0.0)):
+            raise CheckpointError(
+                f"the P̂⁻¹ was trained with {key} = {np.asarray(got).tolist()}, not "
+                f"{want.tolist()}; train stage 1 with the same {key} (--{key} on the CLI)")
+
+
+class _Run:
+    """One training: data, model, optimizer, history and the resumable checkpoint."""
+
+    def __init__(self, system, info, Qm, Rm, variant, preset, seed, cfg, out, dev):
+        spec = VARIANTS[variant]
+        self.cfg, self.variant, self.seed, self.dev = cfg, variant, seed, dev
+        dt = _dtype(cfg["dtype"])
+        self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, _state_hash(info))
+        # data (float64 draw, then cast: same points whatever the dtype)
+        gdata = generator(seed)
+        self.x_train = _uniform(cfg["n_train"], system.domain, gdata, dt).to(dev)
+        self.x_val = _uniform(cfg["n_val"], system.domain, gdata, dt).to(dev)
+        if not torch.isfinite(self.x_train).all():
+            raise DataError("non-finite training points; check the domain")
+        cfg_b = dict(cfg, poles=_poles_arg(cfg["poles"]))
+        self.model = build_model(system.nx, system.ny, system.domain, cfg_b, spec["latent"],
+                                 generator(seed, offset=1), x_ref=self.x_train.cpu()).to(dev)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(self.params, lr=cfg["lr"])
+        self.start, self.elapsed, self.history = 0, 0.0, []
+        self.ckpt = self.json_path = None
+        if out is not None:
+            self.ckpt = Path(out) / f"observer_{variant}.pt"
+            self.json_path = Path(out) / f"stage2_{variant}.json"
+        self.observer = KKLObserver(self.model, spec["name"], system=system, meta=self.meta)
+        R_inv = torch.as_tensor(np.linalg.inv(Rm), dtype=dt, device=dev)
+        self.ctx = _Ctx(self.model, system.to_torch(), _Cast(info), R_inv, spec["l_opt"],
+                        w_gain=cfg["w_gain"], radius=cfg["radius"])
+
+    def resume(self) -> None:
+        """Continue from (or return) a checkpoint with the same metadata."""
+        if self.ckpt is None or not self.ckpt.is_file():
+            return
+        expect = {k: self.meta[k] for k in ("fingerprint", "Q", "R", "variant", "preset",
+                                            "seed", "config", "info_inv_hash")}
+        m_old, st = _io.load_checkpoint(self.ckpt, CKPT_KIND, expect=expect,
+                                        map_location=self.dev)
+        self.model.load_state_dict(st["model"])
+        self.start, self.elapsed = int(st["iteration"]), float(st["train_seconds"])
+        self.history = list(m_old.get("history", []))
+        if st.get("optimizer"):
+            self.opt.load_state_dict(st["optimizer"])
+        log.info("stage 2 %s: resuming from %s at iteration %d", self.variant, self.ckpt,
+                 self.start)
+
+    def save(self, it: int, final: bool, secs: float) -> None:
+        if self.ckpt is None:
+            return
+        m = dict(self.meta, history=self.history, done=final)
+        state = {"model": self.model.state_dict(), "iteration": it, "train_seconds": secs,
+                 "optimizer": self.opt.state_dict()}
+        _io.save_checkpoint(self.ckpt, CKPT_KIND, m, state)
+
+
+def _lr_at(cfg, it: int) -> float:
+    """Linear warm-up over ``warmup`` of the iterations, then cosine decay to
+    ``lr · lr_min_ratio``."""
+    iters = cfg["iters"]
+    lr = cfg["lr"] * (cfg["lr_min_ratio"] + (1 - cfg["lr_min_ratio"])
+                      * 0.5 * (1 + math.cos(math.pi * it / iters)))
+    n_warm = int(cfg["warmup"] * iters)
+    if it < n_warm:
+        lr *= (it + 1) / n_warm
+    return lr
+
+
+def _adam_step(run: _Run, it: int, l_opt) -> Tensor:
+    """One Adam step on a mini-batch of eq:loss_L; the batch and the ball samples of
+    iteration ``it`` depend on (seed, it) only, so a resumed run reproduces an uninterrupted
+    one."""
+    cfg, dev = run.cfg, run.dev
+    g = generator(run.seed, mult=1_000_003, offset=it)
+    idx = torch.randint(0, run.x_train.shape[0], (cfg["batch"],), generator=g)
+    xb = run.x_train[idx.to(dev)]
+    e = sample_ball(cfg["batch"], run.observer.nz, cfg["radius"], g).to(
+        device=dev, dtype=xb.dtype)
+    lr = _lr_at(cfg, it)
+    for grp in run.opt.param_groups:
+        grp["lr"] = lr
+    ls = run.ctx.losses(xb, e, l_opt=l_opt if cfg["w_opt"] > 0 else None)
+    loss = cfg["w_pde"] * ls["l_pde"] + cfg["w_inv"] * ls["l_inv"]
+    if "l_opt" in ls:
+        loss = loss + cfg["w_opt"] * ls["l_opt"]
+    if not torch.isfinite(loss):
+        raise DataError(f"stage 2 {run.variant}: non-finite loss at iteration {it}; lower lr "
+                        "(config={'lr': ...}) or check P̂⁻¹ / the system on the domain")
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg["grad_clip"]:
+        torch.nn.utils.clip_grad_norm_(run.params, cfg["grad_clip"])
+    run.opt.step()
+    return loss.detach()
+
+
 def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: str = "quick",
                    seed: int = 0, out=None, device: str = "cpu", progress: bool = True,
-                   resume: bool = True, config: Mapping[str, Any] | None = None):
+                   resume: bool = True, config: Mapping[str, Any] | None = None
+                   ) -> Stage2Result:
     """Train a stage-2 KKL observer (eq:loss_L) with the frozen stage-1 ``P̂⁻¹``.
 
     Parameters
@@ -145,14 +284,17 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     system : SymbolicSystem
     info_inv : nn.Module
         ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``, frozen (its parameters are not trained).
+        A network from :func:`~kkl_casadi.riccati.load_info_inv` must have been trained for
+        this system, Q and R (refused otherwise).
     Q, R : scalar, diagonal or matrix
         Process / measurement weights (R enters Ψ̂_opt = P̂⁻¹CᵀR⁻¹C; both are recorded).
     variant : {"opt", "opt_latent", "contract", "heuristic"}
+        See :data:`~.presets.VARIANTS`.
     preset : {"smoke", "quick", "paper"}
+        See :data:`~.presets.PRESETS`.
     seed : int
-        Seeds the dataset, the initialisation and every minibatch / ball sample (the draw of
-        iteration k depends on (seed, k) only, so a resumed run reproduces an uninterrupted
-        one).
+        Any non-negative integer.  Seeds the dataset, the initialisation and every
+        minibatch / ball sample; torch's global RNG is not touched.
     out : path-like, optional
         Directory for ``observer_<variant>.pt`` (kind ``"kkl_observer"``, atomic, resumable)
         and ``stage2_<variant>.json``.
@@ -166,123 +308,62 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
 
     Returns
     -------
-    observer : KKLObserver
-    metrics : dict
-        The DESIGN.md ``stage2`` block (``l_pde``, ``l_inv``, ``l_opt``, ``l_opt_rel``,
-        ``contraction_rate``, ``train_seconds``) on a validation set, plus ``l_opt_paper``,
-        ``l_opt_latent``, ``variant``, ``name``, ``iters``.
+    Stage2Result
+        ``(observer, metrics)``; see :class:`Stage2Result`.
+
+    Raises
+    ------
+    ConfigError, DataError, CheckpointError
     """
     if variant not in VARIANTS:
         raise ConfigError(f"unknown variant {variant!r}; choose from {sorted(VARIANTS)}")
     if not isinstance(info_inv, nn.Module):
         raise ConfigError("info_inv must be an nn.Module x (..., nx) -> P̂⁻¹ (..., nx, nx)")
     cfg = _resolve_cfg(preset, config)
+    seed = check_seed(seed)
     Qm, Rm = check_weights(Q, R, system.nx, system.ny)
-    spec = VARIANTS[variant]
-    dt = _dtype(cfg["dtype"])
+    _check_provenance(info_inv, system, Qm, Rm)
     dev = torch.device(device)
     info = copy.deepcopy(info_inv).to(dev)
     for p in info.parameters():
         p.requires_grad_(False)
     info.eval()
-    info_hash = _state_hash(info)
-    meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, info_hash)
-    tsys = system.to_torch()
-
-    # data (float64 draw, then cast: same points whatever the dtype)
-    gdata = torch.Generator().manual_seed(int(seed))
-    x_train = _uniform(cfg["n_train"], system.domain, gdata, dt).to(dev)
-    x_val = _uniform(cfg["n_val"], system.domain, gdata, dt).to(dev)
-    if not torch.isfinite(x_train).all():
-        raise DataError("non-finite training points; check the domain")
-    ginit = torch.Generator().manual_seed(int(seed) + 1)
-    cfg_b = dict(cfg, poles=_poles_arg(cfg["poles"]))
-    model = build_model(system.nx, system.ny, system.domain, cfg_b, spec["latent"], ginit,
-                        x_ref=x_train.cpu()).to(dev)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg["lr"])
-    start, elapsed, history = 0, 0.0, []
-
-    ckpt = json_path = None
-    if out is not None:
-        out = Path(out)
-        ckpt = out / f"observer_{variant}.pt"
-        json_path = out / f"stage2_{variant}.json"
-    expect = {k: meta[k] for k in ("fingerprint", "Q", "R", "variant", "preset", "seed",
-                                   "config", "info_inv_hash")}
-    if ckpt is not None and resume and ckpt.is_file():
-        m_old, st = _io.load_checkpoint(ckpt, CKPT_KIND, expect=expect, map_location=dev)
-        model.load_state_dict(st["model"])
-        start, elapsed = int(st["iteration"]), float(st["train_seconds"])
-        history = list(m_old.get("history", []))
-        if st.get("optimizer"):
-            opt.load_state_dict(st["optimizer"])
-        log.info("stage 2 %s: resuming from %s at iteration %d", variant, ckpt, start)
-
-    obs = KKLObserver(model, spec["name"], system=system, meta=meta)
-    R_inv = torch.as_tensor(np.linalg.inv(Rm), dtype=dt, device=dev)
-    ctx = _Ctx(model, tsys, _Cast(info), R_inv, spec["l_opt"], w_gain=cfg["w_gain"],
-               radius=cfg["radius"])
-    nz = obs.nz
-    iters = cfg["iters"]
-
-    def save(it: int, final: bool, secs: float):
-        if ckpt is None:
-            return
-        m = dict(meta, history=history, done=final)
-        state = {"model": model.state_dict(), "iteration": it, "train_seconds": secs,
-                 "optimizer": opt.state_dict()}
-        _io.save_checkpoint(ckpt, CKPT_KIND, m, state)
+    run = _Run(system, info, Qm, Rm, variant, preset, seed, cfg, out, dev)
+    if resume:
+        run.resume()
+    iters, l_opt = cfg["iters"], VARIANTS[variant]["l_opt"]
 
     bar = None
-    if progress and start < iters:
+    if progress and run.start < iters:
         from tqdm.auto import tqdm
-        bar = tqdm(total=iters, initial=start, desc=f"stage2 {variant}", leave=False)
-    model.train()
+        bar = tqdm(total=iters, initial=run.start, desc=f"stage 2 {variant}", leave=False,
+                   dynamic_ncols=True)
+    run.model.train()
     t0 = time.perf_counter()
-    for it in range(start, iters):
-        g = torch.Generator().manual_seed(int(seed) * 1_000_003 + it)
-        idx = torch.randint(0, x_train.shape[0], (cfg["batch"],), generator=g)
-        xb = x_train[idx.to(dev)]
-        e = sample_ball(cfg["batch"], nz, cfg["radius"], g).to(dt).to(dev)
-        lr = cfg["lr"] * (cfg["lr_min_ratio"] + (1 - cfg["lr_min_ratio"])
-                          * 0.5 * (1 + math.cos(math.pi * it / iters)))
-        n_warm = int(cfg["warmup"] * iters)
-        if it < n_warm:
-            lr *= (it + 1) / n_warm
-        for grp in opt.param_groups:
-            grp["lr"] = lr
-        ls = ctx.losses(xb, e, l_opt=spec["l_opt"] if cfg["w_opt"] > 0 else None)
-        loss = cfg["w_pde"] * ls["l_pde"] + cfg["w_inv"] * ls["l_inv"]
-        if "l_opt" in ls:
-            loss = loss + cfg["w_opt"] * ls["l_opt"]
-        if not torch.isfinite(loss):
-            raise DataError(f"stage 2 {variant}: non-finite loss at iteration {it}; lower lr "
-                            "or check P̂⁻¹ / the system on the domain")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg["grad_clip"]:
-            torch.nn.utils.clip_grad_norm_(params, cfg["grad_clip"])
-        opt.step()
+    for it in range(run.start, iters):
+        loss = _adam_step(run, it, l_opt)
+        done = it + 1
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3e}")
-        done = it + 1
+            if done % 10 == 0 or done == iters:  # reading the loss syncs a GPU: not every step
+                bar.set_postfix(loss=f"{float(loss):.3e}")
         if done % cfg["val_every"] == 0 or done == iters:
-            vm = evaluate_losses(obs, info, Rm, x_val, radius=cfg["radius"], seed=seed)
-            history.append({"iteration": done, **{k: vm[k] for k in
-                                                  ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
-            log.info("stage 2 %s it %d: %s", variant, done, history[-1])
-        if ckpt is not None and (done % cfg["ckpt_every"] == 0 or done == iters):
-            save(done, False, elapsed + time.perf_counter() - t0)
+            vm = evaluate_losses(run.observer, info, Rm, run.x_val, radius=cfg["radius"],
+                                 seed=seed)
+            run.history.append({"iteration": done, **{k: vm[k] for k in
+                                                      ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
+            log.info("stage 2 %s it %d: %s", variant, done, run.history[-1])
+        if done % cfg["ckpt_every"] == 0 or done == iters:
+            run.save(done, False, run.elapsed + time.perf_counter() - t0)
     if bar is not None:
         bar.close()
-    elapsed = elapsed + (time.perf_counter() - t0 if start < iters else 0.0)
-    model.eval()
-    metrics = evaluate_losses(obs, info, Rm, x_val, radius=cfg["radius"], seed=seed)
-    metrics.update(train_seconds=elapsed, variant=variant, name=spec["name"], iters=iters,
-                   preset=preset)
-    if ckpt is not None:
-        save(iters, True, elapsed)
-        _io.atomic_write_json(json_path, metrics)
-    return obs, metrics
+    elapsed = run.elapsed + (time.perf_counter() - t0 if run.start < iters else 0.0)
+    run.model.eval()
+    metrics = evaluate_losses(run.observer, info, Rm, run.x_val, radius=cfg["radius"],
+                              seed=seed)
+    metrics.update(train_seconds=elapsed, variant=variant, name=VARIANTS[variant]["name"],
+                   iters=iters, preset=preset)
+    if run.ckpt is not None:
+        run.save(iters, True, elapsed)
+        _io.atomic_write_json(run.json_path, metrics)
+    return Stage2Result(run.observer, metrics)

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from ..errors import CheckpointError, ConfigError, DataError
+from ..seeding import no_global_rng
 from ..storage import load_checkpoint
 from .network import InfoInvNet
 
@@ -23,7 +24,8 @@ CHECKPOINT_NAME = "info_inv.pt"
 METRICS_NAME = "stage1.json"
 
 
-def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) -> InfoInvNet:
+def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None,
+                  map_location: str | torch.device | None = None) -> InfoInvNet:
     """Load a trained ``P̂⁻¹`` written by :func:`train_info`.
 
     Parameters
@@ -32,6 +34,8 @@ def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) 
         The output directory (``info_inv.pt`` inside it) or the checkpoint file itself.
     expect : mapping, optional
         Metadata that must match (e.g. ``{"fingerprint": system.fingerprint}``).
+    map_location : device, optional
+        Where the returned network lives (default: CPU).
 
     Returns
     -------
@@ -49,11 +53,12 @@ def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None) 
         p = p / CHECKPOINT_NAME
     meta, state = load_checkpoint(p, KIND, expect=expect)
     try:
-        net = InfoInvNet(**meta["architecture"])
+        with no_global_rng():  # the weights are overwritten: the user's RNG stays as it was
+            net = InfoInvNet(**meta["architecture"])
         net.load_state_dict({k: v.to(torch.float64) for k, v in state["model"].items()})
     except (KeyError, TypeError, RuntimeError, ConfigError, DataError) as exc:
         raise CheckpointError(f"{p} is an info_inv checkpoint but cannot be rebuilt: {exc}") \
             from exc
     net.eval()
     net.meta = meta
-    return net
+    return net.to(map_location) if map_location is not None else net

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from ..errors import DataError
+from ..seeding import generator
 from ..weights import check_weights
 from .equilibria import detectable_equilibria
 from .network import _as_domain
@@ -61,15 +62,17 @@ def _eq_record(e) -> dict:
 def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | None = None,
                    n_val: int = 10_000, grid: int = 201, seed: int = 0,
                    equilibria: Sequence | None = None) -> dict:
-    """The DESIGN.md ``stage1`` block for a trained ``P̂⁻¹`` (float64 evaluation).
+    """The ``stage1`` block of metrics.json for a trained ``P̂⁻¹`` (float64 evaluation).
 
     Returns
     -------
     dict
         ``pdre_residual_mse`` = mean ``‖ϱ‖_F²`` (eq:P_residual) over ``x_val`` (default:
-        ``n_val`` fresh uniform samples from ``seed``); ``pdre_residual_rel`` = that divided by
-        ``‖Q‖_F²``; ``lambda_min_pinv``/``lambda_max_pinv`` over a ``grid``-per-axis grid of the
-        domain; ``equilibrium`` (the first equilibrium, closest to the domain centre, or None),
+        ``n_val`` uniform samples from a stream of ``seed`` that :func:`~.train.train_info`
+        uses for nothing else — held out from training and from the choice of weights);
+        ``pdre_residual_rel`` = that divided by ``‖Q‖_F²``; ``lambda_min_pinv`` /
+        ``lambda_max_pinv`` over a ``grid``-per-axis grid of the domain; ``equilibrium``
+        (the first equilibrium, closest to the domain centre, or None),
         ``equilibrium_are_rel_err`` = ``‖P̂⁻¹(x_eq) − S‖_F/‖S‖_F`` or None with a reason in
         ``equilibrium_note``; ``equilibria`` (all, with per-equilibrium errors or, for
         non-detectable ones, ``P̂⁻¹(x_eq)``, its eigenvalues and the residual near it).
@@ -80,7 +83,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
     lower, upper = _as_domain(system.domain, system.nx)
     lo, hi = torch.as_tensor(lower), torch.as_tensor(upper)
     if x_val is None:
-        g = torch.Generator().manual_seed(int(seed) + 7919)
+        g = generator(seed, offset=7919)  # a stream of its own: held out from training
         x_val = lo + (hi - lo) * torch.rand(n_val, system.nx, generator=g, dtype=torch.float64)
     x_val = x_val.double()
 
@@ -119,7 +122,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
                 r_eq = float(res_sq(torch.as_tensor(e.x)[None])[0])
             rec["residual_rel_at_eq"] = r_eq / qn if qn > 0 else None
             rec["are_residual_floor"] = e.extra.get("are_residual_floor")
-            g = torch.Generator().manual_seed(int(seed) + 104729)
+            g = generator(seed, offset=104729)
             for frac in (0.05, 0.2):
                 xb = torch.as_tensor(e.x) + torch.as_tensor(frac * half) * (
                     2 * torch.rand(2000, system.nx, generator=g, dtype=torch.float64) - 1)

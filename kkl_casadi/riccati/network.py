@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError, DataError
+from ..seeding import no_global_rng
 
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
@@ -143,7 +144,8 @@ class InfoInvNet(nn.Module):
         """Recompute the constant buffers (scaling, ``M``, anchor) from :meth:`config` in the
         module's dtype: after a float32 → float64 round trip they would otherwise stay rounded
         to float32 (the VdP anchor was then off by 5.6e-8 relative, bench_stage1.py)."""
-        fresh = InfoInvNet(**self._config)
+        with no_global_rng():
+            fresh = InfoInvNet(**self._config)
         with torch.no_grad():
             for name, buf in fresh.named_buffers():
                 mine = getattr(self, name)

@@ -69,7 +69,8 @@ def _polish(model, best_sd, state, cfg, units, *, run, save, val_loss, progress,
     from tqdm.auto import tqdm
 
     chunk = int(cfg["polish_chunk"])
-    bar = tqdm(total=cfg["polish_iters"], initial=state["polish_evals"], disable=not progress,
+    total = int(cfg["polish_iters"])
+    bar = tqdm(total=total, initial=min(state["polish_evals"], total), disable=not progress,
                desc=f"stage1 polish ({cfg['polish_method']}) {name}", unit="it")
     t0 = time.perf_counter()
     done_units = 0
@@ -84,7 +85,9 @@ def _polish(model, best_sd, state, cfg, units, *, run, save, val_loss, progress,
         if finite and v < state["best_val"]:
             state.update(best_val=v, best_epoch=state["epoch"])
             best_sd = copy.deepcopy(model.state_dict())
-        bar.update(done)
+        # an L-BFGS line search may take a few more evaluations than asked: the bar stops at
+        # its total
+        bar.update(max(0, min(state["polish_evals"], total) - bar.n))
         bar.set_postfix(loss=f"{loss:.3g}", val=f"{v:.3g}")
         log.debug("polish %d loss %.4g val %.4g", state["polish_evals"], loss, v)
         if not finite or not progressed:

@@ -1,4 +1,17 @@
-"""Stage 1 training: :func:`train_info` fits ``P̂⁻¹`` to the inverse PDRE.
+"""Stage 1 training: :func:`train_info` fits ``P̂⁻¹(x; θ_P)`` to the inverse PDRE.
+
+The work is a few small steps, each a function of this module:
+
+1. :func:`_resolve_preset` — the options (:data:`~.presets.PRESETS`, checked);
+2. :class:`_Problem` — the least-squares problem bound once: samples of the domain
+   (eq:dataset), equilibria and their ARE solutions, Riccati targets along characteristics,
+   and every loss term (:meth:`_Problem.adam_loss`, :meth:`_Problem.polish_loss`,
+   :meth:`_Problem.lm_rows`, :meth:`_Problem.val_loss`);
+3. :func:`_init_model` — the SPD network around its reference matrix;
+4. :class:`_Run` — the resumable training state and its checkpoint;
+5. :func:`_adam_phase`, then :func:`~.polish._polish` (L-BFGS or Levenberg–Marquardt);
+6. :func:`_finish` — the best weights in float64 and :func:`~.metrics.stage1_metrics` on a
+   held-out sample, returned as a :class:`Stage1Result`.
 """
 
 from __future__ import annotations
@@ -9,16 +22,18 @@ import math
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, DataError
+from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
 from ..weights import check_weights
 from .checkpoint import CHECKPOINT_NAME, KIND, METRICS_NAME
 from .equilibria import detectable_equilibria
+from .gram import FactoredBlock, FactoredRows
 from .metrics import _batched, _check_system_on, _grid, _grid_size, stage1_metrics
 from .network import InfoInvNet, _as_domain
 from .pdre import pdre_residual, pdre_rho, pdre_terms
@@ -29,8 +44,36 @@ from .targets import riccati_targets
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
+__all__ = ["Stage1Result", "train_info"]
 
-def _resolve_preset(preset: str | Mapping, overrides: Mapping | None) -> dict:
+# offsets of the derived random streams (seed · mult + offset), one per use
+_INIT, _TARGETS = 1, 31337
+_EPOCH_PERM, _SUP_PERM, _LM_ROWS = 100003, 7919, 1_000_033
+
+
+class Stage1Result(NamedTuple):
+    """What :func:`train_info` returns (unpacks as ``info_inv, metrics``).
+
+    Attributes
+    ----------
+    info_inv : InfoInvNet
+        The trained ``P̂⁻¹`` (float64, eval mode, CPU; ``.meta`` the checkpoint metadata).
+    metrics : dict
+        The ``stage1`` block of metrics.json (:func:`~.metrics.stage1_metrics`, measured on
+        ``n_val`` held-out samples that neither trained nor selected the weights) plus
+        ``train_seconds``, ``epochs_run``, ``best_epoch``, ``best_val_loss`` (the validation
+        loss that chose the weights), ``completed``, ``preset``, ``seed``, ``dtype``, ``Q``,
+        ``R``, ``system``, ``n_train``, ``riccati_targets`` (``n``, ``valid``, ``from_eq``) and
+        ``polish_evals``.
+    """
+
+    info_inv: InfoInvNet
+    metrics: dict
+
+
+def _resolve_preset(preset: str | Mapping, overrides: Mapping | None, dtype=None) -> dict:
+    """The training options: a preset (name or dict updating \"quick\"), the overrides and
+    the dtype, each checked."""
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
@@ -79,6 +122,15 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None) -> dict:
     if not (cfg["lm_mu"] > 0 and math.isfinite(cfg["lm_mu"])):
         raise ConfigError(f"lm_mu must be a positive finite float, got {cfg['lm_mu']!r}")
     cfg["hidden"] = [int(h) for h in cfg["hidden"]]
+    if dtype is not None:
+        if isinstance(dtype, str):
+            if dtype not in _DTYPES:
+                raise ConfigError(f"dtype must be float32 or float64, got {dtype!r}")
+            cfg["dtype"] = dtype
+        elif dtype in (torch.float32, torch.float64):
+            cfg["dtype"] = "float32" if dtype == torch.float32 else "float64"
+        else:
+            raise ConfigError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
     return cfg
 
 
@@ -107,12 +159,377 @@ def _meta(system, Qn, Rn, cfg, seed, net_cfg) -> dict:
             "preset": cfg, "seed": int(seed)}
 
 
+class _Problem:
+    """The stage-1 least-squares problem, bound once.
+
+    Holds the float64 sources — training / validation samples of the domain (eq:dataset),
+    the equilibria with an ARE solution (``fit``), the Riccati targets Π along characteristics
+    (:func:`~.targets.riccati_targets`) — and, after :meth:`bind`, their copies in the
+    training dtype on the device.  The loss terms are methods of the model.
+    """
+
+    def __init__(self, system, Qn, Rn, cfg, seed, equilibria, device):
+        self.system, self.cfg, self.seed = system, cfg, int(seed)
+        self.Qn, self.Rn = Qn, Rn
+        self.nx = int(system.nx)
+        self.lower, self.upper = _as_domain(system.domain, self.nx)
+        self.st = system.to_torch()
+        self.dev = torch.device(device)
+        self.qn = float(np.sum(Qn ** 2)) or 1.0
+        # data (eq:dataset), seeded; regenerated identically on resume
+        g = generator(seed)
+        lo, hi = torch.as_tensor(self.lower), torch.as_tensor(self.upper)
+        self.x_tr = lo + (hi - lo) * torch.rand(cfg["n_train"], self.nx, generator=g,
+                                                dtype=torch.float64)
+        self.x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], self.nx, generator=g,
+                                                dtype=torch.float64)
+        _check_system_on(self.st, self.x_tr, "the training samples")
+        _check_system_on(self.st, torch.as_tensor(_grid(self.lower, self.upper,
+                                                        _grid_size(self.nx, 21))),
+                         "a grid of the domain")
+        self.eqs = detectable_equilibria(system, Qn, Rn, equilibria)
+        for e in self.eqs:
+            if e.S is None:
+                log.warning("%s: %s", getattr(system, "name", "system"), e.note)
+        self.fit = [e for e in self.eqs if e.S is not None]
+        self.ref = _reference(self.eqs if cfg["ref_are"] else [], self.st, self.x_tr, Qn, Rn)
+        self.targets = self._riccati_targets(lo, hi)
+        # LM rows: upper triangles, off-diagonal entries × √2 (‖·‖² is the Frobenius norm²)
+        iu = torch.triu_indices(self.nx, self.nx)
+        self.iu = iu.to(self.dev)
+        self.iu_w = torch.where(iu[0] == iu[1], 1.0, math.sqrt(2.0)).to(torch.float64)
+
+    def _riccati_targets(self, lo, hi):
+        cfg = self.cfg
+        self.sup_info = {"n": 0, "valid": 0, "from_eq": 0}
+        if cfg["sup_weight"] <= 0:
+            return None
+        gs = generator(self.seed, offset=_TARGETS)
+        xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], self.nx, generator=gs,
+                                          dtype=torch.float64)
+        tg = riccati_targets(self.st, xs0, self.Qn, self.Rn, domain=(self.lower, self.upper),
+                             equilibria=[(e.x, e.S) for e in self.fit], pi0=self.ref,
+                             T=cfg["sup_T"], dt=cfg["sup_dt"], tol=cfg["sup_tol"])
+        keep = tg["valid"]
+        self.sup_info = {"n": cfg["sup_n"], "valid": int(keep.sum()),
+                         "from_eq": int((keep & tg["from_eq"]).sum())}
+        log.info("stage 1: %d of %d Riccati targets valid (%d from an equilibrium)",
+                 int(keep.sum()), cfg["sup_n"], int(tg["from_eq"].sum()))
+        return tg if bool(keep.any()) else None
+
+    def bind(self, dt: torch.dtype) -> None:
+        """(Re)make every tensor the losses use in dtype ``dt`` on the device."""
+        dev, nx = self.dev, self.nx
+        self.Qt = torch.as_tensor(self.Qn, dtype=dt, device=dev)
+        self.Rt = torch.as_tensor(self.Rn, dtype=dt, device=dev)
+        fit = self.fit
+        self.xe = torch.as_tensor(np.stack([e.x for e in fit]) if fit else np.zeros((0, nx)),
+                                  dtype=dt, device=dev)
+        self.Se = torch.as_tensor(np.stack([e.S for e in fit]) if fit
+                                  else np.zeros((0, nx, nx)), dtype=dt, device=dev)
+        self.Se_n = self.Se.square().sum((-1, -2)) if fit else None
+        self.x_tr_d, self.x_va_d = self.x_tr.to(dev, dt), self.x_va.to(dev, dt)
+        self.sup_x = self.sup_P = self.sup_n2 = None
+        if self.targets is not None:
+            keep = self.targets["valid"]
+            self.sup_x = self.targets["x"][keep].to(dev, dt)
+            self.sup_P = self.targets["Pi"][keep].to(dev, dt)
+            self.sup_n2 = self.sup_P.square().sum((-1, -2))
+        self.iu_wd = self.iu_w.to(dev, dt)
+
+    @property
+    def use_eq(self) -> bool:
+        return bool(self.fit) and self.cfg["eq_weight"] > 0
+
+    # ---- loss terms --------------------------------------------------------------------
+    def res_loss(self, model, xb):
+        """Mean ‖ϱ‖²/‖Q‖² (eq:P_residual), per sample divided by the size of ϱ's terms
+        (detached) to the power ``res_norm``."""
+        st, cfg, qn = self.st, self.cfg, self.qn
+        r, Pi = pdre_residual(model, st, xb, self.Qt, self.Rt, return_value=True)
+        r2 = r.square().sum((-1, -2))
+        if cfg["res_norm"] > 0:
+            with torch.no_grad():
+                A_, C_ = st.A(xb), st.C(xb)
+                PiAt = Pi @ A_.transpose(-1, -2)
+                PiGPi = Pi @ C_.transpose(-1, -2) @ torch.linalg.solve(self.Rt, C_) @ Pi
+                LfPi = PiAt + PiAt.transpose(-1, -2) - PiGPi + self.Qt - r
+                fro = torch.linalg.matrix_norm
+                scale = (1.0 + (2 * fro(PiAt) + fro(PiGPi) + fro(LfPi)) / math.sqrt(qn)) ** 2
+            return (r2 / scale ** cfg["res_norm"]).mean() / qn
+        return r2.mean() / qn
+
+    def eq_loss(self, model):
+        """``w_eq Σ ‖P̂⁻¹(x_e) − S_e‖²/‖S_e‖²`` over the detectable equilibria."""
+        d = (model(self.xe) - self.Se).square().sum((-1, -2)) / self.Se_n
+        return self.cfg["eq_weight"] * d.sum()
+
+    def adam_loss(self, model, xb, idx_sup):
+        """The mini-batch loss of :func:`train_info` (residual + ARE + supervised term)."""
+        loss = self.res_loss(model, xb)
+        if self.use_eq:
+            loss = loss + self.eq_loss(model)
+        if idx_sup is not None:
+            d = (model(self.sup_x[idx_sup]) - self.sup_P[idx_sup]).square().sum((-1, -2)) \
+                / self.sup_n2[idx_sup]
+            loss = loss + self.cfg["sup_weight"] * d.mean()
+        return loss
+
+    def polish_loss(self, model, x_po, terms):
+        """eq:optimization_P as stated (plain mean ‖ϱ‖²) on a fixed sample, + the ARE term,
+        + ``polish_sup`` × the supervised term on all Riccati targets."""
+        r = pdre_residual(model, self.st, x_po, self.Qt, None, terms=terms)
+        loss = r.square().sum((-1, -2)).mean() / self.qn
+        if self.use_eq:
+            loss = loss + self.eq_loss(model)
+        if self.sup_x is not None and self.cfg["polish_sup"] > 0:
+            d = (model(self.sup_x) - self.sup_P).square().sum((-1, -2)) / self.sup_n2
+            loss = loss + self.cfg["polish_sup"] * d.mean()
+        return loss
+
+    def _res_row(self, P, LfP, Ax, G):
+        return pdre_rho(P, LfP, Ax, G, self.Qt)[self.iu[0], self.iu[1]] * self.iu_wd
+
+    def _value_row(self, P, _, target, norm):
+        return (P - target)[self.iu[0], self.iu[1]] * self.iu_wd / norm
+
+    def lm_rows(self, model, k, x_po, terms) -> FactoredRows:
+        """The rows of :meth:`polish_loss` as a sum of squares for Levenberg–Marquardt step
+        ``k``: ϱ on a random subset of the polish sample, P̂⁻¹ − Π on a subset of the targets,
+        P̂⁻¹(x_e) − S_e; the subsets are drawn from (seed, k), so a resume is exact."""
+        cfg, dev = self.cfg, self.dev
+        gk = generator(self.seed, mult=_LM_ROWS, offset=k)
+        ir = torch.randperm(x_po.shape[0], generator=gk)[:cfg["lm_rows"]].to(dev)
+        fx, Ax, G = (t[ir] for t in terms)
+        blocks = [FactoredBlock(self._res_row, x_po[ir], fx, (Ax, G),
+                                1.0 / math.sqrt(ir.numel() * self.qn))]
+        if self.sup_x is not None and cfg["polish_sup"] > 0:
+            js = torch.randperm(self.sup_x.shape[0], generator=gk)[:cfg["lm_sup_rows"]].to(dev)
+            blocks.append(FactoredBlock(self._value_row, self.sup_x[js], None,
+                                        (self.sup_P[js], self.sup_n2[js].sqrt()),
+                                        math.sqrt(cfg["polish_sup"] / js.numel())))
+        if self.use_eq:
+            blocks.append(FactoredBlock(self._value_row, self.xe, None,
+                                        (self.Se, self.Se_n.sqrt()),
+                                        math.sqrt(cfg["eq_weight"])))
+        return FactoredRows(model, blocks)
+
+    def val_loss(self, model) -> float:
+        """Plain mean ‖ϱ‖²/‖Q‖² (+ ARE term) on the validation samples: picks the weights."""
+        with torch.no_grad():
+            r2 = _batched(lambda xb: pdre_residual(model, self.st, xb, self.Qt, self.Rt)
+                          .square().sum((-1, -2)), self.x_va_d)
+            v = float(r2.mean()) / self.qn
+            if self.use_eq:
+                v += float(self.eq_loss(model))
+        return v
+
+
+def _init_model(problem: _Problem, cfg: dict, seed: int) -> InfoInvNet:
+    """The SPD network around ``problem.ref``, anchored at the first detectable equilibrium,
+    weights from the seed (torch's global RNG untouched)."""
+    anchor = problem.fit[0].x if (cfg["anchor"] and problem.fit) else None
+    with no_global_rng():
+        model = InfoInvNet(problem.nx, (problem.lower, problem.upper), hidden=cfg["hidden"],
+                           ref=problem.ref, anchor=anchor)
+    model.reset_parameters(generator(seed, offset=_INIT))
+    return model
+
+
+class _Run:
+    """The resumable state of one training: counters, best weights, optimizers, checkpoint."""
+
+    def __init__(self, model, cfg, meta, out, dev):
+        self.model, self.cfg, self.meta = model, cfg, meta
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
+        self.state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
+                      "seconds": 0.0, "history": [], "completed": False, "adam_done": False,
+                      "polish_evals": 0, "polish_done": False, "polish_history": [],
+                      "lm_mu": None}
+        self.lbfgs_state = None
+        self.best_sd = copy.deepcopy(model.state_dict())
+        self.ckpt = Path(out) / CHECKPOINT_NAME if out is not None else None
+
+    def resume(self) -> None:
+        """Continue from the checkpoint (refused if made for another system, Q, R, preset,
+        architecture or seed)."""
+        if self.ckpt is None or not self.ckpt.exists():
+            return
+        expect = {k: self.meta[k] for k in ("fingerprint", "system", "nx", "Q", "R",
+                                            "architecture", "preset", "seed")}
+        _, saved = load_checkpoint(self.ckpt, KIND, expect=expect)
+        try:
+            self.state.update(saved["train"]["state"])
+            if self.state["adam_done"]:
+                self.model.double()  # the polish runs in float64 (see _polish)
+            self.model.load_state_dict(saved["train"]["model_current"])
+            self.model.restore_buffers()
+            self.opt.load_state_dict(saved["train"]["optimizer"])
+            self.lbfgs_state = saved["train"].get("lbfgs")
+            self.best_sd = saved["model"]
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"{self.ckpt} cannot be resumed: {exc}; delete it or pass "
+                                  "resume=False to start afresh") from exc
+        log.info("resumed stage 1 from %s at epoch %d", self.ckpt, self.state["epoch"])
+
+    def save(self, completed: bool, lbfgs=None) -> None:
+        if self.ckpt is None:
+            return
+        self.state["completed"] = completed
+        train = {"model_current": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                 "state": dict(self.state)}
+        if lbfgs is not None:
+            train["lbfgs"] = lbfgs.state_dict()
+        save_checkpoint(self.ckpt, KIND, self.meta, {"model": self.best_sd, "train": train})
+
+
+def _lr_at(cfg, it: int, total_it: int) -> float:
+    """Cosine learning rate from ``lr`` to ``lr_min`` over all iterations."""
+    return cfg["lr_min"] + 0.5 * (cfg["lr"] - cfg["lr_min"]) * (
+        1 + math.cos(math.pi * it / max(1, total_it)))
+
+
+def _adam_epoch(problem: _Problem, run: _Run, ep: int, n_it: int, total_it: int, grow) -> float:
+    """One Adam epoch over shuffled mini-batches; returns the mean training loss."""
+    cfg, model, opt, seed = problem.cfg, run.model, run.opt, problem.seed
+    grow_c, grow_it = grow
+    model.train()
+    perm = torch.randperm(cfg["n_train"], generator=generator(seed, mult=_EPOCH_PERM,
+                                                              offset=ep))
+    sperm = sup_bs = None
+    if problem.sup_x is not None:
+        n_sup = problem.sup_x.shape[0]
+        sperm = torch.randperm(n_sup, generator=generator(seed, mult=_SUP_PERM, offset=ep))
+        sup_bs = max(1, math.ceil(n_sup / n_it))
+    tot = 0.0
+    for i in range(n_it):
+        it = ep * n_it + i
+        lr = _lr_at(cfg, it, total_it)
+        for pg in opt.param_groups:
+            pg["lr"] = lr
+        xb = problem.x_tr_d[perm[i * cfg["batch"]:(i + 1) * cfg["batch"]].to(problem.dev)]
+        if grow_c is not None and it < grow_it:
+            # curriculum: the sampled box grows from 10 % to 100 % about the equilibrium
+            # (characteristics leave the equilibrium, so the solution is built outward)
+            alpha = 0.1 + 0.9 * it / grow_it
+            xb = grow_c + alpha * (xb - grow_c)
+        idx_sup = None if sperm is None else \
+            sperm[(i * sup_bs) % problem.sup_x.shape[0]:][:sup_bs].to(problem.dev)
+        opt.zero_grad(set_to_none=True)
+        loss = problem.adam_loss(model, xb, idx_sup)
+        if not torch.isfinite(loss):
+            raise DataError(f"stage-1 loss became {loss.item()} at epoch {ep}: the residual "
+                            "overflowed; shrink the domain or lower lr (f or the weights may "
+                            "be too large for this domain)")
+        loss.backward()
+        opt.step()
+        tot += float(loss.detach())
+    return tot / n_it
+
+
+def _adam_phase(problem: _Problem, run: _Run, max_epochs: int, progress: bool) -> int:
+    """Adam epochs with early stopping on the validation loss (best weights kept); returns
+    the number of epochs run in this call."""
+    from tqdm.auto import tqdm
+
+    cfg, state = problem.cfg, run.state
+    n_it = math.ceil(cfg["n_train"] / cfg["batch"])
+    total_it = cfg["epochs"] * n_it
+    grow_it = int(cfg["grow"] * total_it)
+    grow_c = (torch.as_tensor(problem.fit[0].x, dtype=problem.x_tr_d.dtype, device=problem.dev)
+              if (problem.fit and grow_it > 0) else None)
+    stop = bool(state["completed"] or state["adam_done"])
+    bar = tqdm(total=cfg["epochs"], initial=state["epoch"], disable=not progress or stop,
+               desc=f"stage 1 {getattr(problem.system, 'name', '')}", unit="epoch",
+               dynamic_ncols=True)
+    t_start = time.perf_counter()
+    done = 0
+    while not stop and done < max_epochs:
+        ep = state["epoch"]
+        train_loss = _adam_epoch(problem, run, ep, n_it, total_it, (grow_c, grow_it))
+        v = problem.val_loss(run.model)
+        state["history"].append([ep, train_loss, v])
+        state["epoch"] = ep + 1
+        if v < state["best_val"]:
+            state.update(best_val=v, best_epoch=ep, bad_epochs=0)
+            run.best_sd = copy.deepcopy(run.model.state_dict())
+        else:
+            state["bad_epochs"] += 1
+        done += 1
+        bar.update(1)
+        bar.set_postfix(train=f"{train_loss:.3g}", val=f"{v:.3g}")
+        log.debug("epoch %d train %.4g val %.4g", ep, train_loss, v)
+        if state["bad_epochs"] >= cfg["patience"]:
+            log.info("stage 1: early stop at epoch %d (best %d)", ep, state["best_epoch"])
+            stop = True
+        state["seconds"] += time.perf_counter() - t_start
+        t_start = time.perf_counter()
+        if state["epoch"] % cfg["ckpt_every"] == 0:
+            run.save(False)
+    bar.close()
+    state["adam_done"] = bool(stop or state["epoch"] >= cfg["epochs"])
+    return done
+
+
+def _polish_phase(problem: _Problem, run: _Run, units, progress: bool):
+    """The float64 polish after Adam (L-BFGS or LM, :func:`~.polish._polish`); returns the
+    L-BFGS optimizer (its state goes into an unfinished checkpoint) or None."""
+    cfg, state, model = problem.cfg, run.state, run.model
+    model.double().restore_buffers()  # the polish runs in float64, whatever the Adam dtype
+    problem.bind(torch.float64)
+    x_po = problem.x_tr_d[:cfg["polish_n"]]
+    terms = pdre_terms(problem.st, x_po, problem.Rt)  # fixed sample: f, A, CᵀR⁻¹C once
+    if state["polish_evals"] == 0:
+        model.load_state_dict(run.best_sd)  # start from the best Adam weights
+        model.restore_buffers()
+        state["lm_mu"] = cfg["lm_mu"]
+    lbfgs = None
+    if cfg["polish_method"] == "lm":
+        step = _lm_chunks(model, state, lambda k: problem.lm_rows(model, k, x_po, terms),
+                          cfg["lm_gram"])
+    else:
+        step, lbfgs = _lbfgs_chunks(model, cfg, run.lbfgs_state,
+                                    lambda: problem.polish_loss(model, x_po, terms))
+    run.best_sd = _polish(model, run.best_sd, state, cfg, units, run=step,
+                          save=lambda: run.save(False, lbfgs),
+                          val_loss=lambda: problem.val_loss(model), progress=progress,
+                          name=getattr(problem.system, "name", ""))
+    return lbfgs
+
+
+def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
+            ) -> Stage1Result:
+    """The best weights as a float64 CPU network, and the metrics on held-out samples."""
+    net_cfg = run.meta["architecture"]
+    with no_global_rng():
+        final = InfoInvNet(**net_cfg)
+    final.load_state_dict({k: v.to(torch.float64).cpu() for k, v in run.best_sd.items()})
+    final.restore_buffers()
+    final.eval()
+    final.meta = run.meta
+    # held out: drawn from their own stream, they neither trained nor selected the weights
+    metrics = stage1_metrics(final, problem.system, problem.Qn, problem.Rn, x_val=None,
+                             n_val=cfg["n_val"], grid=cfg["grid"], seed=seed,
+                             equilibria=equilibria)
+    state = run.state
+    metrics.update({"train_seconds": float(state["seconds"]), "epochs_run": state["epoch"],
+                    "best_epoch": state["best_epoch"], "best_val_loss": state["best_val"],
+                    "completed": bool(completed), "preset": cfg["name"], "seed": int(seed),
+                    "dtype": cfg["dtype"], "Q": problem.Qn.tolist(), "R": problem.Rn.tolist(),
+                    "system": run.meta["system"], "n_train": cfg["n_train"],
+                    "riccati_targets": problem.sup_info,
+                    "polish_evals": int(state["polish_evals"])})
+    if out is not None:
+        atomic_write_json(Path(out) / METRICS_NAME, metrics)
+    return Stage1Result(final, metrics)
+
+
 def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "quick",
                seed: int = 0, out: str | Path | None = None, device: str = "cpu",
                dtype: torch.dtype | str | None = None, progress: bool = True,
                resume: bool = True, equilibria: Sequence | None = None,
                overrides: Mapping | None = None, stop_after: int | None = None
-               ) -> tuple[InfoInvNet, dict]:
+               ) -> Stage1Result:
     """Train ``P̂⁻¹(x; θ_P)`` by minimising eq:optimization_P (+ ARE and supervised terms).
 
     Loss per mini-batch ``B`` (``B_s`` a batch of Riccati targets, :func:`riccati_targets`):
@@ -139,7 +556,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     preset : "smoke" | "quick" | "paper" | dict
         See :data:`PRESETS`; a dict updates "quick".
     seed : int
-        Seeds data, initialisation and shuffling (same seed → same numbers on CPU).
+        Any non-negative integer. Seeds data, initialisation and shuffling (same seed → same
+        numbers on CPU); torch's global RNG is not touched.
     out : path, optional
         Directory for ``info_inv.pt`` (checkpoint, kind "info_inv") and ``stage1.json``.
     device : str
@@ -160,313 +578,38 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
 
     Returns
     -------
-    model : InfoInvNet (float64, eval mode, on CPU)
-    metrics : dict
-        :func:`stage1_metrics` plus ``train_seconds``, ``epochs_run``, ``best_epoch``,
-        ``best_val_loss``, ``completed``, ``preset``, ``seed``, ``Q``, ``R``.
+    Stage1Result
+        ``(info_inv, metrics)``: the float64 CPU network and the ``stage1`` metrics, the
+        residual measured on held-out samples (see :class:`Stage1Result`).
 
     Raises
     ------
     ConfigError, DataError, CheckpointError
     """
-    from tqdm.auto import tqdm
-
-    cfg = _resolve_preset(preset, overrides)
-    if dtype is not None:
-        if isinstance(dtype, str):
-            if dtype not in _DTYPES:
-                raise ConfigError(f"dtype must be float32 or float64, got {dtype!r}")
-            cfg["dtype"] = dtype
-        elif dtype in (torch.float32, torch.float64):
-            cfg["dtype"] = "float32" if dtype == torch.float32 else "float64"
-        else:
-            raise ConfigError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-    tdt = _DTYPES[cfg["dtype"]]
-    if not isinstance(seed, (int, np.integer)):
-        raise ConfigError(f"seed must be an integer, got {seed!r}")
-    nx, ny = int(system.nx), int(system.ny)
-    Qn, Rn = check_weights(Q, R, nx, ny)
-    lower, upper = _as_domain(system.domain, nx)
-    st = system.to_torch()
-    dev = torch.device(device)
-
+    cfg = _resolve_preset(preset, overrides, dtype)
+    seed = check_seed(seed)
+    Qn, Rn = check_weights(Q, R, int(system.nx), int(system.ny))
     t_setup = time.perf_counter()
-    # ---- data (eq:dataset), seeded; regenerated identically on resume
-    g = torch.Generator().manual_seed(int(seed))
-    lo, hi = torch.as_tensor(lower), torch.as_tensor(upper)
-    x_tr = lo + (hi - lo) * torch.rand(cfg["n_train"], nx, generator=g, dtype=torch.float64)
-    x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], nx, generator=g, dtype=torch.float64)
-    _check_system_on(st, x_tr, "the training samples")
-    _check_system_on(st, torch.as_tensor(_grid(lower, upper, _grid_size(nx, 21))),
-                     "a grid of the domain")
+    problem = _Problem(system, Qn, Rn, cfg, seed, equilibria, device)
+    model = _init_model(problem, cfg, seed)
+    meta = _meta(system, Qn, Rn, cfg, seed, model.config())
+    model = model.to(device=problem.dev, dtype=_DTYPES[cfg["dtype"]])
+    run = _Run(model, cfg, meta, out, problem.dev)
+    if resume:
+        run.resume()
+    problem.bind(_DTYPES[cfg["dtype"]] if not run.state["adam_done"] else torch.float64)
+    if not run.state["completed"]:  # reloading a finished run costs it no training time
+        run.state["seconds"] += time.perf_counter() - t_setup
 
-    eqs = detectable_equilibria(system, Qn, Rn, equilibria)
-    for e in eqs:
-        if e.S is None:
-            log.warning("%s: %s", getattr(system, "name", "system"), e.note)
-    fit = [e for e in eqs if e.S is not None]
-    ref = _reference(eqs if cfg["ref_are"] else [], st, x_tr, Qn, Rn)
-
-    torch.manual_seed(int(seed))
-    anchor = fit[0].x if (cfg["anchor"] and fit) else None
-    model = InfoInvNet(nx, (lower, upper), hidden=cfg["hidden"], ref=ref, anchor=anchor)
-    model.reset_parameters(torch.Generator().manual_seed(int(seed) + 1))
-    net_cfg = model.config()
-    meta = _meta(system, Qn, Rn, cfg, seed, net_cfg)
-    model = model.to(device=dev, dtype=tdt)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
-
-    n_it = math.ceil(cfg["n_train"] / cfg["batch"])
-    total_it = cfg["epochs"] * n_it
-    grow_it = int(cfg["grow"] * total_it)
-    grow_c = (torch.as_tensor(fit[0].x, dtype=tdt, device=dev)
-              if (fit and grow_it > 0) else None)
-    state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
-             "seconds": 0.0, "history": [], "completed": False, "adam_done": False,
-             "polish_evals": 0, "polish_done": False, "polish_history": [], "lm_mu": None}
-    lbfgs_state = None
-    best_sd = copy.deepcopy(model.state_dict())
-
-    ckpt = Path(out) / CHECKPOINT_NAME if out is not None else None
-    if ckpt is not None and ckpt.exists() and resume:
-        expect = {k: meta[k] for k in ("fingerprint", "system", "nx", "Q", "R", "architecture",
-                                       "preset", "seed")}
-        _, saved = load_checkpoint(ckpt, KIND, expect=expect)
-        try:
-            state.update(saved["train"]["state"])
-            if state["adam_done"]:
-                model.double()  # the polish runs in float64 (see _polish)
-            model.load_state_dict(saved["train"]["model_current"])
-            model.restore_buffers()
-            opt.load_state_dict(saved["train"]["optimizer"])
-            lbfgs_state = saved["train"].get("lbfgs")
-            best_sd = saved["model"]
-        except (KeyError, RuntimeError, ValueError) as exc:
-            raise CheckpointError(f"{ckpt} cannot be resumed: {exc}") from exc
-        log.info("resumed stage 1 from %s at epoch %d", ckpt, state["epoch"])
-
-    qn = float(np.sum(Qn ** 2)) or 1.0
-    sup_x = sup_P = sup_n2 = tg = keep = None
-
-    def to_dtype(dt):
-        # (re)bind every tensor the losses use to dtype dt, from the float64 sources
-        nonlocal Qt, Rt, xe_t, Se_t, Se_n, x_tr_d, x_va_d, sup_x, sup_P, sup_n2
-        Qt = torch.as_tensor(Qn, dtype=dt, device=dev)
-        Rt = torch.as_tensor(Rn, dtype=dt, device=dev)
-        xe_t = torch.as_tensor(np.stack([e.x for e in fit]) if fit else np.zeros((0, nx)),
-                               dtype=dt, device=dev)
-        Se_t = torch.as_tensor(np.stack([e.S for e in fit]) if fit else np.zeros((0, nx, nx)),
-                               dtype=dt, device=dev)
-        Se_n = Se_t.square().sum((-1, -2)) if fit else None
-        x_tr_d, x_va_d = x_tr.to(dev, dt), x_va.to(dev, dt)
-        if tg is not None and bool(keep.any()):
-            sup_x = tg["x"][keep].to(dev, dt)
-            sup_P = tg["Pi"][keep].to(dev, dt)
-            sup_n2 = sup_P.square().sum((-1, -2))
-
-    Qt = Rt = xe_t = Se_t = Se_n = x_tr_d = x_va_d = None
-    # ---- supervision from Riccati integration along characteristics (riccati_targets)
-    sup_info = {"n": 0, "valid": 0, "from_eq": 0}
-    if cfg["sup_weight"] > 0:
-        gs = torch.Generator().manual_seed(int(seed) + 31337)
-        xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], nx, generator=gs, dtype=torch.float64)
-        tg = riccati_targets(st, xs0, Qn, Rn, domain=(lower, upper),
-                             equilibria=[(e.x, e.S) for e in fit], pi0=ref, T=cfg["sup_T"],
-                             dt=cfg["sup_dt"], tol=cfg["sup_tol"])
-        keep = tg["valid"]
-        sup_info = {"n": cfg["sup_n"], "valid": int(keep.sum()),
-                    "from_eq": int((keep & tg["from_eq"]).sum())}
-        log.info("stage 1: %d of %d Riccati targets valid (%d from an equilibrium)",
-                 int(keep.sum()), cfg["sup_n"], int(tg["from_eq"].sum()))
-    to_dtype(tdt)
-    if sup_x is not None:
-        sup_bs = max(1, math.ceil(sup_x.shape[0] / n_it))
-    setup_seconds = time.perf_counter() - t_setup
-
-    def res_loss(xb):
-        r, Pi = pdre_residual(model, st, xb, Qt, Rt, return_value=True)
-        r2 = r.square().sum((-1, -2))
-        if cfg["res_norm"] > 0:
-            # per-sample relative residual: divide by the size of the terms of ϱ (detached)
-            with torch.no_grad():
-                A_, C_ = st.A(xb), st.C(xb)
-                PiAt = Pi @ A_.transpose(-1, -2)
-                PiGPi = Pi @ C_.transpose(-1, -2) @ torch.linalg.solve(Rt, C_) @ Pi
-                LfPi = PiAt + PiAt.transpose(-1, -2) - PiGPi + Qt - r
-                fro = torch.linalg.matrix_norm
-                scale = (1.0 + (2 * fro(PiAt) + fro(PiGPi) + fro(LfPi)) / math.sqrt(qn)) ** 2
-            return (r2 / scale ** cfg["res_norm"]).mean() / qn
-        return r2.mean() / qn
-
-    def eq_loss():
-        d = (model(xe_t) - Se_t).square().sum((-1, -2)) / Se_n
-        return cfg["eq_weight"] * d.sum()
-
-    def loss_fn(xb, it_in_ep, sperm):
-        loss = res_loss(xb)
-        if fit and cfg["eq_weight"] > 0:
-            loss = loss + eq_loss()
-        if sup_x is not None:
-            idx = sperm[(it_in_ep * sup_bs) % sup_x.shape[0]:][:sup_bs]
-            d = (model(sup_x[idx]) - sup_P[idx]).square().sum((-1, -2)) / sup_n2[idx]
-            loss = loss + cfg["sup_weight"] * d.mean()
-        return loss
-
-    def polish_loss(x_po, terms):
-        # eq:optimization_P as stated (plain mean ‖ϱ‖², no per-sample weight) on a fixed
-        # sample, + the ARE term, + polish_sup × the supervised term on all Riccati targets
-        r = pdre_residual(model, st, x_po, Qt, None, terms=terms)
-        loss = r.square().sum((-1, -2)).mean() / qn
-        if fit and cfg["eq_weight"] > 0:
-            loss = loss + eq_loss()
-        if sup_x is not None and cfg["polish_sup"] > 0:
-            d = (model(sup_x) - sup_P).square().sum((-1, -2)) / sup_n2
-            loss = loss + cfg["polish_sup"] * d.mean()
-        return loss
-
-    # Levenberg–Marquardt rows: the loss of polish_loss as a sum of squares — upper triangles
-    # (off-diagonal entries × √2, so that ‖·‖² is the Frobenius norm²) of ϱ(x) on a random
-    # subset of the polish sample, of P̂⁻¹ − Π on a subset of the Riccati targets, and of
-    # P̂⁻¹(x_e) − S_e; the subsets of step k are drawn from (seed, k), so a resume is exact.
-    # J Jᵀ is formed from the layer factors of the MLP (kkl_casadi.info_gram)
-    iu = torch.triu_indices(nx, nx)
-    iu_w = torch.where(iu[0] == iu[1], 1.0, math.sqrt(2.0)).to(torch.float64)
-
-    def res_row(P, LfP, Ax, G):
-        return pdre_rho(P, LfP, Ax, G, Qt)[iu[0], iu[1]] * iu_w
-
-    def value_row(P, _, target, norm):
-        return (P - target)[iu[0], iu[1]] * iu_w / norm
-
-    def lm_rows(k, x_po, terms):
-        from .gram import FactoredBlock, FactoredRows
-        gk = torch.Generator().manual_seed(int(seed) * 1_000_033 + int(k))
-        ir = torch.randperm(x_po.shape[0], generator=gk)[:cfg["lm_rows"]].to(dev)
-        fx, Ax, G = (t[ir] for t in terms)
-        blocks = [FactoredBlock(res_row, x_po[ir], fx, (Ax, G),
-                                1.0 / math.sqrt(ir.numel() * qn))]
-        if sup_x is not None and cfg["polish_sup"] > 0:
-            js = torch.randperm(sup_x.shape[0], generator=gk)[:cfg["lm_sup_rows"]].to(dev)
-            blocks.append(FactoredBlock(value_row, sup_x[js], None, (sup_P[js], sup_n2[js].sqrt()),
-                                        math.sqrt(cfg["polish_sup"] / js.numel())))
-        if fit and cfg["eq_weight"] > 0:
-            blocks.append(FactoredBlock(value_row, xe_t, None, (Se_t, Se_n.sqrt()),
-                                        math.sqrt(cfg["eq_weight"])))
-        return FactoredRows(model, blocks)
-
-    def val_loss():
-        with torch.no_grad():
-            r2 = _batched(lambda xb: pdre_residual(model, st, xb, Qt, Rt)
-                          .square().sum((-1, -2)), x_va_d)
-            v = float(r2.mean()) / qn
-            if fit and cfg["eq_weight"] > 0:
-                v += float(eq_loss())
-        return v
-
-    def save(completed: bool, lbfgs=None):
-        if ckpt is None:
-            return
-        state["completed"] = completed
-        train = {"model_current": model.state_dict(), "optimizer": opt.state_dict(),
-                 "state": dict(state)}
-        if lbfgs is not None:
-            train["lbfgs"] = lbfgs.state_dict()
-        save_checkpoint(ckpt, KIND, meta, {"model": best_sd, "train": train})
-
-    run_epochs = cfg["epochs"] - state["epoch"]
+    max_epochs = cfg["epochs"] - run.state["epoch"]
     if stop_after is not None:
-        run_epochs = min(run_epochs, int(stop_after))
-    stop_early = bool(state["completed"] or state["adam_done"])
-    bar = tqdm(total=cfg["epochs"], initial=state["epoch"], disable=not progress,
-               desc=f"stage1 {getattr(system, 'name', '')}", unit="ep")
-    if not state["completed"]:  # reloading a finished run costs it no training time
-        state["seconds"] += setup_seconds
-    t_start = time.perf_counter()
-    ep_done = 0
-    while not stop_early and ep_done < run_epochs:
-        ep = state["epoch"]
-        model.train()
-        perm = torch.randperm(cfg["n_train"],
-                              generator=torch.Generator().manual_seed(int(seed) * 100003 + ep))
-        sperm = None if sup_x is None else torch.randperm(
-            sup_x.shape[0], generator=torch.Generator().manual_seed(int(seed) * 7919 + ep))
-        tot = 0.0
-        for i in range(n_it):
-            it = ep * n_it + i
-            lr = cfg["lr_min"] + 0.5 * (cfg["lr"] - cfg["lr_min"]) * (
-                1 + math.cos(math.pi * it / max(1, total_it)))
-            for pg in opt.param_groups:
-                pg["lr"] = lr
-            xb = x_tr_d[perm[i * cfg["batch"]:(i + 1) * cfg["batch"]].to(dev)]
-            if grow_c is not None and it < grow_it:
-                # curriculum: the sampled box grows from 10 % to 100 % about the equilibrium
-                # (characteristics leave the equilibrium, so the solution is built outward)
-                alpha = 0.1 + 0.9 * it / grow_it
-                xb = grow_c + alpha * (xb - grow_c)
-            opt.zero_grad(set_to_none=True)
-            loss = loss_fn(xb, i, sperm)
-            if not torch.isfinite(loss):
-                raise DataError(f"stage-1 loss became {loss.item()} at epoch {ep}: the residual "
-                                "overflowed (f or the weights too large for this domain?)")
-            loss.backward()
-            opt.step()
-            tot += float(loss.detach())
-        v = val_loss()
-        state["history"].append([ep, tot / n_it, v])
-        state["epoch"] = ep + 1
-        if v < state["best_val"]:
-            state.update(best_val=v, best_epoch=ep, bad_epochs=0)
-            best_sd = copy.deepcopy(model.state_dict())
-        else:
-            state["bad_epochs"] += 1
-        ep_done += 1
-        bar.update(1)
-        bar.set_postfix(train=f"{tot / n_it:.3g}", val=f"{v:.3g}", lr=f"{lr:.2g}")
-        log.debug("epoch %d train %.4g val %.4g", ep, tot / n_it, v)
-        if state["bad_epochs"] >= cfg["patience"]:
-            log.info("early stop at epoch %d (best %d)", ep, state["best_epoch"])
-            stop_early = True
-        state["seconds"] += time.perf_counter() - t_start
-        t_start = time.perf_counter()
-        if ckpt is not None and (state["epoch"] % cfg["ckpt_every"] == 0):
-            save(False)
-    bar.close()
-    state["adam_done"] = bool(stop_early or state["epoch"] >= cfg["epochs"])
+        max_epochs = min(max_epochs, int(stop_after))
+    epochs_done = _adam_phase(problem, run, max_epochs, progress)
     lbfgs = None
-    if state["adam_done"] and cfg["polish_iters"] > 0 and not state["polish_done"]:
-        units = None if stop_after is None else int(stop_after) - ep_done
-        model.double().restore_buffers()  # the polish runs in float64, whatever the Adam dtype
-        to_dtype(torch.float64)
-        x_po = x_tr_d[:cfg["polish_n"]]
-        terms = pdre_terms(st, x_po, Rt)  # fixed sample: f, A, CᵀR⁻¹C once
-        if state["polish_evals"] == 0:
-            model.load_state_dict(best_sd)  # start from the best Adam weights
-            model.restore_buffers()
-            state["lm_mu"] = cfg["lm_mu"]
-        if cfg["polish_method"] == "lm":
-            run = _lm_chunks(model, state, lambda k: lm_rows(k, x_po, terms), cfg["lm_gram"])
-        else:
-            run, lbfgs = _lbfgs_chunks(model, cfg, lbfgs_state,
-                                       lambda: polish_loss(x_po, terms))
-        best_sd = _polish(model, best_sd, state, cfg, units, run=run,
-                          save=lambda: save(False, lbfgs), val_loss=val_loss,
-                          progress=progress, name=getattr(system, "name", ""))
-    completed = state["adam_done"] and (cfg["polish_iters"] <= 0 or state["polish_done"])
-    save(completed, None if completed else lbfgs)
-
-    final = InfoInvNet(**net_cfg)
-    final.load_state_dict({k: v.to(torch.float64).cpu() for k, v in best_sd.items()})
-    final.restore_buffers()
-    final.eval()
-    final.meta = meta
-    metrics = stage1_metrics(final, system, Qn, Rn, x_val=x_va, grid=cfg["grid"],
-                             seed=seed, equilibria=equilibria)
-    metrics.update({"train_seconds": float(state["seconds"]), "epochs_run": state["epoch"],
-                    "best_epoch": state["best_epoch"], "best_val_loss": state["best_val"],
-                    "completed": bool(completed), "preset": cfg["name"], "seed": int(seed),
-                    "dtype": cfg["dtype"], "Q": Qn.tolist(), "R": Rn.tolist(),
-                    "system": meta["system"], "n_train": cfg["n_train"],
-                    "riccati_targets": sup_info, "polish_evals": int(state["polish_evals"])})
-    if out is not None:
-        atomic_write_json(Path(out) / METRICS_NAME, metrics)
-    return final, metrics
+    if run.state["adam_done"] and cfg["polish_iters"] > 0 and not run.state["polish_done"]:
+        units = None if stop_after is None else int(stop_after) - epochs_done
+        lbfgs = _polish_phase(problem, run, units, progress)
+    completed = run.state["adam_done"] and (cfg["polish_iters"] <= 0
+                                            or run.state["polish_done"])
+    run.save(completed, None if completed else lbfgs)
+    return _finish(problem, run, cfg, seed, equilibria, completed, out)

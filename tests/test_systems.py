@@ -1,5 +1,8 @@
 """kkl_casadi.symbolic and kkl_casadi.systems: derived functions, validation, catalogue."""
 
+import math
+import sys
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -154,3 +157,18 @@ def test_get_system_resolves_names_and_user_functions(tmp_path, monkeypatch):
         systems.get_system("my_plant:missing")
     with pytest.raises(SystemDefinitionError, match="cannot import"):
         systems.get_system("no_such_module_xyz:f")
+
+
+def test_user_module_found_in_the_current_folder(tmp_path, monkeypatch):
+    # the installed `kkl-casadi` script does not put the current folder on sys.path
+    (tmp_path / "my_cwd_plants.py").write_text(
+        "import casadi as ca\nfrom kkl_casadi import SymbolicSystem\n"
+        "def pend():\n    x = ca.SX.sym('x', 2)\n"
+        "    return SymbolicSystem(x, ca.vertcat(x[1], -ca.sin(x[0])), x[0],\n"
+        "                          domain=([-3, -3], [3, 3]), name='pend')\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    from kkl_casadi.systems import get_system
+    s = get_system("my_cwd_plants:pend")
+    assert s.name == "pend" and s.nx == 2
+    assert float(s.f([0.5, 0.0])[1]) == -math.sin(0.5)

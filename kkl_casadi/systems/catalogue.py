@@ -8,6 +8,8 @@ nothing in the toolkit is secretly two-dimensional.
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 
 import casadi as ca
 import numpy as np
@@ -85,6 +87,9 @@ CATALOGUE = {
 def get_system(spec) -> SymbolicSystem:
     """Resolve a catalogue name (``vdp``, ``duffing``, ...) or ``package.module:function``.
 
+    The module is imported from ``sys.path`` with the current folder in front, as
+    ``python -m`` does (so ``kkl-casadi run my_plants:pendulum`` finds ``./my_plants.py``).
+
     Raises
     ------
     SystemDefinitionError
@@ -104,6 +109,9 @@ def get_system(spec) -> SymbolicSystem:
                 f"unknown system {spec!r}; catalogue: {sorted(CATALOGUE)}, or give "
                 "'package.module:function' returning a SymbolicSystem") from None
     mod_name, _, fn_name = spec.partition(":")
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        # as `python -m` does: a module in the current folder is found by the installed script
+        sys.path.insert(0, os.getcwd())
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:

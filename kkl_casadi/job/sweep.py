@@ -1,0 +1,305 @@
+"""A sweep over training seeds: one :func:`~.pipeline.run` per seed, then a summary.
+
+``sweep(system, seeds=[0, 1, 2], jobs=2, ...)`` runs each seed in its own directory
+``OUT/seed_<s>/`` — in this process (``jobs=1``), in ``jobs`` parallel processes on this machine
+(``backend="process"``), or as tasks of an existing Ray cluster (``backend="ray"``, the optional
+``ray`` extra) — and writes into ``OUT``:
+
+``summary.json``
+    per seed: Test-M / Test-W RMSE of every observer, the best learned KKL and its ratio to the
+    EKF, divergences; over seeds: median, worst, best and spread (max − min) of the ratios.
+``report.md``
+    the same as tables, with what they cover (seeds; each RMSE is over the run's trajectories).
+``sweep_ratios.png``
+    best-KKL / EKF Test-M and Test-W RMSE per seed.
+
+Every seed's run is resumable like any run; rerunning the sweep resumes each of them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..seeding import check_seed
+from ..storage import atomic_write_json, atomic_write_text
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BACKENDS", "summarize", "sweep"]
+
+#: how the per-seed runs are executed
+BACKENDS = ("process", "ray")
+#: observers whose Test-M RMSE competes for "best learned KKL"
+LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
+
+
+def _run_one(spec: str, seed: int, kwargs: dict, threads: int) -> dict:
+    """One seed's run (in a worker process or a Ray task): its metrics.json content."""
+    import torch
+
+    from .pipeline import run
+
+    if threads:
+        torch.set_num_threads(threads)
+    return run(spec, seed=seed, **kwargs)
+
+
+def _check(seeds, jobs, backend, system) -> list[int]:
+    seeds = [check_seed(s) for s in seeds]
+    if not seeds:
+        raise ConfigError("give at least one seed (--seeds 0 1 2)")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds must be distinct, got {seeds}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs must be a positive integer, got {jobs!r}")
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if (jobs > 1 or backend == "ray") and not isinstance(system, str):
+        raise ConfigError("parallel sweeps need the system as a name or 'module:function' "
+                          "string (each worker builds it itself), not a SymbolicSystem object")
+    return seeds
+
+
+def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "process",
+          out=None, preset: str = "quick", R: Any = 1.0, Q: Any = None, device: str = "cpu",
+          progress: bool = True, compare_R: bool = True) -> dict:
+    """Run the pipeline once per training seed and summarize over seeds.
+
+    Parameters
+    ----------
+    system : str or SymbolicSystem
+        Catalogue name or ``package.module:function`` (a string is required when
+        ``jobs > 1`` or ``backend="ray"``).
+    seeds : sequence of int
+        Distinct non-negative training seeds; seed ``s`` runs in ``out/seed_<s>``.
+    jobs : int
+        Parallel runs (``backend="process"``: worker processes on this machine, each with
+        ``cores // jobs`` torch threads; ``"ray"``: concurrent Ray tasks).
+    backend : {"process", "ray"}
+        ``"ray"`` connects to the cluster given by ``RAY_ADDRESS`` (or starts a local one);
+        it needs ``pip install "kkl-casadi[ray]"``.
+    out : path-like, default ``runs/<system>_<preset>_sweep``
+    preset, R, Q, device, compare_R
+        As :func:`~.pipeline.run`.
+    progress : bool
+        Progress bars (only for ``jobs=1``; parallel runs log instead).
+
+    Returns
+    -------
+    dict
+        The content of ``summary.json`` (see :func:`summarize`).
+    """
+    seeds = _check(seeds, jobs, backend, system)
+    name = system if isinstance(system, str) else system.name
+    out = Path(out) if out is not None else \
+        Path("runs") / f"{str(name).replace(':', '_')}_{preset}_sweep"
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is a file; give a directory")
+    kw = dict(preset=preset, R=R, Q=Q, device=device, compare_R=compare_R)
+    dirs = {s: out / f"seed_{s}" for s in seeds}
+    log.info("sweep %s over seeds %s (%d jobs, %s) -> %s", name, seeds, jobs, backend, out)
+    if backend == "ray":
+        results = _sweep_ray(system, seeds, dirs, kw, jobs)
+    elif jobs == 1:
+        from .pipeline import run
+        results = {s: run(system, seed=s, out=dirs[s], progress=progress, **kw) for s in seeds}
+    else:
+        results = _sweep_processes(system, seeds, dirs, kw, jobs)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize({s: results[s] for s in seeds}, dirs=dirs)
+    summary["figure"] = _plot(summary, out / "sweep_ratios.png")
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "report.md", report(summary))
+    return summary
+
+
+def _sweep_processes(spec, seeds, dirs, kw, jobs) -> dict:
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    args = dict(kw, progress=False)
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+        futs = {s: ex.submit(_run_one, spec, s, dict(args, out=str(dirs[s])), threads)
+                for s in seeds}
+        return {s: f.result() for s, f in futs.items()}
+
+
+def _sweep_ray(spec, seeds, dirs, kw, jobs) -> dict:
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError("backend='ray' needs Ray: pip install \"kkl-casadi[ray]\"") from exc
+    if not ray.is_initialized():
+        ray.init(address=os.environ.get("RAY_ADDRESS"))
+    cpus = max(1, int(ray.available_resources().get("CPU", 1)) // jobs)
+    task = ray.remote(num_cpus=cpus)(_run_one)
+    args = dict(kw, progress=False)
+    refs = {s: task.remote(spec, s, dict(args, out=str(dirs[s].resolve())), cpus)
+            for s in seeds}
+    return {s: ray.get(r) for s, r in refs.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# summary
+# ---------------------------------------------------------------------------------------------
+def _stats(values: Sequence[float]) -> dict:
+    v = np.asarray([x for x in values if x is not None], float)
+    if v.size == 0:
+        return {"median": None, "worst": None, "best": None, "spread": None, "n": 0}
+    fin = v[np.isfinite(v)]
+    return {"median": float(np.median(v)), "worst": float(np.max(v)),
+            "best": float(np.min(v)),
+            "spread": float(fin.max() - fin.min()) if fin.size else None, "n": int(v.size)}
+
+
+def _seed_row(m: dict) -> dict:
+    ev = m["evaluation"]
+    row: dict[str, Any] = {"seed": m.get("seed")}
+    for test in ("M", "W"):
+        block = ev.get(test, {})
+        rmse = {k: block[k]["rmse"] for k in block if isinstance(block[k], dict)
+                and "rmse" in block[k]}
+        learned = {k: v for k, v in rmse.items() if k in LEARNED and v is not None
+                   and math.isfinite(v)}
+        best = min(learned, key=learned.get) if learned else None
+        ekf = rmse.get("ekf")
+        row[test] = {
+            "rmse": rmse,
+            "best_kkl": best,
+            "best_over_ekf": (learned[best] / ekf) if (best and ekf) else None,
+            "opt_latent_over_ekf": (rmse["kkl_opt_latent"] / ekf)
+            if (ekf and rmse.get("kkl_opt_latent") is not None) else None,
+            "diverged": {k: int(block[k].get("diverged", 0)) for k in block
+                         if isinstance(block[k], dict) and "diverged" in block[k]},
+        }
+    mm = row["M"]["rmse"]
+    row["opt_latent_below_contract"] = (
+        bool(mm["kkl_opt_latent"] < mm["kkl_contract"])
+        if {"kkl_opt_latent", "kkl_contract"} <= mm.keys() else None)
+    row["learned_diverged"] = sum(v for t in ("M", "W") for k, v in row[t]["diverged"].items()
+                                  if k in LEARNED)
+    return row
+
+
+def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
+    """The sweep summary from each seed's metrics.
+
+    Parameters
+    ----------
+    results : {seed: metrics dict of that seed's run}
+    dirs : {seed: run directory}, optional
+
+    Returns
+    -------
+    dict
+        ``system``, ``preset``, ``seeds``; ``per_seed`` (one row per seed: Test-M / Test-W RMSE
+        of every observer, ``best_kkl``, ``best_over_ekf``, ``opt_latent_over_ekf``,
+        divergences, ``opt_latent_below_contract``); ``over_seeds`` with ``median``,
+        ``worst``, ``best``, ``spread`` (max − min) of ``M_best_over_ekf``,
+        ``W_best_over_ekf`` and ``M_opt_latent_over_ekf``, ``learned_diverged`` (total) and
+        ``opt_latent_below_contract`` (count of seeds); ``covers`` says what the statistics are
+        over.
+    """
+    if not results:
+        raise ConfigError("nothing to summarize: no seed finished")
+    first = next(iter(results.values()))
+    rows = [_seed_row(results[s]) for s in sorted(results)]
+    for r in rows:
+        if dirs is not None:
+            r["dir"] = str(dirs[r["seed"]])
+    over = {
+        "M_best_over_ekf": _stats([r["M"]["best_over_ekf"] for r in rows]),
+        "W_best_over_ekf": _stats([r["W"]["best_over_ekf"] for r in rows]),
+        "M_opt_latent_over_ekf": _stats([r["M"]["opt_latent_over_ekf"] for r in rows]),
+        "learned_diverged": int(sum(r["learned_diverged"] for r in rows)),
+        "opt_latent_below_contract": int(sum(bool(r["opt_latent_below_contract"])
+                                             for r in rows)),
+    }
+    n_traj = first["evaluation"].get("protocol", {}).get("n_traj")
+    return {"system": first.get("system"), "preset": first.get("preset"),
+            "seeds": [r["seed"] for r in rows], "per_seed": rows, "over_seeds": over,
+            "covers": (f"statistics over {len(rows)} training seeds; each seed's RMSE is over "
+                       f"its {n_traj} Test-M / Test-W trajectories (protocol seeds fixed)")}
+
+
+def _f(v, nd=3) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+def report(summary: dict) -> str:
+    """``report.md`` of a sweep."""
+    o = summary["over_seeds"]
+    lines = [f"# Sweep: {summary['system']}, preset {summary['preset']}, "
+             f"seeds {summary['seeds']}", "",
+             f"{summary['covers']}. Ratios are best learned KKL (lowest RMSE of "
+             f"{', '.join(LEARNED)}) over the EKF with the same Q, R; below 1 the learned "
+             "observer is better.", "",
+             "| seed | best KKL (M) | best / EKF, Test M | kkl_opt_latent / EKF, M | "
+             "best / EKF, Test W | learned diverged | opt_latent < contract |",
+             "|---|---|---|---|---|---|---|"]
+    for r in summary["per_seed"]:
+        lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | {_f(r['M']['best_over_ekf'])} | "
+                     f"{_f(r['M']['opt_latent_over_ekf'])} | {_f(r['W']['best_over_ekf'])} | "
+                     f"{r['learned_diverged']} | {r['opt_latent_below_contract']} |")
+    lines += ["", "| over seeds | median | worst | best | spread (max − min) |",
+              "|---|---|---|---|---|"]
+    for key, label in (("M_best_over_ekf", "best / EKF, Test M"),
+                       ("M_opt_latent_over_ekf", "kkl_opt_latent / EKF, Test M"),
+                       ("W_best_over_ekf", "best / EKF, Test W")):
+        s = o[key]
+        lines.append(f"| {label} | {_f(s['median'])} | {_f(s['worst'])} | {_f(s['best'])} | "
+                     f"{_f(s['spread'])} |")
+    lines += ["", f"Learned observers diverged on {o['learned_diverged']} trajectories in "
+              f"total; kkl_opt_latent beat kkl_contract on Test M for "
+              f"{o['opt_latent_below_contract']} of {len(summary['seeds'])} seeds.", "",
+              "Each seed's own `report.md` and `metrics.json` are in its `seed_<s>/` "
+              "directory; `summary.json` holds these numbers; `sweep_ratios.png` draws them."]
+    if summary.get("preset") == "smoke":
+        lines.insert(0, "> **Smoke preset: the models are untrained (a plumbing check); the "
+                        "numbers mean nothing.**\n")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(summary: dict, path: Path) -> str:
+    import matplotlib
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from ..evaluation.figures import save_figure
+
+    rows = summary["per_seed"]
+    seeds = [str(r["seed"]) for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    w = 0.38
+    for k, (test, colour, hatch) in enumerate((("M", "#0072B2", None), ("W", "#E69F00", "//"))):
+        vals = [r[test]["best_over_ekf"] if r[test]["best_over_ekf"] is not None else np.nan
+                for r in rows]
+        ax.bar(x + (k - 0.5) * w, vals, w, color=colour, hatch=hatch, edgecolor="black",
+               linewidth=0.6, label=f"Test {test}")
+        med = summary["over_seeds"][f"{test}_best_over_ekf"]["median"]
+        if med is not None:
+            ax.axhline(med, color=colour, linestyle="--", linewidth=1.2,
+                       label=f"median, Test {test}: {med:.3f}")
+    ax.axhline(1.0, color="black", linewidth=0.8)
+    ax.set_xticks(x, seeds)
+    ax.set_xlabel("training seed")
+    ax.set_ylabel("best learned KKL RMSE / EKF RMSE")
+    ax.set_title(f"{summary['system']} ({summary['preset']} preset)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=8)
+    save_figure(fig, path)
+    plt.close(fig)
+    return path.name

@@ -1,0 +1,73 @@
+"""The multi-seed sweep (kkl_casadi.job.sweep): summary statistics and a local smoke sweep."""
+
+import json
+
+import numpy as np
+import pytest
+
+from kkl_casadi.errors import ConfigError
+from kkl_casadi.job.sweep import report, summarize, sweep
+
+
+def _metrics(seed, rm, rw, div=0):
+    names = ["kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "pgain", "ekf",
+             "open_loop"]
+
+    def block(r):
+        return {n: {"rmse": r[i], "diverged": div if n == "kkl_opt" else 0}
+                for i, n in enumerate(names)}
+    return {"system": "vdp", "preset": "quick", "seed": seed,
+            "evaluation": {"protocol": {"n_traj": 100}, "M": block(rm), "W": block(rw)}}
+
+
+def test_summary_statistics_by_hand():
+    # Test-M ratios best/EKF: seed 0: 0.11/0.1 (kkl_opt_latent), seed 1: 0.12/0.1, seed 2:
+    # 0.10/0.08 (kkl_contract is best there)
+    res = {0: _metrics(0, [0.2, 0.11, 0.3, 0.5, 0.2, 0.1, 2.0], [0.4, 0.3, 0.5, 0.6, .3, .2, 2]),
+           1: _metrics(1, [0.3, 0.12, 0.2, 0.5, 0.2, 0.1, 2.0], [0.4, 0.3, 0.5, 0.6, .3, .3, 2],
+                       div=2),
+           2: _metrics(2, [0.3, 0.12, 0.10, 0.5, 0.2, 0.08, 2.0], [.4, .3, .5, .6, .3, .2, 2])}
+    s = summarize(res)
+    ratios = [0.11 / 0.1, 0.12 / 0.1, 0.10 / 0.08]
+    o = s["over_seeds"]["M_best_over_ekf"]
+    assert o["median"] == pytest.approx(np.median(ratios), rel=1e-14)
+    assert o["worst"] == pytest.approx(max(ratios), rel=1e-14)
+    assert o["best"] == pytest.approx(min(ratios), rel=1e-14)
+    assert o["spread"] == pytest.approx(max(ratios) - min(ratios), rel=1e-12)
+    assert [r["M"]["best_kkl"] for r in s["per_seed"]] == ["kkl_opt_latent"] * 2 + \
+        ["kkl_contract"]
+    assert s["over_seeds"]["opt_latent_below_contract"] == 2
+    assert s["over_seeds"]["learned_diverged"] == 4  # seed 1: 2 in M + 2 in W
+    text = report(s)
+    assert "| 2 | kkl_contract | 1.250 |" in text and "Smoke" not in text
+    with pytest.raises(ConfigError):
+        summarize({})
+
+
+@pytest.mark.parametrize("kw", [dict(seeds=[]), dict(seeds=[1, 1]), dict(seeds=[-1]),
+                                dict(seeds=[0], jobs=0), dict(seeds=[0], backend="slurm")])
+def test_bad_sweeps_refused(kw, tmp_path):
+    with pytest.raises(ConfigError):
+        sweep("vdp", out=tmp_path / "s", preset="smoke", **kw)
+    assert not (tmp_path / "s").exists()
+
+
+def test_smoke_sweep_two_seeds_in_parallel(tmp_path):
+    out = tmp_path / "sweep"
+    s = sweep("vdp", [0, 1], jobs=2, out=out, preset="smoke", compare_R=False, progress=False)
+    assert (out / "summary.json").is_file() and (out / "report.md").is_file()
+    assert (out / "sweep_ratios.png").is_file()
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["seeds"] == [0, 1]
+    # the summary is computed from each seed's own metrics.json
+    for row in on_disk["per_seed"]:
+        m = json.loads((out / f"seed_{row['seed']}" / "metrics.json").read_text())
+        assert m["seed"] == row["seed"]
+        M = m["evaluation"]["M"]
+        best = min(M[k]["rmse"] for k in ("kkl_opt", "kkl_opt_latent", "kkl_contract",
+                                          "kkl_heuristic"))
+        assert row["M"]["best_over_ekf"] == pytest.approx(best / M["ekf"]["rmse"], rel=1e-14)
+    a, b = (json.loads((out / f"seed_{k}" / "metrics.json").read_text()) for k in (0, 1))
+    assert a["evaluation"]["M"]["kkl_opt"]["rmse"] != b["evaluation"]["M"]["kkl_opt"]["rmse"]
+    assert s["over_seeds"]["M_best_over_ekf"]["n"] == 2
+    assert (out / "report.md").read_text().startswith("> **Smoke preset")

@@ -285,14 +285,15 @@ def _plot(summary: dict, path: Path) -> str:
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
     w = 0.38
-    for k, (test, colour, hatch) in enumerate((("M", "#0072B2", None), ("W", "#E69F00", "//"))):
+    styles = (("M", "#0072B2", None, "--"), ("W", "#E69F00", "//", ":"))
+    for k, (test, colour, hatch, dash) in enumerate(styles):
         vals = [r[test]["best_over_ekf"] if r[test]["best_over_ekf"] is not None else np.nan
                 for r in rows]
         ax.bar(x + (k - 0.5) * w, vals, w, color=colour, hatch=hatch, edgecolor="black",
                linewidth=0.6, label=f"Test {test}")
         med = summary["over_seeds"][f"{test}_best_over_ekf"]["median"]
         if med is not None:
-            ax.axhline(med, color=colour, linestyle="--", linewidth=1.2,
+            ax.axhline(med, color=colour, linestyle=dash, linewidth=1.4,
                        label=f"median, Test {test}: {med:.3f}")
     ax.axhline(1.0, color="black", linewidth=0.8)
     ax.set_xticks(x, seeds)

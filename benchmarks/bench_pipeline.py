@@ -1,6 +1,6 @@
 """The main job's numbers (issue 6): the metrics table for VdP and reverse Duffing.
 
-Runs ``kkl_casadi.pipeline.run`` (resuming from ``runs/bench_<system>_<preset>`` when present)
+Runs ``kkl_casadi.job.pipeline.run`` (resuming from ``runs/bench_<system>_<preset>`` when present)
 and prints, side by side, Test-M / Test-W RMSE with bootstrap intervals, convergence time,
 divergences, and the ratios the paper's claims are about:
 ``kkl_opt / kkl_contract``, ``kkl_opt / kkl_heuristic`` (effect of ℓ_opt), and

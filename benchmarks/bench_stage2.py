@@ -20,10 +20,10 @@ yardstick. ``oracle``: a linear plant with nz = 4; for both ℓ_opt forms, the r
 the observer (Lyapunov equation of the linearised latent error) against Kalman's S.
 The stage-1 P̂⁻¹ is, by default (``--stage1 const``), the constant ARE solution at the
 equilibrium (exact for the linear plant, a proxy for VdP); ``--stage1 smoke|quick|paper`` trains
-it with ``kkl_casadi.info.train_info``; a directory pattern containing ``{system}`` reuses
+it with ``kkl_casadi.riccati.train_info``; a directory pattern containing ``{system}`` reuses
 the P̂⁻¹ of a pipeline run (``DIR/stage1`` for R = 1, ``DIR/compare_R/stage1`` for R = 10⁻²).
 ``gain``: ``kkl_opt_latent`` trained with each ``--w-gain`` (weight of the measurement-gain
-term of the latent ℓ_opt, :func:`kkl_casadi.kkl_losses.kkl_losses`) and stage-2 ``--seeds`` on
+term of the latent ℓ_opt, :func:`kkl_casadi.kkl.losses.kkl_losses`) and stage-2 ``--seeds`` on
 one stage-1 P̂⁻¹, Test-M RMSE against the EKF and a noise-free run.
 ``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
 1 000. Numbers are printed; nothing is timed in tests.

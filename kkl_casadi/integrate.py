@@ -1,6 +1,6 @@
 """Fixed-step RK4 with zero-order-hold inputs, batched in torch.
 
-The standard protocol (DESIGN.md) integrates plant and observers with RK4 and holds the
+The standard protocol (docs/design.md) integrates plant and observers with RK4 and holds the
 measurement constant over each step: the step from t_k to t_{k+1} uses u_k only.
 """
 

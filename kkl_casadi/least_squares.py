@@ -13,7 +13,7 @@ on the rows given (a random subset of the samples in stage 1), in the *row* (dua
 ``J Jᵀ`` when there are fewer rows than parameters and in the parameter form otherwise.  The
 rows come as an object with ``values`` and ``linearize`` (:class:`DenseRows`: the per-row
 Jacobian ``J`` from ``torch.func.vmap(torch.func.jacrev(·))`` over the rows; stage 1 uses
-:class:`kkl_casadi.info_gram.FactoredRows`, which forms ``J Jᵀ`` from the layer factors).
+:class:`kkl_casadi.riccati.gram.FactoredRows`, which forms ``J Jᵀ`` from the layer factors).
 ``μ`` follows the gain ratio ``ρ = (actual decrease) / (decrease of the linear model)``
 (Nielsen's rule: accepted steps shrink ``μ`` by ``max(1/3, 1 − (2ρ − 1)³)``, rejected ones
 grow it by a doubling factor).
@@ -69,7 +69,7 @@ class DenseRows:
     ``rows`` object of :func:`lm_step`: ``values(params, buffers) -> r`` and
     ``linearize(params, buffers, names, gram_dtype) -> Linearization``.  Any object with these
     two methods can replace it, e.g. one that forms ``J Jᵀ`` from a factored Jacobian
-    (:class:`kkl_casadi.info_gram.FactoredRows`).
+    (:class:`kkl_casadi.riccati.gram.FactoredRows`).
     """
 
     def __init__(self, blocks):

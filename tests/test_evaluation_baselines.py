@@ -1,4 +1,4 @@
-"""Baseline observers (kkl_casadi.observers): open loop, EKF, P̂⁻¹-gain observer."""
+"""Baseline observers (kkl_casadi.evaluation.baselines): open loop, EKF, P̂⁻¹-gain observer."""
 
 import casadi as ca
 import control

@@ -1,4 +1,4 @@
-"""Plant simulation of the evaluation protocol (kkl_casadi.simulate)."""
+"""Plant simulation of the evaluation protocol (kkl_casadi.evaluation.plant)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Checks of the characteristics oracle (kkl_casadi.characteristics) against closed forms."""
+"""Checks of the characteristics oracle (kkl_casadi.riccati.oracle) against closed forms."""
 
 import numpy as np
 import pytest

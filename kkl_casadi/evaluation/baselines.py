@@ -5,12 +5,12 @@ An observer maps a measurement sequence to a state-estimate sequence:
 ``observer.simulate(y, xhat0, dt) -> xhat``
 
 * ``y``: Tensor ``(B, K, ny)``, the measurements y_0 ... y_{K-1}; the step from t_k to
-  t_{k+1} uses y_k only (zero-order hold, DESIGN.md protocol).
+  t_{k+1} uses y_k only (zero-order hold, protocol of docs/design.md).
 * ``xhat0``: Tensor ``(B, nx)``, the initial guess (a KKL observer starts at z_0 = T̂(x̂_0)).
 * returns Tensor ``(B, K + 1, nx)``: x̂(t_0) ... x̂(t_K).
 
 Adding an observer is one subclass of :class:`Observer` that implements ``simulate``.  The
-baselines of DESIGN.md live here: :class:`OpenLoop` (``open_loop``), :class:`EKF` (``ekf``) and
+baselines of docs/design.md live here: :class:`OpenLoop` (``open_loop``), :class:`EKF` (``ekf``) and
 :class:`PGain` (``pgain``); the learned KKL observers live with stage 2.  All of them integrate
 with classical RK4 and the measurement held over each step.
 """

@@ -1,4 +1,4 @@
-"""Noisy plant simulation for the standard evaluation protocol (DESIGN.md).
+"""Noisy plant simulation for the standard evaluation protocol (docs/design.md).
 
 The plant is the paper's eq:sys,
 
@@ -98,10 +98,10 @@ class NoiseSpec:
 #: Alias: a test of the protocol *is* its noise specification.
 TestSpec = NoiseSpec
 
-#: Test M of DESIGN.md: measurement noise only, v_k ~ N(0, 0.5^2), w = 0.
+#: Test M of docs/design.md: measurement noise only, v_k ~ N(0, 0.5^2), w = 0.
 TEST_M = NoiseSpec("M", sigma_v=0.5, sigma_w=0.0,
                    description="measurement noise: w = 0, v_k ~ N(0, 0.5^2) i.i.d.")
-#: Test W of DESIGN.md: process noise only, w_k ~ N(0, 0.25^2 I) held per step, v = 0.
+#: Test W of docs/design.md: process noise only, w_k ~ N(0, 0.25^2 I) held per step, v = 0.
 TEST_W = NoiseSpec("W", sigma_v=0.0, sigma_w=0.25,
                    description="process noise: v = 0, w_k ~ N(0, 0.25^2 I) held over each step")
 #: The predefined tests by name.
@@ -144,7 +144,7 @@ def draw_initial_states(system: Any, n: int, seed: int, *, dtype: torch.dtype = 
                         device: str | torch.device | None = None) -> tuple[Tensor, Tensor]:
     """Draw true initial states and observer guesses, independent and uniform in the init box.
 
-    ``x0, xhat0 ~ U(init_box)`` independently (DESIGN.md protocol; the init box is
+    ``x0, xhat0 ~ U(init_box)`` independently (protocol of docs/design.md; the init box is
     ``system.init_box``, or the domain shrunk by 0.8 about its centre when the system has none).
 
     Parameters

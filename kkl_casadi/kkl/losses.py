@@ -127,7 +127,7 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
         Weight and measurement-perturbation radius of the gain term of the latent ℓ_opt
         (below).
     with_diagnostics : bool
-        Also return both ℓ_opt forms and the two means of ``l_opt_rel`` (DESIGN.md):
+        Also return both ℓ_opt forms and the two means of ``l_opt_rel`` (docs/design.md):
         ``opt_num = mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|²``, ``opt_den = mean |Ψ̂_opt(x − x̂)|²``,
         and the gain term ``l_gain`` with ``gain_num = mean ‖∂τ̂/∂z ∂φ̂/∂y − K̂‖_F²`` (at z + e),
         ``gain_den = mean ‖K̂‖_F²``.

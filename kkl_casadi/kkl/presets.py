@@ -1,18 +1,57 @@
-"""Stage-2 variants and presets: the documented tables (:data:`VARIANTS`, :data:`PRESETS`).
+"""Stage-2 variants and presets: the tables of :func:`~.train.train_observer`.
+
+:data:`VARIANTS` — the four learned observers (names as in metrics.json):
+
+==========  ==============  ====================================  ==========================
+variant     observer name   latent dynamics φ̂                    loss
+==========  ==============  ====================================  ==========================
+opt         kkl_opt         NodeREN (contracting by construction)  ℓ_pde + ℓ_inv + ℓ_opt
+                                                                   (the paper's form)
+opt_latent  kkl_opt_latent  NodeREN                                ℓ_pde + ℓ_inv + ℓ_opt in
+                                                                   the full latent form, with
+                                                                   the measurement gain
+contract    kkl_contract    NodeREN                                ℓ_pde + ℓ_inv
+heuristic   kkl_heuristic   fixed ż = Dz + Fy (Bessel poles)       ℓ_pde + ℓ_inv
+==========  ==============  ====================================  ==========================
+
+:data:`PRESETS` — ``smoke`` is a plumbing check (seconds, untrained), ``quick`` a few CPU
+minutes per variant, ``paper`` the paper's N = 5·10⁴ samples.  Options:
+
+================  =============================================================================
+option            meaning
+================  =============================================================================
+nz                latent dimension (None: 2·nx, the paper's benchmarks)
+rate, eps         certified NodeREN contraction rate and its margin
+affine_injection  y enters φ̂ affinely (D₁₂ = 0) instead of through the tanh layer
+poles,            heuristic variant: "bessel", "butterworth" or explicit poles, and their scale
+pole_scale
+radius            r of the ball B_r(T̂(x)) of perturbed latent states for ℓ_opt
+w_pde, w_inv,     weights of ℓ_pde, ℓ_inv, ℓ_opt and of the measurement-gain term of the latent
+w_opt, w_gain     ℓ_opt
+lr, lr_min_ratio  Adam learning rate, cosine decay to ``lr · lr_min_ratio``
+warmup            linear warm-up over this fraction of the iterations
+init_scale        scale of the random NodeREN initialisation
+skip              linear skip path in T̂ and τ̂
+grad_clip         gradient-norm clip (0: off)
+n_train, n_val    uniform samples of the domain: training / validation
+iters, batch      Adam iterations and mini-batch size
+hidden, layers    width and depth of the T̂, τ̂ MLPs
+nq                NodeREN neurons
+val_every,        validation and checkpoint periods (iterations)
+ckpt_every
+dtype             training dtype
+================  =============================================================================
+
+Why the values are what they are, with the measurements: docs/results.md (stage 2).
 """
 
 from __future__ import annotations
 
-import logging
 from typing import Any
 
 import torch
 
 from ..errors import ConfigError
-
-log = logging.getLogger(__name__)
-Tensor = torch.Tensor
-
 
 VARIANTS = {
     "opt": {"name": "kkl_opt", "latent": "noderen", "l_opt": "paper"},
@@ -25,7 +64,7 @@ _COMMON = {
     "nz": None,              # None -> 2 nx (the paper's benchmarks)
     "rate": 0.1,             # certified NodeREN contraction rate
     "eps": 1e-3,
-    "affine_injection": True,  # measured better on Test M (module docstring)
+    "affine_injection": True,  # measured better on Test M (docs/results.md)
     "poles": "bessel",       # heuristic variant: "bessel", "butterworth" or a list of poles
     "pole_scale": 1.0,
     "radius": 0.1,           # r of the ball B_r(T̂(x)) for ℓ_opt (and of δy, gain term)
@@ -38,15 +77,6 @@ _COMMON = {
     "grad_clip": 10.0,
 }
 
-#: Training presets. ``smoke``: seconds (tests); ``quick``: VdP, all four variants within a
-#: few CPU minutes; ``paper``: the paper's N = 5·10⁴ points of the domain, ~10 CPU minutes per
-#: variant with ℓ_opt on 2 cores.  Measured on VdP (R = 1, benchmarks/bench_pipeline.py, Test M
-#: RMSE of kkl_opt_latent / kkl_opt, EKF 0.064), with the Adam-only stage 1 of that time: quick
-#: with 1500 iterations 0.184 / 0.234, with 4000 0.091 / 0.166; paper (6000 iterations at batch
-#: 512, paper stage 1) 0.068 / 0.106.  With the Adam + L-BFGS stage 1, quick: 0.097 / 0.148.
-#: Paper, 6000 → 12000 iterations (LM stage 1, gain term; bench_pipeline.py, Test-M RMSE of
-#: kkl_opt_latent / EKF): VdP 1.169 → 1.121, Duffing 1.283 → 1.081 — at 6000 iterations ℓ_pde
-#: and ℓ_inv were still falling and their misfit was Duffing's bias.
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=256, n_val=128, iters=30, batch=64, lr=3e-3, hidden=16,
                   layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64"),
@@ -57,13 +87,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                   dtype="float32"),
 }
 
-#: ``w_gain`` (weight of the measurement-gain term of the latent ℓ_opt,
-#: :func:`~kkl_casadi.kkl_losses.kkl_losses`): 10 was the best of 1, 10, 30, 100 on VdP
-#: (paper preset then with 6000 iterations, seed 0) in exploratory runs; larger values fit
-#: ℓ_pde / ℓ_inv worse and Test W suffers.  Benchmark printouts at 6000 iterations: VdP Test-M
-#: RMSE / EKF 1.238 without the term, 1.169 with it (``bench_pipeline.py``); Duffing, where the
-#: gap was the bias of ℓ_pde / ℓ_inv and moved with the stage-2 seed, 1.178 / 1.740 (seeds 0 / 1)
-#: without, 1.283 / 1.590 with (``bench_stage2.py gain``).
+#: architecture options recorded in a checkpoint (the model is rebuilt from them)
 _ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
               "pole_scale", "dtype", "init_scale", "skip")
 

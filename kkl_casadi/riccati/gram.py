@@ -2,7 +2,7 @@
 
 Stage 1's Levenberg–Marquardt polish (:func:`kkl_casadi.least_squares.lm_step`, row form)
 needs ``K = J Jᵀ`` for a few thousand residual rows ``r`` (entries of ``ϱ(x)``, eq:P_residual,
-and of ``P̂⁻¹(x) − Π``) against the ~10⁴ weights of :class:`~kkl_casadi.info.InfoInvNet`.
+and of ``P̂⁻¹(x) − Π``) against the ~10⁴ weights of :class:`~kkl_casadi.riccati.InfoInvNet`.
 Forming the full per-row Jacobian and multiplying it out costs ``rows² × weights``.  The MLP
 gives the Jacobian a structure that makes this exact product cheaper: a linear layer
 ``z = W a + b`` is used at the sample (input ``a``), in the forward-mode tangent of

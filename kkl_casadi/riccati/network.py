@@ -172,7 +172,7 @@ class InfoInvNet(nn.Module):
 
     def from_raw(self, raw: Tensor) -> Tensor:
         """``P̂⁻¹`` from the (anchor-shifted) MLP output ``raw (..., nx(nx+1)/2)``; the head of
-        :meth:`forward` (used by :mod:`kkl_casadi.info_gram`)."""
+        :meth:`forward` (used by :mod:`kkl_casadi.riccati.gram`)."""
         ML = self._factor_from_raw(raw)
         return ML @ ML.transpose(-1, -2) + self.eps * self._eye
 
@@ -198,7 +198,7 @@ class InfoInvNet(nn.Module):
 
         ``params``: a dict of parameters to use instead of the module's (functional use);
         ``probes[j] = (e, ė, e_a)`` are added to the pre-activations ``z, ż, z_a`` (at ``s``,
-        its tangent, the anchor) of linear layer ``j`` (see :mod:`kkl_casadi.info_gram`).
+        its tangent, the anchor) of linear layer ``j`` (see :mod:`kkl_casadi.riccati.gram`).
         Returns ``raw``, ``raw_dot`` (None without ``ds``) and the inputs ``(a, ȧ, a_a)`` of
         every linear layer.
         """

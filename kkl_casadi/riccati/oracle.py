@@ -203,7 +203,7 @@ def compare_to_characteristics(model, system, points: Any, Q: Any, R: Any,
     Parameters
     ----------
     model : callable
-        torch module ``x (..., nx) -> (..., nx, nx)`` (e.g. :class:`kkl_casadi.info.InfoInvNet`).
+        torch module ``x (..., nx) -> (..., nx, nx)`` (e.g. :class:`kkl_casadi.riccati.InfoInvNet`).
 
     Returns
     -------

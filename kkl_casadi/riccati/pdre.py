@@ -71,7 +71,7 @@ def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
         ``C`` ``(..., nx)->(..., ny, nx)`` (``SymbolicSystem.to_torch()``).
     x : Tensor ``(..., nx)``
     Q : ``(nx, nx)`` or scalar;  R : ``(ny, ny)`` or scalar (not re-validated here: see
-        :func:`kkl_casadi.characteristics.check_weights`).
+        :func:`kkl_casadi.weights.check_weights`).
     return_value : bool
         Also return ``P̂⁻¹(x)``.
     terms : tuple, optional

@@ -1,7 +1,7 @@
 """Catalogue of benchmark systems, and resolution of user systems.
 
 The paper's benchmarks (§6) with their training domains X and the evaluation boxes of the
-standard protocol (DESIGN.md), a generic linear plant, and 3-state chaotic systems so that
+standard protocol (docs/design.md), a generic linear plant, and 3-state chaotic systems so that
 nothing in the toolkit is secretly two-dimensional.
 """
 

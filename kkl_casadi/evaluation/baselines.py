@@ -139,15 +139,11 @@ class EKF(_ModelObserver):
             Ss = torch.empty((B, K + 1, nx, nx), dtype=dtype, device=device)
             x = xhat0
             xs[:, 0], Ss[:, 0] = x, S
-            h2, h6 = 0.5 * dt, dt / 6.0
+            def joint(xs_, yk):
+                return self.rhs(xs_[0], xs_[1], yk, Q, R_inv)
+
             for k in range(K):
-                yk = y[:, k]
-                k1x, k1s = self.rhs(x, S, yk, Q, R_inv)
-                k2x, k2s = self.rhs(x + h2 * k1x, S + h2 * k1s, yk, Q, R_inv)
-                k3x, k3s = self.rhs(x + h2 * k2x, S + h2 * k2s, yk, Q, R_inv)
-                k4x, k4s = self.rhs(x + dt * k3x, S + dt * k3s, yk, Q, R_inv)
-                x = x + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-                S = S + h6 * (k1s + 2.0 * k2s + 2.0 * k3s + k4s)
+                x, S = rk4_step(joint, (x, S), y[:, k], dt)  # one step on (x̂, S), y_k held
                 S = 0.5 * (S + S.transpose(-1, -2))   # remove rounding asymmetry
                 xs[:, k + 1], Ss[:, k + 1] = x, S
         return xs, Ss

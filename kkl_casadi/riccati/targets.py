@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, DataError
+from ..integrate import rk4_step
 from .network import _as_domain
 from .pdre import _as_matrix
 
@@ -108,12 +109,8 @@ def riccati_targets(system_torch, x: Tensor, Q: Any, R: Any, *, domain,
         return torch.all((s >= lo) & (s <= hi), dim=-1)
 
     def rk4(fun, y):
-        k1 = fun(y)
-        k2 = fun([a + 0.5 * b for a, b in zip(y, k1)])
-        k3 = fun([a + 0.5 * b for a, b in zip(y, k2)])
-        k4 = fun([a + b for a, b in zip(y, k3)])
-        return [a + (b1 + 2 * b2 + 2 * b3 + b4) / 6
-                for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4)]
+        # unit step in the rescaled time (the step size is in tau)
+        return rk4_step(lambda z, _: fun(z), tuple(y), None, 1.0)
 
     def back(y):
         s = y[0]

@@ -1,5 +1,7 @@
 """Stage 2: Ψ̂_KKL (Prop. 2), the losses (eq:loss_L), the observer object, training/checkpoints."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -143,11 +145,14 @@ def test_linear_oracle_losses_vanish_for_the_optimal_observer():
     K = S @ C.T @ np.linalg.inv(R)
     from linear_check.riccati import solve_filter_are
     sol = solve_filter_are(A, C, Q, R)  # linear_check's K_opt (python-control)
-    assert np.allclose(sol.K_opt, K, atol=1e-9) and np.allclose(sol.S, S, atol=1e-9)
+    assert np.allclose(sol.K_opt, K, rtol=0, atol=1e-12 * np.abs(K).max())
+    assert np.allclose(sol.S, S, rtol=0, atol=1e-12 * np.abs(S).max())
     K = np.asarray(sol.K_opt)
-    # independent check of the ARE through the information form P = S⁻¹ (App. A)
+    # the ARE itself, through the information form P = S⁻¹ (App. A): python-control's lqe
+    # and scipy share one CARE solver, this residual does not
     P = np.linalg.inv(S)
-    assert np.allclose(P @ A + A.T @ P + P @ Q @ P - C.T @ np.linalg.inv(R) @ C, 0, atol=1e-10)
+    assert np.allclose(P @ A + A.T @ P + P @ Q @ P - C.T @ np.linalg.inv(R) @ C, 0, rtol=0,
+                       atol=1e-12)
     ts = sysm.to_torch()
     R_inv = torch.as_tensor(np.linalg.inv(R))
     g = torch.Generator().manual_seed(0)
@@ -263,23 +268,67 @@ def test_observer_simulate_is_rk4_zero_order_hold_and_causal():
         obs.simulate(y, x0[:2], 0.01)
 
 
+def _lmi_max_eig(phi, P, rate, z, y, h=1e-6):
+    """max eig of P J + JᵀP + 2·rate·P at each (z, y), J = ∂φ/∂z by central differences of the
+    module's forward (independent of the construction and of the closed-form Jacobians)."""
+    with torch.no_grad():
+        J = torch.stack([(phi(z + h * u, y) - phi(z - h * u, y)) / (2 * h)
+                         for u in torch.eye(z.shape[1], dtype=z.dtype)], -1)
+    M = P @ J + J.transpose(-1, -2) @ P + 2 * rate * P
+    return torch.linalg.eigvalsh(0.5 * (M + M.transpose(-1, -2)))[:, -1], J
+
+
 def test_train_smoke_all_variants_metrics_and_certificate(tmp_path):
+    """Every variant trains; the certificate (P, rate) reported in the metrics holds for the
+    trained latent dynamics: the LMI P ∂φ/∂z + ∂φ/∂zᵀ P ⪯ −2·rate·P (NodeREN: ⪯ −εI) at random
+    (z, y) with a finite-difference Jacobian — also after random changes of every NodeREN
+    parameter (the certificate holds by construction for all parameter values) — and two
+    latent trajectories with the same y approach each other at least as e^{−rate t} in the
+    P-norm."""
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
+    g = torch.Generator().manual_seed(7)
     for variant, spec in VARIANTS.items():
         obs, m = train_observer(sysm, info, 1.0, 1.0, variant=variant, preset="smoke",
                                 progress=False)
         assert obs.name == spec["name"]
         for k in ("l_pde", "l_inv", "l_opt", "l_opt_rel", "contraction_rate", "train_seconds"):
             assert np.isfinite(m[k]), (variant, k)
-        P, rate = obs.certificate()
-        assert rate == pytest.approx(m["contraction_rate"])
+        P, _ = obs.certificate()
+        rate = m["contraction_rate"]
+        z = 3 * torch.randn(200, obs.nz, generator=g, dtype=D64)
+        y = 3 * torch.randn(200, 1, generator=g, dtype=D64)
+        phi = obs.model.phi
+        # central differences: error ~ 1e-10 relative to ‖J‖, far below the margins tested
+        lam, J = _lmi_max_eig(phi, P, rate, z, y)
+        tol = 1e-7 * float(torch.linalg.matrix_norm(P, ord=2)) * \
+            float(torch.linalg.matrix_norm(J, ord=2).max())
         if spec["latent"] == "noderen":
-            assert rate == PRESETS["smoke"]["rate"]
-            from kkl_casadi.kkl.noderen import contraction_margin
-            z = torch.randn(50, obs.nz, dtype=D64) * 3
-            y = torch.randn(50, 1, dtype=D64) * 3
-            assert contraction_margin(obs.model.phi, z, y) < 0
+            assert rate >= PRESETS["smoke"]["rate"]  # at least the rate the preset asks for
+            eps = PRESETS["smoke"]["eps"]
+            assert float(lam.max()) <= -eps + tol, (variant, float(lam.max()))
+            pert = copy.deepcopy(phi)
+            with torch.no_grad():
+                for prm in pert.parameters():
+                    prm.add_(torch.randn(prm.shape, generator=g, dtype=D64)
+                             * (1 + prm.abs().max()))
+            Pp, rp = pert.certificate()
+            lam_p, Jp = _lmi_max_eig(pert, Pp, rp, z, y)
+            tol_p = 1e-7 * float(torch.linalg.matrix_norm(Pp, ord=2)) * \
+                float(torch.linalg.matrix_norm(Jp, ord=2).max())
+            assert float(lam_p.max()) <= -eps + tol_p
+        else:  # linear latent: (I, −max Re pole), tight on the slowest block
+            assert rate > 0 and float(lam.max()) <= tol
+        # two trajectories of the trained latent dynamics driven by the same y
+        dt, K = 0.01, 500
+        ts = dt * torch.arange(K, dtype=D64)
+        yk = (1.5 * torch.sin(1.3 * ts) + 0.5 * torch.cos(4.0 * ts)).reshape(1, K, 1)
+        za, zb = (obs.simulate_latent(yk.expand(3, K, 1), 2 * torch.randn(3, obs.nz, generator=g,
+                                                                          dtype=D64), dt)
+                  for _ in range(2))
+        d = torch.einsum("bki,ij,bkj->bk", za - zb, P, za - zb).sqrt()
+        t = dt * torch.arange(K + 1, dtype=D64)
+        assert torch.all(d <= d[:, :1] * torch.exp(-rate * t) * (1 + 1e-8)), variant
     with pytest.raises(ConfigError):
         train_observer(sysm, info, 1.0, 1.0, variant="nope", preset="smoke")
     with pytest.raises(ConfigError):

@@ -60,17 +60,20 @@ def test_lie_term_matches_finite_difference():
     vdp = systems.van_der_pol()
     st = vdp.to_torch()
     net = InfoInvNet(2, vdp.domain, hidden=(16, 16))
+    net.reset_parameters(torch.Generator().manual_seed(0))
     x = torch.tensor([[0.3, -1.2], [2.0, 1.0], [-1.1, 0.4]], dtype=torch.float64)
     fx = st.f(x)
     _, lf = torch.func.jvp(net, (x,), (fx,))
     h = 1e-5
     fd = (net(x + h * fx) - net(x - h * fx)) / (2 * h)
-    assert (lf - fd).abs().max().item() < 1e-7
+    # central differences: O(h²) truncation + O(eps/h) round-off, measured 3e-11
+    assert (lf - fd).abs().max().item() < 1e-9
     # the residual uses exactly this term: with Q, R fixed its L_f part is linear in the net
     Pi = net(x)
     A, C = st.A(x), st.C(x)
-    manual = -fd + Pi @ A.mT + A @ Pi - Pi @ C.mT @ C @ Pi + torch.eye(2, dtype=x.dtype)
-    assert (pdre_residual(net, st, x, np.eye(2), 1.0) - manual).abs().max() < 1e-7
+    manual = -lf + Pi @ A.mT + A @ Pi - Pi @ C.mT @ C @ Pi + torch.eye(2, dtype=x.dtype)
+    rho = pdre_residual(net, st, x, np.eye(2), 1.0)
+    assert (rho - manual).abs().max() <= 1e-13 * manual.abs().max()
 
 
 @pytest.mark.parametrize("anchor", [None, [0.3, -0.2]])
@@ -165,8 +168,25 @@ def test_train_smoke_vdp_metrics_and_roundtrip(tmp_path):
                 "train_seconds", "pdre_residual_rel", "equilibrium_note"):
         assert key in met
     assert met["equilibrium"] == [0.0, 0.0]
-    assert met["equilibrium_are_rel_err"] < 1e-12  # hard anchor at the ARE solution
-    assert met["lambda_min_pinv"] > 0
+    # P̂⁻¹(x_eq) against the filter ARE of the CasADi linearization, solved here by scipy
+    x_eq = np.zeros(2)
+    A0 = np.array(ca.Function("A0", [vdp.x], [ca.jacobian(vdp.f_expr, vdp.x)])(x_eq))
+    C0 = np.array(ca.Function("C0", [vdp.x], [ca.jacobian(vdp.h_expr, vdp.x)])(x_eq))
+    assert np.array_equal(A0, [[0.0, 1.0], [-1.0, 1.0]]) and np.array_equal(C0, [[1.0, 0.0]])
+    S_ref = scipy.linalg.solve_continuous_are(A0.T, C0.T, np.eye(2), np.eye(1))
+    with torch.no_grad():
+        P_eq = model(torch.as_tensor(x_eq)).numpy()
+    err = np.linalg.norm(P_eq - S_ref) / np.linalg.norm(S_ref)
+    assert err < 1e-10, err
+    assert abs(met["equilibrium_are_rel_err"] - err) <= 1e-12
+    # SPD on the λ_min grid of the metrics (41 × 41 over the domain), recomputed here
+    axes = [np.linspace(lo, hi, PRESETS["smoke"]["grid"]) for lo, hi in zip(*vdp.domain)]
+    xg = torch.as_tensor(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2))
+    with torch.no_grad():
+        lam = torch.linalg.eigvalsh(model(xg))
+    assert float(lam[:, 0].min()) > 0
+    assert met["lambda_min_pinv"] == pytest.approx(float(lam[:, 0].min()), rel=1e-12)
+    assert met["lambda_max_pinv"] == pytest.approx(float(lam[:, -1].max()), rel=1e-12)
     on_disk = json.loads((tmp_path / "stage1.json").read_text())
     assert on_disk["pdre_residual_mse"] == pytest.approx(met["pdre_residual_mse"], rel=1e-12)
     x = torch.as_tensor(np.random.default_rng(1).uniform(-2, 2, size=(30, 2)))
@@ -252,9 +272,12 @@ def test_three_state_linear_and_matrix_weights():
     Q = np.diag([1.0, 0.5, 0.2])
     model, met = train_info(lin, Q, [[0.5]], preset="smoke", progress=False)
     S = scipy.linalg.solve_continuous_are(A.T, C.T, Q, np.array([[0.5]]))
-    assert met["equilibrium_are_rel_err"] < 1e-12
     assert np.allclose(met["equilibria"][0]["S"], S, rtol=1e-10, atol=1e-12)
-    assert model(torch.zeros(4, 3, dtype=torch.float64)).shape == (4, 3, 3)
+    with torch.no_grad():
+        P0 = model(torch.zeros(4, 3, dtype=torch.float64))
+    assert P0.shape == (4, 3, 3)
+    err = np.linalg.norm(P0.numpy() - S, axis=(1, 2)).max() / np.linalg.norm(S)
+    assert err < 1e-10, err
 
 
 def test_bad_inputs():
@@ -298,7 +321,8 @@ def test_riccati_targets_linear_exact_from_equilibrium():
                           equilibria=[(np.zeros(2), S)], T=40.0, dt=0.08)
     assert out["from_eq"].all() and out["valid"].all()
     assert (out["x"] - x).abs().max() < 1e-5  # the forward pass ends next to the sample
-    assert np.abs(out["Pi"].numpy() - S).max() < 1e-9 * np.abs(S).max()
+    # S is a fixed point of the Riccati ODE: only round-off moves Π (measured 2e-15 relative)
+    assert np.abs(out["Pi"].numpy() - S).max() < 1e-12 * np.abs(S).max()
 
 
 def test_riccati_targets_inflow_forgets_start():

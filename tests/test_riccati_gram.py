@@ -72,13 +72,15 @@ def test_factored_gram_equals_the_dense_jacobian_product(anchor, min_width, monk
     lf = fact.linearize(params, bufs, names)
     assert ld.K.shape == lf.K.shape == (54, 54)  # row form: 54 rows < 495 weights
     np.testing.assert_allclose(lf.r.numpy(), ld.r.numpy(), rtol=0, atol=1e-12)
-    kmax = float(ld.K.abs().max())
-    assert float((lf.K - ld.K).abs().max()) <= 1e-12 * kmax
-    # Jᵀy and the step against the dense Jacobian
+    # K = J Jᵀ and Jᵀy against the dense Jacobian itself (measured: ~1e-15 relative)
     J = torch.cat([b.jacobian(params, bufs, names) for b in dense.blocks], 0)
+    K_ref = J @ J.T
+    kmax = float(K_ref.abs().max())
+    assert float((ld.K - K_ref).abs().max()) <= 1e-13 * kmax
+    assert float((lf.K - K_ref).abs().max()) <= 1e-13 * kmax
     y = torch.randn(ld.r.numel(), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     ref = J.T @ y
-    assert float((lf.jt(y) - ref).abs().max()) <= 1e-12 * float(ref.abs().max())
+    assert float((lf.jt(y) - ref).abs().max()) <= 1e-13 * float(ref.abs().max())
     L = torch.linalg.cholesky(ld.K + 1e-3 * torch.eye(ld.K.shape[0], dtype=torch.float64))
     (dd, Jdd), (df, Jdf) = ld.solve(L), lf.solve(L)
     assert float((df - dd).abs().max()) <= 1e-10 * float(dd.abs().max())
@@ -96,13 +98,18 @@ def test_lm_steps_with_factored_rows_match_dense_rows():
         mu, hist = 1e-3, []
         for _ in range(5):
             out = lm_step(net, dense if kind == "dense" else fact, mu)
+            assert out["accepted"]
             mu = out["mu"]
-            hist.append(out["loss_after"])
+            hist.append((out["loss_before"], out["loss_after"]))
         runs.append((hist, torch.cat([p.detach().reshape(-1) for p in net.parameters()])))
     (hd, pd), (hf, pf) = runs
-    assert hd[-1] < 0.5 * hd[0] or hd[-1] < 1e-6
-    np.testing.assert_allclose(hf, hd, rtol=1e-9)
-    assert float((pf - pd).abs().max()) <= 1e-8 * float(pd.abs().max())
+    # the dense LM run is a real descent: every step accepted with a lower ‖r‖², and the five
+    # steps take ‖r‖² down by more than 100× (measured 9514 → 18.0)
+    assert all(after < before for before, after in hd)
+    assert hd[-1][1] < 0.01 * hd[0][0]
+    # the factored rows follow it step by step (measured: 2e-14 / 5e-14 relative)
+    np.testing.assert_allclose(np.array(hf), np.array(hd), rtol=1e-11, atol=0)
+    assert float((pf - pd).abs().max()) <= 1e-11 * float(pd.abs().max())
 
 
 def test_factored_rows_refuse_a_model_that_is_not_an_info_inv_mlp():

@@ -1,77 +1,214 @@
 """The paper's figures and the Monte-Carlo summary plots, as PNG files.
 
 Matplotlib is used through its object API with the Agg canvas only (no pyplot state, no
-display needed); every file is rendered to memory and written atomically with
-:func:`kkl_casadi._io.atomic_write_bytes`.
+display needed). Each plot has a pure builder returning a :class:`matplotlib.figure.Figure`
+(``make_*``) and a writer (``plot_*``) that renders it to memory and writes it atomically with
+:func:`kkl_casadi.storage.atomic_write_bytes`.
 
 * :func:`plot_trajectory` — Figs 1–2 of the paper: true states, estimates and the noisy
   measurement of one trajectory (Test M, observer started far from the truth).
 * :func:`plot_weight_comparison` — Figs 3–4: the same trajectory under Test W for observers
   trained with different R (e.g. R = 1 left, R = 10⁻² right), side by side.
-* :func:`plot_rmse_bars` — RMSE of every observer per test, bootstrap interval as error bars.
+* :func:`plot_rmse_bars` — RMSE of every observer per test as horizontal bars, bootstrap
+  interval as error bars, value and diverged count written next to each bar.
 * :func:`plot_error_norm` — ``|x̂ − x|`` against time (log scale): median and inter-quartile
-  band over the Monte-Carlo set, one colour per observer.
+  band over the Monte-Carlo set.
 * :func:`figures_from_evaluation` — all of the above that one evaluation allows.
+
+Every figure is :data:`WIDTH` inches wide (a two-column paper's text width; more only for a
+weight comparison with more than two panels) and written at :data:`DPI`, so the PNG is
+``figsize × DPI`` pixels. Legends sit outside the axes, in a row below them (clear of the
+title above and of the axis labels). Each observer is
+drawn with the colour, dash pattern and marker of :data:`OBSERVER_STYLES` (see
+:func:`observer_styles`), so an observer looks the same in every figure; the measured outputs
+take :data:`OUTPUT_STYLES` in turn.
 """
 
 from __future__ import annotations
 
 import io
 import logging
+import math
 import os
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..storage import atomic_write_bytes
 from ..errors import ConfigError, DataError
+from ..storage import atomic_write_bytes
+from .metrics import as_numpy
 
 log = logging.getLogger(__name__)
 
-__all__ = ["figures_from_evaluation", "pick_far_trajectory", "plot_error_norm",
-           "plot_rmse_bars", "plot_trajectory", "plot_weight_comparison", "save_figure"]
+__all__ = ["DPI", "OBSERVER_STYLES", "OKABE_ITO", "OUTPUT_STYLES", "TRUE_STYLE", "WIDTH",
+           "figures_from_evaluation", "make_error_norm_figure", "make_rmse_figure",
+           "make_trajectory_figure", "make_weight_comparison_figure", "observer_styles",
+           "pick_far_trajectory", "plot_error_norm", "plot_rmse_bars", "plot_trajectory",
+           "plot_weight_comparison", "save_figure"]
 
-_DPI = 130
+#: Resolution of every PNG (dots per inch).
+DPI = 150
+#: Width of every figure in inches.
+WIDTH = 7.0
+#: Height of one state / output row of a trajectory figure, in inches.
+_ROW_HEIGHT = 1.55
+
+#: The colour-blind-safe palette of Okabe & Ito (2008), "Color universal design".
+OKABE_ITO = {"black": "#000000", "orange": "#E69F00", "sky_blue": "#56B4E9",
+             "green": "#009E73", "yellow": "#F0E442", "blue": "#0072B2",
+             "vermillion": "#D55E00", "purple": "#CC79A7"}
+
+_DOTTED = (0, (1, 1.5))
+
+#: Style of each observer the pipeline runs: ``color``, ``linestyle``, ``marker``. The learned
+#: KKL variants and the baselines each have their own colour (Okabe–Ito; open loop in grey), dash
+#: pattern and marker, so they stay apart in greyscale too. A name ``<base>_R<weight>`` whose
+#: ``<base>`` is in the table (the same observer run with the comparison weight R, see
+#: :func:`kkl_casadi.job.pipeline.compare_name`) is drawn in the colour of ``<base>``, dotted,
+#: with a hollow marker. Other names take :data:`_FALLBACK_STYLES` in order of appearance.
+OBSERVER_STYLES: dict[str, dict[str, Any]] = {
+    "kkl_opt": {"color": OKABE_ITO["blue"], "linestyle": "-", "marker": "o"},
+    "kkl_opt_latent": {"color": OKABE_ITO["sky_blue"], "linestyle": (0, (6, 2)),
+                       "marker": "s"},
+    "kkl_contract": {"color": OKABE_ITO["vermillion"], "linestyle": (0, (6, 2, 1.5, 2)),
+                     "marker": "^"},
+    "kkl_heuristic": {"color": OKABE_ITO["purple"],
+                      "linestyle": (0, (6, 2, 1.5, 2, 1.5, 2)), "marker": "v"},
+    "pgain": {"color": OKABE_ITO["orange"], "linestyle": (0, (10, 3)), "marker": "D"},
+    "ekf": {"color": OKABE_ITO["green"], "linestyle": (0, (3, 1.5)), "marker": "P"},
+    "open_loop": {"color": "#707070", "linestyle": (0, (12, 3, 3, 3)), "marker": "X"},
+}
+
+#: Styles of observer names outside :data:`OBSERVER_STYLES` (Paul Tol's colour-blind-safe
+#: "muted" colours not close to an Okabe–Ito one), used in turn and then repeated.
+_FALLBACK_STYLES: tuple[dict[str, Any], ...] = (
+    {"color": "#882255", "linestyle": (0, (5, 1.5)), "marker": "*"},
+    {"color": "#44AA99", "linestyle": (0, (8, 2, 2, 2)), "marker": "h"},
+    {"color": "#999933", "linestyle": (0, (2, 1)), "marker": "<"},
+    {"color": "#332288", "linestyle": (0, (10, 2, 2, 2, 2, 2)), "marker": ">"},
+    {"color": "#CC6677", "linestyle": (0, (4, 2)), "marker": "p"},
+)
+
+#: The true state in trajectory figures.
+TRUE_STYLE: dict[str, Any] = {"color": OKABE_ITO["black"], "linestyle": "-", "lw": 1.7}
+
+#: The measured outputs ``y₁, y₂, …`` in turn (thin lines: the signal is noisy).
+OUTPUT_STYLES: tuple[dict[str, Any], ...] = (
+    {"color": "#505050", "linestyle": "-"},
+    {"color": "#AA3377", "linestyle": (0, (4, 1.5))},
+    {"color": "#228833", "linestyle": (0, (1.5, 1.5))},
+    {"color": "#4477AA", "linestyle": (0, (6, 1.5, 1.5, 1.5))},
+)
+
+#: Bar colours of the tests in the RMSE chart (dark and light, distinct in greyscale).
+_TEST_COLORS = ("#3B6FB6", "#E69F00", "#7B5AA6", "#66A61E")
+
+_VARIANT = re.compile(r"^(?P<base>.+)_R(?P<tag>[^_]+)$")
 
 
-def _np(a: Any) -> np.ndarray:
-    try:
-        import torch
-        if isinstance(a, torch.Tensor):
-            return a.detach().cpu().double().numpy()
-    except ImportError:  # pragma: no cover
-        pass
-    return np.asarray(a, dtype=np.float64)
+def observer_styles(names: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """The line style of each observer in ``names``.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Observer names, in the order they are drawn.
+
+    Returns
+    -------
+    dict
+        ``name -> {"color", "linestyle", "marker", "markerfacecolor"}``: the entry of
+        :data:`OBSERVER_STYLES`; for ``<base>_R<weight>`` with a known ``<base>``, the colour and
+        marker of ``<base>``, dotted, hollow marker; for any other name the next entry of the
+        fallback cycle.
+    """
+    out, k = {}, 0
+    for name in names:
+        if name in out:
+            continue
+        m = _VARIANT.match(name)
+        if name in OBSERVER_STYLES:
+            st = dict(OBSERVER_STYLES[name])
+            st["markerfacecolor"] = st["color"]
+        elif m and m["base"] in OBSERVER_STYLES:
+            st = dict(OBSERVER_STYLES[m["base"]])
+            st["linestyle"] = _DOTTED
+            st["markerfacecolor"] = "white"
+        else:
+            st = dict(_FALLBACK_STYLES[k % len(_FALLBACK_STYLES)])
+            st["markerfacecolor"] = st["color"]
+            k += 1
+        out[name] = st
+    return out
 
 
-def _figure(nrows: int, ncols: int, *, width: float, height: float, **kw):
+def _line_kw(style: Mapping[str, Any], slot: int, n: int) -> dict[str, Any]:
+    """Keyword arguments of ``Axes.plot`` for one observer: markers spaced evenly along the
+    curve (0.3 axes diagonals apart), shifted per ``slot`` so they do not coincide."""
+    return {"color": style["color"], "linestyle": style["linestyle"],
+            "marker": style["marker"], "markerfacecolor": style["markerfacecolor"],
+            "markeredgecolor": style["color"], "markersize": 4.0, "markeredgewidth": 0.9,
+            "markevery": (0.3 * slot / max(n, 1), 0.3)}
+
+
+def _figure(nrows: int, ncols: int, *, height: float, width: float = WIDTH, **kw):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), layout="constrained")
+    # whole pixels, so the PNG is exactly figsize × DPI
+    fig = Figure(figsize=(round(width * DPI) / DPI, round(height * DPI) / DPI), dpi=DPI,
+                 layout="constrained")
     FigureCanvasAgg(fig)
+    fig.get_layout_engine().set(h_pad=0.04, w_pad=0.04, hspace=0.03, wspace=0.03)
     axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
     return fig, axes
 
 
+def _legend_row(fig, handles, labels, *, max_cols: int = 5):
+    """One legend for the whole figure, in a row (or rows) below the axes."""
+    ncols = min(len(labels), max_cols)
+    return fig.legend(handles, labels, loc="outside lower center", ncols=ncols, frameon=False,
+                      fontsize=8.5, handlelength=3.2, columnspacing=1.6)
+
+
+def _unique_handles(axes) -> tuple[list, list]:
+    handles, labels = [], []
+    for ax in np.ravel(axes):
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    return handles, labels
+
+
 def save_figure(fig, path: str | os.PathLike) -> Path:
-    """Render ``fig`` to PNG in memory and write it atomically to ``path`` (``.png`` only)."""
+    """Render ``fig`` to PNG in memory and write it atomically to ``path`` (``.png`` only).
+
+    The PNG is ``figsize × DPI`` pixels (no tight cropping), so every figure keeps the size
+    it was built with.
+
+    Raises
+    ------
+    ConfigError
+        ``path`` does not end in ``.png`` or its parent is a file.
+    """
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ConfigError(f"figures are written as PNG; {path} must end in .png")
     if path.parent.exists() and not path.parent.is_dir():
         raise ConfigError(f"cannot write {path}: {path.parent} is a file, not a directory")
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_DPI)
+    fig.savefig(buf, format="png", dpi=DPI)
     out = atomic_write_bytes(path, buf.getvalue())
     log.info("wrote %s", out)
     return out
 
 
 def _select(a: Any, index: int, ndim: int, what: str) -> np.ndarray:
-    a = _np(a)
+    a = as_numpy(a)
     if a.ndim == ndim + 1:
         if not 0 <= index < a.shape[0]:
             raise DataError(f"{what}: trajectory index {index} out of range 0..{a.shape[0] - 1}")
@@ -90,31 +227,27 @@ def _estimates(xhat: Any) -> dict:
     return {"estimate": xhat}
 
 
-def _draw_trajectory(axes_col, t, x, xhats: Mapping, y, y_t, state_labels, y_labels,
-                     show_legend: bool):
+def _draw_trajectory(axes_col, t, x, xhats: Mapping, y, y_t, state_labels, y_labels):
     nx = x.shape[-1]
-    colors = ["C1", "C2", "C3", "C4", "C5", "C6", "C7"]
+    styles = observer_styles(list(xhats))
     for i in range(nx):
         ax = axes_col[i]
-        ax.plot(t, x[:, i], color="k", lw=1.6, label="true state")
+        ax.plot(t, x[:, i], label="true state", **TRUE_STYLE)
         for j, (name, xh) in enumerate(xhats.items()):
-            ax.plot(t, xh[:, i], color=colors[j % len(colors)], lw=1.2, ls="--", label=name)
+            ax.plot(t, xh[:, i], lw=1.25, label=name, **_line_kw(styles[name], j, len(xhats)))
         ax.set_ylabel(state_labels[i])
         ax.grid(alpha=0.3)
-        if show_legend and i == 0:
-            ax.legend(loc="upper right", fontsize=8)
     ax = axes_col[nx]
     for i in range(y.shape[-1]):
-        ax.plot(y_t, y[:, i], color="C0", lw=0.6, alpha=0.8, label=f"measured {y_labels[i]}")
-    ax.set_ylabel("output y")
+        st = OUTPUT_STYLES[i % len(OUTPUT_STYLES)]
+        ax.plot(y_t, y[:, i], lw=0.8, alpha=0.85, label=f"measured {y_labels[i]}", **st)
+    ax.set_ylabel("output" if y.shape[-1] > 1 else f"output {y_labels[0]}")
     ax.set_xlabel("time t (s)")
     ax.grid(alpha=0.3)
-    if show_legend:
-        ax.legend(loc="upper right", fontsize=8)
 
 
 def _check_traj(t, x, xhats, y, index):
-    t = _np(t).reshape(-1)
+    t = as_numpy(t).reshape(-1)
     x = _select(x, index, 2, "x")
     if x.shape[0] != t.shape[0]:
         raise DataError(f"x has {x.shape[0]} samples but t has {t.shape[0]}")
@@ -131,6 +264,34 @@ def _check_traj(t, x, xhats, y, index):
     return t, x, xh, y, t[: y.shape[0]]
 
 
+def _default_y_labels(ny: int) -> list[str]:
+    return [f"$y_{i + 1}$" if ny > 1 else "$y$" for i in range(ny)]
+
+
+def make_trajectory_figure(t: Any, x: Any, xhat: Any, y: Any, *, index: int = 0,
+                           title: str | None = None,
+                           state_labels: Sequence[str] | None = None,
+                           y_labels: Sequence[str] | None = None):
+    """The figure of :func:`plot_trajectory`, not written.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        ``nx + 1`` rows sharing the time axis: one per state (truth and estimates), the
+        measured outputs in the last; the legend in a row below.
+    """
+    t, x, xh, y, y_t = _check_traj(t, x, xhat, y, index)
+    nx = x.shape[1]
+    state_labels = list(state_labels or [f"$x_{i + 1}$" for i in range(nx)])
+    y_labels = list(y_labels or _default_y_labels(y.shape[1]))
+    fig, axes = _figure(nx + 1, 1, height=_ROW_HEIGHT * (nx + 1) + 0.9, sharex=True)
+    _draw_trajectory(axes[:, 0], t, x, xh, y, y_t, state_labels, y_labels)
+    _legend_row(fig, *_unique_handles(axes))
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
 def plot_trajectory(path: str | os.PathLike, t: Any, x: Any, xhat: Any, y: Any, *,
                     index: int = 0, title: str | None = None,
                     state_labels: Sequence[str] | None = None,
@@ -145,28 +306,27 @@ def plot_trajectory(path: str | os.PathLike, t: Any, x: Any, xhat: Any, y: Any, 
     xhat : the same shape, or a mapping ``label -> estimate`` to overlay several observers
     y : ``(K, ny)`` / ``(K+1, ny)`` or a batch thereof — the measured (noisy) output
     title, state_labels, y_labels : text
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
     """
-    t, x, xh, y, y_t = _check_traj(t, x, xhat, y, index)
-    nx = x.shape[1]
-    state_labels = list(state_labels or [f"$x_{i + 1}$" for i in range(nx)])
-    y_labels = list(y_labels or [f"$y_{i + 1}$" if y.shape[1] > 1 else "$y$"
-                                 for i in range(y.shape[1])])
-    fig, axes = _figure(nx + 1, 1, width=7.0, height=1.9 * (nx + 1), sharex=True)
-    _draw_trajectory(axes[:, 0], t, x, xh, y, y_t, state_labels, y_labels, True)
-    if title:
-        fig.suptitle(title)
+    fig = make_trajectory_figure(t, x, xhat, y, index=index, title=title,
+                                 state_labels=state_labels, y_labels=y_labels)
     return save_figure(fig, path)
 
 
-def plot_weight_comparison(path: str | os.PathLike, panels: Mapping[str, Mapping[str, Any]],
-                           *, index: int = 0, title: str | None = None,
-                           state_labels: Sequence[str] | None = None) -> Path:
-    """Figs 3–4 style: one column per trained weight (e.g. ``"R = 1"``, ``"R = 1e-2"``).
+def make_weight_comparison_figure(panels: Mapping[str, Mapping[str, Any]], *, index: int = 0,
+                                  title: str | None = None,
+                                  state_labels: Sequence[str] | None = None):
+    """The figure of :func:`plot_weight_comparison`, not written.
 
-    Parameters
-    ----------
-    panels : mapping column title -> ``{"t", "x", "xhat", "y"}`` (shapes as in
-        :func:`plot_trajectory`; ``xhat`` may be a mapping of several estimates)
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One column per panel (:data:`WIDTH` wide for up to two panels, ``WIDTH / 2`` per
+        panel beyond), rows as in :func:`make_trajectory_figure`, y axes shared per row.
     """
     if not isinstance(panels, Mapping) or not panels:
         raise DataError("panels must be a non-empty mapping title -> {t, x, xhat, y}")
@@ -180,31 +340,57 @@ def plot_weight_comparison(path: str | os.PathLike, panels: Mapping[str, Mapping
     if any(c[2].shape[1] != nx for c in cols):
         raise DataError("all panels must have the same number of states")
     state_labels = list(state_labels or [f"$x_{i + 1}$" for i in range(nx)])
-    fig, axes = _figure(nx + 1, len(cols), width=5.0 * len(cols), height=1.9 * (nx + 1),
-                        sharex=True, sharey="row")
+    fig, axes = _figure(nx + 1, len(cols), height=_ROW_HEIGHT * (nx + 1) + 1.1,
+                        width=max(WIDTH, WIDTH / 2 * len(cols)), sharex=True, sharey="row")
     for j, (name, t, x, xh, y, y_t) in enumerate(cols):
-        ylab = [f"$y_{i + 1}$" if y.shape[1] > 1 else "$y$" for i in range(y.shape[1])]
-        _draw_trajectory(axes[:, j], t, x, xh, y, y_t, state_labels, ylab, j == 0)
-        axes[0, j].set_title(name)
+        _draw_trajectory(axes[:, j], t, x, xh, y, y_t, state_labels,
+                         _default_y_labels(y.shape[1]))
+        axes[0, j].set_title(name, fontsize=10)
+    for ax in axes[:, 1:].ravel():
+        ax.set_ylabel("")
+    _legend_row(fig, *_unique_handles(axes))
     if title:
         fig.suptitle(title)
-    return save_figure(fig, path)
+    return fig
 
 
-def plot_rmse_bars(path: str | os.PathLike, block: Mapping[str, Any], *,
-                   tests: Sequence[str] | None = None, observers: Sequence[str] | None = None,
-                   title: str | None = None, log: bool | None = None) -> Path:
-    """Grouped bar chart of the RMSE of every observer, one group per test.
-
-    Error bars are the bootstrap interval ``rmse_ci``; diverged or non-finite RMSEs are drawn as
-    a hatched bar at the top of the axis with the label "inf".
+def plot_weight_comparison(path: str | os.PathLike, panels: Mapping[str, Mapping[str, Any]],
+                           *, index: int = 0, title: str | None = None,
+                           state_labels: Sequence[str] | None = None) -> Path:
+    """Figs 3–4 style: one column per trained weight (e.g. ``"R = 1"``, ``"R = 1e-2"``).
 
     Parameters
     ----------
-    block : the ``evaluation`` block ``{"M": {name: {"rmse", "rmse_ci", ...}}, ...}``
-    tests : which tests (default: every key except ``"protocol"``)
-    observers : order of the bars (default: order of the first test)
-    log : log-scale RMSE axis; default: when the finite RMSEs span more than a factor 20
+    path : output ``.png``
+    panels : mapping column title -> ``{"t", "x", "xhat", "y"}`` (shapes as in
+        :func:`plot_trajectory`; ``xhat`` may be a mapping of several estimates)
+    index, title, state_labels : as in :func:`plot_trajectory`
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
+    """
+    fig = make_weight_comparison_figure(panels, index=index, title=title,
+                                        state_labels=state_labels)
+    return save_figure(fig, path)
+
+
+def _finite(v: Any) -> bool:
+    return v is not None and math.isfinite(v)
+
+
+def make_rmse_figure(block: Mapping[str, Any], *, tests: Sequence[str] | None = None,
+                     observers: Sequence[str] | None = None, title: str | None = None,
+                     log: bool | None = None):
+    """The figure of :func:`plot_rmse_bars`, not written.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        :data:`WIDTH` wide, one row of bars per observer (top to bottom in ``observers``
+        order), one bar per test; its height grows with the number of bars so every label
+        stays legible at the file's natural size.
     """
     tests = [k for k in block if k != "protocol"] if tests is None else list(tests)
     if not tests:
@@ -212,50 +398,173 @@ def plot_rmse_bars(path: str | os.PathLike, block: Mapping[str, Any], *,
     for k in tests:
         if k not in block or not isinstance(block[k], Mapping) or not block[k]:
             raise DataError(f"test {k!r} missing or empty in the evaluation block")
-    observers = list(observers or block[tests[0]].keys())
-    fig, axes = _figure(1, 1, width=max(5.0, 1.1 * len(observers) * len(tests) + 2), height=3.8)
+    if observers is None:
+        observers = []
+        for k in tests:
+            observers += [n for n in block[k] if n not in observers]
+    observers = list(observers)
+    nt = len(tests)
+    height = max(2.6, 1.05 + len(observers) * (0.2 * nt + 0.14))
+    fig, axes = _figure(1, 1, height=height)
     ax = axes[0, 0]
-    width = 0.8 / len(tests)
-    finite = [m["rmse"] for k in tests for m in block[k].values()
-              if m.get("rmse") is not None and np.isfinite(m["rmse"])]
-    top = 1.15 * max(finite) if finite else 1.0
+    lows = [m["rmse_ci"][0] if m.get("rmse_ci") and _finite(m["rmse_ci"][0]) else m["rmse"]
+            for k in tests for m in block[k].values() if _finite(m.get("rmse"))]
+    highs = [max(m["rmse"], m["rmse_ci"][1] if m.get("rmse_ci") and _finite(m["rmse_ci"][1])
+                 else m["rmse"])
+             for k in tests for m in block[k].values() if _finite(m.get("rmse"))]
+    if log is None:
+        log = bool(lows) and min(lows) > 0 and max(highs) / min(lows) > 20
+    if log and not (lows and min(lows) > 0):
+        log = False
+    if log:
+        lo_lim = 10 ** math.floor(math.log10(min(lows)) - 0.1)
+        span = math.log10(max(highs)) - math.log10(lo_lim)
+        top = 10 ** (math.log10(max(highs)) + 0.04 * span)
+    else:
+        lo_lim = 0.0
+        top = 1.05 * max(highs) if highs else 1.0
+    ends = []
+    group = 0.8
+    bar_h = group / nt
     for j, k in enumerate(tests):
-        xs, hs, lo, hi, bad = [], [], [], [], []
+        color = _TEST_COLORS[j % len(_TEST_COLORS)]
         for i, name in enumerate(observers):
             m = block[k].get(name)
             if m is None:
                 continue
+            yc = i + (j - (nt - 1) / 2) * bar_h
             r = m.get("rmse")
-            ok = r is not None and np.isfinite(r)
-            ci = m.get("rmse_ci") or [r, r]
-            xs.append(i + (j - (len(tests) - 1) / 2) * width)
-            hs.append(r if ok else top)
-            bad.append(not ok)
-            lo.append(max(0.0, r - ci[0]) if ok and ci[0] is not None else 0.0)
-            hi.append(max(0.0, ci[1] - r) if ok and ci[1] is not None and np.isfinite(ci[1])
-                      else 0.0)
-        bars = ax.bar(xs, hs, width=width * 0.95, yerr=[lo, hi], capsize=3, color=f"C{j}",
-                      label=f"Test {k}", error_kw={"lw": 1})
-        for b, isbad in zip(bars, bad):
-            if isbad:
-                b.set_hatch("//")
-                b.set_alpha(0.5)
-                ax.text(b.get_x() + b.get_width() / 2, top, "inf", ha="center", va="bottom",
-                        fontsize=8)
-    ax.set_xticks(range(len(observers)))
-    ax.set_xticklabels(observers, rotation=20, ha="right")
-    ax.set_ylabel("RMSE on t ∈ [15, 30] s")
-    if log is None:
-        log = bool(finite) and min(finite) > 0 and max(finite) / min(finite) > 20
+            n_div, n_tr = m.get("diverged"), m.get("n_traj")
+            div_txt = (f"{n_div}/{n_tr} diverged" if n_tr else f"{n_div} diverged") \
+                if n_div else ""
+            if _finite(r):
+                ci = m.get("rmse_ci") or [r, r]
+                err_lo = r - ci[0] if _finite(ci[0]) else 0.0
+                err_hi = ci[1] - r if _finite(ci[1]) else 0.0
+                ax.barh(yc, r - lo_lim, left=lo_lim, height=bar_h * 0.9, color=color,
+                        xerr=[[max(err_lo, 0.0)], [max(err_hi, 0.0)]], capsize=2.5,
+                        error_kw={"lw": 0.9, "ecolor": "#222222"},
+                        label=f"Test {k}" if i == 0 else None)
+                end = max(r, ci[1]) if _finite(ci[1]) else r
+                text = f"{r:.3g}" + (f"  ({div_txt})" if div_txt else "")
+            else:
+                ax.barh(yc, top - lo_lim, left=lo_lim, height=bar_h * 0.9, color=color,
+                        alpha=0.35, hatch="///", edgecolor=color, lw=0,
+                        label=f"Test {k}" if i == 0 else None)
+                end = top
+                text = ("∞" if r is not None else "n/a") + (f"  ({div_txt})" if div_txt
+                                                            else "")
+            ends.append((end, ax.annotate(text, (end, yc), xytext=(3, 0),
+                                          textcoords="offset points", va="center", ha="left",
+                                          fontsize=7.5, color="#222222")))
+    ax.set_yticks(range(len(observers)))
+    ax.set_yticklabels(observers, fontsize=9)
+    ax.set_ylim(len(observers) - 0.5, -0.5)
     if log:
-        ax.set_yscale("log")
-        ax.set_ylim(0.5 * min(finite), top * 2.0)
-    else:
-        ax.set_ylim(0, top * 1.1)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend()
-    ax.set_title(title or "RMSE per observer (bars: 95 % bootstrap interval)")
+        ax.set_xscale("log")
+    ax.set_xlim(lo_lim, top)
+    ax.set_xlabel("RMSE on t ∈ [15, 30] s" + (" (log scale)" if log else ""))
+    ax.grid(axis="x", alpha=0.3, which="major")
+    ax.set_axisbelow(True)
+    handles, labels = ax.get_legend_handles_labels()
+    _legend_row(fig, handles, labels)
+    fig.suptitle(title or "RMSE per observer (error bars: 95 % bootstrap interval)")
+    _fit_value_labels(fig, ax, ends, lo_lim, top, log)
+    return fig
+
+
+def _fit_value_labels(fig, ax, ends, lo: float, top: float, log: bool) -> None:
+    """Widen the RMSE axis just enough that every value label ends inside it.
+
+    A label of width ``w`` pixels starting at the bar end ``e`` fits an axis ``W`` pixels wide
+    when ``(g(e) - g(lo)) / (g(hi) - g(lo)) · W + w ≤ W`` (``g`` = log10 on a log axis), so the
+    smallest such ``hi`` is set; the layout is drawn once to measure ``W`` and ``w``.
+    """
+    g = math.log10 if log else float
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    width = ax.get_window_extent(renderer).width
+    need = 1.0
+    for end, text in ends:
+        w = text.get_window_extent(renderer).width + 3 * fig.dpi / 72 + 6
+        if w < width:
+            need = max(need, (g(end) - g(lo)) / (g(top) - g(lo)) * width / (width - w))
+    span = need * (g(top) - g(lo))
+    ax.set_xlim(lo, 10 ** (g(lo) + span) if log else lo + span)
+
+
+def plot_rmse_bars(path: str | os.PathLike, block: Mapping[str, Any], *,
+                   tests: Sequence[str] | None = None, observers: Sequence[str] | None = None,
+                   title: str | None = None, log: bool | None = None) -> Path:
+    """Grouped horizontal bar chart of the RMSE of every observer, one bar per test.
+
+    Error bars are the bootstrap interval ``rmse_ci``; each bar carries its value and, when
+    some trajectories diverged, ``"k/N diverged"``. A non-finite RMSE is a hatched bar to the
+    largest finite value labelled "∞" (a missing one "n/a").
+
+    Parameters
+    ----------
+    path : output ``.png``
+    block : the ``evaluation`` block ``{"M": {name: {"rmse", "rmse_ci", "diverged",
+        "n_traj", ...}}, ...}``
+    tests : which tests (default: every key except ``"protocol"``)
+    observers : order of the bars, top to bottom (default: order of appearance in the tests)
+    log : log-scale RMSE axis; default: when the finite RMSEs and intervals span more than a
+        factor 20
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
+    """
+    fig = make_rmse_figure(block, tests=tests, observers=observers, title=title, log=log)
     return save_figure(fig, path)
+
+
+def make_error_norm_figure(t: Any, x: Any, estimates: Mapping[str, Any], *,
+                           band: tuple[float, float] = (0.25, 0.75), title: str | None = None,
+                           floor: float = 1e-6):
+    """The figure of :func:`plot_error_norm`, not written.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One log-scale axis; one median curve and one shaded quantile band per observer.
+    """
+    t = as_numpy(t).reshape(-1)
+    x = as_numpy(x)
+    if x.ndim != 3 or x.shape[1] != t.shape[0]:
+        raise DataError(f"x must be (B, K+1={t.shape[0]}, nx), got {x.shape}")
+    if not isinstance(estimates, Mapping) or not estimates:
+        raise DataError("estimates must be a non-empty mapping name -> (B, K+1, nx)")
+    curves = {}
+    for name, xh in estimates.items():
+        xh = as_numpy(xh)
+        if xh.shape != x.shape:
+            raise DataError(f"estimate {name!r} has shape {xh.shape}, x has {x.shape}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = np.sqrt(np.sum((xh - x) ** 2, axis=-1))
+        e = np.where(np.isfinite(e), e, np.inf)
+        curves[name] = np.clip(e, floor, 1e6)
+    styles = observer_styles(list(curves))
+    n_rows = math.ceil(len(curves) / 5)
+    fig, axes = _figure(1, 1, height=3.9 + 0.2 * n_rows)
+    ax = axes[0, 0]
+    for j, (name, e) in enumerate(curves.items()):
+        med = np.median(e, axis=0)
+        lo, hi = np.quantile(e, band, axis=0)
+        ax.fill_between(t, lo, hi, color=styles[name]["color"], alpha=0.12, lw=0)
+        ax.plot(t, med, lw=1.25, label=name, **_line_kw(styles[name], j, len(curves)))
+    ax.set_yscale("log")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("estimation error |x̂ − x|")
+    ax.grid(alpha=0.3, which="major")
+    ax.set_xlim(t[0], t[-1])
+    _legend_row(fig, *ax.get_legend_handles_labels())
+    fig.suptitle(title or f"error norm over {x.shape[0]} trajectories")
+    ax.set_title(f"lines: median; bands: {band[0] * 100:g}–{band[1] * 100:g} % quantiles",
+                 fontsize=8.5, color="#444444")
+    return fig
 
 
 def plot_error_norm(path: str | os.PathLike, t: Any, x: Any, estimates: Mapping[str, Any], *,
@@ -265,37 +574,17 @@ def plot_error_norm(path: str | os.PathLike, t: Any, x: Any, estimates: Mapping[
 
     Parameters
     ----------
+    path : output ``.png``
     t : ``(K+1,)``; x : ``(B, K+1, nx)``; estimates : mapping name -> ``(B, K+1, nx)``
     band : lower and upper quantiles of the shaded band (default inter-quartile)
     floor : errors are clipped below at this value for the log scale
+
+    Returns
+    -------
+    pathlib.Path
+        The file written.
     """
-    t = _np(t).reshape(-1)
-    x = _np(x)
-    if x.ndim != 3 or x.shape[1] != t.shape[0]:
-        raise DataError(f"x must be (B, K+1={t.shape[0]}, nx), got {x.shape}")
-    if not isinstance(estimates, Mapping) or not estimates:
-        raise DataError("estimates must be a non-empty mapping name -> (B, K+1, nx)")
-    fig, axes = _figure(1, 1, width=7.0, height=4.0)
-    ax = axes[0, 0]
-    for j, (name, xh) in enumerate(estimates.items()):
-        xh = _np(xh)
-        if xh.shape != x.shape:
-            raise DataError(f"estimate {name!r} has shape {xh.shape}, x has {x.shape}")
-        with np.errstate(over="ignore", invalid="ignore"):
-            e = np.sqrt(np.sum((xh - x) ** 2, axis=-1))
-        e = np.where(np.isfinite(e), e, np.inf)
-        e = np.clip(e, floor, 1e6)
-        med = np.median(e, axis=0)
-        lo, hi = np.quantile(e, band, axis=0)
-        ax.plot(t, med, color=f"C{j}", lw=1.3, label=f"{name} (median)")
-        ax.fill_between(t, lo, hi, color=f"C{j}", alpha=0.2, lw=0)
-    ax.set_yscale("log")
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("estimation error |x̂ − x|")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title(title or f"error norm over {x.shape[0]} trajectories "
-                 f"(band: {int(band[0] * 100)}–{int(band[1] * 100)} % quantiles)")
+    fig = make_error_norm_figure(t, x, estimates, band=band, title=title, floor=floor)
     return save_figure(fig, path)
 
 
@@ -305,12 +594,12 @@ def pick_far_trajectory(x0: Any, xhat0: Any, valid: Any = None) -> int:
     ``valid`` (bool ``(B,)``, e.g. ``~plant.left_domain``) restricts the choice when any is
     True.
     """
-    x0, xhat0 = _np(x0), _np(xhat0)
+    x0, xhat0 = as_numpy(x0), as_numpy(xhat0)
     if x0.shape != xhat0.shape or x0.ndim != 2:
         raise DataError(f"x0 {x0.shape} and xhat0 {xhat0.shape} must be equal (B, nx) shapes")
     d = np.linalg.norm(xhat0 - x0, axis=1)
     if valid is not None:
-        v = _np(valid).astype(bool).reshape(-1)
+        v = as_numpy(valid).astype(bool).reshape(-1)
         if v.shape[0] != d.shape[0]:
             raise DataError("valid must have one entry per trajectory")
         if v.any():
@@ -322,7 +611,8 @@ def figures_from_evaluation(result: Any, out_dir: str | os.PathLike, *,
                             system_name: str = "", trajectory_observers: Sequence[str] | None
                             = None, error_observers: Sequence[str] | None = None,
                             prefix: str = "") -> list[Path]:
-    """Write every figure one :func:`~kkl_casadi.metrics.evaluate_observers` result allows.
+    """Write every figure one :func:`~kkl_casadi.evaluation.metrics.evaluate_observers` result
+    allows.
 
     Files (in ``out_dir``): ``{prefix}trajectory_{T}.png`` for each test T (the trajectory
     with the farthest initial guess among those that stay in the domain, with the estimates of

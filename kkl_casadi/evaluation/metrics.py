@@ -42,6 +42,7 @@ __all__ = [
     "DEFAULT_PROTOCOL",
     "EvaluationResult",
     "TestRun",
+    "as_numpy",
     "bootstrap_rmse_ci",
     "convergence_time_median",
     "convergence_times",
@@ -61,14 +62,27 @@ DEFAULT_PROTOCOL = {"dt": 0.01, "horizon": 30.0, "n_traj": 100, "t_window": (15.
                     "conv_threshold": 0.5, "div_bound": 100.0, "n_boot": 1000, "ci_level": 0.95}
 
 
-def _np(a: Any) -> np.ndarray:
+def as_numpy(a: Any) -> np.ndarray:
+    """``a`` as a float64 NumPy array.
+
+    Parameters
+    ----------
+    a : torch.Tensor or array_like
+        A tensor (detached and copied to the CPU; any device, dtype or autograd state) or
+        anything :func:`numpy.asarray` accepts.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 array of the same shape.
+    """
     if isinstance(a, torch.Tensor):
         return a.detach().cpu().to(torch.float64).numpy()
     return np.asarray(a, dtype=np.float64)
 
 
 def _check_pair(x: Any, xhat: Any, t: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    x, xhat, t = _np(x), _np(xhat), _np(t).reshape(-1)
+    x, xhat, t = as_numpy(x), as_numpy(xhat), as_numpy(t).reshape(-1)
     if x.ndim != 3 or xhat.shape != x.shape:
         raise DataError(f"x and xhat must both have shape (B, K+1, nx); got {x.shape} and "
                         f"{xhat.shape}")
@@ -81,7 +95,7 @@ def _check_pair(x: Any, xhat: Any, t: Any) -> tuple[np.ndarray, np.ndarray, np.n
 
 def error_norm(x: Any, xhat: Any) -> np.ndarray:
     """``|x̂(t_k) - x(t_k)|`` (Euclidean), shape ``(B, K+1)``; NaN where x̂ is not finite."""
-    x, xhat = _np(x), _np(xhat)
+    x, xhat = as_numpy(x), as_numpy(xhat)
     if x.shape != xhat.shape:
         raise DataError(f"x {x.shape} and xhat {xhat.shape} differ in shape")
     with np.errstate(over="ignore", invalid="ignore"):
@@ -91,7 +105,7 @@ def error_norm(x: Any, xhat: Any) -> np.ndarray:
 
 def window_mask(t: Any, t_window: Sequence[float] = (15.0, 30.0)) -> np.ndarray:
     """Boolean mask of the samples with ``t_window[0] <= t_k <= t_window[1]`` (1e-9 slack)."""
-    t = _np(t).reshape(-1)
+    t = as_numpy(t).reshape(-1)
     lo, hi = (float(v) for v in t_window)
     if not lo <= hi:
         raise ConfigError(f"t_window must be (start, end) with start <= end, got {t_window}")
@@ -156,7 +170,7 @@ def convergence_time_median(x: Any, xhat: Any, t: Any, threshold: float = 0.5) -
 
 def diverged_mask(xhat: Any, bound: float = 100.0) -> np.ndarray:
     """True for the trajectories with a non-finite ``x̂`` or ``|x̂(t_k)| > bound`` somewhere."""
-    xhat = _np(xhat)
+    xhat = as_numpy(xhat)
     if xhat.ndim != 3:
         raise DataError(f"xhat must have shape (B, K+1, nx), got {xhat.shape}")
     with np.errstate(over="ignore", invalid="ignore"):
@@ -183,7 +197,7 @@ def bootstrap_rmse_ci(mse: Any, *, n_boot: int = 1000, level: float = 0.95,
     mse : array ``(B,)`` from :func:`per_trajectory_mse`
     n_boot : int, level : float in (0, 1), seed : int
     """
-    mse = _np(mse).reshape(-1)
+    mse = as_numpy(mse).reshape(-1)
     if mse.size == 0:
         raise DataError("bootstrap needs at least one trajectory")
     if not (0 < level < 1):
@@ -414,11 +428,11 @@ def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt:
     with torch.no_grad():
         za = observer.simulate_latent(y, z0a, dt)
         zb = observer.simulate_latent(y, z0b, dt)
-    dz = _np(za - zb)
+    dz = as_numpy(za - zb)
     if P is None:
         d = np.sqrt(np.sum(dz ** 2, axis=-1))
     else:
-        Pn = _np(P)
+        Pn = as_numpy(P)
         d = np.sqrt(np.maximum(np.einsum("bki,ij,bkj->bk", dz, Pn, dz), 0.0))
     t = np.arange(d.shape[1]) * float(dt)
     d0 = d[:, :1]

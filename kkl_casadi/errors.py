@@ -1,12 +1,20 @@
 """Typed exceptions of kkl-casadi.
 
-Every error the toolkit raises on bad input derives from :class:`KKLError` and from
-``ValueError`` (so generic ``except ValueError`` handlers keep working).
+Every error a user can cause (bad input, bad options, a broken system definition, unusable
+checkpoints) derives from :class:`KKLError`, which derives from ``ValueError`` so that generic
+``except ValueError`` handlers keep working.  Errors about the *type* of an argument are
+:class:`InputTypeError`, which also derives from ``TypeError``.  Each message is one line that
+names what is wrong and what to change; the ``kkl-casadi`` command prints it and exits with
+status 2.
 """
 
 
 class KKLError(ValueError):
     """Base class of all kkl-casadi input errors."""
+
+
+class InputTypeError(KKLError, TypeError):
+    """An argument has the wrong type (e.g. a NumPy array where a torch tensor is expected)."""
 
 
 class ExportError(KKLError):
@@ -15,6 +23,10 @@ class ExportError(KKLError):
 
 class SystemDefinitionError(KKLError):
     """A symbolic system is ill-formed (wrong shapes, free symbols, bad domain...)."""
+
+
+class UserCodeError(SystemDefinitionError):
+    """The user's own system module or function raised while it was imported or called."""
 
 
 class DataError(KKLError):

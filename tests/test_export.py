@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from kkl_casadi import to_torch
-from kkl_casadi.errors import ExportError
+from kkl_casadi.errors import DataError, ExportError, InputTypeError, KKLError
 from kkl_casadi.export.ops import OPS
 
 torch.set_default_dtype(torch.float64)
@@ -380,7 +380,7 @@ def test_float32_and_dtype_follow_inputs():
     f32 = ts.f(X.float())
     assert f32.dtype == torch.float32 and ts.A(X.float()).dtype == torch.float32
     torch.testing.assert_close(f32.double(), f64, rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError, match="dtype"):
+    with pytest.raises(DataError, match="dtype"):
         to_torch(ca.Function("two", [a, b], [a + b]))(torch.ones(1), torch.ones(1).float())
 
 
@@ -432,14 +432,35 @@ def test_refuses_non_functions_and_bad_calls():
     with pytest.raises(ExportError, match="casadi.Function"):
         to_torch(lambda x: x)
     mod = to_torch(ca.Function("two", [a, b], [a * b]))
-    with pytest.raises(ValueError, match="takes 2 input"):
+    with pytest.raises(DataError, match="takes 2 input"):
         mod(torch.ones(1))
-    with pytest.raises(ValueError, match="trailing shape"):
+    with pytest.raises(DataError, match=r"trailing shape \(1,\).*reshape it to \(\.\.\., 1\)"):
         mod(torch.ones(3, 2), torch.ones(3, 1))
-    with pytest.raises(TypeError, match="floating"):
+    with pytest.raises(InputTypeError, match=r"floating.*\.double\(\)"):
         mod(torch.ones(1, dtype=torch.int64), torch.ones(1, dtype=torch.int64))
-    with pytest.raises(TypeError, match="torch.Tensor"):
+    with pytest.raises(InputTypeError, match="torch.Tensor"):
         mod(np.ones(1), torch.ones(1))
+
+
+def test_every_refusal_is_a_one_line_kkl_error():
+    """Translation refusals and bad calls are KKLErrors (what the CLI reports as one line);
+    wrong input types stay catchable as TypeError, wrong shapes as ValueError."""
+    mod = to_torch(ca.Function("two", [a, b], [a * b]))
+    x = ca.SX.sym("x")
+    calls = [
+        (lambda: to_torch("not a function"), ExportError),
+        (lambda: to_torch(ca.Function("free", [x], [x * a], {"allow_free": True})), ExportError),
+        (lambda: mod(torch.ones(1)), ValueError),
+        (lambda: mod(torch.ones(2, 3), torch.ones(2, 1)), ValueError),
+        (lambda: mod(torch.ones(1), torch.ones(1).float()), ValueError),
+        (lambda: mod([1.0], torch.ones(1)), TypeError),
+        (lambda: mod(torch.ones(1, dtype=torch.int32), torch.ones(1)), TypeError),
+    ]
+    for call, builtin in calls:
+        with pytest.raises(KKLError) as info:
+            call()
+        assert isinstance(info.value, builtin)
+        assert "\n" not in str(info.value) and ": " in str(info.value)
 
 
 def test_source_is_readable_and_compiled_once():

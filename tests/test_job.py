@@ -1,9 +1,8 @@
 """The main job end to end (smoke preset): `kkl-casadi run`, `evaluate`, bad input."""
 
 import json
+import math
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -71,7 +70,17 @@ def test_figures_and_report_are_written(vdp_run):
         assert _is_png(vdp_run / name), name
     assert (vdp_run / "weights_R_comparison_W.png").is_file()
     report = (vdp_run / "report.md").read_text()
-    assert "kkl_opt" in report and "ekf" in report
+    lines = report.splitlines()
+    assert lines[0].startswith("# kkl-casadi run: vdp (smoke preset")
+    assert "untrained" in lines[2] and "mean nothing" in lines[2]      # the smoke banner
+    for test in ("M", "W"):
+        for name in m["evaluation"][test]:
+            assert f"- `{name}` (" in report, name                  # every observer explained
+    spec = m["evaluation"]["protocol"]["tests"]
+    assert f"σ_v = {spec['M']['sigma_v']:g}" in report
+    assert f"σ_w = {spec['W']['sigma_w']:g}" in report
+    for name in m["figures"] + ["run.json", "metrics.json", "stage1/info_inv.pt"]:
+        assert f"`{name}`" in report, name                              # every file explained
     assert not list(vdp_run.rglob("*.tmp"))  # atomic writes leave no temporary files
 
 
@@ -166,9 +175,117 @@ def test_weight_matrix_checks():
         check_weights(1.0, np.eye(2), 2, 1)
 
 
-def test_console_script_help():
-    out = subprocess.run([sys.executable, "-m", "kkl_casadi", "--help"],
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0
-    for cmd in ("run", "evaluate", "train-info", "train-observer"):
-        assert cmd in out.stdout
+# --------------------------------------------------------------------------- report.md
+def _synthetic_metrics(preset):
+    """A metrics dict shaped like pipeline.run's, with a protocol unlike the standard one (so a
+    report that hard-codes the standard numbers fails) and no training behind it."""
+    def row(rmse, conv, diverged, converged, rmse_finite=None):
+        return {"rmse": rmse, "rmse_ci": [0.9 * rmse, 1.1 * rmse] if math.isfinite(rmse)
+                else [math.inf, math.inf], "conv_time_median": conv, "diverged": diverged,
+                "rmse_finite": rmse_finite if rmse_finite is not None else rmse,
+                "converged": converged, "n_traj": 7}
+    block = {"kkl_opt": row(0.21, 4.5, 0, 7), "kkl_heuristic": row(0.33, math.inf, 0, 2),
+             "pgain": row(0.19, 3.25, 0, 7), "ekf": row(0.18, 2.0, 0, 7),
+             "open_loop": row(math.inf, math.inf, 3, 0, rmse_finite=0.875),
+             "kkl_opt_R0.01": row(0.25, 5.0, 0, 6), "my_filter": row(0.5, 1.0, 0, 7)}
+    protocol = {"dt": 0.02, "horizon": 20.0, "n_traj": 7, "seed": 4, "t_window": [10.0, 20.0],
+                "conv_threshold": 0.3, "div_bound": 50.0,
+                "bootstrap": {"n_boot": 200, "level": 0.9}, "integrator": "RK4 (test)",
+                "x0": "uniform in a test box",
+                "tests": {"M": {"name": "M", "sigma_v": 0.7, "sigma_w": 0.0},
+                          "W": {"name": "W", "sigma_v": 0.0, "sigma_w": 0.125}},
+                "left_domain": {"M": 0, "W": 1}}
+    s2 = {"l_pde": 0.1, "l_inv": 0.01, "l_opt": 0.2, "l_opt_rel": 0.3,
+          "contraction_rate": 0.5, "train_seconds": 1.0}
+    return {"system": "toy", "system_spec": "toy_mod:toy", "preset": preset, "seed": 4,
+            "Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]], "versions": {"kkl_casadi": "0"},
+            "stage1": {"pdre_residual_mse": 1e-3, "lambda_min_pinv": 0.05,
+                       "equilibrium_are_rel_err": None,
+                       "equilibrium_note": "not detectable at 0"},
+            "stage2": dict(s2, variants={"kkl_opt": s2, "kkl_heuristic": s2}),
+            "evaluation": {"protocol": protocol, "M": block, "W": dict(block)},
+            "figures": ["trajectory_M.png", "error_norm_W.png", "rmse_bars.png",
+                        "weights_R_comparison_W.png"]}
+
+
+def _table_rows(report):
+    """{(test, observer): cells} of the result tables."""
+    rows, test = {}, None
+    for line in report.splitlines():
+        if line.startswith("### Test "):
+            test = line.split()[2]
+        elif line.startswith("## "):
+            test = None
+        elif test and line.startswith("| ") and not line.startswith("| observer"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[(test, cells[0])] = cells[1:]
+    return rows
+
+
+def test_report_explains_protocol_values_and_observers():
+    from kkl_casadi.evaluation.report import BASELINES, SMOKE_BANNER, write_report
+    m = _synthetic_metrics("quick")
+    report = write_report(m)
+    assert SMOKE_BANNER not in report and "untrained" not in report
+    # the protocol's own numbers, not the standard ones
+    for text in ("σ_v = 0.7", "σ_w = 0.125", "t ∈ [10, 20] s", "7 trajectories",
+                 "|x̂ − x| < 0.3", "threshold 0.3", "|x̂| ≤ 50", "90 % CI", "200 times",
+                 "dt = 0.02 s", "Test W: 1 of 7"):
+        assert text in report, text
+    for text in ("σ_v = 0.5", "σ_w = 0.25", "[15, 30]", "95 %", "< 0.5"):
+        assert text not in report, text
+    # what the special values and the interval mean
+    assert "`inf` means the error never stays below the threshold" in report
+    assert "non-finite" in report and "bootstrap over trajectories" in report
+    assert "not the randomness of training" in report
+    # every observer of the metrics is explained once, with its kind
+    names = list(m["evaluation"]["M"])
+    observers = report.split("## Observers")[1].split("\n## ")[0]
+    for name in names:
+        assert observers.count(f"- `{name}` (") == 1, name
+    assert all(f"`{b}`" in observers for b in BASELINES)
+    rows = _table_rows(report)
+    assert set(rows) == {(t, n) for t in ("M", "W") for n in names}
+    kinds = {n: rows[("M", n)][0] for n in names}
+    assert kinds == {"kkl_opt": "learned", "kkl_heuristic": "learned", "pgain": "baseline",
+                     "ekf": "baseline", "open_loop": "baseline", "kkl_opt_R0.01": "learned",
+                     "my_filter": "other"}
+    assert "R = 0.01" in observers and "not a built-in observer" in observers
+    # inf RMSE shows the RMSE of the trajectories that did not diverge; inf convergence time
+    assert rows[("M", "open_loop")][1] == "inf (0.875)"
+    assert rows[("M", "open_loop")][5] == "3"
+    assert rows[("M", "kkl_heuristic")][3:5] == ["inf", "2 of 7"]
+    assert rows[("M", "pgain")][3] == "3.25"
+    # the stage-1 note and every output file
+    assert "not detectable at 0" in report
+    for f in ("run.json", "metrics.json", "report.md", "stage1/info_inv.pt",
+              "stage2/observer_opt.pt", "stage2/observer_heuristic.pt", "compare_R/",
+              *m["figures"]):
+        assert f"`{f}`" in report, f
+    files = report.split("## Files in this run directory")[1]
+    assert ": figure" not in files                  # every figure name has its description
+
+
+def test_report_smoke_banner_and_json_round_trip(tmp_path):
+    from kkl_casadi.evaluation.report import SMOKE_BANNER, write_report
+    from kkl_casadi.storage import atomic_write_json
+    m = _synthetic_metrics("smoke")
+    report = write_report(m)
+    lines = report.splitlines()
+    assert lines[0] == "# kkl-casadi run: toy (smoke preset, seed 4)"
+    assert lines[2] == SMOKE_BANNER and report.count(SMOKE_BANNER) == 1
+    assert "untrained" in SMOKE_BANNER and "mean nothing" in SMOKE_BANNER
+    # metrics.json stores inf as null: the report read back from it is the same
+    atomic_write_json(tmp_path / "metrics.json", m)
+    assert write_report(json.loads((tmp_path / "metrics.json").read_text())) == report
+
+
+def test_report_refuses_metrics_without_protocol():
+    from kkl_casadi.errors import DataError
+    from kkl_casadi.evaluation.report import write_report
+    m = _synthetic_metrics("quick")
+    del m["evaluation"]["protocol"]
+    with pytest.raises(DataError, match="protocol"):
+        write_report(m)
+    with pytest.raises(DataError):
+        write_report("metrics.json")

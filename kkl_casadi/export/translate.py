@@ -2,14 +2,14 @@
 
 The translator has three parts:
 
-1. the op table (:mod:`kkl_casadi.export_ops`): one torch template per CasADi scalar op;
+1. the op table (:mod:`kkl_casadi.export.ops`): one torch template per CasADi scalar op;
 2. the graph walk (:func:`_walk`): reads the SX algorithm instruction by instruction
    (``instruction_id/input/output/constant``) and keeps, for every CasADi work register, the
    SSA name (or exact constant) it currently holds — CasADi reuses registers, SSA never does;
 3. the converter (:func:`_generate` and :class:`TorchFunction`): emits readable Python source,
    compiles it once and wraps it in an ``nn.Module``.
 
-Shapes follow DESIGN.md: a CasADi column vector of length n ↔ a tensor ``(..., n)``; any other
+Shapes: a CasADi column vector of length n ↔ a tensor ``(..., n)``; any other
 ``(r, c)`` matrix ↔ ``(..., r, c)``.  Leading dimensions broadcast across inputs; dtype and device
 follow the inputs.  Sparse inputs are read through their sparsity pattern (nonzero k lives at
 ``(row[k], col[k])``), structural zeros of sparse outputs are written as zeros.  The generated
@@ -29,9 +29,9 @@ import casadi as ca
 import torch
 from torch import nn
 
-from ..errors import ExportError
-from .ops import (OP_ASSIGN, OP_CALL, OP_CONST, OP_INPUT, OP_NAMES, OP_OUTPUT,
-                         OP_PARAMETER, OPS, TENSOR_ARGS, remainder)
+from ..errors import DataError, ExportError, InputTypeError
+from .ops import (OP_ASSIGN, OP_CALL, OP_CONST, OP_INPUT, OP_NAMES, OP_OUTPUT, OP_PARAMETER,
+                  OPS, TENSOR_ARGS, remainder)
 
 __all__ = ["to_torch", "TorchFunction"]
 
@@ -75,7 +75,8 @@ def _port(name: str, sp: ca.Sparsity) -> _Port:
 def _as_sx_function(fun: ca.Function) -> ca.Function:
     """Return an SX function equivalent to ``fun`` or raise :class:`ExportError`."""
     if not isinstance(fun, ca.Function):
-        raise ExportError(f"to_torch expects a casadi.Function, got {type(fun).__name__}")
+        raise ExportError(f"to_torch expects a casadi.Function, got {type(fun).__name__}: "
+                          "build one with casadi.Function(name, inputs, outputs)")
     if fun.is_a("SXFunction"):
         return fun
     if fun.is_a("MXFunction"):
@@ -83,11 +84,17 @@ def _as_sx_function(fun: ca.Function) -> ca.Function:
             return fun.expand()
         except Exception as exc:  # noqa: BLE001 - CasADi raises RuntimeError with context
             raise ExportError(
-                f"MX function {fun.name()!r} cannot be expanded to SX ({exc}); only SX functions "
-                "and MX functions that expand() are supported") from exc
+                f"MX function {fun.name()!r} cannot be expanded to SX ({_one_line(exc)}); "
+                "rebuild it from SX symbols, or from MX operations that expand()") from exc
     raise ExportError(
         f"function {fun.name()!r} is a {fun.class_name()}; only SX functions and MX functions "
-        "that expand() are supported")
+        "that expand() can be exported: rebuild it from SX symbols")
+
+
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    """The message of ``exc`` on one line (CasADi's span several), cut at ``limit`` chars."""
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[:limit - 1] + "…"
 
 
 def _literal(v: float) -> str:
@@ -170,7 +177,8 @@ def _walk(fun: ca.Function, ins: list[_Port], outs: list[_Port]):
         else:
             raise ExportError(
                 f"function {name!r} uses CasADi op {OP_NAMES.get(op, op)} (code {op}) at "
-                f"instruction {k}, which the torch exporter does not support")
+                f"instruction {k}, which the torch exporter does not support: rewrite the "
+                "expression without it")
     return lines, out_elems, consts, deps
 
 
@@ -292,27 +300,42 @@ class TorchFunction(nn.Module):
         return k
 
     def forward(self, *xs: torch.Tensor):
+        """Evaluate the function on one tensor per CasADi input.
+
+        Raises
+        ------
+        DataError
+            Wrong number of inputs, a wrong trailing shape, or inputs of different dtype or
+            device.
+        InputTypeError
+            An input is not a floating ``torch.Tensor`` (also a ``TypeError``).
+        """
         if len(xs) != len(self._ins):
-            raise ValueError(f"{self.name} takes {len(self._ins)} input(s) "
-                             f"({[p.name for p in self._ins]}), got {len(xs)}")
+            raise DataError(f"{self.name} takes {len(self._ins)} input(s) "
+                            f"({[p.name for p in self._ins]}), got {len(xs)}: pass one tensor "
+                            "per CasADi input, in order")
         for i, (x, p) in enumerate(zip(xs, self._ins)):
             if not isinstance(x, torch.Tensor):
-                raise TypeError(f"{self.name}: input {i} ({p.name}) must be a torch.Tensor, "
-                                f"got {type(x).__name__}")
+                raise InputTypeError(f"{self.name}: input {i} ({p.name}) must be a torch.Tensor, "
+                                     f"got {type(x).__name__}: convert it with "
+                                     "torch.as_tensor(...)")
             nd = len(p.shape)
             if tuple(x.shape[x.dim() - nd:]) != p.shape or x.dim() < nd:
-                raise ValueError(
+                raise DataError(
                     f"{self.name}: input {i} ({p.name}) must have trailing shape {p.shape} "
-                    f"(CasADi {p.nrow}x{p.ncol}), got {tuple(x.shape)}")
+                    f"(CasADi {p.nrow}x{p.ncol}), got {tuple(x.shape)}: reshape it to "
+                    f"(..., {', '.join(map(str, p.shape))})")
             if not x.is_floating_point():
-                raise TypeError(f"{self.name}: input {i} ({p.name}) must be a floating tensor "
-                                f"(float32/float64), got {x.dtype}")
+                raise InputTypeError(f"{self.name}: input {i} ({p.name}) must be a floating "
+                                     f"tensor (float32/float64), got {x.dtype}: convert it with "
+                                     ".double() or .float()")
         if xs:
             dt, dev = xs[0].dtype, xs[0].device
             for i, x in enumerate(xs[1:], 1):
                 if x.dtype != dt or x.device != dev:
-                    raise ValueError(f"{self.name}: all inputs must share dtype and device; "
-                                     f"input 0 is {dt}/{dev}, input {i} is {x.dtype}/{x.device}")
+                    raise DataError(f"{self.name}: all inputs must share dtype and device; "
+                                    f"input 0 is {dt}/{dev}, input {i} is {x.dtype}/{x.device}: "
+                                    "convert them with .to(dtype, device)")
         else:
             dt, dev = torch.get_default_dtype(), torch.device("cpu")
         out = self._fn(*xs, self._k(dt, dev))
@@ -345,7 +368,9 @@ def to_torch(fun: ca.Function) -> TorchFunction:
     Raises
     ------
     ExportError
-        (a ``ValueError``) naming the function and the offending op or symbol.
+        (a :class:`~kkl_casadi.KKLError`, hence a ``ValueError``) naming the function and the
+        offending op or symbol.  Calling the returned module with bad inputs raises
+        :class:`~kkl_casadi.errors.DataError` or :class:`~kkl_casadi.errors.InputTypeError`.
 
     Examples
     --------

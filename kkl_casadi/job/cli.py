@@ -1,4 +1,4 @@
-"""``kkl-casadi`` command line (DESIGN.md contracts).
+"""``kkl-casadi`` command line: the whole pipeline, or one stage of it (see docs/design.md).
 
 ::
 
@@ -12,6 +12,11 @@
 SYSTEM is a catalogue name (vdp, duffing, lorenz, rossler) or ``package.module:function``
 returning a :class:`kkl_casadi.SymbolicSystem`.  R and Q are a number (times the identity) or a
 JSON matrix such as ``"[[1, 0], [0, 2]]"``.
+
+Exit status: 0 on success; 2 for an error the user can fix (bad option, bad system, unusable
+checkpoint, an exception raised by the user's own system module or function), reported as one
+line ``kkl-casadi: error: ...`` on stderr; 130 when interrupted (Ctrl-C), with one line saying
+how to resume.  Any other exception is a bug of kkl-casadi and shows its traceback.
 """
 
 from __future__ import annotations
@@ -19,11 +24,35 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
+import sysconfig
+import traceback
 
-from ..errors import KKLError
+from ..errors import KKLError, UserCodeError
 
 PRESETS = ("smoke", "quick", "paper")
+#: exit status for errors the user can fix, and on Ctrl-C (128 + SIGINT)
+EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
+
+_EPILOG = """\
+SYSTEM is a catalogue name (vdp, duffing, lorenz, rossler) or package.module:function
+returning a kkl_casadi.SymbolicSystem (the current directory is searched last).
+R and Q are a number (times the identity) or a JSON matrix such as "[[1, 0], [0, 2]]".
+
+Exit status: 0 success; 2 an error you can fix (one line on stderr says what to change);
+130 interrupted (rerun the same command to resume from the checkpoints).
+Contracts and file formats: docs/design.md."""
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows ``(default: ...)`` after each option's help, except where the default is None or
+    a flag's False (those options say in words what happens without them)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _matrix(text: str):
@@ -36,53 +65,215 @@ def _matrix(text: str):
 
 def _common(p: argparse.ArgumentParser, system: bool = True) -> None:
     if system:
-        p.add_argument("system", help="catalogue name (vdp, duffing, lorenz, rossler) or "
-                                      "package.module:function")
-        p.add_argument("--preset", choices=PRESETS, default="quick")
+        p.add_argument("system", metavar="SYSTEM",
+                       help="catalogue name (vdp, duffing, lorenz, rossler) or "
+                            "package.module:function returning a SymbolicSystem")
+        p.add_argument("--preset", choices=PRESETS, default="quick",
+                       help="training budget: smoke = untrained plumbing check (a minute "
+                            "or two), quick = minutes, paper = the paper's settings")
         p.add_argument("--R", type=_matrix, default=1.0,
-                       help="measurement weight: number (R·I) or JSON matrix (default 1)")
+                       help="measurement weight: a number (R·I) or a JSON matrix")
         p.add_argument("--Q", type=_matrix, default=None,
-                       help="process weight: number or JSON matrix (default I)")
-        p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+                       help="process weight: a number (Q·I) or a JSON matrix (default: the "
+                            "identity)")
+        p.add_argument("--seed", type=int, default=0,
+                       help="seed of the training data, initialisation and evaluation draws")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="where training and evaluation run")
     p.add_argument("--quiet", action="store_true", help="no progress bars, warnings only")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="kkl-casadi", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("run", help="whole pipeline: stage 1, stage 2, baselines, evaluation")
+    """The ``kkl-casadi`` argument parser (every subcommand's ``--help`` shows defaults)."""
+    ap = argparse.ArgumentParser(
+        prog="kkl-casadi", epilog=_EPILOG, formatter_class=_Formatter,
+        description="Learn contracting, locally optimal KKL observers for a nonlinear system "
+                    "given as a CasADi model: the whole pipeline, or one stage of it.")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def add(name: str, text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=text, description=text, epilog=_EPILOG,
+                              formatter_class=_Formatter)
+
+    p = add("run", "whole pipeline: stage 1, stage 2, baselines, evaluation, report")
     _common(p)
-    p.add_argument("--out", default=None, help="output directory (default runs/SYSTEM_PRESET)")
+    p.add_argument("--out", default=None,
+                   help="output directory; rerunning the same command resumes from its "
+                        "checkpoints (default: runs/SYSTEM_PRESET)")
     p.add_argument("--no-compare-R", action="store_true",
-                   help="skip the second kkl_opt trained with the other R (Figs 3-4)")
-    p = sub.add_parser("evaluate", help="re-run the evaluation from a run directory")
+                   help="skip the second kkl_opt trained with the other R (weight comparison)")
+    p = add("evaluate", "re-run the evaluation from the models saved in a run directory")
     p.add_argument("out", help="directory written by `kkl-casadi run`")
     _common(p, system=False)
-    p = sub.add_parser("train-info", help="stage 1: learn the inverse information matrix")
+    p = add("train-info", "stage 1 alone: learn the inverse information matrix P̂⁻¹")
     _common(p)
-    p.add_argument("--out", default=None, help="output directory (default runs/SYSTEM_info)")
-    p = sub.add_parser("train-observer", help="stage 2: learn one KKL observer")
+    p.add_argument("--out", default=None,
+                   help="output directory (default: runs/SYSTEM_info)")
+    p = add("train-observer", "stage 2 alone: learn one KKL observer on a stage-1 result")
     _common(p)
-    p.add_argument("--info", required=True, help="stage-1 directory or checkpoint")
+    p.add_argument("--info", required=True,
+                   help="stage-1 directory (written by train-info) or its checkpoint file")
     p.add_argument("--variant", choices=("opt", "opt_latent", "contract", "heuristic"),
-                   default="opt")
-    p.add_argument("--out", default=None, help="output directory (default runs/SYSTEM_obs)")
+                   default="opt", help="which observer: kkl_opt, kkl_opt_latent, kkl_contract "
+                                       "or kkl_heuristic")
+    p.add_argument("--out", default=None, help="output directory (default: runs/SYSTEM_obs)")
     return ap
 
 
 def main(argv=None) -> int:
+    """Run ``kkl-casadi`` with ``argv`` (default ``sys.argv[1:]``); return the exit status."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    progress = not args.quiet
+    # a user system `my_plants:f` is found in the working directory, as with `python -m`
+    # (appended, so it never shadows an installed package)
+    if os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
     try:
-        return _dispatch(args, progress)
+        # log records go through tqdm.write, so they never glue onto a progress bar
+        with logging_redirect_tqdm():
+            return _dispatch(args, not args.quiet)
     except KKLError as exc:
-        print(f"kkl-casadi: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(_with_user_location(exc))
+    except KeyboardInterrupt:
+        print(f"kkl-casadi: interrupted; {_resume_hint(args)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        user = user_code_error(exc)
+        if user is None:
+            raise           # a bug of kkl-casadi: the traceback is what a report needs
+        return _error(str(user))
 
 
+def _one_line(text: str) -> str:
+    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+
+
+def _error(message) -> int:
+    print(f"kkl-casadi: error: {_one_line(message)}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _resume_hint(args) -> str:
+    if args.cmd == "evaluate":
+        return ("the trained models are untouched; run the same command again to redo the "
+                "evaluation")
+    where = f" in {args.out}" if getattr(args, "out", None) else ""
+    return (f"run the same command again to resume from the checkpoints{where} (finished "
+            "stages are not redone)")
+
+
+# --------------------------------------------------------------------------- user code
+def _module_name(frame) -> str:
+    return frame.f_globals.get("__name__", "") or ""
+
+
+def _is_ours(frame) -> bool:
+    name = _module_name(frame)
+    return name == "kkl_casadi" or name.startswith("kkl_casadi.")
+
+
+_LIBRARY_DIRS = tuple({os.path.realpath(p) + os.sep for key, p in sysconfig.get_paths().items()
+                       if key in ("stdlib", "platstdlib", "purelib", "platlib")})
+
+
+def _is_user(frame, top: str) -> bool:
+    """Whether ``frame`` runs the user's code: the system's package, or a file that belongs
+    neither to kkl-casadi nor to the Python installation."""
+    name = _module_name(frame)
+    if top and (name == top or name.startswith(top + ".")):
+        return True
+    path = frame.f_code.co_filename
+    return not (path.startswith("<") or _is_ours(frame)
+                or os.path.realpath(path).startswith(_LIBRARY_DIRS))
+
+
+def _short_path(path: str) -> str:
+    rel = os.path.relpath(path) if os.path.isabs(path) else path
+    return path if rel.startswith("..") else rel
+
+
+def _user_frames(exc: BaseException):
+    """``(spec, phase, frames)`` for an exception that went through ``get_system`` while it
+    imported (``phase == "import"``) or called (``"call"``) a user system; frames are the
+    ``(frame, lineno)`` inner to ``get_system``.  None if it did not go through it."""
+    import importlib
+
+    from ..systems import catalogue
+
+    frames = list(traceback.walk_tb(exc.__traceback__))
+    at = next((i for i, (f, _) in enumerate(frames)
+               if f.f_code is catalogue.get_system.__code__), None)
+    if at is None:
+        return None
+    spec = frames[at][0].f_locals.get("spec")
+    if not isinstance(spec, str) or ":" not in spec:
+        return None     # a catalogue system: kkl-casadi's own code
+    inner = frames[at + 1:]
+    phase = ("import" if inner and inner[0][0].f_code is importlib.import_module.__code__
+             else "call")
+    return spec, phase, inner
+
+
+def _location(exc: BaseException, inner, top: str) -> str | None:
+    if isinstance(exc, SyntaxError) and exc.filename:
+        return f"{_short_path(exc.filename)}:{exc.lineno}"
+    user = [(f, ln) for f, ln in inner if _is_user(f, top)]
+    if not user:
+        return None
+    frame, lineno = user[-1]
+    return f"{_short_path(frame.f_code.co_filename)}:{lineno}"
+
+
+def user_code_error(exc: BaseException) -> UserCodeError | None:
+    """Describe in one line an exception raised by the user's own system module or function.
+
+    ``kkl-casadi run my_plants:f`` imports ``my_plants`` and calls ``f()``
+    (:func:`kkl_casadi.systems.get_system`); an exception raised there by the user's code is
+    not a kkl-casadi bug.  Returns a :class:`~kkl_casadi.errors.UserCodeError` naming the system,
+    the exception and its location (``file:line`` of the innermost frame in the user's files),
+    or None when ``exc`` did not come from user code — including when kkl-casadi code called by
+    the user's function raised, which is a kkl-casadi bug.
+    """
+    found = _user_frames(exc)
+    if found is None:
+        return None
+    spec, phase, inner = found
+    top = spec.partition(":")[0].split(".")[0]
+    user_at = [i for i, (f, _) in enumerate(inner) if _is_user(f, top)]
+    below = inner[user_at[-1] + 1:] if user_at else inner
+    if any(_is_ours(f) for f, _ in below):
+        return None
+    loc = _location(exc, inner, top)
+    what = exc.msg if isinstance(exc, SyntaxError) else _one_line(exc)
+    raised = f"{type(exc).__name__}" + (f": {what}" if what else "")
+    at = f" (at {loc})" if loc else ""
+    mod = spec.partition(":")[0]
+    if phase == "import":
+        return UserCodeError(f"importing module {mod!r} of system {spec!r} raised {raised}{at}; "
+                             "fix the module so that it imports")
+    return UserCodeError(f"system function {spec!r} raised {raised}{at}; fix it so that it "
+                         "returns a kkl_casadi.SymbolicSystem")
+
+
+def _with_user_location(exc: KKLError) -> str:
+    """The message of a KKLError, with where in the user's system module or function it was
+    raised (a SymbolicSystem built with wrong shapes, an import that fails) when it came from
+    there."""
+    for source in (exc, exc.__cause__):
+        found = _user_frames(source) if source is not None else None
+        if found is None:
+            continue
+        spec, _, inner = found
+        loc = _location(source, inner, spec.partition(":")[0].split(".")[0])
+        if loc:
+            return f"{exc} (system {spec!r}, at {loc})"
+    return str(exc)
+
+
+# --------------------------------------------------------------------------- commands
 def _dispatch(args, progress: bool) -> int:
     from pathlib import Path
 
@@ -123,6 +314,9 @@ def _dispatch(args, progress: bool) -> int:
 
 def _summary(m: dict) -> None:
     print(f"\n{m['system']} ({m['preset']}): Test M / Test W RMSE")
+    if m["preset"] == "smoke":
+        print("  (smoke preset: the models are untrained, a plumbing check; the numbers mean "
+              "nothing)")
     for name, r in m["evaluation"]["M"].items():
         w = m["evaluation"]["W"].get(name, {}).get("rmse")
         print(f"  {name:15s} {r['rmse']:.4f}   {w if w is None else f'{w:.4f}'}"

@@ -10,8 +10,8 @@ Layout of ``out``::
     stage1/                     info_inv.pt, stage1.json            (main R)
     stage2/                     observer_<variant>.pt, stage2_<variant>.json
     compare_R/stage1, stage2    the kkl_opt observer trained with the other R (Figs 3–4)
-    metrics.json                DESIGN.md schema
-    report.md                   a short table
+    metrics.json                every metric (schema in docs/design.md)
+    report.md                   the metrics with what they mean (evaluation/report.py)
     *.png                       figures
 """
 
@@ -189,6 +189,7 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
     from ..evaluation.figures import (figures_from_evaluation, pick_far_trajectory,
                                       plot_weight_comparison)
     from ..evaluation.metrics import evaluate_observers, observed_contraction
+    from ..evaluation.report import write_report
     observers = dict(kkl)
     observers.update(_baselines(system, info, Qm, Rm))
     if extra:  # §6.3: the same observer trained with the other R, on the same data
@@ -215,7 +216,7 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
                "Q": Qm, "R": Rm, "versions": _versions(), "stage1": s1, "stage2": stage2,
                "evaluation": block, "figures": [p.name for p in figs]}
-    atomic_write_text(out / "report.md", _report(metrics))
+    atomic_write_text(out / "report.md", write_report(metrics))
     return metrics
 
 
@@ -245,46 +246,3 @@ def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_fa
     path = out / "weights_R_comparison_W.png"
     return plot_weight_comparison(path, panels, index=idx,
                                   title=f"{system.name}: kkl_opt trained with two R, Test W")
-
-
-def _fmt(v, nd=4):
-    if v is None:
-        return "—"
-    if isinstance(v, float):
-        return f"{v:.{nd}g}"
-    return str(v)
-
-
-def _report(m: dict) -> str:
-    ev = m["evaluation"]
-    lines = [f"# kkl-casadi run: {m['system']} ({m['preset']} preset, seed {m['seed']})", "",
-             f"Q = {np.asarray(m['Q']).tolist()}, R = {np.asarray(m['R']).tolist()}", "",
-             "## Evaluation (standard protocol)", "",
-             "| observer | RMSE M | 95 % CI M | conv. time M (s) | diverged M | RMSE W | "
-             "diverged W |", "|---|---|---|---|---|---|---|"]
-    for name in ev["M"]:
-        M, W = ev["M"][name], ev["W"].get(name, {})
-        ci = M.get("rmse_ci")
-        ci = f"[{_fmt(ci[0], 3)}, {_fmt(ci[1], 3)}]" if ci else "—"
-        lines.append(f"| {name} | {_fmt(M['rmse'])} | {ci} | {_fmt(M['conv_time_median'], 3)}"
-                     f" | {M['diverged']} | {_fmt(W.get('rmse'))} | {W.get('diverged', '—')} |")
-    s1, s2 = m["stage1"], m["stage2"]
-    lines += ["", "## Stage 1 (P̂⁻¹)", "",
-              f"- PDRE residual MSE: {_fmt(s1.get('pdre_residual_mse'))}",
-              f"- λ_min(P̂⁻¹) over the domain: {_fmt(s1.get('lambda_min_pinv'))}",
-              f"- equilibrium ARE relative error: {_fmt(s1.get('equilibrium_are_rel_err'))} "
-              f"{s1.get('equilibrium_note') or ''}", "",
-              "## Stage 2 (KKL observers)", "",
-              "| variant | l_pde | l_inv | l_opt | l_opt_rel | rate | train s |",
-              "|---|---|---|---|---|---|---|"]
-    for name, b in s2["variants"].items():
-        lines.append(f"| {name} | {_fmt(b.get('l_pde'))} | {_fmt(b.get('l_inv'))} | "
-                     f"{_fmt(b.get('l_opt'))} | {_fmt(b.get('l_opt_rel'))} | "
-                     f"{_fmt(b.get('contraction_rate'))} | {_fmt(b.get('train_seconds'), 3)} |")
-    c = ev.get("contraction") or {}
-    if c:
-        lines += ["", f"Observed latent contraction of kkl_opt: median rate "
-                      f"{_fmt(c.get('observed_rate_median'))} vs certified "
-                      f"{_fmt(c.get('certified_rate'))} (bound holds: {c.get('bound_holds')})"]
-    lines += ["", "Figures: " + ", ".join(m.get("figures", [])), ""]
-    return "\n".join(lines)

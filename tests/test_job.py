@@ -289,3 +289,37 @@ def test_report_refuses_metrics_without_protocol():
         write_report(m)
     with pytest.raises(DataError):
         write_report("metrics.json")
+
+
+def _tree(path):
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
+            if p.is_file()}
+
+
+def test_refused_run_leaves_the_directory_as_it_was(vdp_run, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(vdp_run, copy)
+    before = _tree(copy)
+    for argv in (["run", "duffing"], ["run", "vdp", "--R", "0.01"], ["run", "vdp"],
+                 ["run", "vdp", "--seed", "4"]):
+        # another system / R / preset (quick) / seed than the smoke seed-3 run in `copy`
+        extra = [] if "--seed" in argv else ["--seed", "3"]
+        preset = [] if argv[-1] == "vdp" and len(argv) == 2 else ["--preset", "smoke"]
+        rc = cli.main(argv + extra + preset + ["--out", str(copy), "--quiet"])
+        assert rc == 2
+        assert "choose another --out" in capsys.readouterr().err
+        assert _tree(copy) == before
+
+
+def test_every_subcommand_refuses_an_unusable_device(tmp_path, capsys):
+    import torch
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present: the refusal is for machines without one")
+    for argv in (["run", "vdp"], ["train-info", "vdp"], ["evaluate", str(tmp_path)],
+                 ["train-observer", "vdp", "--info", str(tmp_path)]):
+        out = tmp_path / "o"
+        rc = cli.main(argv + ["--device", "cuda", "--quiet"]
+                      + ([] if argv[0] == "evaluate" else ["--out", str(out)]))
+        assert rc == 2
+        assert "no CUDA device" in capsys.readouterr().err
+        assert not out.exists()

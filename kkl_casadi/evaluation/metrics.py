@@ -1,4 +1,4 @@
-"""Monte-Carlo metrics of the standard evaluation protocol (DESIGN.md).
+"""Monte-Carlo metrics of the standard evaluation protocol (docs/design.md).
 
 * **RMSE** ``= sqrt(mean_{i, k: t_k in [15, 30]} |x̂_i(t_k) - x_i(t_k)|^2)`` over trajectories
   ``i`` and steps ``k`` in the window, plus a seeded percentile-bootstrap interval obtained by
@@ -24,6 +24,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from ..device import resolve_device
 from ..errors import ConfigError, DataError
 from ..observer import torch_model
 from .plant import (
@@ -132,7 +133,8 @@ def per_trajectory_mse(x: Any, xhat: Any, t: Any,
 
 
 def rmse(x: Any, xhat: Any, t: Any, t_window: Sequence[float] = (15.0, 30.0)) -> float:
-    """RMSE of DESIGN.md: ``sqrt(mean over trajectories and window samples of |x̂ - x|^2)``.
+    """RMSE of the protocol (docs/design.md):
+    ``sqrt(mean over trajectories and window samples of |x̂ - x|^2)``.
 
     Every trajectory has the same samples in the window, so this is the square root of the
     mean of :func:`per_trajectory_mse`.  ``inf`` if any estimate is not finite in the window.
@@ -231,7 +233,7 @@ def observer_metrics(x: Any, xhat: Any, t: Any, *, t_window: Sequence[float] = (
     Returns
     -------
     dict with ``rmse``, ``rmse_ci`` ([lo, hi]), ``conv_time_median``, ``diverged`` (the
-    DESIGN.md fields) and ``rmse_finite`` (RMSE over the non-diverged trajectories, None if
+    fields of docs/design.md) and ``rmse_finite`` (RMSE over the non-diverged trajectories, None if
     none), ``conv_time_q25``/``conv_time_q75``, ``converged`` (count with finite convergence
     time), ``n_traj``.
     """
@@ -264,7 +266,7 @@ class TestRun(NamedTuple):
 
 
 class EvaluationResult(NamedTuple):
-    """``block``: the DESIGN.md ``evaluation`` block; ``runs``: ``{test name: TestRun}``."""
+    """``block``: the ``evaluation`` block of metrics.json; ``runs``: ``{test name: TestRun}``."""
 
     block: dict
     runs: dict
@@ -281,7 +283,7 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
                        keep_trajectories: bool = True) -> EvaluationResult:
     """Monte-Carlo evaluation of several observers on the same noisy plant data.
 
-    For each test (Test M / Test W, :mod:`kkl_casadi.simulate`): draw ``x0`` and ``x̂0``
+    For each test (Test M / Test W, :mod:`kkl_casadi.evaluation.plant`): draw ``x0`` and ``x̂0``
     (:func:`draw_initial_states` with ``seed``; the same for every test), simulate the plant
     once (noise seed :func:`noise_seed` ``(seed, test)``), run every observer on the same
     ``y`` from the same ``x̂0`` and compute :func:`observer_metrics`.
@@ -289,10 +291,10 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     Parameters
     ----------
     system : SymbolicSystem
-    observers : mapping name -> :class:`~kkl_casadi.observers.Observer` (anything with
+    observers : mapping name -> :class:`~kkl_casadi.observer.Observer` (anything with
         ``simulate(y, xhat0, dt)``)
     test : a test, its name, or a sequence of them (default both ``"M"`` and ``"W"``)
-    n_traj, seed, dt, horizon : protocol parameters (DESIGN.md defaults)
+    n_traj, seed, dt, horizon : protocol parameters (defaults of docs/design.md)
     t_window, threshold, div_bound : RMSE window, convergence threshold, divergence bound
     n_boot, ci_level : bootstrap of the RMSE interval
     dtype, device : where the simulation runs
@@ -308,6 +310,7 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     from tqdm.auto import tqdm
 
     tests = stack_tests(test)
+    device = None if device is None else resolve_device(device)
     if not isinstance(observers, Mapping) or not observers:
         raise ConfigError("observers must be a non-empty mapping name -> Observer")
     for name, obs in observers.items():

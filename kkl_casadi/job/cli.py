@@ -102,6 +102,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoints (default: runs/SYSTEM_PRESET)")
     p.add_argument("--no-compare-R", action="store_true",
                    help="skip the second kkl_opt trained with the other R (weight comparison)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
+                   help="a sweep: one run per training seed in OUT/seed_<S>, then summary.json, "
+                        "report.md and sweep_ratios.png in OUT (default: one run, --seed; "
+                        "OUT defaults to runs/SYSTEM_PRESET_sweep)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="with --seeds: runs in parallel (processes on this machine, or Ray "
+                        "tasks with --backend ray)")
+    p.add_argument("--backend", choices=("process", "ray"), default="process",
+                   help="with --seeds: where the runs execute; ray needs "
+                        "pip install \"kkl-casadi[ray]\" and uses RAY_ADDRESS if set")
     p = add("evaluate", "re-run the evaluation from the models saved in a run directory")
     p.add_argument("out", help="directory written by `kkl-casadi run`")
     _common(p, system=False)
@@ -127,10 +137,6 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    # a user system `my_plants:f` is found in the working directory, as with `python -m`
-    # (appended, so it never shadows an installed package)
-    if os.getcwd() not in sys.path:
-        sys.path.append(os.getcwd())
     try:
         # log records go through tqdm.write, so they never glue onto a progress bar
         with logging_redirect_tqdm():
@@ -278,9 +284,19 @@ def _dispatch(args, progress: bool) -> int:
     from pathlib import Path
 
     from . import pipeline
+    from ..device import resolve_device
     from ..systems import get_system
     from ..weights import check_weights
 
+    resolve_device(args.device)  # every subcommand: refused before any work or file
+
+    if args.cmd == "run" and args.seeds is not None:
+        from .sweep import sweep
+        s = sweep(args.system, args.seeds, jobs=args.jobs, backend=args.backend, out=args.out,
+                  preset=args.preset, R=args.R, Q=args.Q, device=args.device,
+                  progress=progress, compare_R=not args.no_compare_R)
+        _sweep_summary(s)
+        return 0
     if args.cmd == "run":
         m = pipeline.run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=args.seed,
                          out=args.out, device=args.device, progress=progress,
@@ -310,6 +326,18 @@ def _dispatch(args, progress: bool) -> int:
                           seed=args.seed, out=out, device=args.device, progress=progress)
     print(json.dumps(m, indent=2, default=str))
     return 0
+
+
+def _sweep_summary(s: dict) -> None:
+    o = s["over_seeds"]["M_best_over_ekf"]
+    print(f"\n{s['system']} ({s['preset']}), seeds {s['seeds']}: best learned KKL / EKF, "
+          f"Test-M RMSE")
+    for r in s["per_seed"]:
+        v = r["M"]["best_over_ekf"]
+        print(f"  seed {r['seed']:<6} {r['M']['best_kkl'] or '-':15s} "
+              f"{'-' if v is None else f'{v:.3f}'}")
+    if o["median"] is not None:
+        print(f"  median {o['median']:.3f}  worst {o['worst']:.3f}  spread {o['spread']:.3f}")
 
 
 def _summary(m: dict) -> None:

@@ -29,7 +29,9 @@ import torch
 
 from .. import __version__
 from ..storage import atomic_write_json, atomic_write_text
+from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError
+from ..seeding import check_seed
 from ..systems import get_system
 from ..weights import check_weights
 
@@ -91,11 +93,12 @@ def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants
     return info, s1, observers, s2
 
 
-def _load_all(system, out: Path, variants):
+def _load_all(system, out: Path, variants, device="cpu"):
     from ..riccati import load_info_inv
     from ..kkl import load_observer
-    info = load_info_inv(out / "stage1")
-    return info, {name: load_observer(out / "stage2" / f"observer_{VARIANTS[name]}.pt", system)
+    info = load_info_inv(out / "stage1", map_location=device)
+    return info, {name: load_observer(out / "stage2" / f"observer_{VARIANTS[name]}.pt", system,
+                                      map_location=device)
                   for name in variants}
 
 
@@ -125,18 +128,17 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     """
     if preset not in EVAL:
         raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(EVAL)}")
-    if device not in ("cpu", "cuda"):
-        raise ConfigError(f"device must be 'cpu' or 'cuda', got {device!r}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda was asked but no CUDA device is available")
+    resolve_device(device)
+    seed = check_seed(seed)
     spec = spec if spec is not None else (system if isinstance(system, str) else None)
     system = get_system(system)
     Qm, Rm = check_weights(1.0 if Q is None else Q, R, system.nx, system.ny)
+    record = {"system": spec, "system_name": system.name, "fingerprint": system.fingerprint,
+              "preset": preset, "seed": seed, "Q": Qm.tolist(), "R": Rm.tolist(),
+              "compare_R": compare_R}
+    _check_run_dir(out, record)  # a refused run changes nothing on disk
     out = _out_dir(out, system.name, preset)
-    atomic_write_json(out / "run.json", {"system": spec, "system_name": system.name,
-                                         "fingerprint": system.fingerprint, "preset": preset,
-                                         "seed": seed, "Q": Qm, "R": Rm,
-                                         "compare_R": compare_R})
+    atomic_write_json(out / "run.json", record)
     t0 = time.perf_counter()
     log.info("run %s preset=%s seed=%d -> %s", system.name, preset, seed, out)
     info, s1, kkl, s2 = _train_all(system, Qm, Rm, preset, seed, out, device, progress,
@@ -154,8 +156,31 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     return metrics
 
 
+def _check_run_dir(out, record: dict) -> None:
+    """Refuse a run into a directory whose ``run.json`` was written for another system, preset,
+    seed, Q or R (its checkpoints would be refused later, after files had changed)."""
+    if out is None or not (Path(out) / "run.json").is_file():
+        return
+    try:
+        old = json.loads((Path(out) / "run.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{out}/run.json is unreadable ({exc}); choose another --out or "
+                              "delete the directory") from exc
+    for key in ("fingerprint", "preset", "seed", "Q", "R"):
+        a, b = old.get(key), record[key]
+        same = (np.shape(a) == np.shape(b) and np.allclose(a, b, rtol=1e-12, atol=0.0)) \
+            if key in ("Q", "R") else a == b
+        if not same:
+            what = f"system {old.get('system_name')!r}" if key == "fingerprint" else \
+                f"{key} = {a}"
+            raise CheckpointError(f"{out} holds a run made for {what}, not for this one "
+                                  f"({key} = {b if key != 'fingerprint' else record['system_name']}"
+                                  "); choose another --out or delete that directory")
+
+
 def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) -> dict:
     """Re-run only the evaluation from the models saved by :func:`run` in ``out``."""
+    resolve_device(device)
     out = Path(out)
     if not (out / "run.json").is_file():
         raise CheckpointError(f"{out} holds no run.json: run `kkl-casadi run` first")
@@ -169,14 +194,14 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
         raise CheckpointError(f"{out} was trained for another model of {system.name} "
                               "(fingerprint mismatch)")
     Qm, Rm = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
-    info, kkl = _load_all(system, out, list(VARIANTS))
+    info, kkl = _load_all(system, out, list(VARIANTS), device)
     s1 = json.loads((out / "stage1" / "stage1.json").read_text())
     s2 = {n: json.loads((out / "stage2" / f"stage2_{v}.json").read_text())
           for n, v in VARIANTS.items()}
     extra = {}
     if cfg.get("compare_R") and (out / "compare_R").is_dir():
         R2 = _other_R(Rm)
-        info2, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"])
+        info2, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"], device)
         extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
                         extra, out, device, progress)
@@ -234,7 +259,7 @@ def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_fa
                    device):
     """Figs 3–4: the kkl_opt observer trained with R and with the other R, under Test W."""
     from ..evaluation.plant import draw_initial_states, simulate_plant
-    x0, xhat0 = draw_initial_states(system, 8, seed + 1)
+    x0, xhat0 = draw_initial_states(system, 8, seed + 1, device=device)
     plant = simulate_plant(system, x0, "W", seed=seed + 1)
     y = plant.y
     idx = pick_far(x0, xhat0, ~plant.left_domain)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from .. import storage as _io
+from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
 from ..seeding import check_seed, generator
 from ..weights import check_weights, weight_matrix
@@ -323,7 +324,7 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     seed = check_seed(seed)
     Qm, Rm = check_weights(Q, R, system.nx, system.ny)
     _check_provenance(info_inv, system, Qm, Rm)
-    dev = torch.device(device)
+    dev = resolve_device(device)
     info = copy.deepcopy(info_inv).to(dev)
     for p in info.parameters():
         p.requires_grad_(False)

@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
@@ -174,7 +175,7 @@ class _Problem:
         self.nx = int(system.nx)
         self.lower, self.upper = _as_domain(system.domain, self.nx)
         self.st = system.to_torch()
-        self.dev = torch.device(device)
+        self.dev = resolve_device(device)
         self.qn = float(np.sum(Qn ** 2)) or 1.0
         # data (eq:dataset), seeded; regenerated identically on resume
         g = generator(seed)

@@ -87,8 +87,8 @@ CATALOGUE = {
 def get_system(spec) -> SymbolicSystem:
     """Resolve a catalogue name (``vdp``, ``duffing``, ...) or ``package.module:function``.
 
-    The module is imported from ``sys.path`` with the current folder in front, as
-    ``python -m`` does (so ``kkl-casadi run my_plants:pendulum`` finds ``./my_plants.py``).
+    The module is imported from ``sys.path`` with the current folder added at its end (so
+    ``kkl-casadi run my_plants:pendulum`` finds ``./my_plants.py``).
 
     Raises
     ------
@@ -110,8 +110,9 @@ def get_system(spec) -> SymbolicSystem:
                 "'package.module:function' returning a SymbolicSystem") from None
     mod_name, _, fn_name = spec.partition(":")
     if os.getcwd() not in sys.path and "" not in sys.path:
-        # as `python -m` does: a module in the current folder is found by the installed script
-        sys.path.insert(0, os.getcwd())
+        # a module in the current folder is found by the installed script too (appended, so
+        # it never shadows an installed package)
+        sys.path.append(os.getcwd())
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:

@@ -11,7 +11,9 @@ Run (one heavy job at a time on shared machines)::
 For VdP and reverse Duffing at R = 1 and R = 1e-2 (Q = I), plus 2- and 3-state linear plants
 (where the exact P⁻¹ is the constant Kalman covariance S), it trains ``P̂⁻¹`` and prints
 
-* ``res_rel`` = mean ‖ϱ‖_F² / ‖Q‖_F² on the validation set (eq:P_residual),
+* ``res_rel`` = mean ‖ϱ‖_F² / ‖Q‖_F² (eq:P_residual) on held-out samples that neither trained
+  nor selected the weights; ``val`` = the validation loss that selected them (the same mean
+  plus the ARE term at detectable equilibria),
 * ``lmin`` = λ_min(P̂⁻¹) over a 201×201 grid of the domain,
 * ``eq_err`` = ‖P̂⁻¹(x_eq) − S‖_F / ‖S‖_F (``n/a`` where the linearization is not detectable),
 * ``int_max`` = max relative Frobenius error against the characteristics oracle at interior
@@ -34,7 +36,8 @@ import torch
 
 from kkl_casadi import systems
 from kkl_casadi.riccati import compare_to_characteristics
-from kkl_casadi.riccati.metrics import _grid, pdre_residual, train_info
+from kkl_casadi.riccati import pdre_residual, train_info
+from kkl_casadi.riccati.metrics import _grid
 
 VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
                        [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])
@@ -106,7 +109,8 @@ def main(argv=None):
                                np.array([[1.0, 0.0, 0.0]])),
     }
     rows = []
-    print(f"{'system':8s} {'R':>6s} {'seed':>4s} {'res_rel':>9s} {'lmin':>9s} {'eq_err':>9s} "
+    print(f"{'system':8s} {'R':>6s} {'seed':>4s} {'res_rel':>9s} {'val':>9s} {'lmin':>9s} "
+          f"{'eq_err':>9s} "
           f"{'int_max':>9s} {'time_s':>7s}")
     for name, sys_ in cases.items():
         if args.only and name not in args.only:
@@ -134,6 +138,7 @@ def main(argv=None):
                 eq = met["equilibrium_are_rel_err"]
                 row = {"system": name, "R": R, "seed": seed, "preset": args.preset,
                        "pdre_residual_rel": met["pdre_residual_rel"],
+                       "best_val_loss": met["best_val_loss"],
                        "lambda_min_pinv": met["lambda_min_pinv"],
                        "equilibrium_are_rel_err": eq, "interior_max_rel_err": interior,
                        "train_seconds": met["train_seconds"], "wall_seconds": wall,
@@ -147,6 +152,7 @@ def main(argv=None):
                     row["where"] = _residual_where(model, sys_, Q, R)
                 rows.append(row)
                 print(f"{name:8s} {R:6.0e} {seed:4d} {met['pdre_residual_rel']:9.2e} "
+                      f"{met['best_val_loss']:9.2e} "
                       f"{met['lambda_min_pinv']:9.2e} "
                       f"{'n/a' if eq is None else format(eq, '9.2e'):>9s} "
                       f"{'n/a' if interior is None else format(interior, '9.2e'):>9s} "

@@ -187,11 +187,12 @@ def test_sigint_during_a_real_run(tmp_path):
                              "smoke", "--out", str(out), "--no-compare-R"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while not (out / "run.json").is_file():      # training starts right after run.json
+        deadline = time.monotonic() + 300
+        # interrupt while stage 1 trains: its first checkpoint exists
+        while not (out / "stage1" / "info_inv.pt").is_file():
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.1)
-        time.sleep(1.0)
+        time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
     finally:
@@ -263,3 +264,16 @@ def test_cwd_is_searched_for_user_systems(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "run", fake_run)
     # found (then its ZeroDivisionError reported), not "cannot import"
     assert cli.main(["run", "here_plant:f", "--quiet"]) == 2
+
+
+def test_interrupt_inside_an_import_is_an_interrupt(monkeypatch, capsys, tmp_path):
+    # Ctrl-C while a module is being imported reaches us wrapped in another exception
+    def boom(*a, **k):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise RuntimeError("Error calling __set_name__ on ...") from exc
+    monkeypatch.setattr(pipeline, "run", boom)
+    rc = cli.main(["run", "vdp", "--preset", "smoke", "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 130 and "Traceback" not in err and "interrupted" in err

@@ -144,13 +144,33 @@ def main(argv=None) -> int:
     except KKLError as exc:
         return _error(_with_user_location(exc))
     except KeyboardInterrupt:
-        print(f"kkl-casadi: interrupted; {_resume_hint(args)}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted(args)
     except Exception as exc:
+        if _caused_by_interrupt(exc):  # Ctrl-C inside an import shows up as another error
+            return _interrupted(args)
         user = user_code_error(exc)
         if user is None:
             raise           # a bug of kkl-casadi: the traceback is what a report needs
         return _error(str(user))
+
+
+def _interrupted(args) -> int:
+    from tqdm import tqdm
+
+    for bar in list(getattr(tqdm, "_instances", ())):  # end open bars: the line is ours
+        bar.close()
+    print(f"kkl-casadi: interrupted; {_resume_hint(args)}", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _one_line(text: str) -> str:

@@ -18,12 +18,12 @@ from kkl_casadi import errors
 from kkl_casadi.errors import ConfigError, InputTypeError, KKLError, UserCodeError
 from kkl_casadi.job import cli, pipeline
 
+# the design notes outside the repository, which help texts must not cite
+OUTSIDE_DOC = "DESIGN" + ".md"
+
 USER_MODULE = '''\
 import casadi as ca
 from kkl_casadi import SymbolicSystem
-
-# the design notes outside the repository, which help texts must not cite
-OUTSIDE_DOC = "DESIGN" + ".md"
 
 
 def _gain():

@@ -19,6 +19,7 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 from . import errors, systems  # noqa: E402
+from .deploy import to_casadi  # noqa: E402
 from .errors import KKLError  # noqa: E402
 from .evaluation import EKF, OpenLoop, PGain, evaluate_observers, simulate_plant  # noqa: E402
 from .export import to_torch  # noqa: E402
@@ -31,4 +32,4 @@ from .systems import SymbolicSystem  # noqa: E402
 __all__ = ["ConstantInfoInv", "EKF", "InfoInvNet", "KKLError", "KKLObserver", "NodeREN",
            "Observer", "OpenLoop", "PGain", "SymbolicSystem", "errors", "evaluate",
            "evaluate_observers", "load_info_inv", "load_observer", "run", "simulate_plant",
-           "systems", "to_torch", "train_info", "train_observer", "__version__"]
+           "systems", "to_casadi", "to_torch", "train_info", "train_observer", "__version__"]

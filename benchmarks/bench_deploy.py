@@ -1,0 +1,231 @@
+"""Benchmark of the deployed observer (issue 20): one observer update at batch 1.
+
+One update is ``z⁺ = step(z, y, dt)`` (RK4 of φ̂ with y held) and ``x̂⁺ = tau(z⁺)``, timed
+five ways on the same observer (float64, one CPU thread):
+
+* ``C``: the code of CasADi's code generator, ``cc -O2``, called in a loop by a C main;
+* ``casadi.external``: the same compiled library loaded as a CasADi function, called from Python;
+* ``CasADi SX``: the functions of :func:`kkl_casadi.to_casadi`, called from Python;
+* ``torch``: the model's own step — :func:`kkl_casadi.integrate.rk4_step` of
+  ``NodeREN.apply`` with the derived matrices computed once (as
+  ``KKLObserver.simulate_latent`` does) and ``tau``, under ``no_grad``, in the model's dtype;
+* the EKF step in CasADi (:func:`kkl_casadi.deploy.ekf_step_function`, Riccati update
+  included), in C and as SX from Python.
+
+FLOPs per update: the arithmetic instructions of the SX functions (``n_instructions`` minus
+inputs, outputs, constants and copies), tanh / exp / log1p counted as one each.  The observer is
+the stage-2 architecture of a preset with untrained weights (CasADi folds away the products
+with the exactly zero initial skip weights and biases, so a trained observer of the same
+architecture counts a few percent more), or a trained one with ``--run DIR``.  Times are
+medians over ``--repeat`` blocks of ``--calls`` calls after a warm-up.  l4casadi is not timed:
+the script reports whether it can be imported (it is built from source against libtorch).
+
+Run:  python benchmarks/bench_deploy.py [--preset quick paper] [--run DIR --variant V]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import torch
+
+from kkl_casadi import to_casadi
+from kkl_casadi.deploy import ekf_step_function, find_c_compiler
+from kkl_casadi.integrate import rk4_step
+from kkl_casadi.kkl import KKLObserver, build_model, load_observer
+from kkl_casadi.kkl.presets import PRESETS
+from kkl_casadi.seeding import generator
+from kkl_casadi.systems import get_system
+
+DT = 0.01
+_NOT_OPS = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_ASSIGN}
+_TRANSCENDENTAL = {ca.OP_TANH, ca.OP_EXP, ca.OP_LOG, ca.OP_LOG1P, ca.OP_SIN, ca.OP_COS,
+                   ca.OP_SQRT}
+
+_BENCH_C = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include "bench_fns.h"
+
+static double now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
+int main(int argc, char **argv) {
+  long calls = atol(argv[1]);
+  int repeat = atoi(argv[2]);
+  static double z[NZ], z1[NZ], xh[NX], x[NX], x1[NX], S[NX * NX], S1[NX * NX], ys[1024];
+  static casadi_int iw[1 << 16];
+  static double w[1 << 20];
+  const double *arg[8];
+  double *res[8];
+  double dt = DT, sink = 0.0;
+  for (int i = 0; i < 1024; ++i) ys[i] = 0.5 * ((i * 37) % 101) / 101.0 - 0.25;
+  for (int i = 0; i < NZ; ++i) z[i] = 0.1 * (i + 1);
+  for (int r = 0; r < repeat; ++r) {
+    double t0 = now();
+    for (long k = 0; k < calls; ++k) {
+      arg[0] = z; arg[1] = &ys[k & 1023]; arg[2] = &dt; res[0] = z1;
+      kkl_step(arg, res, iw, w, 0);
+      arg[0] = z1; res[0] = xh;
+      kkl_tau(arg, res, iw, w, 0);
+      memcpy(z, z1, sizeof z);
+      sink += xh[0];
+    }
+    double t1 = now();
+    for (int i = 0; i < NX; ++i) x[i] = 0.1 * (i + 1);
+    for (int i = 0; i < NX * NX; ++i) S[i] = (i % (NX + 1) == 0) ? 1.0 : 0.0;
+    double t2 = now();
+    for (long k = 0; k < calls; ++k) {
+      arg[0] = x; arg[1] = S; arg[2] = &ys[k & 1023]; arg[3] = &dt;
+      res[0] = x1; res[1] = S1;
+      ekf_step(arg, res, iw, w, 0);
+      memcpy(x, x1, sizeof x);
+      memcpy(S, S1, sizeof S);
+      sink += x[0];
+    }
+    double t3 = now();
+    printf("%.6e %.6e\n", (t1 - t0) / calls, (t3 - t2) / calls);
+  }
+  fprintf(stderr, "%g\n", sink);
+  return 0;
+}
+"""
+
+
+def n_ops(f: ca.Function) -> tuple[int, int]:
+    """(arithmetic instructions, of which transcendental) of an SX function."""
+    ids = [f.instruction_id(k) for k in range(f.n_instructions())]
+    ops = [i for i in ids if i not in _NOT_OPS]
+    return len(ops), sum(1 for i in ops if i in _TRANSCENDENTAL)
+
+
+def median_per_call(fn, calls: int, repeat: int) -> float:
+    for _ in range(max(1, calls // 10)):
+        fn()
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        ts.append((time.perf_counter() - t0) / calls)
+    return float(np.median(ts))
+
+
+def make_observer(preset: str, system) -> KKLObserver:
+    cfg = dict(PRESETS[preset], dtype="float64")
+    model = build_model(system.nx, system.ny, system.domain, cfg, "noderen", generator(0))
+    return KKLObserver(model.eval(), f"kkl_opt_latent[{preset}]")
+
+
+def time_c(fns: dict, ekf: ca.Function, nx: int, nz: int, calls: int, repeat: int,
+           work: Path) -> tuple[float, float, Path]:
+    cg = ca.CodeGenerator("bench_fns.c", {"with_header": True})
+    for f in (fns["step"], fns["tau"], ekf):
+        cg.add(f)
+    cg.generate(str(work) + "/")
+    for f in (fns["step"], fns["tau"], ekf):
+        if f.sz_iw() > 1 << 16 or f.sz_w() > 1 << 20:
+            raise SystemExit(f"{f.name()} needs more work space than the bench main has")
+    (work / "bench_main.c").write_text(f"#define NX {nx}\n#define NZ {nz}\n#define DT {DT!r}\n"
+                                       + _BENCH_C)
+    cc = find_c_compiler()
+    subprocess.run(cc + ["-O2", "-o", "bench", "bench_main.c", "bench_fns.c", "-lm"],
+                   cwd=work, check=True)
+    subprocess.run(cc + ["-O2", "-shared", "-fPIC", "-o", "bench_fns.so", "bench_fns.c", "-lm"],
+                   cwd=work, check=True)
+    out = subprocess.run([str(work / "bench"), str(calls * 10), str(repeat)], cwd=work,
+                         check=True, capture_output=True, text=True).stdout
+    t = np.array([[float(v) for v in ln.split()] for ln in out.splitlines()])
+    return float(np.median(t[:, 0])), float(np.median(t[:, 1])), work / "bench_fns.so"
+
+
+def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
+    if obs.ny != 1:
+        raise SystemExit("the C loop feeds one measurement per step: a system with ny = 1")
+    torch.set_num_threads(1)
+    fns = to_casadi(obs)
+    ekf = ekf_step_function(system, 1.0, 1.0)
+    nx, nz = obs.nx, obs.nz
+    z0 = np.asarray(fns["T"](0.5 * (system.domain[0] + system.domain[1]))).ravel()
+    y = np.array([0.3])
+    with tempfile.TemporaryDirectory(prefix="bench_deploy_") as tmp:
+        c_obs, c_ekf, so = time_c(fns, ekf, nx, nz, calls, repeat, Path(tmp))
+        ext_step, ext_tau = ca.external("kkl_step", str(so)), ca.external("kkl_tau", str(so))
+        z_dm, y_dm = ca.DM(z0), ca.DM(y)
+        t_ext = median_per_call(lambda: ext_tau(ext_step(z_dm, y_dm, DT)), calls, repeat)
+    t_sx = median_per_call(lambda: fns["tau"](fns["step"](z_dm, y_dm, DT)), calls, repeat)
+    x_dm, S_dm = ca.DM([0.1, 0.2]), ca.DM.eye(nx)
+    t_ekf_sx = median_per_call(lambda: ekf(x_dm, S_dm, y_dm, DT), calls, repeat)
+    model = obs.model
+    with torch.no_grad():
+        mats = model.phi.matrices()
+    zt = torch.as_tensor(z0, dtype=obs.dtype)[None]   # torch runs in the model's own dtype
+    yt = torch.as_tensor(y, dtype=obs.dtype)[None]
+
+    def torch_update():
+        with torch.no_grad():
+            z1 = rk4_step(lambda a, b: model.phi.apply(mats, a, b), zt, yt, DT)
+            return model.tau(z1)
+
+    t_torch = median_per_call(torch_update, max(calls // 10, 10), repeat)
+    ops_step, tr_step = n_ops(fns["step"])
+    ops_tau, tr_tau = n_ops(fns["tau"])
+    ops_ekf, tr_ekf = n_ops(ekf)
+    try:
+        import l4casadi  # noqa: F401
+        l4 = "importable, not timed by this script"
+    except ImportError as exc:
+        l4 = f"not timed: cannot import l4casadi ({exc})"
+    origin = "trained checkpoint" if obs.meta.get("architecture") else "untrained"
+    print(f"\n{obs.name}: nx={nx}, nz={nz}, nq={getattr(model.phi, 'nq', '-')}, "
+          f"hidden={model.T.hidden} x {model.T.layers} ({origin}); "
+          f"torch in {str(obs.dtype).replace('torch.', '')}, C and CasADi in float64")
+    print(f"FLOPs per update: observer step {ops_step} ({tr_step} tanh/exp) + tau {ops_tau} "
+          f"({tr_tau}) = {ops_step + ops_tau};  EKF step {ops_ekf} ({tr_ekf} transcendental)")
+    rows = [("C (CasADi codegen, cc -O2, C loop)", c_obs),
+            ("casadi.external (same .so, from Python)", t_ext),
+            ("CasADi SX Function (from Python)", t_sx),
+            ("torch (rk4_step + tau, no_grad, 1 thread)", t_torch)]
+    print(f"{'observer update, batch 1':<44} {'time/call':>12} {'/ C obs':>9} {'torch /':>9}")
+    for name, t in rows:
+        print(f"{name:<44} {t * 1e6:10.3f} us {t / c_obs:9.1f} {t_torch / t:9.1f}")
+    print(f"{'EKF step in C (CasADi codegen, cc -O2)':<44} {c_ekf * 1e6:10.3f} us "
+          f"{c_ekf / c_obs:9.1f} {t_torch / c_ekf:9.1f}")
+    print(f"{'EKF step, CasADi SX Function (from Python)':<44} {t_ekf_sx * 1e6:10.3f} us "
+          f"{t_ekf_sx / c_obs:9.1f} {t_torch / t_ekf_sx:9.1f}")
+    print(f"l4casadi: {l4}")
+    print(f"target C >= 50x faster than torch: {t_torch / c_obs:.0f}x "
+          f"({'met' if t_torch / c_obs >= 50 else 'NOT met'})")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", nargs="*", default=["quick", "paper"],
+                   help="stage-2 architectures to build (untrained)")
+    p.add_argument("--run", type=Path, help="a run folder: time its trained observer instead")
+    p.add_argument("--variant", default="opt_latent")
+    p.add_argument("--calls", type=int, default=2000)
+    p.add_argument("--repeat", type=int, default=7)
+    args = p.parse_args(argv)
+    system = get_system("vdp")
+    if args.run is not None:
+        obs = load_observer(args.run / "stage2" / f"observer_{args.variant}.pt")
+        bench(obs, get_system(obs.meta["system"]), args.calls, args.repeat)
+        return
+    for preset in args.preset:
+        bench(make_observer(preset, system), system, args.calls, args.repeat)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,412 @@
+"""Export a trained run's observer: serialized CasADi functions, metadata, C sources, a C main.
+
+:func:`export_run` is what ``kkl-casadi export RUN_DIR`` does.  Layout of the output folder::
+
+    T.casadi, step.casadi, tau.casadi, phi.casadi   casadi.Function.save (plain casadi loads them)
+    P_inv.casadi                                   the run's stage-1 P̂⁻¹ (when the run has one)
+    observer.json                                  nx, ny, nz, dt, fingerprint, Q, R, variant, ...
+    kkl_observer.c, kkl_observer.h                 with c=True: CasADi's CodeGenerator
+    main.c, main                                   with c=True: y from stdin -> x̂ on stdout
+
+Every file is written atomically (:func:`kkl_casadi.storage.atomic_write_bytes`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shlex
+import shutil
+import string
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .. import __version__
+from ..errors import CheckpointError, KKLError
+from ..storage import atomic_write_bytes, atomic_write_json, atomic_write_text
+from .errors import CompilerNotFoundError, DeployError
+from .translate import to_casadi
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FORMAT", "build_c", "export_run", "find_c_compiler", "save_function",
+           "write_c_sources"]
+
+FORMAT = "kkl-casadi-deploy/1"
+C_BASENAME = "kkl_observer"
+FUNCTION_PREFIX = "kkl"
+#: The command that builds the example (run in the output folder).
+BUILD_CMD = ["-O2", "-o", "main", "main.c", f"{C_BASENAME}.c", "-lm"]
+
+_MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system $system)
+ * on measurements read from stdin.
+ *
+ * Written by kkl-casadi export.  Build and run in this folder:
+ *
+ *     cc -O2 -o main main.c $c_file -lm
+ *     ./main [XHAT0_1 ... XHAT0_$nx] < y.txt
+ *
+ * stdin holds one measurement y_k per line: $ny number(s) separated by blanks or commas
+ * (empty lines and lines starting with '#' are skipped).  The observer starts at
+ * z_0 = T(xhat0) (default xhat0: the centre of the training domain) and prints
+ * xhat_0 = tau(z_0); after each line it takes the RK4 step z_{k+1} = step(z_k, y_k, DT) with
+ * y_k held over the step and prints xhat_{k+1} = tau(z_{k+1}): $nx numbers per line, %.17g.
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "$h_file"
+
+#define NX $nx
+#define NY $ny
+#define NZ $nz
+#define LINE_MAX_CHARS 65536
+
+static const casadi_real DT = $dt;
+static const casadi_real XHAT0[NX] = {$xhat0};
+
+typedef int (*eval_t)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
+typedef int (*work_t)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+
+static const casadi_real **arg;
+static casadi_real **res;
+static casadi_int *iw;
+static casadi_real *w;
+
+/* One work space large enough for T, step and tau. */
+static int setup(void) {
+  work_t works[3] = {${prefix}_T_work, ${prefix}_step_work, ${prefix}_tau_work};
+  casadi_int n_arg = 3, n_res = 1, n_iw = 1, n_w = 1;
+  for (int i = 0; i < 3; ++i) {
+    casadi_int a, r, ii, ww;
+    if (works[i](&a, &r, &ii, &ww)) return 1;
+    if (a > n_arg) n_arg = a;
+    if (r > n_res) n_res = r;
+    if (ii > n_iw) n_iw = ii;
+    if (ww > n_w) n_w = ww;
+  }
+  arg = malloc(sizeof(*arg) * (size_t)n_arg);
+  res = malloc(sizeof(*res) * (size_t)n_res);
+  iw = malloc(sizeof(*iw) * (size_t)n_iw);
+  w = malloc(sizeof(*w) * (size_t)n_w);
+  return !(arg && res && iw && w);
+}
+
+static int call(eval_t f, const casadi_real *a0, const casadi_real *a1, const casadi_real *a2,
+                casadi_real *out) {
+  arg[0] = a0;
+  arg[1] = a1;
+  arg[2] = a2;
+  res[0] = out;
+  return f(arg, res, iw, w, 0);
+}
+
+static void print_vec(const casadi_real *v, int n) {
+  for (int i = 0; i < n; ++i) printf(i ? " %.17g" : "%.17g", (double)v[i]);
+  putchar('\n');
+}
+
+/* Parse exactly NY numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
+static int parse_line(char *line, casadi_real *y) {
+  char *p = line;
+  while (*p == ' ' || *p == '\t' || *p == '\r' || *p == '\n') ++p;
+  if (*p == '\0' || *p == '#') return 0;
+  for (int i = 0; i < NY; ++i) {
+    while (*p == ' ' || *p == '\t' || *p == ',') ++p;
+    char *end;
+    y[i] = strtod(p, &end);
+    if (end == p) return -1;
+    p = end;
+  }
+  while (*p == ' ' || *p == '\t' || *p == ',' || *p == '\r' || *p == '\n') ++p;
+  return *p == '\0' ? 1 : -1;
+}
+
+int main(int argc, char **argv) {
+  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY];
+  static char line[LINE_MAX_CHARS];
+  if (argc != 1 && argc != NX + 1) {
+    fprintf(stderr, "usage: %s [XHAT0_1 ... XHAT0_%d] < y.txt\n", argv[0], NX);
+    return 2;
+  }
+  for (int i = 0; i < NX; ++i) {
+    if (argc == 1) {
+      xhat0[i] = XHAT0[i];
+    } else {
+      char *end;
+      xhat0[i] = strtod(argv[i + 1], &end);
+      if (end == argv[i + 1] || *end != '\0') {
+        fprintf(stderr, "xhat0 entry %d is not a number: %s\n", i + 1, argv[i + 1]);
+        return 2;
+      }
+    }
+  }
+  if (setup()) {
+    fprintf(stderr, "cannot allocate the work space\n");
+    return 1;
+  }
+  if (call(${prefix}_T, xhat0, 0, 0, z) || call(${prefix}_tau, z, 0, 0, xhat)) return 1;
+  print_vec(xhat, NX);
+  long k = 0;
+  while (fgets(line, sizeof line, stdin)) {
+    ++k;
+    int got = parse_line(line, y);
+    if (got == 0) continue;
+    if (got < 0) {
+      fprintf(stderr, "line %ld: expected %d number(s)\n", k, NY);
+      return 1;
+    }
+    if (call(${prefix}_step, z, y, &DT, z_next)) return 1;
+    memcpy(z, z_next, sizeof z);
+    if (call(${prefix}_tau, z, 0, 0, xhat)) return 1;
+    print_vec(xhat, NX);
+  }
+  return 0;
+}
+""")
+
+
+def _variants() -> dict[str, str]:
+    from ..job.pipeline import VARIANTS
+    return dict(VARIANTS)
+
+
+def _resolve_variant(variant: str) -> tuple[str, str]:
+    """``(full name, short name)``: ``kkl_opt_latent`` / ``opt_latent`` both accepted."""
+    table = _variants()
+    for full, short in table.items():
+        if variant in (full, short):
+            return full, short
+    raise DeployError(f"unknown variant {variant!r}; choose one of {sorted(table)}")
+
+
+def _check_writable(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise DeployError(f"--out {out} exists and is not a directory; give a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".kkl_write_test"):
+            pass
+    except OSError as exc:
+        raise DeployError(f"cannot write to --out {out} ({exc.strerror or exc}); give a "
+                          "writable directory") from None
+
+
+def _run_config(run_dir: Path) -> dict:
+    p = run_dir / "run.json"
+    if not run_dir.is_dir() or not p.is_file():
+        raise CheckpointError(f"{run_dir} holds no run.json: give the output folder of "
+                              "`kkl-casadi run`")
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{p} is not readable JSON: {exc}") from exc
+
+
+def _protocol_dt(run_dir: Path) -> float:
+    """The step of the run's evaluation (metrics.json), else the protocol default."""
+    from ..evaluation.metrics import DEFAULT_PROTOCOL
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        return float(metrics["evaluation"]["protocol"]["dt"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return float(DEFAULT_PROTOCOL["dt"])
+
+
+def save_function(f: ca.Function, path: Path) -> Path:
+    """``f.save`` into a scratch folder, then an atomic copy to ``path``."""
+    with tempfile.TemporaryDirectory(prefix="kkl_save_") as tmp:
+        scratch = Path(tmp) / path.name
+        f.save(str(scratch))
+        data = scratch.read_bytes()
+    return atomic_write_bytes(path, data)
+
+
+def _signature(f: ca.Function) -> dict:
+    return {"name": f.name(),
+            "inputs": {f.name_in(i): list(f.size_in(i)) for i in range(f.n_in())},
+            "outputs": {f.name_out(i): list(f.size_out(i)) for i in range(f.n_out())}}
+
+
+def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[str]:
+    """CasADi C code of ``T``, ``step``, ``tau``, ``phi`` (+ header) and the example main.c."""
+    cg = ca.CodeGenerator(f"{C_BASENAME}.c", {"with_header": True})
+    for key in ("T", "step", "tau", "phi"):
+        cg.add(fns[key])
+    names = [f"{C_BASENAME}.c", f"{C_BASENAME}.h"]
+    with tempfile.TemporaryDirectory(prefix="kkl_cg_") as tmp:
+        cg.generate(tmp + os.sep)
+        for fname in names:
+            atomic_write_bytes(out / fname, (Path(tmp) / fname).read_bytes())
+    main = _MAIN_C.substitute(
+        variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"],
+        nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=FUNCTION_PREFIX,
+        xhat0=", ".join(repr(float(v)) for v in meta["xhat0_default"]),
+        c_file=f"{C_BASENAME}.c", h_file=f"{C_BASENAME}.h")
+    atomic_write_text(out / "main.c", main)
+    return names + ["main.c"]
+
+
+def find_c_compiler() -> list[str]:
+    """The C compiler command: ``$CC`` if set, else the first of cc, gcc, clang on PATH.
+
+    Raises
+    ------
+    CompilerNotFoundError
+    """
+    env = os.environ.get("CC", "").strip()
+    if env:
+        parts = shlex.split(env)
+        exe = shutil.which(parts[0])
+        if exe is None:
+            raise CompilerNotFoundError(f"CC={env!r} is not an executable on PATH; set CC to "
+                                        "a C compiler or unset it")
+        return [exe] + parts[1:]
+    for cand in ("cc", "gcc", "clang"):
+        exe = shutil.which(cand)
+        if exe is not None:
+            return [exe]
+    raise CompilerNotFoundError("no C compiler found (CC is unset and none of cc, gcc, clang "
+                                "is on PATH); install one (e.g. apt-get install gcc) or set CC")
+
+
+def build_c(out, *, timeout: float = 300.0) -> Path:
+    """Compile ``main.c`` + the generated sources in ``out`` into ``out/main`` (atomically).
+
+    Raises
+    ------
+    CompilerNotFoundError
+        No compiler (:func:`find_c_compiler`).
+    DeployError
+        The sources are missing or the compiler failed (its message is included).
+    """
+    out = Path(out)
+    for fname in ("main.c", f"{C_BASENAME}.c", f"{C_BASENAME}.h"):
+        if not (out / fname).is_file():
+            raise DeployError(f"{out / fname} is missing; export with c=True (--c) first")
+    cc = find_c_compiler()
+    fd, tmp = tempfile.mkstemp(prefix=".main.", suffix=".tmp", dir=out)
+    os.close(fd)
+    cmd = cc + ["-O2", "-o", tmp, "main.c", f"{C_BASENAME}.c", "-lm"]
+    try:
+        proc = subprocess.run(cmd, cwd=out, capture_output=True, text=True, timeout=timeout)
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+            raise DeployError(f"the C compiler failed ({' '.join(cmd)}): " + " | ".join(tail))
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, out / "main")
+    except subprocess.TimeoutExpired:
+        raise DeployError(f"the C compiler did not finish within {timeout:g} s") from None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out / "main"
+
+
+def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = False,
+               system=None) -> dict:
+    """Export the observer of a ``kkl-casadi run`` folder for use without torch.
+
+    Parameters
+    ----------
+    run_dir : path-like
+        The output folder of :func:`kkl_casadi.run` (``run.json``, ``stage1/``, ``stage2/``).
+    variant : str
+        ``kkl_opt``, ``kkl_opt_latent``, ``kkl_contract`` or ``kkl_heuristic`` (or the short
+        names ``opt``, ...).
+    out : path-like, optional
+        Output folder, default ``RUN_DIR/export/<variant>``.
+    c : bool
+        Also write C sources + header (CasADi's code generator) and ``main.c``, and build
+        ``main`` with the system C compiler.
+    system : SymbolicSystem, optional
+        Needed only when the run was made from a SymbolicSystem object (run.json records no
+        system spec).
+
+    Returns
+    -------
+    dict
+        The metadata written to ``observer.json`` plus ``out`` (the folder), ``files`` (the
+        names written) and, with ``c``, ``binary`` (the path of ``main``).
+
+    Raises
+    ------
+    CheckpointError
+        No run.json, no ``observer_<variant>.pt``, a checkpoint that is not an observer or was
+        trained for another system.
+    DeployError
+        Unknown variant, an output folder that cannot be written.
+    CompilerNotFoundError
+        With ``c``: no C compiler; the CasADi files and C sources are written nevertheless.
+    """
+    from ..kkl import load_observer
+    from ..riccati import load_info_inv
+    from ..systems import get_system
+
+    full, short = _resolve_variant(variant)
+    run_dir = Path(run_dir)
+    cfg = _run_config(run_dir)
+    if system is None:
+        if cfg.get("system") is None:
+            raise DeployError(f"{run_dir}/run.json records no system spec (the run was made "
+                              "from a SymbolicSystem object); pass system= to export_run")
+        system = get_system(cfg["system"])
+    if cfg.get("fingerprint") not in (None, system.fingerprint):
+        raise CheckpointError(f"{run_dir} was trained for another model of {system.name} "
+                              "(fingerprint mismatch)")
+    ckpt = run_dir / "stage2" / f"observer_{short}.pt"
+    obs = load_observer(ckpt, system, variant=short)
+    out = Path(out) if out is not None else run_dir / "export" / full
+    _check_writable(out)
+
+    fns = to_casadi(obs, name=FUNCTION_PREFIX)
+    files = []
+    for key, f in fns.items():
+        save_function(f, out / f"{key}.casadi")
+        files.append(f"{key}.casadi")
+    functions = {key: dict(_signature(f), file=f"{key}.casadi") for key, f in fns.items()}
+    info_path = run_dir / "stage1" / "info_inv.pt"
+    if info_path.is_file():
+        try:
+            info = load_info_inv(info_path, expect={"fingerprint": system.fingerprint})
+        except KKLError as exc:
+            log.warning("P̂⁻¹ not exported: %s", exc)
+        else:
+            f = to_casadi(info, name="P_inv")
+            save_function(f, out / "P_inv.casadi")
+            files.append("P_inv.casadi")
+            functions["P_inv"] = dict(_signature(f), file="P_inv.casadi")
+    lo, hi = (np.asarray(b, float) for b in system.domain)
+    meta = {"format": FORMAT, "variant": full, "system": system.name,
+            "system_spec": cfg.get("system"), "fingerprint": system.fingerprint,
+            "nx": obs.nx, "ny": obs.ny, "nz": obs.nz, "dt": _protocol_dt(run_dir),
+            "Q": obs.meta.get("Q", cfg.get("Q")), "R": obs.meta.get("R", cfg.get("R")),
+            "domain": [lo.tolist(), hi.tolist()], "xhat0_default": (0.5 * (lo + hi)).tolist(),
+            "preset": obs.meta.get("preset"), "seed": obs.meta.get("seed"),
+            "trained_dtype": str(obs.dtype).replace("torch.", ""),
+            "functions": functions,
+            "usage": "z = T(xhat0); per sample: z = step(z, y_k, dt); xhat = tau(z)",
+            "versions": {"kkl_casadi": __version__, "casadi": ca.__version__}}
+    if c:
+        files += write_c_sources(out, fns, meta)
+        meta["c"] = {"sources": [f"{C_BASENAME}.c", f"{C_BASENAME}.h", "main.c"],
+                     "build": "cc " + " ".join(BUILD_CMD),
+                     "run": "./main [xhat0 ...] < y.txt  (one y per line; prints xhat per line)"}
+    atomic_write_json(out / "observer.json", meta)
+    files.append("observer.json")
+    result = dict(meta, out=str(out), files=files)
+    if c:
+        try:
+            result["binary"] = str(build_c(out))
+        except CompilerNotFoundError as exc:
+            raise CompilerNotFoundError(
+                f"{exc}; the CasADi files and C sources are written to {out}: build them "
+                f"later with `cc {' '.join(BUILD_CMD)}` there") from None
+        files.append("main")
+    return result

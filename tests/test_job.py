@@ -323,3 +323,23 @@ def test_every_subcommand_refuses_an_unusable_device(tmp_path, capsys):
         assert rc == 2
         assert "no CUDA device" in capsys.readouterr().err
         assert not out.exists()
+
+
+def test_export_subcommand_writes_loadable_functions(vdp_run, tmp_path, capsys):
+    import casadi as ca
+    import torch
+
+    from kkl_casadi.kkl import load_observer
+
+    out = tmp_path / "exp"
+    assert cli.main(["export", str(vdp_run), "--variant", "kkl_opt", "--out", str(out),
+                     "--quiet"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    step = ca.Function.load(str(out / "step.casadi"))
+    obs = load_observer(vdp_run / "stage2" / "observer_opt.pt")
+    z0 = torch.tensor([[0.1, -0.2, 0.3, 0.05]], dtype=torch.float64)
+    y = torch.tensor([[[0.7]]], dtype=torch.float64)
+    ref = obs.simulate_latent(y, z0.to(obs.dtype), 0.01)[0, 1].double().numpy()
+    got = np.asarray(step(z0[0].numpy(), y[0, 0].numpy(), 0.01)).ravel()
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
+    assert cli.main(["export", str(tmp_path / "nothing"), "--quiet"]) == 2

@@ -81,3 +81,24 @@ def test_train_observer_refuses_a_foreign_info_inv(tmp_path):
     # a module without recorded provenance (the exact linear P⁻¹) is the user's choice
     train_observer(vdp, ConstantInfoInv(np.eye(2)), np.eye(2), 1.0, variant="contract",
                    preset="smoke", config=TINY2, progress=False)
+
+
+def test_finished_stage1_is_returned_without_new_work(tmp_path, monkeypatch):
+    import kkl_casadi.riccati.train as tr
+    vdp = systems.van_der_pol()
+    info, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, overrides=TINY1,
+                         progress=False)
+
+    def no_work(*a, **k):
+        raise AssertionError("a finished run integrated Riccati targets again")
+    monkeypatch.setattr(tr, "riccati_targets", no_work)
+    monkeypatch.setattr(tr, "stage1_metrics", no_work)
+    info2, m2 = train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, overrides=TINY1,
+                           progress=False)
+    x = torch.rand(9, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(info(x), info2(x))
+    assert m2["pdre_residual_mse"] == m["pdre_residual_mse"]
+    # other options are not "finished": the checkpoint refuses them instead
+    with pytest.raises(CheckpointError):
+        train_info(vdp, np.eye(2), 0.5, preset="smoke", out=tmp_path, overrides=TINY1,
+                   progress=False)

@@ -115,6 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("evaluate", "re-run the evaluation from the models saved in a run directory")
     p.add_argument("out", help="directory written by `kkl-casadi run`")
     _common(p, system=False)
+    p = add("export", "deploy a trained observer: CasADi functions, and C sources with --c")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="directory written by `kkl-casadi run`")
+    p.add_argument("--variant", default="kkl_opt_latent",
+                   choices=("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic"),
+                   help="which observer to export")
+    p.add_argument("--out", default=None,
+                   help="output directory (default: RUN_DIR/export/VARIANT)")
+    p.add_argument("--c", action="store_true",
+                   help="also C sources + header (CasADi code generator) and an example main "
+                        "(y from stdin, one line per step -> x̂), built with $CC, cc, gcc or "
+                        "clang")
+    _common(p, system=False)
     p = add("train-info", "stage 1 alone: learn the inverse information matrix P̂⁻¹")
     _common(p)
     p.add_argument("--out", default=None,
@@ -326,6 +338,11 @@ def _dispatch(args, progress: bool) -> int:
     if args.cmd == "evaluate":
         m = pipeline.evaluate(args.out, device=args.device, progress=progress)
         _summary(m)
+        return 0
+    if args.cmd == "export":
+        from ..deploy import export_run
+        res = export_run(args.run_dir, variant=args.variant, out=args.out, c=args.c)
+        print(f"wrote {res['out']}: {', '.join(res['files'])}")
         return 0
     system = get_system(args.system)
     Q, R = check_weights(1.0 if args.Q is None else args.Q, args.R, system.nx, system.ny)

@@ -17,6 +17,7 @@ The work is a few small steps, each a function of this module:
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import math
 import time
@@ -194,11 +195,17 @@ class _Problem:
                 log.warning("%s: %s", getattr(system, "name", "system"), e.note)
         self.fit = [e for e in self.eqs if e.S is not None]
         self.ref = _reference(self.eqs if cfg["ref_are"] else [], self.st, self.x_tr, Qn, Rn)
-        self.targets = self._riccati_targets(lo, hi)
+        self.targets, self._box = None, (lo, hi)
+        self.sup_info = {"n": 0, "valid": 0, "from_eq": 0}
         # LM rows: upper triangles, off-diagonal entries × √2 (‖·‖² is the Frobenius norm²)
         iu = torch.triu_indices(self.nx, self.nx)
         self.iu = iu.to(self.dev)
         self.iu_w = torch.where(iu[0] == iu[1], 1.0, math.sqrt(2.0)).to(torch.float64)
+
+    def prepare_targets(self) -> None:
+        """Integrate the Riccati targets (seconds to minutes): only when training runs."""
+        if self.targets is None and self.sup_info["n"] == 0:
+            self.targets = self._riccati_targets(*self._box)
 
     def _riccati_targets(self, lo, hi):
         cfg = self.cfg
@@ -498,16 +505,40 @@ def _polish_phase(problem: _Problem, run: _Run, units, progress: bool):
     return lbfgs
 
 
-def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
-            ) -> Stage1Result:
-    """The best weights as a float64 CPU network, and the metrics on held-out samples."""
-    net_cfg = run.meta["architecture"]
+def _final_net(run: _Run) -> InfoInvNet:
+    """The best weights as a float64 CPU network."""
     with no_global_rng():
-        final = InfoInvNet(**net_cfg)
+        final = InfoInvNet(**run.meta["architecture"])
     final.load_state_dict({k: v.to(torch.float64).cpu() for k, v in run.best_sd.items()})
     final.restore_buffers()
     final.eval()
     final.meta = run.meta
+    return final
+
+
+def _same_matrix(a, b: np.ndarray) -> bool:
+    return a is not None and np.shape(a) == b.shape and np.allclose(a, b, rtol=1e-12, atol=0.0)
+
+
+def _saved_metrics(out, cfg, seed, Qn, Rn) -> dict | None:
+    """The ``stage1.json`` of a finished run made with these options, or None."""
+    path = Path(out) / METRICS_NAME if out is not None else None
+    if path is None or not path.is_file():
+        return None
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    same = (m.get("completed") is True and m.get("seed") == seed
+            and m.get("preset") == cfg["name"] and m.get("n_train") == cfg["n_train"]
+            and _same_matrix(m.get("Q"), Qn) and _same_matrix(m.get("R"), Rn))
+    return m if same else None
+
+
+def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
+            ) -> Stage1Result:
+    """The best weights as a float64 CPU network, and the metrics on held-out samples."""
+    final = _final_net(run)
     # held out: drawn from their own stream, they neither trained nor selected the weights
     metrics = stage1_metrics(final, problem.system, problem.Qn, problem.Rn, x_val=None,
                              n_val=cfg["n_val"], grid=cfg["grid"], seed=seed,
@@ -598,6 +629,11 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     run = _Run(model, cfg, meta, out, problem.dev)
     if resume:
         run.resume()
+    if run.state["completed"]:
+        saved = _saved_metrics(out, cfg, seed, Qn, Rn)
+        if saved is not None:  # a finished run: nothing to train or to measure again
+            return Stage1Result(_final_net(run), saved)
+    problem.prepare_targets()
     problem.bind(_DTYPES[cfg["dtype"]] if not run.state["adam_done"] else torch.float64)
     if not run.state["completed"]:  # reloading a finished run costs it no training time
         run.state["seconds"] += time.perf_counter() - t_setup

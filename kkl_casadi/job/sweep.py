@@ -41,12 +41,16 @@ BACKENDS = ("process", "ray")
 LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
 
 
-def _run_one(spec: str, seed: int, kwargs: dict, threads: int) -> dict:
+def _run_one(spec: str, seed: int, kwargs: dict, threads: int,
+             log_level: int = logging.INFO) -> dict:
     """One seed's run (in a worker process or a Ray task): its metrics.json content."""
     import torch
 
     from .pipeline import run
 
+    logging.basicConfig(level=log_level,
+                        format=f"%(asctime)s seed {seed} %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
     if threads:
         torch.set_num_threads(threads)
     return run(spec, seed=seed, **kwargs)
@@ -127,10 +131,17 @@ def _sweep_processes(spec, seeds, dirs, kw, jobs) -> dict:
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
     args = dict(kw, progress=False)
+    level = logging.getLogger().getEffectiveLevel()
     with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        futs = {s: ex.submit(_run_one, spec, s, dict(args, out=str(dirs[s])), threads)
+        futs = {ex.submit(_run_one, spec, s, dict(args, out=str(dirs[s])), threads, level): s
                 for s in seeds}
-        return {s: f.result() for s, f in futs.items()}
+        results = {}
+        for f in cf.as_completed(futs):
+            s = futs[f]
+            results[s] = f.result()
+            log.info("sweep: seed %d finished (%d of %d) -> %s", s, len(results), len(seeds),
+                     dirs[s])
+        return results
 
 
 def _sweep_ray(spec, seeds, dirs, kw, jobs) -> dict:

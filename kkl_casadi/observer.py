@@ -74,7 +74,6 @@ class Observer(abc.ABC):
             raise DataError(f"{who}: dt must be a positive finite number, got {dt!r}")
 
 
-
 def torch_model(system: Any):
     """Return the torch view (``.f``, ``.h``, ``.A``, ``.C`` modules) of ``system``.
 

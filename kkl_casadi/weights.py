@@ -8,7 +8,7 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["weight_matrix", "check_weights"]
+__all__ = ["weight_matrix", "check_weights", "same_weight"]
 
 
 def weight_matrix(M: Any, n: int, name: str, *, definite: bool) -> np.ndarray:
@@ -45,3 +45,10 @@ def weight_matrix(M: Any, n: int, name: str, *, definite: bool) -> np.ndarray:
 def check_weights(Q: Any, R: Any, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
     """``(Q, R)`` as checked matrices: Q ⪰ 0 (nx × nx), R ≻ 0 (ny × ny)."""
     return (weight_matrix(Q, nx, "Q", definite=False), weight_matrix(R, ny, "R", definite=True))
+
+
+def same_weight(recorded: Any, M: np.ndarray) -> bool:
+    """Whether a weight recorded on disk (nested lists, or None) is ``M`` (shape and values to
+    1e-12 relative): the provenance check of checkpoints, runs and stage-1 results."""
+    return recorded is not None and np.shape(recorded) == M.shape and \
+        np.allclose(recorded, M, rtol=1e-12, atol=0.0)

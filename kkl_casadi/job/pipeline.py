@@ -33,7 +33,7 @@ from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError
 from ..seeding import check_seed
 from ..systems import get_system
-from ..weights import check_weights
+from ..weights import check_weights, same_weight
 
 log = logging.getLogger(__name__)
 
@@ -168,14 +168,12 @@ def _check_run_dir(out, record: dict) -> None:
                               "delete the directory") from exc
     for key in ("fingerprint", "preset", "seed", "Q", "R"):
         a, b = old.get(key), record[key]
-        same = (np.shape(a) == np.shape(b) and np.allclose(a, b, rtol=1e-12, atol=0.0)) \
-            if key in ("Q", "R") else a == b
-        if not same:
-            what = f"system {old.get('system_name')!r}" if key == "fingerprint" else \
-                f"{key} = {a}"
-            raise CheckpointError(f"{out} holds a run made for {what}, not for this one "
-                                  f"({key} = {b if key != 'fingerprint' else record['system_name']}"
-                                  "); choose another --out or delete that directory")
+        if key in ("Q", "R") and same_weight(a, np.asarray(b)) or a == b:
+            continue
+        if key == "fingerprint":
+            key, a, b = "system", old.get("system_name"), record["system_name"]
+        raise CheckpointError(f"{out} holds a run made for {key} = {a}, not {b}; choose "
+                              "another --out or delete that directory")
 
 
 def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) -> dict:

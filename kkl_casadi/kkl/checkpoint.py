@@ -15,7 +15,6 @@ from .model import KKLModel, KKLObserver, build_model
 from .presets import _ARCH_KEYS, VARIANTS, _poles_arg
 
 log = logging.getLogger(__name__)
-Tensor = torch.Tensor
 
 
 CKPT_KIND = "kkl_observer"

@@ -23,7 +23,6 @@ All functions are batched over a leading sample dimension and vectorised with ``
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 
 import torch
@@ -33,7 +32,6 @@ from torch.func import jacrev, jvp, vmap
 
 from ..errors import ConfigError
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import logging
 import itertools
 import math
 
@@ -12,7 +11,6 @@ from torch import nn
 
 from ..errors import ConfigError
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping
 from typing import Any
 
@@ -20,7 +19,6 @@ from .maps import ScaledMLP
 from .noderen import LinearLatent, NodeREN
 from .presets import _dtype
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

@@ -26,7 +26,7 @@ from .. import storage as _io
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
 from ..seeding import check_seed, generator
-from ..weights import check_weights, weight_matrix
+from ..weights import check_weights, same_weight, weight_matrix
 from .checkpoint import CKPT_KIND, _meta_for
 from .losses import kkl_losses, sample_ball
 from .model import KKLModel, KKLObserver, _Cast, build_model
@@ -173,8 +173,7 @@ def _check_provenance(info_inv: nn.Module, system, Qm: np.ndarray, Rm: np.ndarra
             f"for {system.name!r} ({system.fingerprint}); train stage 1 for this system")
     for key, want in (("Q", Qm), ("R", Rm)):
         got = meta.get(key)
-        if got is not None and (np.shape(got) != want.shape
-                                or not np.allclose(got, want, rtol=1e-12, atol=0.0)):
+        if got is not None and not same_weight(got, want):
             raise CheckpointError(
                 f"the P̂⁻¹ was trained with {key} = {np.asarray(got).tolist()}, not "
                 f"{want.tolist()}; train stage 1 with the same {key} (--{key} on the CLI)")

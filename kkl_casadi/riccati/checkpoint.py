@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -14,9 +13,6 @@ from ..errors import CheckpointError, ConfigError, DataError
 from ..seeding import no_global_rng
 from ..storage import load_checkpoint
 from .network import InfoInvNet
-
-log = logging.getLogger(__name__)
-Tensor = torch.Tensor
 
 
 KIND = "info_inv"

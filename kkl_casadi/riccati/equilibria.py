@@ -3,21 +3,16 @@
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 
 from ..errors import DataError
 from ..systems.symbolic import is_detectable
 from ..weights import check_weights
-
-log = logging.getLogger(__name__)
-Tensor = torch.Tensor
 
 
 def are_residual_floor(A0: np.ndarray, C0: np.ndarray, Q: np.ndarray, R: np.ndarray, *,

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import copy
-import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -19,7 +18,6 @@ from .equilibria import detectable_equilibria
 from .network import _as_domain
 from .pdre import pdre_residual
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

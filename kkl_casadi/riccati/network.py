@@ -229,8 +229,6 @@ class InfoInvNet(nn.Module):
         return (a if aa is None else a - aa), ad, inputs
 
 
-
-
 class ConstantInfoInv(nn.Module):
     """A constant SPD ``P⁻¹(x) ≡ S`` (exact for a linear plant: the Kalman covariance of the ARE).
 

@@ -24,7 +24,6 @@ torch export or the learned network it checks.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from typing import Any
 
@@ -36,9 +35,6 @@ import scipy.integrate
 from ..errors import DataError, KKLError
 from ..weights import check_weights
 from .equilibria import EquilibriumInfo, detectable_equilibria
-
-log = logging.getLogger(__name__)
-Tensor = torch.Tensor
 
 
 def _numeric(system):
@@ -211,7 +207,6 @@ def compare_to_characteristics(model, system, points: Any, Q: Any, R: Any,
         ``points``, ``rel_err`` (per point ``‖P̂⁻¹ − Π‖_F / ‖Π‖_F``), ``max_rel_err``,
         ``mean_rel_err``, ``exact`` and ``learned`` matrices.
     """
-    import torch
 
     pts = np.atleast_2d(np.asarray(points, float))
     exact = exact_info_inv(system, pts, Q, R, **kwargs)

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import logging
 from typing import Any
 
 import numpy as np
@@ -15,7 +14,6 @@ import torch
 from ..errors import ConfigError, DataError
 from .network import InfoInvNet
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

@@ -13,7 +13,6 @@ import torch
 from .presets import _DTYPES
 
 log = logging.getLogger(__name__)
-Tensor = torch.Tensor
 
 
 def _lbfgs_chunks(model, cfg, lbfgs_state, loss_fn):

@@ -4,7 +4,6 @@ the supervision of stage 1 where an equilibrium or an inflow boundary fixes the 
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -17,7 +16,6 @@ from ..integrate import rk4_step
 from .network import _as_domain
 from .pdre import _as_matrix
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

@@ -32,7 +32,7 @@ from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
-from ..weights import check_weights
+from ..weights import check_weights, same_weight
 from .checkpoint import CHECKPOINT_NAME, KIND, METRICS_NAME
 from .equilibria import detectable_equilibria
 from .gram import FactoredBlock, FactoredRows
@@ -516,10 +516,6 @@ def _final_net(run: _Run) -> InfoInvNet:
     return final
 
 
-def _same_matrix(a, b: np.ndarray) -> bool:
-    return a is not None and np.shape(a) == b.shape and np.allclose(a, b, rtol=1e-12, atol=0.0)
-
-
 def _saved_metrics(out, cfg, seed, Qn, Rn) -> dict | None:
     """The ``stage1.json`` of a finished run made with these options, or None."""
     path = Path(out) / METRICS_NAME if out is not None else None
@@ -531,7 +527,7 @@ def _saved_metrics(out, cfg, seed, Qn, Rn) -> dict | None:
         return None
     same = (m.get("completed") is True and m.get("seed") == seed
             and m.get("preset") == cfg["name"] and m.get("n_train") == cfg["n_train"]
-            and _same_matrix(m.get("Q"), Qn) and _same_matrix(m.get("R"), Rn))
+            and same_weight(m.get("Q"), Qn) and same_weight(m.get("R"), Rn))
     return m if same else None
 
 

@@ -347,7 +347,7 @@ def _init_model(problem: _Problem, cfg: dict, seed: int) -> InfoInvNet:
 class _Run:
     """The resumable state of one training: counters, best weights, optimizers, checkpoint."""
 
-    def __init__(self, model, cfg, meta, out, dev):
+    def __init__(self, model, cfg, meta, out):
         self.model, self.cfg, self.meta = model, cfg, meta
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
         self.state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
@@ -622,7 +622,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     model = _init_model(problem, cfg, seed)
     meta = _meta(system, Qn, Rn, cfg, seed, model.config())
     model = model.to(device=problem.dev, dtype=_DTYPES[cfg["dtype"]])
-    run = _Run(model, cfg, meta, out, problem.dev)
+    run = _Run(model, cfg, meta, out)
     if resume:
         run.resume()
     if run.state["completed"]:

@@ -183,12 +183,20 @@ def test_keyboard_interrupt_exits_130_with_a_resume_hint(monkeypatch, capsys, tm
     assert rc == 130 and "same command" in err and "Traceback" not in err
 
 
+def _sigint_as_in_a_terminal():
+    # A shell without job control (CI, `cmd &`) starts its children with SIGINT ignored, and
+    # Python then keeps it ignored. A terminal's foreground process has the default disposition,
+    # which Python turns into KeyboardInterrupt: restore it for the child under test.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_sigint_during_a_real_run(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "kkl_casadi", "run", "vdp", "--preset",
                              "smoke", "--out", str(out), "--no-compare-R"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_as_in_a_terminal)
     try:
         deadline = time.monotonic() + 300
         # interrupt while stage 1 trains: its first checkpoint exists

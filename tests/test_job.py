@@ -52,9 +52,9 @@ def test_metrics_json_follows_the_schema(vdp_run):
                                             "kkl_heuristic"}
     ev = m["evaluation"]
     assert "protocol" in ev
-    for test in ("M", "W"):
-        # §6.3 comparison: kkl_opt trained with R = 1e-2, and the references with that R
-        assert set(ev[test]) == OBSERVERS | {"kkl_opt_R0.01", "pgain_R0.01", "ekf_R0.01"}
+    for test in ("M", "W", "N"):
+        # §6.3 comparison: kkl_opt_latent trained with R = 1e-2, and the references with that R
+        assert set(ev[test]) == OBSERVERS | {"kkl_opt_latent_R0.01", "pgain_R0.01", "ekf_R0.01"}
         for r in ev[test].values():
             assert {"rmse", "conv_time_median", "diverged"} <= set(r)
             assert isinstance(r["diverged"], int)

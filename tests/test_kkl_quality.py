@@ -33,7 +33,7 @@ A = np.array([[0.0, 1.0], [-1.0, -0.1]])
 C = np.array([[1.0, 0.0]])
 Q, R = 1.0, 1.0
 #: a few hundred Adam steps of the smoke architecture (nz = 4, NodeREN with 8 neurons)
-STAGE2 = {"iters": 400, "val_every": 400, "ckpt_every": 400, "lr": 1e-2}
+STAGE2 = {"iters": 400, "val_every": 400, "ckpt_every": 400, "lr": 1e-2, "lm_steps": 0}
 
 
 @pytest.fixture
@@ -68,3 +68,23 @@ def test_trained_kkl_beats_open_loop_and_stays_near_the_kalman_filter(one_thread
     assert np.isfinite(kkl)
     assert kkl < 0.25 * ol, (kkl, ol)
     assert kkl < 2.0 * ekf, (kkl, ekf)
+
+
+def test_polished_kkl_is_the_kalman_filter_of_a_linear_plant(one_thread):
+    """With the Levenberg–Marquardt polish after the same Adam steps the losses fall to ~1e-7
+    and the learned observer *is* the Kalman–Bucy filter on Test M.
+
+    Measured (the seeds 0, 1, 2 of stage 2, 30 LM steps on 100 points): KKL / EKF 1.000 on
+    each (Adam alone: 1.295, 1.243, 1.298), ℓ_pde ≈ 1e-7.  The bound 1.02 fails for every
+    Adam-only training above.
+    """
+    plant = _oscillator()
+    S = linalg.solve_continuous_are(A.T, C.T, Q * np.eye(2), R * np.eye(1))
+    obs, met = train_observer(plant, ConstantInfoInv(S), Q, R, variant="opt_latent",
+                              preset="smoke", seed=0, progress=False,
+                              config=dict(STAGE2, lm_steps=30, lm_points=100))
+    assert met["lm_accepted"] >= 20 and met["l_pde"] < 1e-5 and met["l_inv"] < 1e-5
+    res = evaluate_observers(plant, {"kkl": obs, "ekf": EKF(plant, Q, R)}, test="M",
+                             n_traj=32, seed=0, progress=False, n_boot=200)
+    m = res.block["M"]
+    assert m["kkl"]["rmse"] < 1.02 * m["ekf"]["rmse"], (m["kkl"]["rmse"], m["ekf"]["rmse"])

@@ -4,7 +4,8 @@ figures and the report.
 =============  ==============================================================================
 module         what it computes
 =============  ==============================================================================
-``plant``      :func:`simulate_plant` under :data:`TEST_M` / :data:`TEST_W`, initial states
+``plant``      :func:`simulate_plant` under :data:`TEST_M` / :data:`TEST_W` / :data:`TEST_N`,
+               initial states
 ``baselines``  :class:`EKF`, :class:`PGain`, :class:`OpenLoop`
 ``metrics``    RMSE, convergence time, divergences, bootstrap intervals,
                :func:`evaluate_observers`
@@ -15,7 +16,7 @@ module         what it computes
 
 from .baselines import EKF, OpenLoop, PGain
 from .metrics import evaluate_observers, observer_metrics
-from .plant import TEST_M, TEST_W, NoiseSpec, draw_initial_states, simulate_plant
+from .plant import TEST_M, TEST_N, TEST_W, NoiseSpec, draw_initial_states, simulate_plant
 
-__all__ = ["EKF", "NoiseSpec", "OpenLoop", "PGain", "TEST_M", "TEST_W", "draw_initial_states",
+__all__ = ["EKF", "NoiseSpec", "OpenLoop", "PGain", "TEST_M", "TEST_N", "TEST_W", "draw_initial_states",
            "evaluate_observers", "observer_metrics", "simulate_plant"]

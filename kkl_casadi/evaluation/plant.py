@@ -14,9 +14,9 @@ trajectories in torch.  The noise is drawn from a seeded CPU :class:`torch.Gener
 and only then moved to the target device/dtype, so a seed gives the same noise on CPU and GPU and
 bit-identical trajectories on CPU.
 
-Two noise scenarios are predefined, :data:`TEST_M` (measurement noise, sigma_v = 0.5) and
-:data:`TEST_W` (process noise, sigma_w = 0.25).  Trajectories that leave the system's domain are
-*flagged* (:attr:`PlantTrajectory.left_domain`), never dropped.
+Three scenarios are predefined: :data:`TEST_M` (measurement noise, sigma_v = 0.5),
+:data:`TEST_W` (process noise, sigma_w = 0.25) and :data:`TEST_N` (neither: the observer's
+own bias).  Trajectories that leave the system's domain are *flagged* (:attr:`PlantTrajectory.left_domain`), never dropped.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "TESTS",
     "TEST_M",
+    "TEST_N",
     "TEST_W",
     "NoiseSpec",
     "PlantTrajectory",
@@ -104,8 +105,12 @@ TEST_M = NoiseSpec("M", sigma_v=0.5, sigma_w=0.0,
 #: Test W of docs/design.md: process noise only, w_k ~ N(0, 0.25^2 I) held per step, v = 0.
 TEST_W = NoiseSpec("W", sigma_v=0.0, sigma_w=0.25,
                    description="process noise: v = 0, w_k ~ N(0, 0.25^2 I) held over each step")
+#: Test N: Test M without its noise (w = 0, v = 0), on the same initial states: what is left
+#: is the observer's own error (bias of the learned maps, slow convergence).
+TEST_N = NoiseSpec("N", sigma_v=0.0, sigma_w=0.0,
+                   description="noise-free: w = 0, v = 0 (Test M without its noise)")
 #: The predefined tests by name.
-TESTS = {"M": TEST_M, "W": TEST_W}
+TESTS = {"M": TEST_M, "W": TEST_W, "N": TEST_N}
 
 
 def get_test(test: NoiseSpec | str) -> NoiseSpec:
@@ -114,7 +119,7 @@ def get_test(test: NoiseSpec | str) -> NoiseSpec:
         return test
     if isinstance(test, str) and test.upper() in TESTS:
         return TESTS[test.upper()]
-    raise ConfigError(f"unknown test {test!r}: use 'M', 'W' or a NoiseSpec(...)")
+    raise ConfigError(f"unknown test {test!r}: use 'M', 'W', 'N' or a NoiseSpec(...)")
 
 
 def _box(system: Any, attr: str) -> tuple[np.ndarray, np.ndarray]:

@@ -46,7 +46,7 @@ SMOKE_BANNER = ("> **Smoke preset: the models are untrained (a plumbing check); 
                 "below mean nothing.**")
 
 # metrics key of an observer run with the comparison weight R (pipeline.compare_name)
-_COMPARE = re.compile(r"^(kkl_opt|pgain|ekf)_R(.+)$")
+_COMPARE = re.compile(r"^(kkl_opt_latent|kkl_opt|pgain|ekf)_R(.+)$")
 
 _FIGURES = [
     (re.compile(r"^trajectory_(\w+)\.png$"),
@@ -58,14 +58,14 @@ _FIGURES = [
     (re.compile(r"^rmse_bars\.png$"),
      "RMSE of every observer in every test, with the bootstrap interval"),
     (re.compile(r"^weights_R_comparison_(\w+)\.png$"),
-     "kkl_opt trained with the two weights R, on one Test {0} trajectory"),
+     "the best learned variant trained with the two weights R, on one Test {0} trajectory"),
 ]
 
 
 def describe_observer(name: str) -> tuple[str, str]:
     """Kind (``"learned"``, ``"baseline"`` or ``"other"``) and one-line meaning of an observer.
 
-    Names built by the weight comparison (``kkl_opt_R0.01``, ``pgain_R0.01``, ``ekf_R0.01``)
+    Names built by the weight comparison (``kkl_opt_latent_R0.01``, ``pgain_R0.01``, ...)
     are described as the base observer run with that R.
     """
     if name in OBSERVERS:
@@ -75,7 +75,7 @@ def describe_observer(name: str) -> tuple[str, str]:
         base, label = m.groups()
         kind, text = OBSERVERS[base]
         weight = "the comparison weight R" if label == "other" else f"R = {label}"
-        how = "trained (stages 1 and 2) with" if base == "kkl_opt" else "run with"
+        how = "trained (stages 1 and 2) with" if base.startswith("kkl_") else "run with"
         if base == "pgain":
             how = "run with the stage-1 P̂⁻¹ trained with"
         return kind, f"{base} {how} {weight} instead of the run's R (weight comparison)"
@@ -268,9 +268,12 @@ def _files(m: Mapping, names: list[str]) -> list[str]:
     for v in variants:
         lines.append(f"- `stage2/observer_{v}.pt`, `stage2/stage2_{v}.json`: the observer "
                      f"`kkl_{v}` and its training metrics")
-    if any(_COMPARE.match(n) for n in names):
-        lines.append("- `compare_R/`: stage 1 and `kkl_opt` trained with the comparison weight "
-                     "R (same layout as `stage1/` and `stage2/`)")
+    compared = sorted({_COMPARE.match(n).group(1) for n in names if _COMPARE.match(n)}
+                      - {"pgain", "ekf"})
+    if compared:
+        lines.append("- `compare_R/`: stage 1 and " + ", ".join(f"`{c}`" for c in compared)
+                     + " trained with the comparison weight R (same layout as `stage1/` and "
+                     "`stage2/`)")
     for fig in m.get("figures", []):
         text = "figure"
         for pattern, desc in _FIGURES:

@@ -378,14 +378,18 @@ def _sweep_summary(s: dict) -> None:
 
 
 def _summary(m: dict) -> None:
-    print(f"\n{m['system']} ({m['preset']}): Test M / Test W RMSE")
+    ev = m["evaluation"]
+    tests = [t for t in ("M", "W", "N") if t in ev]
+    print(f"\n{m['system']} ({m['preset']}): RMSE in Test " + " / ".join(tests)
+          + (" (N: no noise)" if "N" in tests else ""))
     if m["preset"] == "smoke":
         print("  (smoke preset: the models are untrained, a plumbing check; the numbers mean "
               "nothing)")
-    for name, r in m["evaluation"]["M"].items():
-        w = m["evaluation"]["W"].get(name, {}).get("rmse")
-        print(f"  {name:15s} {r['rmse']:.4f}   {w if w is None else f'{w:.4f}'}"
-              f"   diverged {r['diverged']}")
+    width = max([len(n) for n in ev["M"]] + [15])
+    for name, r in ev["M"].items():
+        vals = [ev[t].get(name, {}).get("rmse") for t in tests]
+        cols = "   ".join("   —  " if v is None else f"{v:.4f}" for v in vals)
+        print(f"  {name:{width}s}  {cols}   diverged {r['diverged']}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -9,7 +9,7 @@ Layout of ``out``::
     run.json                    what was asked (system spec, preset, Q, R, seed): used by evaluate
     stage1/                     info_inv.pt, stage1.json            (main R)
     stage2/                     observer_<variant>.pt, stage2_<variant>.json
-    compare_R/stage1, stage2    the kkl_opt observer trained with the other R (Figs 3–4)
+    compare_R/stage1, stage2    the COMPARE observers trained with the other R (Figs 3–4, §6.3)
     metrics.json                every metric (schema in docs/design.md)
     report.md                   the metrics with what they mean (evaluation/report.py)
     *.png                       figures
@@ -42,6 +42,13 @@ VARIANTS = {"kkl_opt": "opt", "kkl_opt_latent": "opt_latent", "kkl_contract": "c
 #: evaluation budget per preset (the protocol's dt and horizon are fixed; only the number of
 #: Monte-Carlo trajectories changes for the smoke test)
 EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
+#: the tests of a run: the protocol's M and W, and N (Test M without its noise: the bias)
+TESTS = ("M", "W", "N")
+#: learned observers also trained with the comparison weight R (§6.3), per preset: the best
+#: variant everywhere, and the paper's own form on the paper preset; the first is drawn in
+#: weights_R_comparison_W.png
+COMPARE = {"smoke": ("kkl_opt_latent",), "quick": ("kkl_opt_latent",),
+           "paper": ("kkl_opt_latent", "kkl_opt")}
 
 
 def _versions() -> dict:
@@ -124,7 +131,8 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     out : path-like, default ``runs/<system>_<preset>``
     device : {"cpu", "cuda"}
     compare_R : bool
-        Also train ``kkl_opt`` with the other weight (R = 1 ↔ 10⁻²) for Figs 3–4.
+        Also train the :data:`COMPARE` observers with the other weight (R = 1 ↔ 10⁻²) for
+        Figs 3–4 and the §6.3 claim.
     """
     if preset not in EVAL:
         raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(EVAL)}")
@@ -147,8 +155,8 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     if compare_R:
         R2 = _other_R(Rm)
         info2, _, kkl2, _ = _train_all(system, Qm, R2, preset, seed, out / "compare_R",
-                                       device, progress, ["kkl_opt"])
-        extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
+                                       device, progress, list(COMPARE[preset]))
+        extra = {"R": R2, "observers": kkl2, "info": info2}
     metrics = _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out,
                         device, progress)
     metrics["total_seconds"] = time.perf_counter() - t0
@@ -199,8 +207,9 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
     extra = {}
     if cfg.get("compare_R") and (out / "compare_R").is_dir():
         R2 = _other_R(Rm)
-        info2, kkl2 = _load_all(system, out / "compare_R", ["kkl_opt"], device)
-        extra = {"R": R2, "observer": kkl2["kkl_opt"], "info": info2}
+        info2, kkl2 = _load_all(system, out / "compare_R", list(COMPARE[cfg["preset"]]),
+                                device)
+        extra = {"R": R2, "observers": kkl2, "info": info2}
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
                         extra, out, device, progress)
     atomic_write_json(out / "metrics.json", metrics)
@@ -216,16 +225,17 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
     observers = dict(kkl)
     observers.update(_baselines(system, info, Qm, Rm))
     if extra:  # §6.3: the same observer trained with the other R, on the same data
-        observers[compare_name(extra["R"])] = extra["observer"]
+        for name, obs in extra["observers"].items():
+            observers[compare_name(extra["R"], name)] = obs
         # ... and the optimal-filter references with that R, to tell whether a lower R helps
         # on Test W at all (a property of the protocol) or only our learned observer does not
         refs = _baselines(system, extra["info"], Qm, extra["R"])
         for name in ("pgain", "ekf"):
             observers[compare_name(extra["R"], name)] = refs[name]
-    ev = evaluate_observers(system, observers, test=("M", "W"), seed=seed,
+    ev = evaluate_observers(system, observers, test=TESTS, seed=seed,
                             device=device, progress=progress, **EVAL[preset])
     figs = figures_from_evaluation(ev, out, system_name=system.name,
-                                   trajectory_observers=["kkl_opt", "ekf"])
+                                   trajectory_observers=["kkl_opt_latent", "kkl_opt", "ekf"])
     block = dict(ev.block)
     # contraction of the learned latent dynamics observed along trajectories
     runM = ev.runs["M"]
@@ -233,7 +243,7 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
                                         observed_contraction)
     if extra:
         figs.append(_weight_figure(system, Rm, extra, seed, out, plot_weight_comparison,
-                                   pick_far_trajectory, kkl["kkl_opt"], device))
+                                   pick_far_trajectory, kkl, device))
     stage2 = dict(s2["kkl_opt"])
     stage2["variants"] = s2
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
@@ -253,19 +263,22 @@ def _contraction(obs, y, run, observed_contraction) -> dict:
     return res
 
 
-def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_far, obs_main,
+def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_far, kkl,
                    device):
-    """Figs 3–4: the kkl_opt observer trained with R and with the other R, under Test W."""
+    """Figs 3–4: the first :data:`COMPARE` observer trained with R and with the other R, under
+    Test W."""
     from ..evaluation.plant import draw_initial_states, simulate_plant
     x0, xhat0 = draw_initial_states(system, 8, seed + 1, device=device)
     plant = simulate_plant(system, x0, "W", seed=seed + 1)
     y = plant.y
     idx = pick_far(x0, xhat0, ~plant.left_domain)
+    name = next(iter(extra["observers"]))
     panels = {}
-    for label, obs in [(_r_label(Rm), obs_main), (_r_label(extra["R"]), extra["observer"])]:
+    for label, obs in [(_r_label(Rm), kkl[name]), (_r_label(extra["R"]),
+                                                   extra["observers"][name])]:
         with torch.no_grad():
             xh = obs.simulate(y, xhat0, plant.dt)
-        panels[label] = {"t": plant.t, "x": plant.x, "xhat": {"kkl_opt": xh}, "y": plant.y}
+        panels[label] = {"t": plant.t, "x": plant.x, "xhat": {name: xh}, "y": plant.y}
     path = out / "weights_R_comparison_W.png"
     return plot_weight_comparison(path, panels, index=idx,
-                                  title=f"{system.name}: kkl_opt trained with two R, Test W")
+                                  title=f"{system.name}: {name} trained with two R, Test W")

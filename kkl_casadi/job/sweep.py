@@ -175,7 +175,7 @@ def _stats(values: Sequence[float]) -> dict:
 def _seed_row(m: dict) -> dict:
     ev = m["evaluation"]
     row: dict[str, Any] = {"seed": m.get("seed")}
-    for test in ("M", "W"):
+    for test in [t for t in ("M", "W", "N") if t in ev]:
         block = ev.get(test, {})
         rmse = {k: block[k]["rmse"] for k in block if isinstance(block[k], dict)
                 and "rmse" in block[k]}
@@ -198,7 +198,29 @@ def _seed_row(m: dict) -> dict:
         if {"kkl_opt_latent", "kkl_contract"} <= mm.keys() else None)
     row["learned_diverged"] = sum(v for t in ("M", "W") for k, v in row[t]["diverged"].items()
                                   if k in LEARNED)
+    row["weight_claim"] = _weight_claim(m)
     return row
+
+
+def _weight_claim(m: dict) -> dict | None:
+    """§6.3 for ``kkl_opt_latent``: Test-W RMSE of the observer trained with the lower R over
+    the one trained with the higher R (below 1: the claim holds), or None without the
+    comparison."""
+    w = m["evaluation"].get("W", {})
+    hit = [k for k in w if k.startswith("kkl_opt_latent_R")]
+    if not hit or "kkl_opt_latent" not in w:
+        return None
+    try:
+        r_other = float(hit[0][len("kkl_opt_latent_R"):])
+        r_main = float(np.asarray(m["R"], float).reshape(-1)[0])
+    except ValueError:  # a non-scalar comparison weight: no order to compare
+        return None
+    main, other = w["kkl_opt_latent"]["rmse"], w[hit[0]]["rmse"]
+    low, high = (other, main) if r_other < r_main else (main, other)
+    ratio = low / high if high else None
+    return {"observer": "kkl_opt_latent", "R_low": min(r_other, r_main),
+            "R_high": max(r_other, r_main), "W_low_over_high": ratio,
+            "holds": bool(ratio is not None and ratio < 1.0)}
 
 
 def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
@@ -214,10 +236,13 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
     dict
         ``system``, ``preset``, ``seeds``; ``per_seed`` (one row per seed: Test-M / Test-W RMSE
         of every observer, ``best_kkl``, ``best_over_ekf``, ``opt_latent_over_ekf``,
-        divergences, ``opt_latent_below_contract``); ``over_seeds`` with ``median``,
-        ``worst``, ``best``, ``spread`` (max − min) of ``M_best_over_ekf``,
-        ``W_best_over_ekf`` and ``M_opt_latent_over_ekf``, ``learned_diverged`` (total) and
-        ``opt_latent_below_contract`` (count of seeds); ``covers`` says what the statistics are
+        divergences, ``opt_latent_below_contract``, ``weight_claim`` (§6.3 for
+        ``kkl_opt_latent``: Test-W RMSE trained with the lower R over the higher R, and
+        whether it is below 1)); ``over_seeds`` with ``median``, ``worst``, ``best``,
+        ``spread`` (max − min) of ``M_best_over_ekf``, ``W_best_over_ekf``,
+        ``N_best_over_ekf`` (Test N, no noise) and ``M_opt_latent_over_ekf``,
+        ``learned_diverged`` (total), ``opt_latent_below_contract`` and
+        ``weight_claim_holds`` (counts of seeds); ``covers`` says what the statistics are
         over.
     """
     if not results:
@@ -231,6 +256,9 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
         "M_best_over_ekf": _stats([r["M"]["best_over_ekf"] for r in rows]),
         "W_best_over_ekf": _stats([r["W"]["best_over_ekf"] for r in rows]),
         "M_opt_latent_over_ekf": _stats([r["M"]["opt_latent_over_ekf"] for r in rows]),
+        "N_best_over_ekf": _stats([r["N"]["best_over_ekf"] for r in rows if "N" in r]),
+        "weight_claim_holds": int(sum(bool(r["weight_claim"] and r["weight_claim"]["holds"])
+                                      for r in rows)),
         "learned_diverged": int(sum(r["learned_diverged"] for r in rows)),
         "opt_latent_below_contract": int(sum(bool(r["opt_latent_below_contract"])
                                              for r in rows)),
@@ -259,23 +287,33 @@ def report(summary: dict) -> str:
              f"{', '.join(LEARNED)}) over the EKF with the same Q, R; below 1 the learned "
              "observer is better.", "",
              "| seed | best KKL (M) | best / EKF, Test M | kkl_opt_latent / EKF, M | "
-             "best / EKF, Test W | learned diverged | opt_latent < contract |",
-             "|---|---|---|---|---|---|---|"]
+             "best / EKF, Test W | best / EKF, Test N (no noise) | learned diverged | "
+             "opt_latent < contract | §6.3: W(low R) / W(high R) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in summary["per_seed"]:
+        claim = r.get("weight_claim") or {}
         lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | {_f(r['M']['best_over_ekf'])} | "
                      f"{_f(r['M']['opt_latent_over_ekf'])} | {_f(r['W']['best_over_ekf'])} | "
-                     f"{r['learned_diverged']} | {r['opt_latent_below_contract']} |")
+                     f"{_f(r.get('N', {}).get('best_over_ekf'))} | "
+                     f"{r['learned_diverged']} | {r['opt_latent_below_contract']} | "
+                     f"{_f(claim.get('W_low_over_high'))} |")
     lines += ["", "| over seeds | median | worst | best | spread (max − min) |",
               "|---|---|---|---|---|"]
     for key, label in (("M_best_over_ekf", "best / EKF, Test M"),
                        ("M_opt_latent_over_ekf", "kkl_opt_latent / EKF, Test M"),
-                       ("W_best_over_ekf", "best / EKF, Test W")):
-        s = o[key]
+                       ("W_best_over_ekf", "best / EKF, Test W"),
+                       ("N_best_over_ekf", "best / EKF, Test N (no noise)")):
+        s = o.get(key)
+        if not s or not s["n"]:
+            continue
         lines.append(f"| {label} | {_f(s['median'])} | {_f(s['worst'])} | {_f(s['best'])} | "
                      f"{_f(s['spread'])} |")
     lines += ["", f"Learned observers diverged on {o['learned_diverged']} trajectories in "
               f"total; kkl_opt_latent beat kkl_contract on Test M for "
-              f"{o['opt_latent_below_contract']} of {len(summary['seeds'])} seeds.", "",
+              f"{o['opt_latent_below_contract']} of {len(summary['seeds'])} seeds; the "
+              f"§6.3 claim (kkl_opt_latent trained with the lower R tracks Test W more "
+              f"closely) held for {o.get('weight_claim_holds', 0)} of "
+              f"{len(summary['seeds'])} seeds.", "",
               "Each seed's own `report.md` and `metrics.json` are in its `seed_<s>/` "
               "directory; `summary.json` holds these numbers; `sweep_ratios.png` draws them."]
     if summary.get("preset") == "smoke":

@@ -100,6 +100,55 @@ def sample_ball(n: int, dim: int, radius: float, generator: torch.Generator | No
     return g * r
 
 
+def kkl_residuals(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
+                  l_opt: str | None, with_diagnostics: bool = False,
+                  phi_jac: Callable | None = None, phi_jac_y: Callable | None = None
+                  ) -> dict[str, Tensor]:
+    """Per-sample residuals of eq:loss_L, whose squared norms :func:`kkl_losses` averages.
+
+    Arguments as in :func:`kkl_losses`.  Returns ``pde`` ``(B, nz)`` (∂T̂/∂x f − φ̂(T̂, h)),
+    ``inv`` ``(B, nx)`` (τ̂(T̂(x)) − x) and, when ``l_opt`` is given or ``with_diagnostics``,
+    ``paper`` ``(B, nx)`` ((Ψ̂_opt − Ψ̂_KKL)(x − x̂)), ``latent`` ``(B, nx)``
+    ((ψ̂ + Ψ̂_opt ∂τ̂/∂z) e), ``gain`` ``(B, nx, ny)`` (∂τ̂/∂z ∂φ̂/∂y − K̂ at z + e; only for
+    ``l_opt="latent"`` or ``with_diagnostics``), and with ``with_diagnostics`` ``K`` (K̂) and
+    ``opt_ref`` (Ψ̂_opt(x − x̂)).  A Gauss–Newton method (:mod:`.polish`) uses the residuals
+    themselves.
+    """
+    if l_opt not in (None, "paper", "latent"):
+        raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
+    z, dTf = jvp(T, (x,), (f(x),))
+    hx = h(x)
+    out = {"pde": dTf - phi(z, hx), "inv": tau(z) - x}
+    if l_opt is None and not with_diagnostics:
+        return out
+    xhat = tau(z + e)
+    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True, phi_jac=phi_jac)
+    Cx = C(xhat)
+    K = info_inv(xhat) @ Cx.transpose(-1, -2) @ R_inv.to(Cx)      # K̂ = P̂⁻¹CᵀR⁻¹
+    Popt = K @ Cx                                                   # Ψ̂_opt (§4.2)
+    dx = x - xhat
+    Pkkl = -psi @ parts["JT"]
+    out["paper"] = _mv(Popt - Pkkl, dx)
+    out["latent"] = _mv(psi + Popt @ parts["Jtau"], e)
+    if l_opt == "latent" or with_diagnostics:
+        # measurement gain at the latent point itself (z + e, off the manifold): the noise in
+        # y reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
+        zp = z + e
+        Jy = phi_jac_y(zp, hx) if phi_jac_y is not None else \
+            vmap(jacrev(phi, argnums=1))(zp, hx)
+        out["gain"] = vmap(jacrev(tau))(zp) @ Jy - K
+    if with_diagnostics:
+        out["K"] = K
+        out["opt_ref"] = _mv(Popt, dx)
+    return out
+
+
+def gain_scale(ny: int, y_radius: float) -> float:
+    """``E_δy |M δy|² = gain_scale · ‖M‖_F²`` for δy uniform in the ball of radius ``y_radius``
+    of ℝ^ny."""
+    return y_radius ** 2 / (ny + 2)
+
+
 def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
                l_opt: str | None, with_diagnostics: bool = False,
                phi_jac: Callable | None = None, phi_jac_y: Callable | None = None,
@@ -145,37 +194,22 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     δy uniform in the ball of radius ``y_radius`` of ℝ^ny, whose expectation is taken in
     closed form, ``y_radius² / (ny + 2) · ‖·‖_F²``. On the manifold of an exact immersion
     (ℓ_pde = 0 with its x-derivative) and C of full row rank the gain condition follows from
-    the one in z; off it nothing else constrains it.
+    the one in z; off it nothing else constrains it.  The residuals themselves:
+    :func:`kkl_residuals`.
     """
-    if l_opt not in (None, "paper", "latent"):
-        raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
-    z, dTf = jvp(T, (x,), (f(x),))
-    hx = h(x)
-    res_pde = dTf - phi(z, hx)
-    out = {"l_pde": (res_pde ** 2).sum(-1).mean(),
-           "l_inv": ((tau(z) - x) ** 2).sum(-1).mean()}
+    r = kkl_residuals(T, tau, phi, f, h, A, C, info_inv, R_inv, x, e, l_opt=l_opt,
+                      with_diagnostics=with_diagnostics, phi_jac=phi_jac, phi_jac_y=phi_jac_y)
+
+    def msq(v, dims=-1):
+        return (v ** 2).sum(dims).mean()
+
+    out = {"l_pde": msq(r["pde"]), "l_inv": msq(r["inv"])}
     if l_opt is None and not with_diagnostics:
         return out
-    xhat = tau(z + e)
-    psi, parts = psi_latent(T, tau, phi, A, h, xhat, return_parts=True, phi_jac=phi_jac)
-    Cx = C(xhat)
-    K = info_inv(xhat) @ Cx.transpose(-1, -2) @ R_inv.to(Cx)      # K̂ = P̂⁻¹CᵀR⁻¹
-    Popt = K @ Cx                                                   # Ψ̂_opt (§4.2)
-    dx = x - xhat
-    Pkkl = -psi @ parts["JT"]
-    r_paper = _mv(Popt - Pkkl, dx)
-    paper = (r_paper ** 2).sum(-1).mean()
-    r_lat = _mv(psi + Popt @ parts["Jtau"], e)
-    latent = (r_lat ** 2).sum(-1).mean()
-    if l_opt == "latent" or with_diagnostics:
-        # measurement gain at the latent point itself (z + e, off the manifold): the noise in
-        # y reaches x̂ through ∂τ̂/∂z(z + e) ∂φ̂/∂y(z + e, y), whatever the latent deviation
-        zp = z + e
-        Jy = phi_jac_y(zp, hx) if phi_jac_y is not None else \
-            vmap(jacrev(phi, argnums=1))(zp, hx)
-        r_gain = vmap(jacrev(tau))(zp) @ Jy - K
-        gain_num = (r_gain ** 2).sum((-2, -1)).mean()
-        gain = y_radius ** 2 / (K.shape[-1] + 2) * gain_num
+    paper, latent = msq(r["paper"]), msq(r["latent"])
+    if "gain" in r:
+        gain_num = msq(r["gain"], (-2, -1))
+        gain = gain_scale(r["gain"].shape[-1], y_radius) * gain_num
         latent = latent + w_gain * gain
     if l_opt is not None:
         out["l_opt"] = paper if l_opt == "paper" else latent
@@ -184,7 +218,7 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
         out["l_opt_latent"] = latent
         out["l_gain"] = gain
         out["gain_num"] = gain_num
-        out["gain_den"] = (K ** 2).sum((-2, -1)).mean()
+        out["gain_den"] = msq(r["K"], (-2, -1))
         out["opt_num"] = paper
-        out["opt_den"] = (_mv(Popt, dx) ** 2).sum(-1).mean()
+        out["opt_den"] = msq(r["opt_ref"])
     return out

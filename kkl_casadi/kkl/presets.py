@@ -40,6 +40,9 @@ nq                NodeREN neurons
 val_every,        validation and checkpoint periods (iterations)
 ckpt_every
 dtype             training dtype
+lm_steps,         Levenberg–Marquardt steps after Adam (:mod:`.polish`) and the training points
+lm_points         of each step (0 steps: no polish)
+lm_mu, lm_chunk   initial LM damping; checkpoint every ``lm_chunk`` LM steps
 ================  =============================================================================
 
 Why the values are what they are, with the measurements: docs/results.md (stage 2).
@@ -75,13 +78,19 @@ _COMMON = {
     "init_scale": 0.5,
     "skip": True,            # linear skip path in T̂ and τ̂ (ScaledMLP)
     "grad_clip": 10.0,
+    "lm_steps": 0,           # Levenberg–Marquardt steps after Adam (0: off)
+    "lm_points": 200,        # training points per LM step (their rows: nz + 2 nx + nx ny)
+    "lm_mu": 1e-3,           # initial LM damping (relative to mean diag JᵀJ)
+    "lm_chunk": 10,          # checkpoint every this many LM steps
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=256, n_val=128, iters=30, batch=64, lr=3e-3, hidden=16,
-                  layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64"),
-    "quick": dict(_COMMON, n_train=5000, n_val=1000, iters=4000, batch=256, lr=3e-3,
-                  hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32"),
+                  layers=2, nq=8, val_every=15, ckpt_every=15, dtype="float64", lm_steps=2,
+                  lm_points=16, lm_chunk=1),
+    "quick": dict(_COMMON, n_train=5000, n_val=1000, iters=2000, batch=256, lr=3e-3,
+                  hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32",
+                  lm_steps=150, lm_points=200),
     "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=12000, batch=512, lr=1e-3,
                   hidden=64, layers=3, nq=32, val_every=1000, ckpt_every=500,
                   dtype="float32"),

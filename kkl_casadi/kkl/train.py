@@ -47,7 +47,13 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
     for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq"):
         if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < 1:
             raise ConfigError(f"{k} must be a positive integer, got {cfg[k]!r}")
-    for k in ("lr", "radius", "rate", "eps"):
+    for k in ("lm_points", "lm_chunk"):
+        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < 1:
+            raise ConfigError(f"{k} must be a positive integer, got {cfg[k]!r}")
+    if isinstance(cfg["lm_steps"], bool) or not isinstance(cfg["lm_steps"], (int, np.integer)) \
+            or cfg["lm_steps"] < 0:
+        raise ConfigError(f"lm_steps must be a non-negative integer, got {cfg['lm_steps']!r}")
+    for k in ("lr", "radius", "rate", "eps", "lm_mu"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
     for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup"):
@@ -184,7 +190,7 @@ class _Run:
 
     def __init__(self, system, info, Qm, Rm, variant, preset, seed, cfg, out, dev):
         spec = VARIANTS[variant]
-        self.cfg, self.variant, self.seed, self.dev = cfg, variant, seed, dev
+        self.cfg, self.variant, self.seed, self.dev, self.Rm = cfg, variant, seed, dev, Rm
         dt = _dtype(cfg["dtype"])
         self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, _state_hash(info))
         # data (float64 draw, then cast: same points whatever the dtype)
@@ -199,6 +205,7 @@ class _Run:
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(self.params, lr=cfg["lr"])
         self.start, self.elapsed, self.history = 0, 0.0, []
+        self.lm_state: dict = {}
         self.ckpt = self.json_path = None
         if out is not None:
             self.ckpt = Path(out) / f"observer_{variant}.pt"
@@ -221,6 +228,7 @@ class _Run:
         self.history = list(m_old.get("history", []))
         if st.get("optimizer"):
             self.opt.load_state_dict(st["optimizer"])
+        self.lm_state = dict(st.get("lm") or {})
         log.info("stage 2 %s: resuming from %s at iteration %d", self.variant, self.ckpt,
                  self.start)
 
@@ -229,7 +237,7 @@ class _Run:
             return
         m = dict(self.meta, history=self.history, done=final)
         state = {"model": self.model.state_dict(), "iteration": it, "train_seconds": secs,
-                 "optimizer": self.opt.state_dict()}
+                 "optimizer": self.opt.state_dict(), "lm": dict(self.lm_state)}
         _io.save_checkpoint(self.ckpt, CKPT_KIND, m, state)
 
 
@@ -271,6 +279,31 @@ def _adam_step(run: _Run, it: int, l_opt) -> Tensor:
         torch.nn.utils.clip_grad_norm_(run.params, cfg["grad_clip"])
     run.opt.step()
     return loss.detach()
+
+
+def _polish_phase(run: _Run, l_opt, bar, t0: float) -> None:
+    """Levenberg–Marquardt steps after Adam (:mod:`.polish`), checkpointed every
+    ``lm_chunk`` steps; the checkpoint's iteration counts Adam iterations, then LM steps."""
+    from .polish import lm_polish
+    cfg = run.cfg
+    iters, steps = cfg["iters"], cfg["lm_steps"]
+    k = max(run.start - iters, 0)
+    info = run.ctx.info.mod
+    log.info("stage 2 %s: Levenberg–Marquardt polish, %d steps on %d points each",
+             run.variant, steps - k, cfg["lm_points"])
+    while k < steps:
+        nxt = min(k + cfg["lm_chunk"], steps)
+        run.lm_state = lm_polish(run.model, run.ctx.tsys, info, run.ctx.R_inv, l_opt, cfg,
+                                 run.x_train, seed=run.seed, start=k, steps=nxt,
+                                 state=run.lm_state, bar=bar)
+        k = nxt
+        run.save(iters + k, False, run.elapsed + time.perf_counter() - t0)
+    vm = evaluate_losses(run.observer, info, run.Rm, run.x_val, radius=cfg["radius"],
+                         seed=run.seed)
+    run.history.append({"iteration": iters + steps, **{k: vm[k] for k in
+                                                       ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
+    log.info("stage 2 %s after %d LM steps (%d accepted): %s", run.variant, steps,
+             run.lm_state.get("accepted", 0), run.history[-1])
 
 
 def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: str = "quick",
@@ -332,11 +365,12 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     if resume:
         run.resume()
     iters, l_opt = cfg["iters"], VARIANTS[variant]["l_opt"]
+    total = iters + cfg["lm_steps"]
 
     bar = None
-    if progress and run.start < iters:
+    if progress and run.start < total:
         from tqdm.auto import tqdm
-        bar = tqdm(total=iters, initial=run.start, desc=f"stage 2 {variant}", leave=False,
+        bar = tqdm(total=total, initial=run.start, desc=f"stage 2 {variant}", leave=False,
                    dynamic_ncols=True)
     run.model.train()
     t0 = time.perf_counter()
@@ -355,15 +389,18 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
             log.info("stage 2 %s it %d: %s", variant, done, run.history[-1])
         if done % cfg["ckpt_every"] == 0 or done == iters:
             run.save(done, False, run.elapsed + time.perf_counter() - t0)
+    if run.start < total and cfg["lm_steps"] > 0:
+        _polish_phase(run, l_opt, bar, t0)
     if bar is not None:
         bar.close()
-    elapsed = run.elapsed + (time.perf_counter() - t0 if run.start < iters else 0.0)
+    elapsed = run.elapsed + (time.perf_counter() - t0 if run.start < total else 0.0)
     run.model.eval()
     metrics = evaluate_losses(run.observer, info, Rm, run.x_val, radius=cfg["radius"],
                               seed=seed)
     metrics.update(train_seconds=elapsed, variant=variant, name=VARIANTS[variant]["name"],
-                   iters=iters, preset=preset)
+                   iters=iters, lm_steps=cfg["lm_steps"],
+                   lm_accepted=int(run.lm_state.get("accepted", 0)), preset=preset)
     if run.ckpt is not None:
-        run.save(iters, True, elapsed)
+        run.save(total, True, elapsed)
         _io.atomic_write_json(run.json_path, metrics)
     return Stage2Result(run.observer, metrics)

@@ -71,3 +71,27 @@ def test_smoke_sweep_two_seeds_in_parallel(tmp_path):
     assert a["evaluation"]["M"]["kkl_opt"]["rmse"] != b["evaluation"]["M"]["kkl_opt"]["rmse"]
     assert s["over_seeds"]["M_best_over_ekf"]["n"] == 2
     assert (out / "report.md").read_text().startswith("> **Smoke preset")
+
+
+def test_summary_noise_free_test_and_weight_claim_by_hand():
+    # Test N ratios best/EKF: 0.02/0.01, 0.03/0.02; §6.3: W RMSE of kkl_opt_latent trained with
+    # R = 0.01 over R = 1: 0.2/0.3 (holds) and 0.5/0.3 (fails)
+    res = {}
+    for seed, (n_lat, n_ekf, w_low) in enumerate([(0.02, 0.01, 0.2), (0.03, 0.02, 0.5)]):
+        m = _metrics(seed, [0.2, 0.11, 0.3, 0.5, 0.2, 0.1, 2.0], [0.4, 0.3, 0.5, 0.6, .3, .2, 2])
+        m["R"] = [[1.0]]
+        m["evaluation"]["N"] = {"kkl_opt_latent": {"rmse": n_lat}, "ekf": {"rmse": n_ekf},
+                                "kkl_contract": {"rmse": 1.0}}
+        m["evaluation"]["W"]["kkl_opt_latent_R0.01"] = {"rmse": w_low, "diverged": 0}
+        res[seed] = m
+    s = summarize(res)
+    o = s["over_seeds"]
+    assert o["N_best_over_ekf"]["median"] == pytest.approx(np.median([2.0, 1.5]), rel=1e-14)
+    assert o["N_best_over_ekf"]["worst"] == pytest.approx(2.0, rel=1e-14)
+    claims = [r["weight_claim"] for r in s["per_seed"]]
+    assert claims[0]["W_low_over_high"] == pytest.approx(0.2 / 0.3, rel=1e-14)
+    assert claims[1]["W_low_over_high"] == pytest.approx(0.5 / 0.3, rel=1e-14)
+    assert [c["holds"] for c in claims] == [True, False] and o["weight_claim_holds"] == 1
+    # the comparison observer is not a candidate for the best learned KKL
+    assert all(r["W"]["best_kkl"] == "kkl_opt_latent" for r in s["per_seed"])
+    assert "held for 1 of 2 seeds" in report(s)

@@ -18,5 +18,5 @@ from .baselines import EKF, OpenLoop, PGain
 from .metrics import evaluate_observers, observer_metrics
 from .plant import TEST_M, TEST_N, TEST_W, NoiseSpec, draw_initial_states, simulate_plant
 
-__all__ = ["EKF", "NoiseSpec", "OpenLoop", "PGain", "TEST_M", "TEST_N", "TEST_W", "draw_initial_states",
-           "evaluate_observers", "observer_metrics", "simulate_plant"]
+__all__ = ["EKF", "NoiseSpec", "OpenLoop", "PGain", "TEST_M", "TEST_N", "TEST_W",
+           "draw_initial_states", "evaluate_observers", "observer_metrics", "simulate_plant"]

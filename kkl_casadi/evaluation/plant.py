@@ -16,7 +16,8 @@ bit-identical trajectories on CPU.
 
 Three scenarios are predefined: :data:`TEST_M` (measurement noise, sigma_v = 0.5),
 :data:`TEST_W` (process noise, sigma_w = 0.25) and :data:`TEST_N` (neither: the observer's
-own bias).  Trajectories that leave the system's domain are *flagged* (:attr:`PlantTrajectory.left_domain`), never dropped.
+own bias).  Trajectories that leave the system's domain are *flagged*
+(:attr:`PlantTrajectory.left_domain`), never dropped.
 """
 
 from __future__ import annotations

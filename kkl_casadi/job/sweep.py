@@ -193,6 +193,11 @@ def _seed_row(m: dict) -> dict:
                          if isinstance(block[k], dict) and "diverged" in block[k]},
         }
     mm = row["M"]["rmse"]
+    if "N" in row:
+        # the noise-free error of the observer one would publish: the Test-M best
+        nn, pick = row["N"]["rmse"], row["M"]["best_kkl"]
+        row["N"]["m_best_over_ekf"] = (nn[pick] / nn["ekf"]) if (
+            pick in nn and nn.get("ekf")) else None
     row["opt_latent_below_contract"] = (
         bool(mm["kkl_opt_latent"] < mm["kkl_contract"])
         if {"kkl_opt_latent", "kkl_contract"} <= mm.keys() else None)
@@ -240,7 +245,8 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
         ``kkl_opt_latent``: Test-W RMSE trained with the lower R over the higher R, and
         whether it is below 1)); ``over_seeds`` with ``median``, ``worst``, ``best``,
         ``spread`` (max − min) of ``M_best_over_ekf``, ``W_best_over_ekf``,
-        ``N_best_over_ekf`` (Test N, no noise) and ``M_opt_latent_over_ekf``,
+        ``N_best_over_ekf`` (Test N, no noise), ``N_m_best_over_ekf`` (Test N ratio of the
+        observer that is best on Test M) and ``M_opt_latent_over_ekf``,
         ``learned_diverged`` (total), ``opt_latent_below_contract`` and
         ``weight_claim_holds`` (counts of seeds); ``covers`` says what the statistics are
         over.
@@ -257,6 +263,7 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
         "W_best_over_ekf": _stats([r["W"]["best_over_ekf"] for r in rows]),
         "M_opt_latent_over_ekf": _stats([r["M"]["opt_latent_over_ekf"] for r in rows]),
         "N_best_over_ekf": _stats([r["N"]["best_over_ekf"] for r in rows if "N" in r]),
+        "N_m_best_over_ekf": _stats([r["N"]["m_best_over_ekf"] for r in rows if "N" in r]),
         "weight_claim_holds": int(sum(bool(r["weight_claim"] and r["weight_claim"]["holds"])
                                       for r in rows)),
         "learned_diverged": int(sum(r["learned_diverged"] for r in rows)),
@@ -287,14 +294,14 @@ def report(summary: dict) -> str:
              f"{', '.join(LEARNED)}) over the EKF with the same Q, R; below 1 the learned "
              "observer is better.", "",
              "| seed | best KKL (M) | best / EKF, Test M | kkl_opt_latent / EKF, M | "
-             "best / EKF, Test W | best / EKF, Test N (no noise) | learned diverged | "
+             "best / EKF, Test W | Test N (no noise): M-best / EKF | learned diverged | "
              "opt_latent < contract | §6.3: W(low R) / W(high R) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in summary["per_seed"]:
         claim = r.get("weight_claim") or {}
         lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | {_f(r['M']['best_over_ekf'])} | "
                      f"{_f(r['M']['opt_latent_over_ekf'])} | {_f(r['W']['best_over_ekf'])} | "
-                     f"{_f(r.get('N', {}).get('best_over_ekf'))} | "
+                     f"{_f(r.get('N', {}).get('m_best_over_ekf'))} | "
                      f"{r['learned_diverged']} | {r['opt_latent_below_contract']} | "
                      f"{_f(claim.get('W_low_over_high'))} |")
     lines += ["", "| over seeds | median | worst | best | spread (max − min) |",
@@ -302,6 +309,7 @@ def report(summary: dict) -> str:
     for key, label in (("M_best_over_ekf", "best / EKF, Test M"),
                        ("M_opt_latent_over_ekf", "kkl_opt_latent / EKF, Test M"),
                        ("W_best_over_ekf", "best / EKF, Test W"),
+                       ("N_m_best_over_ekf", "Test-M best KKL / EKF, Test N (no noise)"),
                        ("N_best_over_ekf", "best / EKF, Test N (no noise)")):
         s = o.get(key)
         if not s or not s["n"]:

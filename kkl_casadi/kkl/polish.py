@@ -20,7 +20,6 @@ float64 on a copy of the model; the result is cast back to the training dtype.
 from __future__ import annotations
 
 import copy
-import logging
 import math
 
 import torch
@@ -32,7 +31,6 @@ from ..seeding import generator
 from .losses import gain_scale, kkl_residuals, sample_ball
 from .model import _Cast
 
-log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 

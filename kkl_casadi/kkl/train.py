@@ -3,7 +3,8 @@
 The steps, each a function of this module: :func:`_resolve_cfg` (the options, checked),
 :func:`_check_provenance` (the frozen ``P̂⁻¹`` was trained for this system, Q, R),
 :class:`_Run` (data, model, optimizer, checkpoint: resumable), :func:`_adam_step` (one
-mini-batch of eq:loss_L), :func:`evaluate_losses` (the ``stage2`` metrics on validation
+mini-batch of eq:loss_L), :func:`_polish_phase` (Levenberg–Marquardt steps on the same loss
+after Adam, :mod:`.polish`), :func:`evaluate_losses` (the ``stage2`` metrics on validation
 points); :func:`train_observer` strings them together and returns a :class:`Stage2Result`.
 """
 
@@ -293,7 +294,8 @@ def _polish_phase(run: _Run, l_opt, bar, t0: float) -> None:
              run.variant, steps - k, cfg["lm_points"])
     while k < steps:
         nxt = min(k + cfg["lm_chunk"], steps)
-        run.lm_state = lm_polish(run.model, run.ctx.tsys, info, run.ctx.R_inv, l_opt, cfg,
+        run.lm_state = lm_polish(run.model, run.ctx.tsys, info, run.ctx.R_inv,
+                                 l_opt if cfg["w_opt"] > 0 else None, cfg,
                                  run.x_train, seed=run.seed, start=k, steps=nxt,
                                  state=run.lm_state, bar=bar)
         k = nxt
@@ -311,6 +313,9 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
                    resume: bool = True, config: Mapping[str, Any] | None = None
                    ) -> Stage2Result:
     """Train a stage-2 KKL observer (eq:loss_L) with the frozen stage-1 ``P̂⁻¹``.
+
+    ``iters`` Adam steps on mini-batches, then ``lm_steps`` Levenberg–Marquardt steps on the
+    residuals of the same loss (:mod:`.polish`; the preset's ``lm_steps``, 0 to skip).
 
     Parameters
     ----------

@@ -1,0 +1,130 @@
+"""Trust across training seeds: the per-seed tables of VdP and reverse Duffing, with targets.
+
+Runs ``kkl_casadi.job.sweep.sweep`` for each system (one run per seed under
+``ROOT/<system>/seed_<s>/``; existing runs resume, finished ones are only re-evaluated) and
+prints, per system, one row per seed:
+
+* best learned KKL / EKF on Test M, Test W and Test N (no noise), ``kkl_opt_latent`` / EKF,
+  divergences of the learned observers, ``kkl_opt_latent < kkl_contract``, and the §6.3 ratio
+  (Test-W RMSE of ``kkl_opt_latent`` trained with R = 10⁻² over R = 1; below 1 the claim holds);
+* where the time went: stage 1 (both R), each stage-2 variant (training incl. the LM polish),
+  the evaluation's simulations and the run's wall time.
+
+Then the statistics over seeds (median, worst, spread) against the issue's targets: quick
+median ≤ 1.15 and worst ≤ 1.25, paper median ≤ 1.08 and worst ≤ 1.15 (best / EKF, Test M),
+Test N ≤ 1.5, no divergence, ``kkl_opt_latent`` below ``kkl_contract`` on every seed.
+
+Run:  python benchmarks/bench_seeds.py [--preset quick] [--systems vdp duffing]
+      [--seeds 0 1 2] [--jobs 3] [--root runs/bench_seeds] [--from-runs]
+
+``--from-runs`` prints the tables from the ``metrics.json`` the runs under ROOT already wrote
+(e.g. by ``kkl-casadi run SYSTEM --seeds ... --out ROOT/SYSTEM``), without re-evaluating.
+
+Times measured with ``--jobs`` > 1 are those of runs sharing the machine (each run gets
+cores / jobs threads); a fresh run alone is timed with ``--jobs 1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from kkl_casadi.job.sweep import summarize, sweep
+
+TARGETS = {"quick": (1.15, 1.25), "paper": (1.08, 1.15), "smoke": (float("inf"),) * 2}
+
+
+def _f(v, nd=3):
+    return "  —  " if v is None else f"{v:.{nd}f}"
+
+
+def _times(run_dir: Path) -> dict:
+    m = json.loads((run_dir / "metrics.json").read_text())
+    out = {"stage1": m["stage1"]["train_seconds"]}
+    for name, block in m["stage2"]["variants"].items():
+        out[name] = block["train_seconds"]
+    cmp = run_dir / "compare_R"
+    if (cmp / "stage1" / "stage1.json").is_file():
+        out["stage1 (other R)"] = json.loads((cmp / "stage1" / "stage1.json").read_text())[
+            "train_seconds"]
+        for f in sorted((cmp / "stage2").glob("stage2_*.json")):
+            b = json.loads(f.read_text())
+            out[f"{b['name']} (other R)"] = b["train_seconds"]
+    out["evaluation (simulations)"] = sum(r.get("sim_seconds", 0.0)
+                                          for t in ("M", "W", "N")
+                                          for r in m["evaluation"].get(t, {}).values())
+    if "total_seconds" in m:
+        out["run wall time"] = m["total_seconds"]
+    return out
+
+
+def report(system: str, s: dict, preset: str) -> None:
+    med_t, worst_t = TARGETS[preset]
+    print(f"\n== {system}  preset={preset}  seeds={s['seeds']}")
+    print(f"  {'seed':>4s} {'best (M)':15s} {'M':>6s} {'W':>6s} {'N':>6s} {'lat/EKF':>7s} "
+          f"{'div':>4s} {'lat<con':>7s} {'§6.3 W':>7s}")
+    for r in s["per_seed"]:
+        claim = r.get("weight_claim") or {}
+        print(f"  {r['seed']:>4d} {str(r['M']['best_kkl']):15s} {_f(r['M']['best_over_ekf']):>6s} "
+              f"{_f(r['W']['best_over_ekf']):>6s} "
+              f"{_f(r.get('N', {}).get('m_best_over_ekf')):>6s} "
+              f"{_f(r['M']['opt_latent_over_ekf']):>7s} {r['learned_diverged']:>4d} "
+              f"{str(r['opt_latent_below_contract']):>7s} "
+              f"{_f(claim.get('W_low_over_high')):>7s}")
+    o = s["over_seeds"]
+    for key, label in (("M_best_over_ekf", "best/EKF Test M"),
+                       ("W_best_over_ekf", "best/EKF Test W"),
+                       ("N_m_best_over_ekf", "M-best/EKF Test N")):
+        st = o.get(key) or {}
+        if st.get("n"):
+            print(f"  {label}: median {_f(st['median'])}  worst {_f(st['worst'])}  "
+                  f"spread {_f(st['spread'])}")
+    m = o["M_best_over_ekf"]
+    nw = (o.get("N_m_best_over_ekf") or {}).get("worst")
+    n = len(s["seeds"])
+    n_claim = sum(1 for r in s["per_seed"] if r.get("weight_claim"))
+    print(f"  targets: median {_f(m['median'])} <= {med_t} "
+          f"{'MET' if m['median'] <= med_t else 'NOT met'}; worst {_f(m['worst'])} <= {worst_t} "
+          f"{'MET' if m['worst'] <= worst_t else 'NOT met'}; Test N worst "
+          f"{_f(nw)} <= 1.5 {'MET' if nw is not None and nw <= 1.5 else 'NOT met'}; "
+          f"learned diverged "
+          f"{o['learned_diverged']}; opt_latent < contract on {o['opt_latent_below_contract']}"
+          f"/{n}; " + (f"§6.3 holds on {o.get('weight_claim_holds', 0)}/{n_claim}" if n_claim
+                       else "§6.3 not measured (no comparison-R observer)"))
+    print("  time per seed (s):")
+    rows = {r["seed"]: _times(Path(r["dir"])) for r in s["per_seed"]}
+    keys = list(next(iter(rows.values())))
+    print("    " + f"{'':28s}" + "".join(f"{'seed ' + str(k):>10s}" for k in rows))
+    for key in keys:
+        print("    " + f"{key:28s}" + "".join(f"{rows[k].get(key, float('nan')):10.0f}"
+                                              for k in rows))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="quick", choices=sorted(TARGETS))
+    ap.add_argument("--systems", nargs="+", default=["vdp", "duffing"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--root", default="runs/bench_seeds")
+    ap.add_argument("--from-runs", action="store_true",
+                    help="summarize the runs already under ROOT; train and evaluate nothing")
+    args = ap.parse_args()
+    for system in args.systems:
+        t0 = time.perf_counter()
+        root = Path(args.root) / system
+        if args.from_runs:
+            dirs = {s: root / f"seed_{s}" for s in args.seeds}
+            s = summarize({k: json.loads((d / "metrics.json").read_text())
+                           for k, d in dirs.items()}, dirs)
+        else:
+            s = sweep(system, args.seeds, jobs=args.jobs, out=root, preset=args.preset,
+                      progress=False)
+        report(system, s, args.preset)
+        print(f"  sweep wall time {time.perf_counter() - t0:.0f} s (jobs={args.jobs})")
+
+
+if __name__ == "__main__":
+    main()

@@ -67,8 +67,8 @@ def test_polish_lowers_the_loss_and_resumes_exactly():
         ls = kkl_losses(m.T, m.tau, lambda z, y: m.phi.apply(mats, z, y), tsys.f, tsys.h, tsys.A,
                         tsys.C, info, R_inv, x, e, l_opt="latent", w_gain=CFG["w_gain"],
                         y_radius=CFG["radius"])
-        return float(CFG["w_pde"] * ls["l_pde"] + CFG["w_inv"] * ls["l_inv"]
-                     + CFG["w_opt"] * ls["l_opt"])
+        return float((CFG["w_pde"] * ls["l_pde"] + CFG["w_inv"] * ls["l_inv"]
+                      + CFG["w_opt"] * ls["l_opt"]).detach())
 
     before = loss(model)
     whole = copy.deepcopy(model)

@@ -387,9 +387,8 @@ def test_checkpoint_roundtrip_resume_and_refusals(tmp_path, monkeypatch):
     monkeypatch.setattr(kkl, "kkl_losses", counting)
     obs_b, m_b = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
                                 out=b, progress=False)
-    # 15 iterations, validation at 30, validation after the LM polish (its rows do not call
-    # kkl_losses), final
-    assert calls["n"] + 10_000 == 15 + 1 + 1 + 1
+    assert calls["n"] + 10_000 == 15 + 1 + 1  # 15 iterations, validation at 30, final
+    # (the LM polish's rows do not call kkl_losses)
     monkeypatch.setattr(kkl, "kkl_losses", real)
     sa, sb = obs_a.model.state_dict(), obs_b.model.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)

@@ -45,15 +45,11 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
         if k not in cfg:
             raise ConfigError(f"unknown stage-2 option {k!r}; known: {sorted(cfg)}")
         cfg[k] = v
-    for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq"):
-        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < 1:
-            raise ConfigError(f"{k} must be a positive integer, got {cfg[k]!r}")
-    for k in ("lm_points", "lm_chunk"):
-        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < 1:
-            raise ConfigError(f"{k} must be a positive integer, got {cfg[k]!r}")
-    if isinstance(cfg["lm_steps"], bool) or not isinstance(cfg["lm_steps"], (int, np.integer)) \
-            or cfg["lm_steps"] < 0:
-        raise ConfigError(f"lm_steps must be a non-negative integer, got {cfg['lm_steps']!r}")
+    for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq", "lm_points",
+              "lm_chunk", "lm_steps"):
+        low = 0 if k == "lm_steps" else 1
+        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < low:
+            raise ConfigError(f"{k} must be an integer >= {low}, got {cfg[k]!r}")
     for k in ("lr", "radius", "rate", "eps", "lm_mu"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
@@ -300,12 +296,8 @@ def _polish_phase(run: _Run, l_opt, bar, t0: float) -> None:
                                  state=run.lm_state, bar=bar)
         k = nxt
         run.save(iters + k, False, run.elapsed + time.perf_counter() - t0)
-    vm = evaluate_losses(run.observer, info, run.Rm, run.x_val, radius=cfg["radius"],
-                         seed=run.seed)
-    run.history.append({"iteration": iters + steps, **{k: vm[k] for k in
-                                                       ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
-    log.info("stage 2 %s after %d LM steps (%d accepted): %s", run.variant, steps,
-             run.lm_state.get("accepted", 0), run.history[-1])
+    log.info("stage 2 %s: %d of %d LM steps accepted, last step's loss %.3e", run.variant,
+             run.lm_state.get("accepted", 0), steps, run.lm_state.get("loss", math.nan))
 
 
 def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: str = "quick",
@@ -402,6 +394,9 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     run.model.eval()
     metrics = evaluate_losses(run.observer, info, Rm, run.x_val, radius=cfg["radius"],
                               seed=seed)
+    if cfg["lm_steps"] and (not run.history or run.history[-1]["iteration"] != total):
+        run.history.append({"iteration": total, **{k: metrics[k] for k in
+                                                   ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
     metrics.update(train_seconds=elapsed, variant=variant, name=VARIANTS[variant]["name"],
                    iters=iters, lm_steps=cfg["lm_steps"],
                    lm_accepted=int(run.lm_state.get("accepted", 0)), preset=preset)

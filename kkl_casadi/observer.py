@@ -34,7 +34,10 @@ class Observer(abc.ABC):
 
     @abc.abstractmethod
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float) -> Tensor:
-        """Run the observer on ``y`` (B, K, ny) from ``xhat0`` (B, nx); return (B, K+1, nx)."""
+        """Run the observer on ``y`` (B, K, ny) from ``xhat0`` (B, nx); return (B, K+1, nx).
+
+        Observers of systems with known inputs also take ``u=`` (B, K, nu), the input held
+        over each step (:mod:`kkl_casadi.evaluation.inputs`)."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"

@@ -1,4 +1,7 @@
-"""Baseline observers (kkl_casadi.evaluation.baselines): open loop, EKF, P̂⁻¹-gain observer."""
+"""Baseline observers (kkl_casadi.evaluation.baselines, .mhe): open loop, EKF, P̂⁻¹-gain
+observer, UKF, MHE."""
+
+import math
 
 import casadi as ca
 import control
@@ -7,8 +10,10 @@ import pytest
 import scipy.linalg
 import torch
 
-from kkl_casadi.errors import ConfigError, DataError
-from kkl_casadi.evaluation.baselines import EKF, OpenLoop, PGain
+from kkl_casadi import SymbolicSystem, systems
+from kkl_casadi.errors import ConfigError, DataError, SystemDefinitionError
+from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop, PGain
+from kkl_casadi.evaluation.mhe import MHE
 from kkl_casadi.evaluation.plant import NoiseSpec, simulate_plant
 from kkl_casadi.systems import linear, van_der_pol
 
@@ -205,3 +210,95 @@ def test_bad_input_gives_typed_errors(vdp):
     with pytest.raises(ConfigError):
         PGain(vdp, lambda x: torch.zeros(*x.shape[:-1], 3, 3, dtype=x.dtype)).simulate(
             y, xh0, 0.01)
+
+
+# ---------------------------------------------------------------- UKF and MHE
+def _kalman_reference(A, C, Q, R, S0, y, x0, dt):
+    """Discrete Kalman filter (matrix formulas, numpy) of the RK4 transition matrix
+    Φ = Σ_{k≤4} (dt A)^k / k!, with Q_d = Q dt, R_d = R / dt: update with y_k, then predict."""
+    Phi = sum(np.linalg.matrix_power(dt * A, k) / math.factorial(k) for k in range(5))
+    Qd, Rd = Q * dt, R / dt
+    xs, Ps = [x0.copy()], [S0.copy()]
+    x, P = x0.copy(), S0.copy()
+    for yk in y:
+        Sy = C @ P @ C.T + Rd
+        G = P @ C.T @ np.linalg.inv(Sy)
+        x, P = x + G @ (yk - C @ x), P - G @ Sy @ G.T
+        x, P = Phi @ x, Phi @ P @ Phi.T + Qd
+        xs.append(x)
+        Ps.append(P)
+    return np.array(xs), np.array(Ps)
+
+
+def _linear_case():
+    A = np.array([[0.0, 1.0], [-2.0, -0.3]])
+    C = np.array([[1.0, 0.5]])
+    Q, R, S0 = np.diag([0.3, 0.7]), np.array([[0.2]]), np.diag([1.0, 2.0])
+    g = torch.Generator().manual_seed(0)
+    y = torch.randn(3, 40, 1, generator=g, dtype=torch.float64)
+    x0 = torch.randn(3, 2, generator=g, dtype=torch.float64)
+    return systems.linear(A, C), A, C, Q, R, S0, y, x0, 0.05
+
+
+def test_ukf_is_the_kalman_filter_of_a_linear_plant():
+    sysm, A, C, Q, R, S0, y, x0, dt = _linear_case()
+    xs, Ss = UKF(sysm, Q, R, S0=S0).simulate_with_cov(y, x0, dt)
+    for b in range(y.shape[0]):
+        xr, Pr = _kalman_reference(A, C, Q, R, S0, y[b].numpy(), x0[b].numpy(), dt)
+        np.testing.assert_allclose(xs[b].numpy(), xr, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Ss[b].numpy(), Pr, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("horizon", [1, 4])
+def test_mhe_is_the_kalman_filter_of_a_linear_plant(horizon):
+    # with the filtering arrival cost the MHE of a linear-Gaussian plant is the Kalman filter
+    # for every window length
+    sysm, A, C, Q, R, S0, y, x0, dt = _linear_case()
+    mhe = MHE(sysm, Q, R, S0=S0, horizon=horizon, ipopt={"tol": 1e-12})
+    xs = mhe.simulate(y[:2, :25], x0[:2], dt)
+    assert mhe.failures == 0 and mhe.seconds_per_step > 0
+    for b in range(2):
+        xr, _ = _kalman_reference(A, C, Q, R, S0, y[b, :25].numpy(), x0[b].numpy(), dt)
+        np.testing.assert_allclose(xs[b].numpy(), xr, rtol=0, atol=1e-9)
+
+
+def test_ukf_update_is_exact_for_a_quadratic_output():
+    # ẋ = 0, y = x₁² + x₂, x ~ N(m, diag(s₁, s₂)): with κ = 3 − n, β = 0 the unscented
+    # transform has the Gaussian's moments up to order 4, so ŷ, P_xy, P_yy are exact:
+    # ŷ = m₁² + s₁ + m₂, P_xy = (2 m₁ s₁, s₂), P_yy = 2 s₁² + 4 m₁² s₁ + s₂ + R/dt
+    x = ca.SX.sym("x", 2)
+    sysm = SymbolicSystem(x, 0 * x, x[0] ** 2 + x[1], domain=([-3, -3], [3, 3]))
+    m, s1, s2, dt, R, yv = np.array([0.7, -0.4]), 0.3, 0.5, 0.1, 0.2, 1.3
+    ukf = UKF(sysm, Q=0.4, R=R, S0=np.diag([s1, s2]), alpha=1.0, beta=0.0, kappa=1.0)
+    xs, Ss = ukf.simulate_with_cov(torch.full((1, 1, 1), yv, dtype=torch.float64),
+                                   torch.as_tensor(m)[None], dt)
+    yhat = m[0] ** 2 + s1 + m[1]
+    Pxy = np.array([2 * m[0] * s1, s2])
+    Pyy = 2 * s1 ** 2 + 4 * m[0] ** 2 * s1 + s2 + R / dt
+    np.testing.assert_allclose(xs[0, 1].numpy(), m + Pxy / Pyy * (yv - yhat), rtol=0,
+                               atol=1e-13)
+    np.testing.assert_allclose(Ss[0, 1].numpy(),
+                               np.diag([s1, s2]) - np.outer(Pxy, Pxy) / Pyy + 0.4 * dt * np.eye(2),
+                               rtol=0, atol=1e-13)
+
+
+def test_mhe_tracks_van_der_pol_without_noise():
+    sysm = systems.van_der_pol()
+    x0 = torch.tensor([[1.5, -1.0]], dtype=torch.float64)
+    run = simulate_plant(sysm, x0, "N", dt=0.02, horizon=12.0, seed=0)
+    xs = MHE(sysm, 1.0, 1.0, horizon=5).simulate(run.y, torch.tensor([[-1.0, 1.5]],
+                                                                      dtype=torch.float64), 0.02)
+    assert float((xs[0, 0] - run.x[0, 0]).norm()) > 2.0
+    assert float((xs[0, -50:] - run.x[0, -50:]).norm(dim=-1).max()) < 1e-3
+
+
+def test_mhe_refuses_bad_options():
+    sysm = systems.van_der_pol()
+    with pytest.raises(ConfigError, match="horizon must be a positive integer"):
+        MHE(sysm, horizon=0)
+    with pytest.raises(ConfigError):
+        MHE(sysm, Q=np.diag([1.0, 0.0]))
+    with pytest.raises(SystemDefinitionError, match="SymbolicSystem"):
+        MHE(object())
+    with pytest.raises(ConfigError, match="n \\+ λ > 0"):
+        UKF(sysm, kappa=-2.0)

@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
+from kkl_casadi import systems
 from kkl_casadi.job import cli, pipeline
 from kkl_casadi.errors import ConfigError
 
@@ -143,6 +144,30 @@ def test_bad_input_gives_clear_errors(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "c" / "stage1").exists()   # nothing half-written
     assert cli.main(["evaluate", str(tmp_path / "nothing_here")]) == 2
     assert "run.json" in capsys.readouterr().err
+    # an output that ignores the state, and a state that never reaches the output, are
+    # refused before anything is written
+    (tmp_path / "blind.py").write_text(
+        "import casadi as ca\nfrom kkl_casadi import SymbolicSystem\n"
+        "def const():\n    x = ca.SX.sym('x', 2)\n"
+        "    return SymbolicSystem(x, ca.vertcat(x[1], -x[0]), ca.SX(0.5), "
+        "domain=([-1, -1], [1, 1]))\n"
+        "def hidden():\n    x = ca.SX.sym('x', 2)\n"
+        "    return SymbolicSystem(x, -x, x[1], domain=([-1, -1], [1, 1]))\n")
+    for fn, text in (("const", "does not depend on the state"), ("hidden", "not observable")):
+        assert cli.main(["run", f"blind:{fn}", "--preset", "smoke", "--out",
+                         str(tmp_path / fn)]) == 2
+        err = capsys.readouterr().err
+        assert text in err and len(err.strip().splitlines()) == 1
+        assert not (tmp_path / fn).exists()
+
+
+def test_report_shows_weak_observability_warnings():
+    from kkl_casadi.evaluation.report import write_report
+    m = _synthetic_metrics("quick")
+    assert "## Warnings" not in write_report(m)
+    m["observability"] = systems.lorenz().check_observability().to_dict()
+    report = write_report(m)
+    assert "## Warnings" in report and "badly conditioned" in report
 
 
 def test_broken_or_foreign_checkpoints_are_refused(vdp_run, tmp_path, capsys):

@@ -116,3 +116,26 @@ def test_weights_validated():
     assert np.array_equal(Q, np.zeros((2, 2))) and R[0, 0] == 2.0
     with pytest.raises(DataError):
         equilibrium_info(systems.van_der_pol(), [1.0, 1.0], np.eye(2), 1.0)  # not an equilibrium
+
+
+def test_forgetting_oracle_is_the_are_on_a_linear_plant():
+    from kkl_casadi.riccati.oracle import info_inv_by_forgetting
+    A = np.array([[0.0, 1.0], [-2.0, -0.3]])
+    C = np.array([[1.0, 0.0]])
+    Q, R = np.diag([1.0, 0.5]), np.array([[0.5]])
+    S = scipy.linalg.solve_continuous_are(A.T, C.T, Q, R)
+    x_end, Pi, spread = info_inv_by_forgetting(systems.linear(A, C), [1.0, 0.5], Q, R,
+                                             T=30.0)
+    np.testing.assert_allclose(Pi, S, rtol=0, atol=1e-10)
+    assert spread < 1e-10
+
+
+def test_forgetting_oracle_agrees_with_the_characteristics_oracle_on_van_der_pol():
+    # two independent constructions of Π(x): backward to the equilibrium then forward from
+    # its ARE solution, and forward from two far-apart starts until both forget them
+    from kkl_casadi.riccati.oracle import info_inv_by_forgetting, info_inv_along_characteristic
+    vdp = systems.van_der_pol()
+    x_end, Pi, spread = info_inv_by_forgetting(vdp, [0.3, -0.2], 1.0, 1.0, T=25.0)
+    assert spread < 1e-8
+    ref, _ = info_inv_along_characteristic(vdp, x_end, 1.0, 1.0)
+    np.testing.assert_allclose(Pi, ref, rtol=1e-7)

@@ -172,3 +172,172 @@ def test_user_module_found_in_the_current_folder(tmp_path, monkeypatch):
     s = get_system("my_cwd_plants:pend")
     assert s.name == "pend" and s.nx == 2
     assert float(s.f([0.5, 0.0])[1]) == -math.sin(0.5)
+
+
+# ---------------------------------------------------------------- observability refusal
+def _box2(r=1.0):
+    return ([-r, -r], [r, r])
+
+
+def test_output_without_state_is_refused():
+    x = ca.SX.sym("x", 2)
+    sysm = SymbolicSystem(x, ca.vertcat(x[1], -x[0]), ca.SX(1.0), domain=_box2())
+    with pytest.raises(SystemDefinitionError, match="does not depend on the state"):
+        sysm.check_observability()
+
+
+def test_unobservable_everywhere_is_refused():
+    # ẋ = −x, y = x₂: x₁ never reaches y (∂O/∂x = [[0, 1], [0, −1], ...], rank 1 everywhere)
+    x = ca.SX.sym("x", 2)
+    sysm = SymbolicSystem(x, -x, x[1], domain=_box2())
+    with pytest.raises(SystemDefinitionError, match=r"rank ∂O/∂x ≤ 1 < nx = 2"):
+        sysm.check_observability(n_points=16)
+    lin = systems.linear([[0.0, 1.0], [-1.0, 0.0]], [[1.0, 0.0]])
+    assert lin.check_observability(n_points=8).rank_min == 2
+
+
+def test_observability_ratio_closed_form_on_a_cubic_output():
+    # ẋ₁ = x₂, ẋ₂ = −x₁, y = x₁³: ∂O/∂x = [[3x₁², 0], [6x₁x₂, 3x₁²]] (O = [h, L_f h]),
+    # scaled by the half-widths w = (2, 1)
+    x = ca.SX.sym("x", 2)
+    lo, hi = np.array([-2.0, -1.0]), np.array([2.0, 1.0])
+    sysm = SymbolicSystem(x, ca.vertcat(x[1], -x[0]), x[0] ** 3, domain=(lo, hi))
+    chk = sysm.check_observability(n_points=64, seed=3)
+    pts = lo + (hi - lo) * np.random.default_rng(3).random((64, 2))
+    ratios = []
+    for x1, x2 in pts:
+        J = np.array([[3 * x1 ** 2, 0.0], [6 * x1 * x2, 3 * x1 ** 2]]) * np.array([2.0, 1.0])
+        s = np.linalg.svd(J, compute_uv=False)
+        ratios.append(s[-1] / s[0])
+    assert chk.order == 1 and chk.rank_min == 2 and chk.full_rank_share == 1.0
+    assert chk.sigma_ratio_min == pytest.approx(min(ratios), rel=1e-10)
+    assert chk.sigma_ratio_median == pytest.approx(float(np.median(ratios)), rel=1e-10)
+    assert (chk.sigma_ratio_min < 1e-4) == bool(chk.warnings)
+
+
+def test_linear_oscillator_is_perfectly_conditioned():
+    # O = [x₁, x₂] on a square box: ∂O/∂x · diag(w) = w I, ratio exactly 1, no warning
+    chk = systems.linear([[0.0, 1.0], [-1.0, 0.0]], [[1.0, 0.0]]).check_observability(n_points=8)
+    assert chk.sigma_ratio_min == pytest.approx(1.0, abs=1e-14)
+    assert chk.warnings == ()
+
+
+# ---------------------------------------------------------------- quadruple tank (nx=4, ny=2)
+def test_quadruple_tank_equilibrium_and_jacobian_closed_form():
+    from kkl_casadi.systems.catalogue import QUADRUPLE_TANK as P
+    from kkl_casadi.systems.catalogue import quadruple_tank
+    sysm = quadruple_tank(time_unit=1.0, level_eps=0.0)       # √h itself
+    A, a, k, gam, g = P["A"], P["a"], P["k"], P["gamma"], P["g"]
+    v1, v2 = P["v"]
+    # at rest every tank's outflow equals its inflow: q₃ = (1−γ₂)k₂v₂, q₄ = (1−γ₁)k₁v₁,
+    # q₁ = q₃ + γ₁k₁v₁, q₂ = q₄ + γ₂k₂v₂, and h_i = (q_i/a_i)²/(2g)
+    q3, q4 = (1 - gam[1]) * k[1] * v2, (1 - gam[0]) * k[0] * v1
+    q = np.array([q3 + gam[0] * k[0] * v1, q4 + gam[1] * k[1] * v2, q3, q4])
+    h0 = (q / np.array(a)) ** 2 / (2 * g)
+    eqs = sysm.equilibria()
+    assert len(eqs) == 1
+    np.testing.assert_allclose(eqs[0], h0, rtol=1e-12)
+    # ∂(a_i √(2 g h_i))/∂h_i = a_i g / √(2 g h_i)
+    d = np.array(a) * g / np.sqrt(2 * g * h0)
+    Aref = np.diag(-d / np.array(A))
+    Aref[0, 2], Aref[1, 3] = d[2] / A[0], d[3] / A[1]
+    A0, C0 = sysm.linearize(h0)
+    np.testing.assert_allclose(A0, Aref, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(C0, P["kc"] * np.eye(4)[:2], rtol=0, atol=0)
+    # the time unit scales f only
+    A10, _ = quadruple_tank(level_eps=0.0).linearize(h0)
+    np.testing.assert_allclose(A10, 10.0 * Aref, rtol=1e-12, atol=1e-15)
+    # the default smooth extension of √h moves the model by < ε²/(4h²) relative on the domain
+    smooth = quadruple_tank(time_unit=1.0)
+    np.testing.assert_allclose(smooth.equilibria()[0], h0, rtol=1e-6)
+    lo = smooth.domain[0]
+    assert np.all(np.isfinite(np.array(smooth.f(lo - 1.0))))      # defined below h = 0 too
+
+
+def test_quadruple_tank_linear_oracle_and_observability():
+    import control
+    import linear_check
+    sysm = systems.get_system("quadtank")
+    assert (sysm.nx, sysm.ny) == (4, 2)
+    h0 = sysm.equilibria()[0]
+    Q, R = np.eye(4), np.eye(2)
+    res = linear_check.linearize_and_check(sysm, h0, Q, R)
+    assert res.passed, res
+    A0, C0 = sysm.linearize(h0)
+    L, S, _ = control.lqe(A0, np.eye(4), C0, Q, R)
+    np.testing.assert_allclose(res.S, S, rtol=1e-9)
+    chk = sysm.check_observability(n_points=64)
+    assert chk.rank_min == 4 and chk.warnings == ()
+
+
+# ---------------------------------------------------------------- known inputs u
+def _forced_closed_form(x, u, mu=1.0):
+    x1, x2 = x
+    f = np.array([x2, mu * (1 - x1 ** 2) * x2 - x1 + u[0]])
+    A = np.array([[0.0, 1.0], [-2 * mu * x1 * x2 - 1, mu * (1 - x1 ** 2)]])
+    return f, A, np.array([[0.0], [1.0]])
+
+
+def test_forced_system_functions_and_torch_export():
+    sysm = systems.get_system("forced_vdp")
+    assert (sysm.nx, sysm.ny, sysm.nu) == (2, 1, 1)
+    rng = np.random.default_rng(0)
+    pts, us = rng.uniform(-2, 2, (12, 2)), rng.uniform(-1, 1, (12, 1))
+    ts = sysm.to_torch()
+    X, U = torch.as_tensor(pts), torch.as_tensor(us)
+    for p, u, ft, At, Bt in zip(pts, us, ts.f(X, U), ts.A(X, U), ts.B(X, U)):
+        f, A, B = _forced_closed_form(p, u)
+        np.testing.assert_allclose(np.array(sysm.f(p, u)).ravel(), f, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(np.array(sysm.A(p, u)), A, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(np.array(sysm.B(p, u)), B, rtol=0, atol=0)
+        np.testing.assert_allclose(np.array(sysm.D(p, u)), [[0.0]], rtol=0, atol=0)
+        np.testing.assert_allclose(ft.numpy(), f, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(At.numpy(), A, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(Bt.numpy(), B, rtol=0, atol=0)
+    # the input Jacobian of the driven quadruple tank against a central finite difference
+    tank = systems.get_system("quadtank_pumps")
+    h, v, e = np.array([12.0, 12.5, 1.7, 1.4]), np.array([3.1, 2.8]), 1e-6
+    Bfd = np.stack([(np.array(tank.f(h, v + e * d)) - np.array(tank.f(h, v - e * d))).ravel()
+                    / (2 * e) for d in np.eye(2)], 1)
+    np.testing.assert_allclose(np.array(tank.B(h, v)), Bfd, rtol=1e-8, atol=1e-12)
+
+
+def test_frozen_input_is_the_autonomous_system():
+    tank = systems.get_system("quadtank_pumps")
+    fixed = tank.frozen([3.0, 3.0])
+    ref = systems.quadruple_tank()          # the catalogue's constant 3 V pumps
+    h = np.array([11.0, 13.0, 1.2, 2.0])
+    np.testing.assert_allclose(np.array(fixed.f(h)), np.array(ref.f(h)), rtol=1e-15)
+    np.testing.assert_allclose(fixed.equilibria()[0], ref.equilibria()[0], rtol=1e-12)
+    with pytest.raises(SystemDefinitionError, match="frozen"):
+        tank.equilibria()
+    with pytest.raises(SystemDefinitionError, match="frozen"):
+        tank.linearize(h)
+    assert tank.check_observability(n_points=16).rank_min == 4
+    assert tank.fingerprint != systems.quadruple_tank().fingerprint
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"input_domain": ([-1], [1])}, "u is not"),
+    ({"u": "u"}, "dense column of casadi.SX symbols"),
+    ({"u": "clash", "input_domain": ([-1], [1])}, "share the symbols"),
+    ({"u": "ok"}, "needs input_domain"),
+    ({"u": "ok", "input_domain": ([-1, -1], [1, 1])}, "length nu=1"),
+    ({"u": "ok", "input_domain": ([1], [-1])}, "lower < upper"),
+])
+def test_bad_inputs_are_refused(kwargs, match):
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    kwargs = dict(kwargs)
+    kwargs["u"] = {"ok": u, "clash": ca.SX.sym("x_0", 1), "u": "u"}.get(kwargs.get("u"))
+    if kwargs["u"] is None:
+        del kwargs["u"]
+    with pytest.raises(SystemDefinitionError, match=match):
+        SymbolicSystem(x, ca.vertcat(x[1], -x[0] + u[0]) if kwargs.get("u") is u else
+                       ca.vertcat(x[1], -x[0]), x[0], domain=([-1, -1], [1, 1]), **kwargs)
+
+
+def test_a_free_input_symbol_points_to_u():
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    with pytest.raises(SystemDefinitionError, match="declare known inputs with u="):
+        SymbolicSystem(x, ca.vertcat(x[1], -x[0] + u[0]), x[0], domain=([-1, -1], [1, 1]))

@@ -6,7 +6,8 @@ module         what it computes
 =============  ==============================================================================
 ``plant``      :func:`simulate_plant` under :data:`TEST_M` / :data:`TEST_W` / :data:`TEST_N`,
                initial states
-``baselines``  :class:`EKF`, :class:`PGain`, :class:`OpenLoop`
+``baselines``  :class:`EKF`, :class:`PGain`, :class:`OpenLoop`, :class:`UKF`
+``mhe``        :class:`MHE`, moving-horizon estimation with CasADi/IPOPT
 ``metrics``    RMSE, convergence time, divergences, bootstrap intervals,
                :func:`evaluate_observers`
 ``figures``    the paper's figures (PNG; imports matplotlib, so it is not loaded here)
@@ -14,9 +15,10 @@ module         what it computes
 =============  ==============================================================================
 """
 
-from .baselines import EKF, OpenLoop, PGain
+from .baselines import EKF, UKF, OpenLoop, PGain
+from .mhe import MHE
 from .metrics import evaluate_observers, observer_metrics
 from .plant import TEST_M, TEST_N, TEST_W, NoiseSpec, draw_initial_states, simulate_plant
 
-__all__ = ["EKF", "NoiseSpec", "OpenLoop", "PGain", "TEST_M", "TEST_N", "TEST_W",
+__all__ = ["EKF", "MHE", "NoiseSpec", "OpenLoop", "PGain", "UKF", "TEST_M", "TEST_N", "TEST_W",
            "draw_initial_states", "evaluate_observers", "observer_metrics", "simulate_plant"]

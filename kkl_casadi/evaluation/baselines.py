@@ -10,13 +10,16 @@ An observer maps a measurement sequence to a state-estimate sequence:
 * returns Tensor ``(B, K + 1, nx)``: x̂(t_0) ... x̂(t_K).
 
 Adding an observer is one subclass of :class:`Observer` that implements ``simulate``.  The
-baselines of docs/design.md live here: :class:`OpenLoop` (``open_loop``), :class:`EKF` (``ekf``) and
-:class:`PGain` (``pgain``); the learned KKL observers live with stage 2.  All of them integrate
-with classical RK4 and the measurement held over each step.
+baselines of docs/design.md live here: :class:`OpenLoop` (``open_loop``), :class:`EKF` (``ekf``),
+:class:`PGain` (``pgain``) and the sampled-data :class:`UKF` (``ukf``); the moving-horizon
+estimator is :class:`kkl_casadi.evaluation.mhe.MHE`; the learned KKL observers live with stage 2.
+All of them integrate with classical RK4 and the measurement held over each step.
 """
 
 from __future__ import annotations
 
+import contextlib
+import math
 from typing import Any
 
 import numpy as np
@@ -26,10 +29,11 @@ from ..errors import ConfigError, SystemDefinitionError
 from ..integrate import rk4_step
 from ..observer import Observer, torch_model
 from ..weights import weight_matrix
+from .inputs import check_input
 
 Tensor = torch.Tensor
 
-__all__ = ["EKF", "Observer", "OpenLoop", "PGain"]
+__all__ = ["EKF", "Observer", "OpenLoop", "PGain", "UKF", "discrete_weights"]
 
 
 class _ModelObserver(Observer):
@@ -43,16 +47,27 @@ class _ModelObserver(Observer):
         if nx is None or ny is None:
             raise SystemDefinitionError(f"{system!r} must expose nx and ny")
         self.nx, self.ny = int(nx), int(ny)
+        self.nu = int(getattr(system, "nu", 0) or 0)
+        self.system = system
         self.name = name
         self.requires_grad = False  # set True to differentiate through simulate()
 
-    def _run(self, rhs, y: Tensor, x0: Tensor, dt: float) -> Tensor:
+    def _input(self, y: Tensor, u: Tensor | None) -> Tensor | None:
+        return check_input(self.system, u, y.shape[0], y.shape[1], like=y)
+
+    def _fh(self, what: str = "f"):
+        """The model's ``f``/``h``/``A``/``C`` as functions of ``(x, u_k)`` (``u_k`` ignored
+        without inputs)."""
+        fun = getattr(self.model, what)
+        return fun if self.nu else (lambda x, _u: fun(x))
+
+    def _run(self, rhs, y: Tensor, x0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
         xs = torch.empty((x0.shape[0], y.shape[1] + 1, x0.shape[-1]), dtype=x0.dtype,
                          device=x0.device)
         xs[:, 0] = x0
         x = x0
         for k in range(y.shape[1]):
-            x = rk4_step(rhs, x, y[:, k], dt)
+            x = rk4_step(rhs, x, (y[:, k], None if u is None else u[:, k]), dt)
             xs[:, k + 1] = x
         return xs
 
@@ -69,15 +84,45 @@ class OpenLoop(_ModelObserver):
     def __init__(self, system: Any, *, name: str = "open_loop"):
         super().__init__(system, name)
 
-    def simulate(self, y: Tensor, xhat0: Tensor, dt: float) -> Tensor:
-        """RK4 of ``x̂' = f(x̂)`` from ``xhat0`` over the ``K`` steps of ``y``."""
+    def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
+        """RK4 of ``x̂' = f(x̂)`` (``f(x̂, u_k)`` with inputs) from ``xhat0`` over the ``K``
+        steps of ``y``."""
         self.check_inputs(y, xhat0, dt)
-        f = self.model.f
+        u = self._input(y, u)
+        f = self._fh("f")
         with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()):
-            return self._run(lambda x, _y: f(x), y, xhat0, dt)
+            return self._run(lambda x, yu: f(x, yu[1]), y, xhat0, dt, u)
 
 
-class EKF(_ModelObserver):
+@contextlib.contextmanager
+def _one_thread(device):
+    """Run tiny batched factorizations on one CPU thread: on a (B, n, n) batch of a few 4 × 4
+    matrices torch's threaded Cholesky and solve cost milliseconds (thread start-up and, on a
+    busy machine, oversubscription) against microseconds on one thread."""
+    if torch.device(device).type != "cpu":
+        yield
+        return
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+class _CovFilter(_ModelObserver):
+    """A filter that also returns its covariance (``simulate_with_cov``)."""
+
+    last_cov: Tensor | None = None
+
+    def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
+        """Run the filter and return ``xhat`` ``(B, K+1, nx)`` (``S`` kept in ``last_cov``)."""
+        xs, Ss = self.simulate_with_cov(y, xhat0, dt, u)
+        self.last_cov = Ss
+        return xs
+
+
+class EKF(_CovFilter):
     """Continuous-time extended Kalman filter with the same weights Q, R as the KKL design.
 
     .. math::
@@ -113,21 +158,25 @@ class EKF(_ModelObserver):
         self.R_inv = 0.5 * (self.R_inv + self.R_inv.T)
         self.last_cov: Tensor | None = None
 
-    def rhs(self, x: Tensor, S: Tensor, y: Tensor, Q: Tensor, R_inv: Tensor):
-        """Right-hand side ``(x̂', Ṡ)`` of the EKF at ``(x̂, S)`` with measurement ``y``."""
-        f, h, A, C = self.model.f, self.model.h, self.model.A, self.model.C
-        Ax = A(x)
-        Cx = C(x)
+    def rhs(self, x: Tensor, S: Tensor, y: Tensor, Q: Tensor, R_inv: Tensor,
+            u: Tensor | None = None):
+        """Right-hand side ``(x̂', Ṡ)`` of the EKF at ``(x̂, S)`` with measurement ``y`` (and
+        the known input ``u``: ``f(x̂, u)``, ``A(x̂, u)``, ``h(x̂, u)``, ``C(x̂, u)``)."""
+        f, h, A, C = (self._fh(k) for k in ("f", "h", "A", "C"))
+        Ax = A(x, u)
+        Cx = C(x, u)
         SCt = S @ Cx.transpose(-1, -2)              # (B, nx, ny)
         gain = SCt @ R_inv                           # S Cᵀ R⁻¹
-        dx = f(x) + (gain @ (y - h(x)).unsqueeze(-1)).squeeze(-1)
+        dx = f(x, u) + (gain @ (y - h(x, u)).unsqueeze(-1)).squeeze(-1)
         AS = Ax @ S
         dS = AS + AS.transpose(-1, -2) + Q - gain @ SCt.transpose(-1, -2)
         return dx, dS
 
-    def simulate_with_cov(self, y: Tensor, xhat0: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    def simulate_with_cov(self, y: Tensor, xhat0: Tensor, dt: float,
+                          u: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Run the EKF; return ``xhat`` ``(B, K+1, nx)`` and ``S`` ``(B, K+1, nx, nx)``."""
         self.check_inputs(y, xhat0, dt)
+        u = self._input(y, u)
         B, K = y.shape[0], y.shape[1]
         nx = self.nx
         dtype, device = xhat0.dtype, xhat0.device
@@ -139,20 +188,16 @@ class EKF(_ModelObserver):
             Ss = torch.empty((B, K + 1, nx, nx), dtype=dtype, device=device)
             x = xhat0
             xs[:, 0], Ss[:, 0] = x, S
-            def joint(xs_, yk):
-                return self.rhs(xs_[0], xs_[1], yk, Q, R_inv)
+            def joint(xs_, yu):
+                return self.rhs(xs_[0], xs_[1], yu[0], Q, R_inv, yu[1])
 
             for k in range(K):
-                x, S = rk4_step(joint, (x, S), y[:, k], dt)  # one step on (x̂, S), y_k held
+                uk = None if u is None else u[:, k]
+                x, S = rk4_step(joint, (x, S), (y[:, k], uk), dt)  # (x̂, S), y_k, u_k held
                 S = 0.5 * (S + S.transpose(-1, -2))   # remove rounding asymmetry
                 xs[:, k + 1], Ss[:, k + 1] = x, S
         return xs, Ss
 
-    def simulate(self, y: Tensor, xhat0: Tensor, dt: float) -> Tensor:
-        """Run the EKF and return ``xhat`` ``(B, K+1, nx)`` (``S`` kept in ``last_cov``)."""
-        xs, Ss = self.simulate_with_cov(y, xhat0, dt)
-        self.last_cov = Ss
-        return xs
 
 
 class PGain(_ModelObserver):
@@ -186,9 +231,13 @@ class PGain(_ModelObserver):
         self.R_inv = np.linalg.inv(self.R)
         self.R_inv = 0.5 * (self.R_inv + self.R_inv.T)
 
-    def simulate(self, y: Tensor, xhat0: Tensor, dt: float) -> Tensor:
+    def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
         """RK4 of the P̂⁻¹-gain observer from ``xhat0`` with ``y_k`` held on each step."""
         self.check_inputs(y, xhat0, dt)
+        if self.nu or u is not None:
+            raise ConfigError(f"{self.name}: the P̂⁻¹-gain observer of a system with inputs "
+                              "needs P̂⁻¹(x, u), which stage 1 does not learn yet; use the "
+                              "EKF, UKF or MHE baselines")
         f, h, C = self.model.f, self.model.h, self.model.C
         R_inv = torch.as_tensor(self.R_inv, dtype=xhat0.dtype, device=xhat0.device)
         with torch.no_grad():
@@ -197,10 +246,131 @@ class PGain(_ModelObserver):
             raise ConfigError(f"info_inv must return (..., {self.nx}, {self.nx}), got "
                               f"{getattr(p, 'shape', type(p))}")
 
-        def rhs(x, yk):
+        def rhs(x, yu):
             Ct = C(x).transpose(-1, -2)
-            innov = (R_inv @ (yk - h(x)).unsqueeze(-1))
+            innov = (R_inv @ (yu[0] - h(x)).unsqueeze(-1))
             return f(x) + (self.info_inv(x) @ (Ct @ innov)).squeeze(-1)
 
         with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()):
             return self._run(rhs, y, xhat0, dt)
+
+
+def discrete_weights(Q: np.ndarray, R: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sampled-data equivalents of the continuous weights: ``Q_d = Q dt``, ``R_d = R / dt``.
+
+    Q and R of eq:PDRE are the spectral densities of white process and measurement noise; over
+    a step dt the process noise accumulates a covariance ``Q dt`` and a sample of a measurement
+    averaged over dt has covariance ``R / dt`` (first order in dt).  The discrete filters
+    (:class:`UKF`, :class:`~kkl_casadi.evaluation.mhe.MHE`) use them, so that they weigh model
+    and data as the continuous EKF with the same Q, R does.
+    """
+    return np.asarray(Q, float) * dt, np.asarray(R, float) / dt
+
+
+class UKF(_CovFilter):
+    """Unscented Kalman filter on the sampled plant, with the same Q, R as the EKF.
+
+    At every sample ``t_k``: the measurement update with ``y_k``, then the time update through
+    the RK4 step ``F`` of ``f`` over dt (the sigma points are propagated through ``F``
+    exactly; no Jacobian is used)::
+
+        χ = x̂ ± columns of √((n + λ) S),    ŷ = Σ Wm h(χ),  P_yy = Σ Wc (h(χ) − ŷ)(·)ᵀ + R_d,
+        P_xy = Σ Wc (χ − x̂)(h(χ) − ŷ)ᵀ,     K = P_xy P_yy⁻¹,  x̂⁺ = x̂ + K (y_k − ŷ),
+        S⁺ = S − K P_yy Kᵀ;  then  x̂(t_{k+1}) = Σ Wm F(χ⁺),  S = Σ Wc (F(χ⁺) − x̂)(·)ᵀ + Q_d,
+
+    with ``λ = α²(n + κ) − n``, ``Wm₀ = λ/(n + λ)``, ``Wc₀ = Wm₀ + 1 − α² + β``,
+    ``Wmᵢ = Wcᵢ = 1/(2(n + λ))`` (Wan & van der Merwe's scaled transform) and
+    ``(Q_d, R_d)`` from :func:`discrete_weights`.  On a linear plant the unscented transform
+    is exact, so this is the discrete Kalman filter of the RK4 transition matrix.  With known
+    inputs, ``h(χ, u_k)`` and ``F(χ, u_k)`` with ``u_k`` held over the step.
+
+    Parameters
+    ----------
+    system : SymbolicSystem (or torch model with ``f, h`` and ``nx, ny``)
+    Q, R : weights as for :class:`EKF`
+    S0 : ``(nx, nx)``, default identity
+    alpha, beta, kappa : float
+        Spread of the sigma points (default 1, 2, 0: ``λ = 0``, all weights ≥ 0 but Wc₀).
+    name : str, default ``"ukf"``
+    """
+
+    def __init__(self, system: Any, Q: Any = 1.0, R: Any = 1.0, *, S0: Any = None,
+                 alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0, name: str = "ukf"):
+        super().__init__(system, name)
+        self.Q = weight_matrix(Q, self.nx, "Q", definite=False)
+        self.R = weight_matrix(R, self.ny, "R", definite=True)
+        self.S0 = weight_matrix(np.eye(self.nx) if S0 is None else S0, self.nx, "S0",
+                                definite=True)
+        n = self.nx
+        lam = alpha ** 2 * (n + kappa) - n
+        if not (alpha > 0 and n + lam > 0):
+            raise ConfigError(f"UKF: need alpha > 0 and n + λ > 0 (λ = α²(n + κ) − n = {lam:g} "
+                              f"for n = {n}); raise kappa or alpha")
+        wm = np.full(2 * n + 1, 0.5 / (n + lam))
+        wc = wm.copy()
+        wm[0] = lam / (n + lam)
+        wc[0] = wm[0] + 1.0 - alpha ** 2 + beta
+        self.c, self.wm, self.wc = n + lam, wm, wc
+        self.last_cov: Tensor | None = None
+
+    def _sigma(self, x: Tensor, S: Tensor) -> Tensor:
+        """``(B, 2n+1, n)`` sigma points of ``(x, S)``; a factor of the symmetric part of S
+        (an eigenvalue-clamped one where S lost definiteness to rounding)."""
+        S = 0.5 * (S + S.transpose(-1, -2))
+        finite = torch.isfinite(S).all(-1).all(-1)
+        S = torch.where(finite[:, None, None], S, torch.eye(S.shape[-1], dtype=S.dtype,
+                                                             device=S.device))
+        L, info = torch.linalg.cholesky_ex(self.c * S)
+        bad = (info != 0) & finite
+        if bool(bad.any()):
+            w, V = torch.linalg.eigh(self.c * S[bad])
+            L = L.clone()
+            L[bad] = V * w.clamp_min(0.0).sqrt().unsqueeze(-2)
+        # a filter whose covariance is no longer finite has diverged: its points are NaN
+        L = torch.where(finite[:, None, None], L, torch.full_like(L, math.nan))
+        cols = L.transpose(-1, -2)                      # rows = columns of the factor
+        return torch.cat([x.unsqueeze(1), x.unsqueeze(1) + cols, x.unsqueeze(1) - cols], 1)
+
+    def simulate_with_cov(self, y: Tensor, xhat0: Tensor, dt: float,
+                          u: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Run the UKF; return ``xhat`` ``(B, K+1, nx)`` and ``S`` ``(B, K+1, nx, nx)``."""
+        self.check_inputs(y, xhat0, dt)
+        u = self._input(y, u)
+        B, K, n = y.shape[0], y.shape[1], self.nx
+        dtype, device = xhat0.dtype, xhat0.device
+        Qd, Rd = discrete_weights(self.Q, self.R, float(dt))
+        Qd = torch.as_tensor(Qd, dtype=dtype, device=device)
+        Rd = torch.as_tensor(Rd, dtype=dtype, device=device)
+        wm = torch.as_tensor(self.wm, dtype=dtype, device=device)
+        wc = torch.as_tensor(self.wc, dtype=dtype, device=device)
+        f, h = self._fh("f"), self._fh("h")
+
+        def mean_cov(pts):
+            m = torch.einsum("j,bjn->bn", wm, pts)
+            d = pts - m.unsqueeze(1)
+            return m, d, torch.einsum("j,bjn,bjm->bnm", wc, d, d)
+
+        x = xhat0
+        S = torch.as_tensor(self.S0, dtype=dtype, device=device).expand(B, n, n).clone()
+        xs = torch.empty((B, K + 1, n), dtype=dtype, device=device)
+        Ss = torch.empty((B, K + 1, n, n), dtype=dtype, device=device)
+        xs[:, 0], Ss[:, 0] = x, S
+        with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()), \
+                _one_thread(device):
+            for k in range(K):
+                uk = None if u is None else u[:, k, None].expand(B, 2 * n + 1, self.nu)
+                chi = self._sigma(x, S)                                  # update with y_k
+                yhat, dy, Pyy = mean_cov(h(chi, uk))
+                Pyy = Pyy + Rd
+                Pxy = torch.einsum("j,bjn,bjm->bnm", wc, chi - x.unsqueeze(1), dy)
+                gain = torch.linalg.solve(Pyy, Pxy.transpose(-1, -2)).transpose(-1, -2)
+                x = x + (gain @ (y[:, k] - yhat).unsqueeze(-1)).squeeze(-1)
+                S = S - gain @ Pyy @ gain.transpose(-1, -2)
+                chi = self._sigma(x, S)                                  # time update
+                chi = rk4_step(f, chi, uk, dt)
+                x, _, S = mean_cov(chi)
+                S = S + Qd
+                S = 0.5 * (S + S.transpose(-1, -2))
+                xs[:, k + 1], Ss[:, k + 1] = x, S
+        return xs, Ss
+

@@ -31,6 +31,8 @@ from .plant import (
     NoiseSpec,
     PlantTrajectory,
     draw_initial_states,
+    input_seed,
+    n_steps_for,
     noise_seed,
     simulate_plant,
     stack_tests,
@@ -280,7 +282,7 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
                        ci_level: float = 0.95, dtype: torch.dtype = torch.float64,
                        device: str | torch.device | None = None, x0: Tensor | None = None,
                        xhat0: Tensor | None = None, progress: bool = True,
-                       keep_trajectories: bool = True) -> EvaluationResult:
+                       keep_trajectories: bool = True, u: Any = None) -> EvaluationResult:
     """Monte-Carlo evaluation of several observers on the same noisy plant data.
 
     For each test (Test M / Test W, :mod:`kkl_casadi.evaluation.plant`): draw ``x0`` and ``x̂0``
@@ -297,6 +299,10 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     n_traj, seed, dt, horizon : protocol parameters (defaults of docs/design.md)
     t_window, threshold, div_bound : RMSE window, convergence threshold, divergence bound
     n_boot, ci_level : bootstrap of the RMSE interval
+    u : input signal of a system with inputs: a :class:`~kkl_casadi.evaluation.inputs.
+        Multisine` (or anything with its ``sample``), or a tensor ``(n_traj, K, nu)``;
+        default ``Multisine()`` sampled with the seed.  The plant and every observer are
+        driven by the same one; refused for an autonomous system.
     dtype, device : where the simulation runs
     x0, xhat0 : optional explicit initial states ``(B, nx)`` (override the draw)
     progress : show a tqdm bar over (test, observer)
@@ -330,6 +336,8 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
         xhat0 = xhat0.to(dtype=dtype, device=device)
         n_traj = x0.shape[0]
     model = torch_model(system)
+    u_sig, u_desc = _input_signal(system, u, n_traj, n_steps_for(dt, horizon), dt, seed,
+                                  x0)
     block: dict = {"protocol": {
         "dt": dt, "horizon": horizon, "n_traj": int(n_traj), "seed": seed,
         "t_window": list(t_window), "conv_threshold": threshold, "div_bound": div_bound,
@@ -337,6 +345,8 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
         "integrator": "RK4, measurement held over each step (y_k on [t_k, t_{k+1}])",
         "x0": "uniform in init_box, x̂0 independent uniform in init_box",
         "tests": {s.name: s.to_dict() for s in tests}}}
+    if u_desc is not None:
+        block["protocol"]["input"] = u_desc
     runs: dict = {}
     bar = tqdm(total=len(tests) * len(observers), desc="evaluate", disable=not progress,
                leave=False)
@@ -344,7 +354,7 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
         for spec in tests:
             t0 = time.perf_counter()
             plant = simulate_plant(system, x0, spec, dt=dt, horizon=horizon,
-                                   seed=noise_seed(seed, spec), model=model)
+                                   seed=noise_seed(seed, spec), model=model, u=u_sig)
             log.info("test %s: plant simulated (%d traj x %d steps) in %.2f s, %d left domain",
                      spec.name, plant.n_traj, plant.n_steps, time.perf_counter() - t0,
                      int(plant.left_domain.sum()))
@@ -353,7 +363,8 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
             for name, obs in observers.items():
                 bar.set_postfix_str(f"{spec.name}/{name}")
                 t1 = time.perf_counter()
-                xh = obs.simulate(plant.y, xhat0, dt)
+                xh = (obs.simulate(plant.y, xhat0, dt) if plant.u is None
+                      else obs.simulate(plant.y, xhat0, dt, u=plant.u))
                 secs = time.perf_counter() - t1
                 if not isinstance(xh, torch.Tensor) or tuple(xh.shape) != tuple(plant.x.shape):
                     raise DataError(f"observer {name!r} returned shape "
@@ -377,6 +388,30 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     finally:
         bar.close()
     return EvaluationResult(block=block, runs=runs)
+
+
+def _input_signal(system, u, n_traj, n_steps, dt, seed, like):
+    """The known input of the evaluation (None for an autonomous system) and its description
+    for the protocol block."""
+    if not getattr(system, "nu", 0):
+        if u is not None:
+            raise ConfigError(f"{getattr(system, 'name', 'the system')} has no inputs; drop u")
+        return None, None
+    if u is None:
+        from .inputs import Multisine
+        u = Multisine()
+    if isinstance(u, Tensor):
+        desc = {"kind": "tensor", "shape": list(u.shape)}
+    elif callable(getattr(u, "sample", None)):
+        desc = dict(u.to_dict()) if hasattr(u, "to_dict") else {"kind": type(u).__name__}
+        desc["seed"] = int(seed)
+        u = u.sample(system, n_traj, n_steps, dt, seed=input_seed(seed),
+                     dtype=like.dtype, device=like.device)
+    else:
+        raise ConfigError(f"u must be a Multisine (or anything with .sample) or a tensor, got "
+                          f"{type(u).__name__}")
+    from .inputs import check_input
+    return check_input(system, u, n_traj, n_steps, like=like), desc
 
 
 def _certificate(observer: Any, certificate: Any):

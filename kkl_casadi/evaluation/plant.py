@@ -37,6 +37,7 @@ from ..integrate import rk4_step
 from ..seeding import check_seed
 from ..seeding import generator as _seeded
 from ..observer import torch_model
+from .inputs import check_input
 
 Tensor = torch.Tensor
 log = logging.getLogger(__name__)
@@ -51,6 +52,7 @@ __all__ = [
     "TestSpec",
     "draw_initial_states",
     "get_test",
+    "input_seed",
     "n_steps_for",
     "noise_seed",
     "simulate_plant",
@@ -139,6 +141,13 @@ def _box(system: Any, attr: str) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def input_seed(seed: int) -> int:
+    """Seed of the input signal of an evaluation, derived from the run seed (independent of
+    every test's noise stream)."""
+    ss = np.random.SeedSequence([check_seed(seed), zlib.crc32(b"known input u")])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
 def noise_seed(seed: int, test: NoiseSpec | str) -> int:
     """Seed of the noise stream of ``test`` derived from the run seed (stable across runs)."""
     name = get_test(test).name
@@ -211,6 +220,8 @@ class PlantTrajectory:
         non-finite) at some ``t_k``.
     exit_time : Tensor ``(B,)``, first time outside the domain (``inf`` if never).
     test : NoiseSpec, dt : float, seed : int or None.
+    u : Tensor ``(B, K, nu)`` or None, the known input held over each step (systems with
+        inputs only; every observer is driven by the same one).
     """
 
     t: Tensor
@@ -224,6 +235,7 @@ class PlantTrajectory:
     test: NoiseSpec
     dt: float
     seed: int | None = None
+    u: Tensor | None = None
 
     @property
     def n_traj(self) -> int:
@@ -242,7 +254,7 @@ class PlantTrajectory:
 def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: float = 0.01,
                    horizon: float = 30.0, n_steps: int | None = None, seed: int = 0,
                    generator: torch.Generator | None = None,
-                   model: Any = None) -> PlantTrajectory:
+                   model: Any = None, u: Tensor | None = None) -> PlantTrajectory:
     """Simulate eq:sys with held process noise and sampled noisy measurements.
 
     RK4 on ``x' = f(x) + w_k`` over ``[t_k, t_{k+1}]`` with ``w_k`` held (zero-order hold), and
@@ -267,6 +279,9 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         the streams do not depend on the sigmas (common random numbers across tests).
     generator : torch.Generator, optional (CPU)
     model : the torch model to use instead of ``system.to_torch()`` (saves re-exporting).
+    u : Tensor ``(B, K, nu)``, the known input of a system with inputs (required there,
+        refused otherwise; :func:`~kkl_casadi.evaluation.inputs.check_input`): the drift is
+        ``f(x, u_k) + w_k`` over the step and ``y_k = h(x_k, u_k) + v_k``.
 
     Returns
     -------
@@ -291,12 +306,13 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
     if not x0.is_floating_point():
         raise DataError(f"x0 must be a floating-point tensor, got {x0.dtype}")
     model = model if model is not None else torch_model(system)
-    f, h = model.f, model.h
     B = x0.shape[0]
     dtype, device = x0.dtype, x0.device
+    u = check_input(system, u, B, n_steps, like=x0)
+    f, h = _driven(model, u)
 
     with torch.no_grad():
-        ny = h(x0[:1]).shape[-1]
+        ny = h(x0[:1], 0).shape[-1]
         if generator is None:
             generator = _seeded(check_seed(seed))
         else:
@@ -306,16 +322,16 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         w = (test.sigma_w * ew).to(dtype=dtype, device=device)
         v = (test.sigma_v * ev).to(dtype=dtype, device=device)
 
-        def drift(x, wk):
-            return f(x) + wk
+        def drift(x, kw):
+            return f(x, kw[0]) + kw[1]
 
         xs = torch.empty((B, n_steps + 1, nx), dtype=dtype, device=device)
         xs[:, 0] = x0
         x = x0
         for k in range(n_steps):
-            x = rk4_step(drift, x, w[:, k], dt)
+            x = rk4_step(drift, x, (k, w[:, k]), dt)
             xs[:, k + 1] = x
-        y_clean = h(xs[:, :-1])
+        y_clean = h(xs[:, :-1], None)
         y = y_clean + v
         t = time_grid(n_steps, dt, dtype=dtype, device=device)
 
@@ -335,7 +351,20 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         log.warning("%s: %d of %d trajectories left the domain under test %s (flagged)",
                     getattr(system, "name", "system"), n_left, B, test.name)
     return PlantTrajectory(t=t, x=xs, y=y, y_clean=y_clean, w=w, v=v, left_domain=left,
-                           exit_time=exit_time, test=test, dt=float(dt), seed=seed)
+                           exit_time=exit_time, test=test, dt=float(dt), seed=seed, u=u)
+
+
+def _driven(model: Any, u: Tensor | None):
+    """``f(x, k)`` and ``h(x, k)`` of the plant at step k (``k = None``: every step of a
+    ``(B, K, nx)`` batch; without inputs ``k`` is ignored)."""
+    if u is None:
+        return (lambda x, k: model.f(x)), (lambda x, k: model.h(x))
+
+    def pick(k, x):
+        if k is None:
+            return u
+        return u[:1, k] if x.shape[0] == 1 and u.shape[0] != 1 else u[:, k]
+    return (lambda x, k: model.f(x, pick(k, x))), (lambda x, k: model.h(x, pick(k, x)))
 
 
 def stack_tests(tests: Sequence[NoiseSpec | str] | NoiseSpec | str) -> list[NoiseSpec]:

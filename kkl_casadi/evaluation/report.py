@@ -287,6 +287,18 @@ def _files(m: Mapping, names: list[str]) -> list[str]:
     return lines + [""]
 
 
+def _warnings(m: Mapping) -> list[str]:
+    """The system's weak-observability warnings (:meth:`SymbolicSystem.check_observability`)."""
+    ob = m.get("observability") or {}
+    if not ob.get("warnings"):
+        return []
+    return (["## Warnings", ""] + [f"- {w}" for w in ob["warnings"]]
+            + [f"- (rank test of ∂O/∂x at {ob.get('n_points')} sampled states: full rank on "
+               f"{100 * float(ob.get('full_rank_share', 0)):.1f} %, scaled σ_min/σ_max median "
+               f"{_num(ob.get('sigma_ratio_median'))}, smallest "
+               f"{_num(ob.get('sigma_ratio_min'))})", ""])
+
+
 def write_report(metrics: Mapping) -> str:
     """Markdown report of one run, from the metrics dict of ``metrics.json``.
 
@@ -328,6 +340,7 @@ def write_report(metrics: Mapping) -> str:
               + f"Q = {np.asarray(metrics.get('Q')).tolist()}, "
               f"R = {np.asarray(metrics.get('R')).tolist()}; kkl-casadi "
               f"{metrics.get('versions', {}).get('kkl_casadi', '?')}.", ""]
+    lines += _warnings(metrics)
     lines += _protocol(ev)
     lines += _results(ev)
     lines += _observers(names)

@@ -33,6 +33,7 @@ from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError
 from ..seeding import check_seed
 from ..systems import get_system
+from ..systems.symbolic import require_autonomous
 from ..weights import check_weights, same_weight
 
 log = logging.getLogger(__name__)
@@ -141,6 +142,10 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     spec = spec if spec is not None else (system if isinstance(system, str) else None)
     system = get_system(system)
     Qm, Rm = check_weights(1.0 if Q is None else Q, R, system.nx, system.ny)
+    require_autonomous(system, "the learning pipeline (stages 1 and 2)")
+    obs_check = system.check_observability()   # refuses y ⟂ x and unobservable systems
+    for w in obs_check.warnings:
+        log.warning("%s: %s", system.name, w)
     record = {"system": spec, "system_name": system.name, "fingerprint": system.fingerprint,
               "preset": preset, "seed": seed, "Q": Qm.tolist(), "R": Rm.tolist(),
               "compare_R": compare_R}
@@ -158,7 +163,7 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
                                        device, progress, list(COMPARE[preset]))
         extra = {"R": R2, "observers": kkl2, "info": info2}
     metrics = _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out,
-                        device, progress)
+                        device, progress, obs_check.to_dict())
     metrics["total_seconds"] = time.perf_counter() - t0
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
@@ -217,7 +222,7 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
 
 
 def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
-              device, progress) -> dict:
+              device, progress, observability=None) -> dict:
     from ..evaluation.figures import (figures_from_evaluation, pick_far_trajectory,
                                       plot_weight_comparison)
     from ..evaluation.metrics import evaluate_observers, observed_contraction
@@ -249,6 +254,9 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
                "Q": Qm, "R": Rm, "versions": _versions(), "stage1": s1, "stage2": stage2,
                "evaluation": block, "figures": [p.name for p in figs]}
+    if observability is None:
+        observability = system.check_observability().to_dict()
+    metrics["observability"] = observability
     atomic_write_text(out / "report.md", write_report(metrics))
     return metrics
 

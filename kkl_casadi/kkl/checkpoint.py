@@ -12,7 +12,7 @@ from .. import storage as _io
 from ..errors import CheckpointError
 from ..seeding import generator as seeded
 from .model import KKLModel, KKLObserver, build_model
-from .presets import _ARCH_KEYS, VARIANTS, _poles_arg
+from .presets import _ARCH_KEYS, VARIANTS, _poles_arg, default_nz
 
 log = logging.getLogger(__name__)
 
@@ -22,7 +22,7 @@ CKPT_KIND = "kkl_observer"
 
 def _meta_for(system, Q, R, variant, preset, seed, cfg, info_hash):
     arch = {k: cfg[k] for k in _ARCH_KEYS}
-    arch["nz"] = int(cfg["nz"] or 2 * system.nx)
+    arch["nz"] = int(cfg["nz"] or default_nz(system.nx, system.ny))
     arch["latent"] = VARIANTS[variant]["latent"]
     return {"system": system.name, "fingerprint": system.fingerprint, "nx": system.nx,
             "ny": system.ny, "domain": [list(map(float, system.domain[0])),

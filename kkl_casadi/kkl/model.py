@@ -17,7 +17,7 @@ from ..observer import Observer
 from .losses import psi_kkl, psi_latent
 from .maps import ScaledMLP
 from .noderen import LinearLatent, NodeREN
-from .presets import _dtype
+from .presets import _dtype, default_nz
 
 Tensor = torch.Tensor
 
@@ -39,7 +39,7 @@ def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
     points; the scalings are saved buffers, so a reloaded model is identical).
     """
     dt = _dtype(cfg["dtype"])
-    nz = int(cfg["nz"] or 2 * nx)
+    nz = int(cfg["nz"] or default_nz(nx, ny))
     if nz < nx:
         raise ConfigError(f"nz must be >= nx = {nx}, got {nz}")
     lo = torch.as_tensor(np.asarray(domain[0], float), dtype=dt)

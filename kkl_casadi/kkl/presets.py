@@ -20,7 +20,7 @@ minutes per variant, ``paper`` the paper's N = 5·10⁴ samples.  Options:
 ================  =============================================================================
 option            meaning
 ================  =============================================================================
-nz                latent dimension (None: 2·nx, the paper's benchmarks)
+nz                latent dimension (None: :func:`default_nz`, max(2·nx, ny·(nx + 1)))
 rate, eps         certified NodeREN contraction rate and its margin
 affine_injection  y enters φ̂ affinely (D₁₂ = 0) instead of through the tanh layer
 poles,            heuristic variant: "bessel", "butterworth" or explicit poles, and their scale
@@ -64,7 +64,7 @@ VARIANTS = {
 }
 
 _COMMON = {
-    "nz": None,              # None -> 2 nx (the paper's benchmarks)
+    "nz": None,              # None -> default_nz(nx, ny) = max(2 nx, ny (nx + 1))
     "rate": 0.1,             # certified NodeREN contraction rate
     "eps": 1e-3,
     "affine_injection": True,  # measured better on Test M (docs/results.md)
@@ -112,3 +112,15 @@ def _poles_arg(poles):
     if isinstance(poles, str):
         return poles
     return [complex(a, b) for a, b in poles]
+
+
+def default_nz(nx: int, ny: int) -> int:
+    """Default latent dimension ``max(2 nx, ny (nx + 1))``.
+
+    ``2 nx`` is the paper's choice for its one-output benchmarks.  For several outputs the
+    construction of Andrieu & Praly (2006) filters every output channel through ``nx + 1``
+    stable filters, i.e. ``ny (nx + 1)`` latent states; the default takes the larger of the two
+    (the quadruple tank: nx = 4, ny = 2 → 10), so that an injective T̂ is not ruled out by a
+    small latent space.  ℓ_inv of the trained model measures whether it was injective enough.
+    """
+    return max(2 * int(nx), int(ny) * (int(nx) + 1))

@@ -26,6 +26,7 @@ from torch import nn
 from .. import storage as _io
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
+from ..systems.symbolic import require_autonomous
 from ..seeding import check_seed, generator
 from ..weights import check_weights, same_weight, weight_matrix
 from .checkpoint import CKPT_KIND, _meta_for
@@ -347,6 +348,7 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     """
     if variant not in VARIANTS:
         raise ConfigError(f"unknown variant {variant!r}; choose from {sorted(VARIANTS)}")
+    require_autonomous(system, "stage 2 (a NodeREN driven by (y, u) is not built yet)")
     if not isinstance(info_inv, nn.Module):
         raise ConfigError("info_inv must be an nn.Module x (..., nx) -> P̂⁻¹ (..., nx, nx)")
     cfg = _resolve_cfg(preset, config)

@@ -51,6 +51,14 @@ def _numeric(system):
     return f, A, C
 
 
+def _weights_and_point(system, Q, R, x, what: str):
+    Q, R = check_weights(Q, R, system.nx, system.ny)
+    x = np.asarray(x, float).reshape(-1)
+    if x.shape != (system.nx,) or not np.all(np.isfinite(x)):
+        raise DataError(f"{what} must be a finite vector of length {system.nx}, got {x}")
+    return Q, R, x
+
+
 def info_inv_along_characteristic(system, x: Sequence[float], Q: Any, R: Any, *,
                                   eq: EquilibriumInfo | None = None, radius: float = 1e-4,
                                   t_max: float = 500.0, rtol: float = 1e-11,
@@ -98,11 +106,8 @@ def info_inv_along_characteristic(system, x: Sequence[float], Q: Any, R: Any, *,
     KKLError
         The system has no detectable equilibrium to start from.
     """
-    Q, R = check_weights(Q, R, system.nx, system.ny)
+    Q, R, x = _weights_and_point(system, Q, R, x, "x")
     nx = system.nx
-    x = np.asarray(x, float).reshape(-1)
-    if x.shape != (nx,) or not np.all(np.isfinite(x)):
-        raise DataError(f"x must be a finite vector of length {nx}, got {x}")
     f, A, C = _numeric(system)
     lower, upper = (np.asarray(b, float) for b in system.domain)
     diag = float(np.linalg.norm(upper - lower))
@@ -218,3 +223,91 @@ def compare_to_characteristics(model, system, points: Any, Q: Any, R: Any,
     return {"points": pts.tolist(), "rel_err": rel.tolist(), "max_rel_err": float(rel.max()),
             "mean_rel_err": float(rel.mean()), "exact": exact.tolist(),
             "learned": learned.tolist()}
+
+
+def info_inv_by_forgetting(system, x0: Sequence[float], Q: Any, R: Any, *,
+                           T: float = 20.0, scales: tuple[float, float] = (0.1, 10.0),
+                           rtol: float = 1e-10, atol: float = 1e-12) -> tuple:
+    """``Π = P⁻¹`` at the end of a forward trajectory, from the Riccati flow's forgetting.
+
+    Where no detectable equilibrium starts the characteristics (a chaotic attractor: Lorenz,
+    Rössler), integrate ``(x, Π)`` forward from ``x0`` over ``[0, T]``,
+
+    .. math::  \\dot x = f(x), \\qquad
+               \\dot Π = A(x)Π + ΠA(x)^T + Q − ΠC(x)^TR^{-1}C(x)Π ,
+
+    from two starts ``Π(0) = s I`` with ``s`` = ``scales`` (one below, one above the solution,
+    so the two flows bracket it: the Riccati flow is monotone in its initial value).  Along a
+    trajectory on which the system is uniformly detectable the flow forgets its start
+    exponentially and both runs tend to the one bounded solution, ``Π(x(T)) = P⁻¹(x(T))`` of
+    eq:P_residual; their relative gap is returned as the error bar.  scipy DOP853 on the CasADi
+    functions: it shares no code with the torch network it checks.
+
+    Returns
+    -------
+    x_end : ndarray (nx,)
+    Pi : ndarray (nx, nx), the mean of the two runs
+    spread : float, ``‖Π_a − Π_b‖_F / ‖Π‖_F``
+    """
+    Q, R, x0 = _weights_and_point(system, Q, R, x0, "x0")
+    nx = system.nx
+    f, A, C = _numeric(system)
+    Rinv = np.linalg.inv(R)
+
+    def rhs(t, s):
+        x, Pi = s[:nx], s[nx:].reshape(nx, nx)
+        Ax, Cx = A(x), C(x)
+        dPi = Ax @ Pi + Pi @ Ax.T + Q - Pi @ Cx.T @ Rinv @ Cx @ Pi
+        return np.concatenate([f(x), dPi.reshape(-1)])
+
+    ends = []
+    for s in scales:
+        sol = scipy.integrate.solve_ivp(rhs, (0.0, float(T)),
+                                        np.concatenate([x0, (s * np.eye(nx)).reshape(-1)]),
+                                        method="DOP853", rtol=rtol, atol=atol)
+        if sol.status != 0 or not np.all(np.isfinite(sol.y[:, -1])):
+            raise KKLError(f"Riccati integration from {x0.tolist()} failed: {sol.message}")
+        ends.append(sol.y[:, -1])
+    x_end = ends[0][:nx]
+    Pa, Pb = (0.5 * (e[nx:].reshape(nx, nx) + e[nx:].reshape(nx, nx).T) for e in ends)
+    Pi = 0.5 * (Pa + Pb)
+    return x_end, Pi, float(np.linalg.norm(Pa - Pb) / np.linalg.norm(Pi))
+
+
+def compare_by_forgetting(model, system, x0: Any, Q: Any, R: Any, *, T: float = 20.0,
+                          transient: float = 0.0, tol: float = 1e-6, **kwargs) -> dict:
+    """Relative Frobenius error of a learned ``P̂⁻¹`` against :func:`info_inv_by_forgetting`.
+
+    Each row of ``x0`` is first run for ``transient`` seconds (onto the attractor), then the
+    two Riccati flows for ``T`` seconds; points whose two flows differ by more than ``tol``, or
+    that end outside the domain, are not scored (``n_scored`` says how many were).
+
+    Returns
+    -------
+    dict with ``n``, ``n_scored``, ``rel_err`` (scored points), ``median_rel_err``,
+    ``max_rel_err``, ``max_spread``.
+    """
+    pts = np.atleast_2d(np.asarray(x0, float))
+    f, _, _ = _numeric(system)
+    lower, upper = (np.asarray(b, float) for b in system.domain)
+    ends, exact, spreads = [], [], []
+    for p in pts:
+        if transient > 0:
+            p = scipy.integrate.solve_ivp(lambda t, s: f(s), (0.0, float(transient)), p,
+                                          method="DOP853", rtol=1e-10, atol=1e-12).y[:, -1]
+        xe, Pi, sp = info_inv_by_forgetting(system, p, Q, R, T=T, **kwargs)
+        if sp <= tol and np.all(xe >= lower) and np.all(xe <= upper):
+            ends.append(xe)
+            exact.append(Pi)
+        spreads.append(sp)
+    out = {"n": int(len(pts)), "n_scored": len(ends), "max_spread": float(max(spreads))}
+    if not ends:
+        return dict(out, rel_err=[], median_rel_err=None, max_rel_err=None)
+    p0 = next(iter(model.parameters()), None) if hasattr(model, "parameters") else None
+    dtype = p0.dtype if p0 is not None else torch.float64
+    with torch.no_grad():
+        learned = model(torch.as_tensor(np.stack(ends), dtype=dtype)).double().cpu().numpy()
+    exact = np.stack(exact)
+    rel = np.linalg.norm(learned - exact, axis=(1, 2)) / np.linalg.norm(exact, axis=(1, 2))
+    return dict(out, rel_err=rel.tolist(), median_rel_err=float(np.median(rel)),
+                max_rel_err=float(rel.max()))

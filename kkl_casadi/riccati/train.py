@@ -30,6 +30,7 @@ import torch
 
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
+from ..systems.symbolic import require_autonomous
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
 from ..weights import check_weights, same_weight
@@ -614,6 +615,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     ------
     ConfigError, DataError, CheckpointError
     """
+    require_autonomous(system, "stage 1 (P̂⁻¹(x, u) with u frozen is not learned yet)")
     cfg = _resolve_preset(preset, overrides, dtype)
     seed = check_seed(seed)
     Qn, Rn = check_weights(Q, R, int(system.nx), int(system.ny))

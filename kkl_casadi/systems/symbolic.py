@@ -18,7 +18,19 @@ from torch import nn
 from ..errors import SystemDefinitionError
 from ..export import to_torch
 
-__all__ = ["SymbolicSystem", "TorchSystem", "is_detectable"]
+__all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable",
+           "require_autonomous"]
+
+
+def require_autonomous(system, what: str) -> None:
+    """Refuse a system with known inputs in a stage that does not take inputs yet."""
+    nu = int(getattr(system, "nu", 0) or 0)
+    if nu:
+        from ..errors import ConfigError
+        raise ConfigError(
+            f"{getattr(system, 'name', 'the system')} has known inputs (nu={nu}): {what} does "
+            "not take inputs yet; evaluate the EKF, UKF and MHE baselines on it with "
+            "kkl_casadi.evaluate_observers (a multisine drives plant and observers)")
 
 
 def _as_sx(expr, what: str) -> ca.SX:
@@ -38,13 +50,18 @@ def _as_sx(expr, what: str) -> ca.SX:
     return expr
 
 
-def _check_free(expr: ca.SX, x: ca.SX, what: str) -> None:
+def _check_free(expr: ca.SX, x: ca.SX, what: str, u: ca.SX | None = None) -> None:
     names = {str(s) for s in ca.symvar(x)}
+    if u is not None:
+        names |= {str(s) for s in ca.symvar(u)}
     free = [str(s) for s in ca.symvar(expr) if str(s) not in names]
     if free:
-        raise SystemDefinitionError(
-            f"{what} depends on symbols {free} that are not state components; substitute "
-            "numeric values for parameters (or make them states)")
+        known = "state or input components" if u is not None else "state components"
+        hint = ("substitute numeric values for parameters, make them states, or declare known "
+                "inputs with u=" if u is None else
+                "substitute numeric values for parameters (or make them states or inputs)")
+        raise SystemDefinitionError(f"{what} depends on symbols {free} that are not {known}; "
+                                    f"{hint}")
 
 
 def is_detectable(A0: np.ndarray, C0: np.ndarray) -> tuple[bool, str]:
@@ -69,11 +86,71 @@ def is_detectable(A0: np.ndarray, C0: np.ndarray) -> tuple[bool, str]:
     return True, ""
 
 
+@dataclass(frozen=True)
+class ObservabilityCheck:
+    """Result of :meth:`SymbolicSystem.check_observability` (the rank test at sampled points).
+
+    Attributes
+    ----------
+    n_points : int
+        Sampled states of the domain.
+    order : int
+        Highest Lie derivative in the observability map ``O = [h; L_f h; ...; L_f^order h]``.
+    rank_min, rank_max : int
+        Smallest and largest numerical rank of ``∂O/∂x`` over the points.
+    full_rank_share : float
+        Share of the points where ``rank ∂O/∂x = nx``.
+    sigma_ratio_min, sigma_ratio_median : float
+        ``σ_min / σ_max`` of ``∂O/∂x · diag(w)`` (``w`` the domain half-widths, so the ratio
+        does not depend on the units of x) over the points: near 0 means that some direction
+        of the state is nearly invisible in y and its first derivatives.
+    warnings : tuple of str
+        Weak observability (full rank on part of the domain only, or a small ratio); shown in
+        the report.
+    """
+
+    n_points: int
+    order: int
+    rank_min: int
+    rank_max: int
+    full_rank_share: float
+    sigma_ratio_min: float
+    sigma_ratio_median: float
+    warnings: tuple[str, ...]
+
+    def to_dict(self) -> dict:
+        return {"n_points": self.n_points, "order": self.order, "rank_min": self.rank_min,
+                "rank_max": self.rank_max, "full_rank_share": self.full_rank_share,
+                "sigma_ratio_min": self.sigma_ratio_min,
+                "sigma_ratio_median": self.sigma_ratio_median, "warnings": list(self.warnings)}
+
+
+#: relative singular-value threshold of the numerical rank of ∂O/∂x
+OBS_RANK_RTOL = 1e-9
+#: σ_min/σ_max of the scaled ∂O/∂x below which a system is reported as weakly observable
+OBS_WEAK_RATIO = 1e-4
+
+
+class _Matrix(nn.Module):
+    """An exported ``(n, m)`` Jacobian as ``(..., n, m)`` also when ``m = 1`` (the exporter
+    maps a one-column CasADi matrix to a vector ``(..., n)``)."""
+
+    def __init__(self, mod: nn.Module, m: int):
+        super().__init__()
+        self.mod, self.m = mod, int(m)
+
+    def forward(self, *args):
+        out = self.mod(*args)
+        return out.unsqueeze(-1) if self.m == 1 else out
+
+
 @dataclass
 class TorchSystem:
     """The exported torch modules of a :class:`SymbolicSystem`.
 
-    ``f(x) (..., nx)``, ``h(x) (..., ny)``, ``A(x) (..., nx, nx)``, ``C(x) (..., ny, nx)``.
+    ``f(x) (..., nx)``, ``h(x) (..., ny)``, ``A(x) (..., nx, nx)``, ``C(x) (..., ny, nx)``; for a
+    system with known inputs (``nu > 0``) every module takes ``(x, u)``, ``u (..., nu)``, and
+    ``B(x, u) = ∂f/∂u (..., nx, nu)`` is exported too.
     """
     f: nn.Module
     h: nn.Module
@@ -82,19 +159,29 @@ class TorchSystem:
     nx: int
     ny: int
     name: str
+    nu: int = 0
+    B: nn.Module | None = None
 
 
 class SymbolicSystem:
-    """A nonlinear system ``ẋ = f(x), y = h(x)`` on a box domain, in CasADi SX.
+    """A nonlinear system ``ẋ = f(x), y = h(x)`` on a box domain, in CasADi SX — or, with known
+    inputs, ``ẋ = f(x, u), y = h(x, u)``.
 
     Parameters
     ----------
     x : casadi.SX
         Dense column of ``nx`` distinct symbols.
     f : casadi.SX
-        Drift, ``nx`` entries depending on ``x`` only.
+        Drift, ``nx`` entries depending on ``x`` (and ``u``) only.
     h : casadi.SX
-        Output map, ``ny ≥ 1`` entries depending on ``x`` only.
+        Output map, ``ny ≥ 1`` entries depending on ``x`` (and ``u``) only.
+    u : casadi.SX, optional
+        Dense column of ``nu`` distinct symbols (not in ``x``): the known input.  Then
+        ``input_domain`` is required and ``f``, ``h``, ``A``, ``C`` are Functions of ``(x, u)``,
+        ``B = ∂f/∂u`` and ``D = ∂h/∂u`` are added.
+    input_domain : (lower, upper), optional
+        Box ``U`` of the inputs (length ``nu``): where inputs are sampled for training and
+        where a test signal must stay.
     domain : (lower, upper)
         Box ``X`` (the paper's compact set), sequences of length ``nx`` with lower < upper.
     name : str
@@ -104,14 +191,18 @@ class SymbolicSystem:
 
     Attributes
     ----------
-    nx, ny, name, domain, init_box
+    nx, ny, nu, name, domain, init_box, input_domain
     f, h, A, C : casadi.Function
-        ``f(x)``, ``h(x)``, ``A(x) = ∂f/∂x`` and ``C(x) = ∂h/∂x`` (dense outputs).
-    x, f_expr, h_expr : casadi.SX
-        The symbolic state and expressions.
+        ``f(x)``, ``h(x)``, ``A(x) = ∂f/∂x`` and ``C(x) = ∂h/∂x`` (dense outputs); of
+        ``(x, u)`` when the system has inputs.
+    B, D : casadi.Function or None
+        ``B(x, u) = ∂f/∂u``, ``D(x, u) = ∂h/∂u`` (None without inputs).
+    x, u, f_expr, h_expr : casadi.SX
+        The symbolic state, input (None without inputs) and expressions.
     """
 
-    def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None):
+    def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None, u=None,
+                 input_domain=None):
         if not isinstance(x, ca.SX):
             raise SystemDefinitionError(
                 f"x must be a casadi.SX column of symbols (SX.sym('x', n)), got "
@@ -124,6 +215,7 @@ class SymbolicSystem:
         names = [str(s) for s in ca.symvar(x)]
         if len(names) != x.numel() or len(set(names)) != len(names):
             raise SystemDefinitionError(f"the symbols of x must be distinct, got {names}")
+        u = self._input_symbols(u, names, input_domain)
         f = _as_sx(f, "f")
         h = _as_sx(h, "h")
         nx = x.numel()
@@ -135,10 +227,11 @@ class SymbolicSystem:
                                         f"shape {h.shape}")
         f = ca.densify(ca.reshape(f, nx, 1))
         h = ca.densify(ca.reshape(h, h.numel(), 1))
-        _check_free(f, x, "f")
-        _check_free(h, x, "h")
-        self.x, self.f_expr, self.h_expr = x, f, h
+        _check_free(f, x, "f", u)
+        _check_free(h, x, "h", u)
+        self.x, self.u, self.f_expr, self.h_expr = x, u, f, h
         self.nx, self.ny = nx, h.numel()
+        self.nu = 0 if u is None else u.numel()
         if not isinstance(name, str) or not name:
             raise SystemDefinitionError("name must be a non-empty string")
         self.name = name
@@ -148,22 +241,54 @@ class SymbolicSystem:
             r = 0.5 * (self.domain[1] - self.domain[0])
             init_box = (c - 0.8 * r, c + 0.8 * r)
         self.init_box = self._box(init_box, "init_box")
-        self.f = ca.Function("f", [x], [f], ["x"], ["f"])
-        self.h = ca.Function("h", [x], [h], ["x"], ["h"])
-        self.A = ca.Function("A", [x], [ca.densify(ca.jacobian(f, x))], ["x"], ["A"])
-        self.C = ca.Function("C", [x], [ca.densify(ca.jacobian(h, x))], ["x"], ["C"])
+        self.input_domain = (None if u is None else
+                             self._box(input_domain, "input_domain", self.nu))
+        args, names_in = ([x], ["x"]) if u is None else ([x, u], ["x", "u"])
+        self.f = ca.Function("f", args, [f], names_in, ["f"])
+        self.h = ca.Function("h", args, [h], names_in, ["h"])
+        self.A = ca.Function("A", args, [ca.densify(ca.jacobian(f, x))], names_in, ["A"])
+        self.C = ca.Function("C", args, [ca.densify(ca.jacobian(h, x))], names_in, ["C"])
+        self.B = self.D = None
+        if u is not None:
+            self.B = ca.Function("B", args, [ca.densify(ca.jacobian(f, u))], names_in, ["B"])
+            self.D = ca.Function("D", args, [ca.densify(ca.jacobian(h, u))], names_in, ["D"])
         self._torch = None
 
-    def _box(self, box, what):
+    @staticmethod
+    def _input_symbols(u, state_names, input_domain):
+        if u is None:
+            if input_domain is not None:
+                raise SystemDefinitionError("input_domain is given but u is not: declare the "
+                                            "input symbols with u=")
+            return None
+        if not isinstance(u, ca.SX) or not u.is_column() or u.numel() < 1 or \
+                not u.is_dense() or not u.is_valid_input():
+            raise SystemDefinitionError("u must be a dense column of casadi.SX symbols "
+                                        "(SX.sym('u', m))")
+        un = [str(s) for s in ca.symvar(u)]
+        if len(un) != u.numel() or len(set(un)) != len(un):
+            raise SystemDefinitionError(f"the symbols of u must be distinct, got {un}")
+        clash = sorted(set(un) & set(state_names))
+        if clash:
+            raise SystemDefinitionError(f"u and x share the symbols {clash}; give inputs their "
+                                        "own names")
+        if input_domain is None:
+            raise SystemDefinitionError("a system with inputs needs input_domain=(lower, upper)"
+                                        ", the box U where the inputs live")
+        return u
+
+    def _box(self, box, what, n=None):
+        n = self.nx if n is None else n
+        dim = "nx" if what != "input_domain" else "nu"
         try:
             lo, hi = box
             lo = np.asarray(lo, dtype=float).reshape(-1)
             hi = np.asarray(hi, dtype=float).reshape(-1)
         except (TypeError, ValueError) as exc:
             raise SystemDefinitionError(f"{what} must be a (lower, upper) pair of sequences of "
-                                        f"length {self.nx}") from exc
-        if lo.size != self.nx or hi.size != self.nx:
-            raise SystemDefinitionError(f"{what} bounds must have length nx={self.nx}, got "
+                                        f"length {n}") from exc
+        if lo.size != n or hi.size != n:
+            raise SystemDefinitionError(f"{what} bounds must have length {dim}={n}, got "
                                         f"{lo.size} and {hi.size}")
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise SystemDefinitionError(f"{what} bounds must be finite")
@@ -173,16 +298,28 @@ class SymbolicSystem:
         return lo, hi
 
     # ------------------------------------------------------------------ derived symbols
+    @property
+    def _args(self) -> list:
+        return [self.x] if self.u is None else [self.x, self.u]
+
+    @property
+    def _arg_names(self) -> list:
+        return ["x"] if self.u is None else ["x", "u"]
+
+    def _fun(self, name: str, out, out_name: str) -> ca.Function:
+        return ca.Function(name, self._args, [out], self._arg_names, [out_name])
+
     def _expr_of(self, expr, what="expr") -> ca.SX:
         if isinstance(expr, ca.Function):
-            if expr.n_in() != 1 or expr.size1_in(0) != self.nx:
-                raise SystemDefinitionError(f"{what}: a Function of x alone ({self.nx}x1) "
-                                            "is expected")
+            n_in = len(self._args)
+            if expr.n_in() != n_in or expr.size1_in(0) != self.nx:
+                want = f"x alone ({self.nx}x1)" if n_in == 1 else "(x, u)"
+                raise SystemDefinitionError(f"{what}: a Function of {want} is expected")
             if not expr.is_a("SXFunction"):
                 expr = expr.expand()
-            expr = expr(self.x)
+            expr = expr(*self._args)
         expr = _as_sx(expr, what)
-        _check_free(expr, self.x, what)
+        _check_free(expr, self.x, what, self.u)
         return expr
 
     def lie_derivative_expr(self, expr, order: int = 1) -> ca.SX:
@@ -199,11 +336,12 @@ class SymbolicSystem:
     def lie_derivative(self, expr=None, order: int = 1) -> ca.Function:
         """``L_f^order expr`` as a ``casadi.Function`` of x (default expr: h).
 
-        ``L_f^0 e = e``, ``L_f^{k+1} e = ∂(L_f^k e)/∂x · f``.
+        ``L_f^0 e = e``, ``L_f^{k+1} e = ∂(L_f^k e)/∂x · f``.  With inputs, the derivative is
+        along ``f(x, u)`` with ``u`` frozen, and the Function takes ``(x, u)``.
         """
         e = self.h_expr if expr is None else expr
         out = ca.densify(self.lie_derivative_expr(e, order))
-        return ca.Function(f"L{order}f", [self.x], [out], ["x"], ["Lf"])
+        return self._fun(f"L{order}f", out, "Lf")
 
     def lie_derivative_matrix(self, M) -> ca.Function:
         """``L_f M(x) = Σ_i ∂M/∂x_i f_i(x)`` for a matrix field M (the L_f P term of eq:PDRE).
@@ -211,19 +349,94 @@ class SymbolicSystem:
         ``M`` is an SX matrix expression in x or a ``casadi.Function`` of x.
         """
         out = ca.densify(self.lie_derivative_expr(M, 1))
-        return ca.Function("LfM", [self.x], [out], ["x"], ["LfM"])
+        return self._fun("LfM", out, "LfM")
 
     def observability_map(self, order: int | None = None) -> ca.Function:
         """``O(x) = [h; L_f h; ...; L_f^order h]`` (default order nx − 1)."""
         order = self.nx - 1 if order is None else order
         rows = [self.lie_derivative_expr(self.h_expr, k) for k in range(order + 1)]
-        return ca.Function("obs", [self.x], [ca.densify(ca.vertcat(*rows))], ["x"], ["O"])
+        return self._fun("obs", ca.densify(ca.vertcat(*rows)), "O")
 
     def observability_jacobian(self, order: int | None = None) -> ca.Function:
         """``∂O/∂x`` of :meth:`observability_map`."""
-        O = self.observability_map(order)(self.x)
-        return ca.Function("dobs", [self.x], [ca.densify(ca.jacobian(O, self.x))], ["x"],
-                           ["dO"])
+        O = self.observability_map(order)(*self._args)
+        return self._fun("dobs", ca.densify(ca.jacobian(O, self.x)), "dO")
+
+    def check_observability(self, *, n_points: int = 256, seed: int = 0,
+                            order: int | None = None) -> ObservabilityCheck:
+        """Rank test of the observability map at sampled states; refuse a system without one.
+
+        At ``n_points`` states drawn uniformly from the domain (seeded), the numerical rank of
+        ``∂O/∂x``, ``O = [h; L_f h; ...; L_f^order h]`` (default ``order = nx − 1``).  Full rank
+        at a point means that x is locally determined by y and its first ``order`` derivatives
+        there (the observability rank condition).  A KKL observer needs the state to be
+        distinguishable from the output — its left inverse τ̂ must exist — so a system of rank
+        < nx at *every* point is refused, after a second test with ``order = 2 nx − 1`` (higher
+        derivatives can restore the rank of a nonlinear system).
+
+        Raises
+        ------
+        SystemDefinitionError
+            ``h`` does not depend on ``x`` (y carries no information), or the rank is below nx
+            at every sampled point.
+
+        Returns
+        -------
+        ObservabilityCheck
+            With ``warnings`` when the rank is full on part of the domain only or the scaled
+            ``σ_min/σ_max`` falls below :data:`OBS_WEAK_RATIO` (weakly observable: a detectable
+            but badly conditioned case, reported, not refused).
+        """
+        if not ca.depends_on(self.h_expr, self.x):
+            raise SystemDefinitionError(
+                f"{self.name}: the output h does not depend on the state, so y carries no "
+                "information about x; measure a quantity that depends on x")
+        if not isinstance(n_points, (int, np.integer)) or n_points < 1:
+            raise SystemDefinitionError(f"n_points must be a positive integer, got "
+                                        f"{n_points!r}")
+        lo, hi = self.domain
+        rng = np.random.default_rng(seed)
+        pts = lo + (hi - lo) * rng.random((int(n_points), self.nx))
+        if self.u is not None:      # inputs frozen at points of U drawn alongside
+            ulo, uhi = self.input_domain
+            pts = np.hstack([pts, ulo + (uhi - ulo) * rng.random((int(n_points), self.nu))])
+        w = 0.5 * (hi - lo)
+        order = self.nx - 1 if order is None else int(order)
+        ranks, ratios = self._obs_ranks(pts, w, order)
+        if int(ranks.max()) < self.nx:
+            order2 = 2 * self.nx - 1
+            ranks2, _ = self._obs_ranks(pts, w, order2) if order2 > order else (ranks, None)
+            if int(ranks2.max()) < self.nx:
+                raise SystemDefinitionError(
+                    f"{self.name} is not observable anywhere on its domain: rank ∂O/∂x ≤ "
+                    f"{int(ranks2.max())} < nx = {self.nx} at all {n_points} sampled states "
+                    f"(O = h and its Lie derivatives up to order {order2}); the KKL map needs "
+                    "the state to be distinguishable from y — measure more outputs")
+        share = float(np.mean(ranks == self.nx))
+        warnings = []
+        if share < 1.0:
+            warnings.append(f"observability rank < nx on {100 * (1 - share):.1f} % of "
+                            f"{n_points} sampled states (order {order}): weakly observable "
+                            "there; expect slow convergence or a poor P̂⁻¹ in that region")
+        rmin = float(np.min(ratios))
+        if share == 1.0 and rmin < OBS_WEAK_RATIO:
+            warnings.append(f"observability badly conditioned: σ_min/σ_max of the scaled "
+                            f"∂O/∂x down to {rmin:.2e} (below {OBS_WEAK_RATIO:g}); some "
+                            "direction of x is nearly invisible in y")
+        return ObservabilityCheck(int(n_points), order, int(ranks.min()), int(ranks.max()),
+                                  share, rmin, float(np.median(ratios)), tuple(warnings))
+
+    def _obs_ranks(self, pts: np.ndarray, w: np.ndarray, order: int):
+        dO = self.observability_jacobian(order).map(pts.shape[0])
+        cols = [pts[:, :self.nx].T] + ([pts[:, self.nx:].T] if self.u is not None else [])
+        J = np.array(dO(*cols), dtype=float)             # (n_O, nx · N), blocks per point
+        J = J.reshape(J.shape[0], pts.shape[0], self.nx).transpose(1, 0, 2) * w
+        sv = np.linalg.svd(J, compute_uv=False)          # (N, min(n_O, nx))
+        smax = sv[:, :1]
+        rank = np.sum(sv > OBS_RANK_RTOL * np.maximum(smax, 1e-300), axis=1)
+        ratio = np.where(sv.shape[1] == self.nx, sv[:, -1], 0.0) / np.maximum(smax[:, 0],
+                                                                               1e-300)
+        return rank, ratio
 
     # ------------------------------------------------------------------ numerics
     def _point(self, x0) -> np.ndarray:
@@ -236,9 +449,15 @@ class SymbolicSystem:
         return x0
 
     def linearize(self, x0) -> tuple[np.ndarray, np.ndarray]:
-        """``(A(x0), C(x0))`` as numpy arrays."""
+        """``(A(x0), C(x0))`` as numpy arrays (a system with inputs: ``frozen(u0).linearize``)."""
+        self._autonomous("linearize")
         x0 = self._point(x0)
         return np.array(self.A(x0), dtype=float), np.array(self.C(x0), dtype=float)
+
+    def _autonomous(self, what: str) -> None:
+        if self.u is not None:
+            raise SystemDefinitionError(f"{what} needs a constant input: call it on "
+                                        f"{self.name}.frozen(u0)")
 
     def equilibria(self, *, n_starts: int = 64, seed: int = 0, tol: float = 1e-10,
                    ) -> list[np.ndarray]:
@@ -248,6 +467,7 @@ class SymbolicSystem:
         """
         from scipy.optimize import root
 
+        self._autonomous("equilibria")
         lo, hi = self.domain
         rng = np.random.default_rng(seed)
         starts = [0.5 * (lo + hi), np.clip(np.zeros(self.nx), lo, hi)]
@@ -276,18 +496,41 @@ class SymbolicSystem:
     @property
     def fingerprint(self) -> str:
         """A hash of the model (state names, f, h, domain): identifies checkpoints."""
-        text = "|".join([self.name, str(self.x), str(self.f_expr), str(self.h_expr),
-                         repr(self.domain[0].tolist()), repr(self.domain[1].tolist())])
+        parts = [self.name, str(self.x), str(self.f_expr), str(self.h_expr),
+                 repr(self.domain[0].tolist()), repr(self.domain[1].tolist())]
+        if self.u is not None:
+            parts += [str(self.u), repr(self.input_domain[0].tolist()),
+                      repr(self.input_domain[1].tolist())]
+        text = "|".join(parts)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def to_torch(self) -> TorchSystem:
         """Exported torch modules ``f, h, A, C`` (built once, then cached)."""
         if self._torch is None:
             self._torch = TorchSystem(to_torch(self.f), to_torch(self.h), to_torch(self.A),
-                                      to_torch(self.C), self.nx, self.ny, self.name)
+                                      to_torch(self.C), self.nx, self.ny, self.name, self.nu,
+                                      None if self.B is None else _Matrix(to_torch(self.B),
+                                                                          self.nu))
         return self._torch
 
+    def frozen(self, u0) -> "SymbolicSystem":
+        """The autonomous system ``ẋ = f(x, u0), y = h(x, u0)`` for a constant input ``u0``
+        (equilibria, linearizations and the linear oracle of a system with inputs)."""
+        if self.u is None:
+            raise SystemDefinitionError(f"{self.name} has no inputs to freeze")
+        u0 = np.asarray(u0, dtype=float).reshape(-1)
+        if u0.size != self.nu or not np.all(np.isfinite(u0)):
+            raise SystemDefinitionError(f"u0 must be a finite vector of length nu={self.nu}, "
+                                        f"got {u0.tolist()}")
+        f = ca.substitute(self.f_expr, self.u, ca.DM(u0))
+        h = ca.substitute(self.h_expr, self.u, ca.DM(u0))
+        return SymbolicSystem(self.x, f, h, domain=self.domain, init_box=self.init_box,
+                              name=f"{self.name}@u={np.array2string(u0, precision=4)}")
+
     def __repr__(self) -> str:
+        inputs = "" if self.u is None else (
+            f", nu={self.nu}, input_domain=({self.input_domain[0].tolist()}, "
+            f"{self.input_domain[1].tolist()})")
         return (f"SymbolicSystem(name={self.name!r}, nx={self.nx}, ny={self.ny}, "
-                f"domain=({self.domain[0].tolist()}, {self.domain[1].tolist()}))")
+                f"domain=({self.domain[0].tolist()}, {self.domain[1].tolist()}){inputs})")
 

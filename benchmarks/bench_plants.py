@@ -1,0 +1,107 @@
+"""Beyond the paper's two plants: one table per catalogue plant from its run directory.
+
+For each ``ROOT/<system>/`` written by ``kkl-casadi run <system> --out ROOT/<system>`` (or
+run here when absent, with ``--preset``), prints
+
+* stage 1: PDRE residual MSE (held-out samples), λ_min(P̂⁻¹), the relative error of P̂⁻¹ at a
+  detectable equilibrium against its ARE solution, and an independent check along the
+  plant's own trajectories: :func:`kkl_casadi.riccati.oracle.compare_by_forgetting` (scipy
+  Riccati flow from two starts until both forget them, started ``--transient`` s after
+  ``--oracle-points`` initial states of the init box, so on the attractor for a chaotic
+  plant), median and worst relative Frobenius error;
+* every observer's Test-M / Test-W RMSE (``(finite)`` = over the non-diverged trajectories
+  when one diverged), trajectories settled (|x̂ − x| < 0.5 until the end) and diverged;
+* best learned KKL / EKF on Test M, ``kkl_opt*`` below ``kkl_contract``, the run's wall time.
+
+Run:  python benchmarks/bench_plants.py --root runs/plants [--systems quadtank rossler lorenz]
+      [--preset quick] [--oracle-points 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from kkl_casadi.evaluation.plant import draw_initial_states
+from kkl_casadi.job.pipeline import run
+from kkl_casadi.riccati import load_info_inv
+from kkl_casadi.riccati.oracle import compare_by_forgetting
+from kkl_casadi.systems import get_system
+
+LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
+TRANSIENT = {"lorenz": 5.0, "rossler": 20.0}
+
+
+def _rmse(block: dict) -> str:
+    r = block.get("rmse")
+    if r is not None and math.isfinite(r):
+        return f"{r:8.4f}"
+    fin = block.get("rmse_finite")
+    return f"{fin:8.4f}f" if fin is not None else "     inf"
+
+
+def _g(v) -> str:
+    return "—" if v is None else f"{v:.3g}"
+
+
+def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None:
+    m = json.loads((out / "metrics.json").read_text())
+    system = get_system(m["system_spec"] or name)
+    s1, ev = m["stage1"], m["evaluation"]
+    Q, R = np.asarray(m["Q"]), np.asarray(m["R"])
+    info = load_info_inv(out / "stage1")
+    x0, _ = draw_initial_states(system, n_oracle, 12345)
+    tr = TRANSIENT.get(system.name, 0.0) if transient is None else transient
+    orc = compare_by_forgetting(info, system, x0.numpy(), Q, R, T=30.0, transient=tr)
+    eq = s1.get("equilibrium_are_rel_err")
+    print(f"\n=== {system.name} (nx={system.nx}, ny={system.ny}, {m['preset']} preset, "
+          f"seed {m['seed']}; wall time {m.get('total_seconds', float('nan')) / 60:.1f} min)")
+    print(f"stage 1: PDRE residual MSE {s1['pdre_residual_mse']:.3g}, λ_min(P̂⁻¹) "
+          f"{s1['lambda_min_pinv']:.3g}, at the equilibrium vs ARE: "
+          f"{'—' if eq is None else f'{eq:.2e}'}; along trajectories vs the forgetting oracle "
+          f"({orc['n_scored']} of {orc['n']} points scored, transient {tr:g} s): median "
+          f"{_g(orc['median_rel_err'])}, worst {_g(orc['max_rel_err'])}")
+    names = list(ev["M"])
+    print(f"{'observer':22s} {'Test M':>9s} {'Test W':>9s} {'settled M':>9s} {'div M':>6s} "
+          f"{'div W':>6s}")
+    for n in names:
+        bm, bw = ev["M"][n], ev["W"].get(n, {})
+        print(f"{n:22s} {_rmse(bm):>9s} {_rmse(bw):>9s} {bm.get('converged', 0):9d} "
+              f"{bm['diverged']:6d} {bw.get('diverged', 0):6d}")
+    ekf = ev["M"]["ekf"].get("rmse")
+    note = ""
+    if ekf is None or not math.isfinite(ekf):
+        ekf, note = ev["M"]["ekf"].get("rmse_finite"), " (EKF over its non-diverged runs)"
+    best = min(LEARNED, key=lambda k: ev["M"][k]["rmse"])
+    ratio = ev["M"][best]["rmse"] / ekf if ekf else float("nan")
+    below = all(ev["M"][k]["rmse"] < ev["M"]["kkl_contract"]["rmse"]
+                for k in ("kkl_opt", "kkl_opt_latent"))
+    print(f"best learned: {best}, Test M / EKF = {ratio:.3f}{note}; kkl_opt and "
+          f"kkl_opt_latent below kkl_contract: {below}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--root", type=Path, default=Path("runs/plants"))
+    ap.add_argument("--systems", nargs="+", default=["quadtank", "vdp_cubic", "rossler",
+                                                        "lorenz"])
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--oracle-points", type=int, default=12)
+    ap.add_argument("--transient", type=float, default=None,
+                    help="seconds before the oracle starts (default: per plant)")
+    a = ap.parse_args(argv)
+    for name in a.systems:
+        out = a.root / name
+        if not (out / "metrics.json").is_file():
+            run(name, preset=a.preset, out=out)
+        _table(name, out, a.oracle_points, a.transient)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -11,7 +11,9 @@ run here when absent, with ``--preset``), prints
   plant), median and worst relative Frobenius error;
 * every observer's Test-M / Test-W RMSE (``(finite)`` = over the non-diverged trajectories
   when one diverged), trajectories settled (|x̂ − x| < 0.5 until the end) and diverged;
-* best learned KKL / EKF on Test M, ``kkl_opt*`` below ``kkl_contract``, the run's wall time.
+* best learned KKL / EKF on Test M, ``kkl_opt*`` below ``kkl_contract``, the run's wall time;
+* the conditioning of ``kkl_contract``: started on the manifold z₀ = T̂(x₀), its latent error
+  and its state error at t = 15 s, and the median ‖∂τ̂/∂z‖ along the true trajectories.
 
 Run:  python benchmarks/bench_plants.py --root runs/plants [--systems quadtank rossler lorenz]
       [--preset quick] [--oracle-points 12]
@@ -64,7 +66,8 @@ def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None
           f"{s1['lambda_min_pinv']:.3g}, at the equilibrium vs ARE: "
           f"{'—' if eq is None else f'{eq:.2e}'}; along trajectories vs the forgetting oracle "
           f"({orc['n_scored']} of {orc['n']} points scored, transient {tr:g} s): median "
-          f"{_g(orc['median_rel_err'])}, worst {_g(orc['max_rel_err'])}")
+          f"{_g(orc['median_rel_err'])}, worst {_g(orc['max_rel_err'])} (largest gap between "
+          f"the oracle's two flows {orc['max_spread']:.1e}; points above 1e-6 are not scored)")
     names = list(ev["M"])
     print(f"{'observer':22s} {'Test M':>9s} {'Test W':>9s} {'settled M':>9s} {'div M':>6s} "
           f"{'div W':>6s}")
@@ -84,6 +87,32 @@ def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None
           f"kkl_opt_latent below kkl_contract: {below}")
 
 
+def _conditioning(system, out: Path, variant: str = "contract") -> None:
+    """Why a KKL observer whose maps fit can still fail: start it on the manifold,
+    z₀ = T̂(x₀), on 10 Test-N trajectories and compare the latent error |z − T̂(x)| with the
+    state error |τ̂(z) − x| at t = 15 s, next to ‖∂τ̂/∂z‖ along the true trajectory."""
+    import torch
+    from torch.func import jacrev, vmap
+
+    from kkl_casadi.evaluation.plant import noise_seed, simulate_plant
+    from kkl_casadi.kkl import load_observer
+    obs = load_observer(out / "stage2" / f"observer_{variant}.pt", system)
+    x0, _ = draw_initial_states(system, 10, 0)
+    run_ = simulate_plant(system, x0, "N", dt=0.01, horizon=30.0, seed=noise_seed(0, "N"))
+    d = obs.dtype
+    with torch.no_grad():
+        z = obs.simulate_latent(run_.y.to(d), obs.model.T(x0.to(d)), 0.01)
+        zt = obs.model.T(run_.x.to(d))
+        k = 1500
+        ez = float((z[:, k] - zt[:, k]).norm(dim=-1).median())
+        ex = float((obs.model.tau(z[:, k]).double() - run_.x[:, k]).norm(dim=-1).median())
+    pts = run_.x[:, 1500::50].reshape(-1, system.nx).to(d)
+    J = vmap(jacrev(obs.model.tau))(obs.model.T(pts).detach())
+    gain = float(torch.linalg.matrix_norm(J.detach(), ord=2).median())
+    print(f"kkl_{variant} started on the manifold (10 Test-N trajectories, t = 15 s): median "
+          f"|z − T̂(x)| {ez:.3g}, |x̂ − x| {ex:.3g}; median ‖∂τ̂/∂z‖ along x(t) {gain:.3g}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -100,6 +129,7 @@ def main(argv=None) -> int:
         if not (out / "metrics.json").is_file():
             run(name, preset=a.preset, out=out)
         _table(name, out, a.oracle_points, a.transient)
+        _conditioning(get_system(name), out)
     return 0
 
 

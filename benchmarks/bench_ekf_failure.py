@@ -46,7 +46,7 @@ from kkl_casadi.riccati import load_info_inv
 DT, HORIZON, T_CONV, THRESHOLD, BOUND = 0.01, 30.0, 15.0, 0.5, 100.0
 
 
-def _observers(system, run: Path, Q, R):
+def _observers(system, run: Path, Q, R, preset: str):
     obs = {}
     for name, v in VARIANTS.items():
         obs[name] = load_observer(run / "stage2" / f"observer_{v}.pt", system)
@@ -55,7 +55,7 @@ def _observers(system, run: Path, Q, R):
     cmp = run / "compare_R"
     if (cmp / "stage1").is_dir():
         info2 = load_info_inv(cmp / "stage1")
-        for name in COMPARE["quick"]:
+        for name in COMPARE[preset]:
             p = cmp / "stage2" / f"observer_{VARIANTS[name]}.pt"
             if p.is_file():
                 obs[compare_name(R2, name)] = load_observer(p, system)
@@ -64,7 +64,7 @@ def _observers(system, run: Path, Q, R):
     obs["ekf"] = EKF(system, Q, R)
     obs[compare_name(R2, "ekf")] = EKF(system, Q, R2)
     obs["ukf"] = UKF(system, Q, R)
-    obs[compare_name(R2, "ekf").replace("ekf", "ukf")] = UKF(system, Q, R2)
+    obs[compare_name(R2, "ukf")] = UKF(system, Q, R2)
     obs["open_loop"] = OpenLoop(system)
     return obs
 
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     cfg = json.loads((a.run / "run.json").read_text())
     system = get_system(cfg["system"])
     Q, R = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
-    obs = _observers(system, a.run, Q, R)
+    obs = _observers(system, a.run, Q, R, cfg["preset"])
     x0, xh0 = draw_initial_states(system, a.n_traj, cfg["seed"])
     table: dict = {}
     for test in a.tests:

@@ -27,6 +27,7 @@ import torch
 from ..device import resolve_device
 from ..errors import ConfigError, DataError
 from ..observer import torch_model
+from .inputs import Multisine, check_input
 from .plant import (
     NoiseSpec,
     PlantTrajectory,
@@ -398,7 +399,6 @@ def _input_signal(system, u, n_traj, n_steps, dt, seed, like):
             raise ConfigError(f"{getattr(system, 'name', 'the system')} has no inputs; drop u")
         return None, None
     if u is None:
-        from .inputs import Multisine
         u = Multisine()
     if isinstance(u, Tensor):
         desc = {"kind": "tensor", "shape": list(u.shape)}
@@ -410,7 +410,6 @@ def _input_signal(system, u, n_traj, n_steps, dt, seed, like):
     else:
         raise ConfigError(f"u must be a Multisine (or anything with .sample) or a tensor, got "
                           f"{type(u).__name__}")
-    from .inputs import check_input
     return check_input(system, u, n_traj, n_steps, like=like), desc
 
 

@@ -141,18 +141,20 @@ def _box(system: Any, attr: str) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def _derived_seed(seed: int, stream: bytes) -> int:
+    ss = np.random.SeedSequence([check_seed(seed), zlib.crc32(stream)])
+    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
 def input_seed(seed: int) -> int:
     """Seed of the input signal of an evaluation, derived from the run seed (independent of
     every test's noise stream)."""
-    ss = np.random.SeedSequence([check_seed(seed), zlib.crc32(b"known input u")])
-    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+    return _derived_seed(seed, b"known input u")
 
 
 def noise_seed(seed: int, test: NoiseSpec | str) -> int:
     """Seed of the noise stream of ``test`` derived from the run seed (stable across runs)."""
-    name = get_test(test).name
-    ss = np.random.SeedSequence([check_seed(seed), zlib.crc32(name.encode())])
-    return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+    return _derived_seed(seed, get_test(test).name.encode())
 
 
 def draw_initial_states(system: Any, n: int, seed: int, *, dtype: torch.dtype = torch.float64,
@@ -312,7 +314,7 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
     f, h = _driven(model, u)
 
     with torch.no_grad():
-        ny = h(x0[:1], 0).shape[-1]
+        ny = h(x0, 0).shape[-1]
         if generator is None:
             generator = _seeded(check_seed(seed))
         else:
@@ -360,11 +362,9 @@ def _driven(model: Any, u: Tensor | None):
     if u is None:
         return (lambda x, k: model.f(x)), (lambda x, k: model.h(x))
 
-    def pick(k, x):
-        if k is None:
-            return u
-        return u[:1, k] if x.shape[0] == 1 and u.shape[0] != 1 else u[:, k]
-    return (lambda x, k: model.f(x, pick(k, x))), (lambda x, k: model.h(x, pick(k, x)))
+    def pick(k):
+        return u if k is None else u[:, k]
+    return (lambda x, k: model.f(x, pick(k))), (lambda x, k: model.h(x, pick(k)))
 
 
 def stack_tests(tests: Sequence[NoiseSpec | str] | NoiseSpec | str) -> list[NoiseSpec]:

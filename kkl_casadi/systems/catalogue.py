@@ -51,9 +51,8 @@ def forced_van_der_pol(mu: float = 1.0, u_max: float = 1.0) -> SymbolicSystem:
     """Forced Van der Pol, ẍ − μ(1 − x²)ẋ + x = u: ẋ₁ = x₂, ẋ₂ = μ(1 − x₁²)x₂ − x₁ + u, y = x₁.
 
     The known input u ∈ [−u_max, u_max] (``input_domain``); the domain of
-    :func:`van_der_pol` widened to [−3, 3] × [−5, 5], which holds the forced orbits from the
-    same initial box under the protocol's multisine (100 trajectories of Tests M and W reach
-    |x₁| ≤ 2.5, |x₂| ≤ 4.5).
+    :func:`van_der_pol` widened to [−3, 3] × [−5, 5], so that it holds the forced orbits from
+    the same initial box under the protocol's multisine (Tests M and W simulated).
     """
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("u", 1)
@@ -153,8 +152,8 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
     """Lorenz: ẋ = σ(x₂ − x₁), x₁(ρ − x₃) − x₂, x₁x₂ − βx₃; y = x₁.
 
     Initial box [−16, 16] × [−20, 20] × [5, 45]; the domain [−22, 22] × [−30, 30] × [0, 52]
-    contains every trajectory from that box (200 simulated for 30 s, also under Test W: the
-    attractor reaches |x₂| = 27.2 and x₃ = 48), with a margin of about 10 %.
+    was chosen to contain the trajectories from that box, attractor included, with a margin
+    (simulated for 30 s, also under Test W).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(sigma * (x[1] - x[0]), x[0] * (rho - x[2]) - x[1], x[0] * x[1] - beta * x[2])
@@ -166,9 +165,9 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     """Rössler: ẋ = −x₂ − x₃, x₁ + a x₂, b + x₃(x₁ − c); y = x₂.
 
     Initial box [−6, 6]² × [0, 2] (the attractor's disc, where x₃ stays small between its
-    spikes); the domain [−12, 14] × [−14, 11] × [−0.5, 40] contains the trajectories from it
-    (200 simulated for 30 s under Test W: x₁ ∈ [−10.5, 12.7], x₂ ∈ [−12.5, 9.1], x₃ up to 36.6;
-    x₃ > 0 without noise, since ẋ₃ = b > 0 at x₃ = 0; process noise can push it just below).
+    spikes); the domain [−12, 14] × [−14, 11] × [−0.5, 40] was chosen to contain the
+    trajectories from it, spikes included (simulated for 30 s, also under Test W; x₃ > 0
+    without noise, since ẋ₃ = b > 0 at x₃ = 0, and process noise can push it just below).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))

@@ -46,6 +46,16 @@ def _rmse(block: dict) -> str:
     return f"{fin:8.4f}f" if fin is not None else "     inf"
 
 
+def observer_rows(ev: dict, names, width: int = 22) -> None:
+    """Print Test-M / Test-W RMSE, settled and diverged counts of ``names`` in ``ev``."""
+    print(f"{'observer':{width}s} {'Test M':>9s} {'Test W':>9s} {'settled M':>9s} "
+          f"{'div M':>6s} {'div W':>6s}")
+    for n in names:
+        bm, bw = ev["M"][n], ev["W"].get(n, {})
+        print(f"{n:{width}s} {_rmse(bm):>9s} {_rmse(bw):>9s} {bm.get('converged', 0):9d} "
+              f"{bm['diverged']:6d} {bw.get('diverged', 0):6d}")
+
+
 def _g(v) -> str:
     return "—" if v is None else f"{v:.3g}"
 
@@ -68,13 +78,7 @@ def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None
           f"({orc['n_scored']} of {orc['n']} points scored, transient {tr:g} s): median "
           f"{_g(orc['median_rel_err'])}, worst {_g(orc['max_rel_err'])} (largest gap between "
           f"the oracle's two flows {orc['max_spread']:.1e}; points above 1e-6 are not scored)")
-    names = list(ev["M"])
-    print(f"{'observer':22s} {'Test M':>9s} {'Test W':>9s} {'settled M':>9s} {'div M':>6s} "
-          f"{'div W':>6s}")
-    for n in names:
-        bm, bw = ev["M"][n], ev["W"].get(n, {})
-        print(f"{n:22s} {_rmse(bm):>9s} {_rmse(bw):>9s} {bm.get('converged', 0):9d} "
-              f"{bm['diverged']:6d} {bw.get('diverged', 0):6d}")
+    observer_rows(ev, list(ev["M"]))
     ekf = ev["M"]["ekf"].get("rmse")
     note = ""
     if ekf is None or not math.isfinite(ekf):

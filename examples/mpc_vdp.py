@@ -6,12 +6,15 @@ The plant is the Van der Pol oscillator with an input on the second state,
 
 sampled every dt = 0.01 s with measurement noise v ~ N(0, σ²).  A model-predictive controller
 built with ``casadi.Opti`` (multiple shooting, RK4, horizon N control intervals of Ts = 0.1 s,
-|u| ≤ u_max) steers it from its limit cycle to the origin.  It is fed three ways:
+|u| ≤ u_max) steers it from its limit cycle to the origin.  It is fed four ways:
 
 * ``true state``: the state itself (the reference);
-* ``kkl``: x̂ of the learned KKL observer, as exported by ``kkl-casadi export`` and loaded with
-  ``casadi.Function.load`` (``z = T(x̂₀)``, ``z = step(z, y_k, dt)``, ``x̂ = tau(z)``): torch is
-  not used in the loop;
+* ``kkl``: x̂ of the learned KKL observer of the unforced plant (system ``vdp``), as exported
+  by ``kkl-casadi export`` and loaded with ``casadi.Function.load`` (``z = T(x̂₀)``,
+  ``z = step(z, y_k, dt)``, ``x̂ = tau(z)``): torch is not used in the loop;
+* ``kkl (input)``: x̂ of the input-aware KKL observer ``ż = φ̂(z, y, u)`` learned on
+  ``forced_vdp`` (the same plant, |u| ≤ 1 as input), exported the same way and stepped with
+  the MPC's input, ``z = step(z, y_k, u_k, dt)``;
 * ``ekf``: x̂ of the EKF (:func:`kkl_casadi.deploy.ekf_step_function`), which uses the model
   *with* the input.
 
@@ -19,18 +22,18 @@ Phase 1 (``--t-warm`` seconds, u = 0): the plant is the autonomous system the ob
 trained for, and both observers converge from x̂₀ = 0.  Phase 2 (``--t-final`` seconds): the
 MPC acts; the closed-loop cost ∫ |x|² + ρu² dt of phase 2 and the estimation error are printed.
 
-What to expect, honestly: the KKL observer was trained for the autonomous plant ẋ = f(x) and
-sees only y — it does not know u.  While the controller acts, the plant leaves the
-trajectories of f that the observer's latent dynamics encode, so its estimate is biased
-exactly when u is large (an input-aware KKL observer is a separate issue); the EKF, which uses
-the model with u, has no such bias.  Once the state is near the origin and u is small, the KKL
-observer is back in the regime it was trained for.
+What to expect: the ``kkl`` observer was trained for the autonomous plant ẋ = f(x) and sees
+only y — it does not know u.  While the controller acts, the plant leaves the trajectories of
+f that the observer's latent dynamics encode, so its estimate is biased exactly when u is
+large; the EKF, which uses the model with u, has no such bias, and neither should
+``kkl (input)``, which is told u.
 
-Run:  python examples/mpc_vdp.py [--export DIR | --preset quick --work DIR] [--t-final 10]
+Run:  python examples/mpc_vdp.py [--export DIR --export-u DIR | --preset quick --work DIR]
+      [--t-final 10]
 
-Without ``--export`` the observer is trained (stage 1 and the ``kkl_opt_latent`` variant, the
-given preset; resumed from ``--work`` when already there) and exported with
-:func:`kkl_casadi.deploy.export_run` first.
+Without ``--export`` / ``--export-u`` the observers are trained (stage 1 and the
+``kkl_opt_latent`` variant, the given preset, in ``WORK/vdp`` and ``WORK/forced_vdp``; loaded
+from there when already trained) and exported with :func:`kkl_casadi.deploy.export_run`.
 """
 
 from __future__ import annotations
@@ -50,8 +53,9 @@ from kkl_casadi.systems import get_system
 B_INPUT = np.array([[0.0], [1.0]])   # u enters the second state
 
 
-def train_and_export(preset: str, work: Path, seed: int = 0) -> Path:
-    """Train stage 1 and the kkl_opt_latent observer into ``work`` (a run folder), export.
+def train_and_export(preset: str, work: Path, seed: int = 0, system_name: str = "vdp") -> Path:
+    """Train stage 1 and the kkl_opt_latent observer of ``system_name`` into ``work`` (a run
+    folder), export.
 
     A stage whose result is already in ``work`` (its metrics file is written last) is loaded,
     not resumed: resuming a finished stage 1 recomputes its metrics.
@@ -59,7 +63,7 @@ def train_and_export(preset: str, work: Path, seed: int = 0) -> Path:
     from kkl_casadi.kkl import train_observer
     from kkl_casadi.riccati import load_info_inv, train_info
 
-    system = get_system("vdp")
+    system = get_system(system_name)
     if (work / "stage1" / "stage1.json").is_file():
         info = load_info_inv(work / "stage1", expect={"fingerprint": system.fingerprint})
     else:
@@ -69,7 +73,7 @@ def train_and_export(preset: str, work: Path, seed: int = 0) -> Path:
         train_observer(system, info, 1.0, 1.0, variant="opt_latent", preset=preset,
                        seed=seed, out=work / "stage2", progress=False)
     atomic_write_json(work / "run.json", {
-        "system": "vdp", "system_name": system.name, "fingerprint": system.fingerprint,
+        "system": system_name, "system_name": system.name, "fingerprint": system.fingerprint,
         "preset": preset, "seed": seed, "Q": np.eye(2), "R": np.eye(1), "compare_R": False})
     return Path(export_run(work, variant="kkl_opt_latent", out=work / "export")["out"])
 
@@ -121,7 +125,7 @@ def build_mpc(plant: ca.Function, N: int, Ts: float, u_max: float, rho: float,
 
 
 def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: ca.Function,
-                mpc: ca.Function, args, N: int) -> dict:
+                mpc: ca.Function, args, N: int, obs_u: dict) -> dict:
     """Warm-up (u = 0) then MPC; the estimate of ``feedback`` closes the loop."""
     dt = float(meta["dt"])
     n_sub = int(round(args.Ts / dt))
@@ -132,6 +136,7 @@ def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: c
     x = np.array([1.0, 1.0])
     xhat0 = np.asarray(meta["xhat0_default"], float)
     z = obs["T"](xhat0)
+    zu = obs_u["T"](xhat0)
     xk, S = ca.DM(xhat0), ca.DM.eye(2)
     Xg, Ug = ca.DM.zeros(2, N + 1), ca.DM.zeros(1, N)
     u, cost, errs, errs_warm, us = 0.0, 0.0, [], [], []
@@ -140,7 +145,8 @@ def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: c
     for k in range(n_warm + n_ctrl):
         xh_kkl = np.asarray(obs["tau"](z)).ravel()
         xh_ekf = np.asarray(xk).ravel()
-        xhat = {"true state": x, "kkl": xh_kkl, "ekf": xh_ekf}[feedback]
+        xh_u = np.asarray(obs_u["tau"](zu)).ravel()
+        xhat = {"true state": x, "kkl": xh_kkl, "kkl (input)": xh_u, "ekf": xh_ekf}[feedback]
         control = k >= n_warm
         if not control and k >= n_warm - n_tail:
             errs_warm.append(np.linalg.norm(xhat - x))
@@ -155,6 +161,7 @@ def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: c
             us.append(abs(u))
         y = x[0] + v[k]
         z = obs["step"](z, y, dt)
+        zu = obs_u["step"](zu, y, u, dt)
         xk, S = ekf(xk, S, y, u, dt)
         x = np.asarray(plant(x, u, dt)).ravel()
     return {"cost": cost, "est_rmse": float(np.sqrt(np.mean(np.square(errs)))),
@@ -167,7 +174,9 @@ def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: c
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--export", type=Path, help="folder written by `kkl-casadi export`")
+    p.add_argument("--export", type=Path, help="folder written by `kkl-casadi export` (vdp)")
+    p.add_argument("--export-u", type=Path,
+                   help="the same for the input-aware observer (a forced_vdp run)")
     p.add_argument("--preset", default="quick", help="training preset without --export")
     p.add_argument("--work", type=Path, default=Path("runs/mpc_vdp"),
                    help="run folder for training without --export")
@@ -181,8 +190,14 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
-    folder = args.export or train_and_export(args.preset, args.work)
+    folder = args.export or train_and_export(args.preset, args.work / "vdp")
+    folder_u = args.export_u or train_and_export(args.preset, args.work / "forced_vdp",
+                                                 system_name="forced_vdp")
     obs, meta = load_exported(folder)
+    obs_u, meta_u = load_exported(folder_u)
+    if meta_u.get("nu") != 1 or meta_u["system"] != "forced_vdp" or meta_u["dt"] != meta["dt"]:
+        raise SystemExit(f"{folder_u} is not an export of a forced_vdp observer with dt = "
+                         f"{meta['dt']}")
     system = get_system(meta["system_spec"] or "vdp")
     if system.fingerprint != meta["fingerprint"]:
         raise SystemExit(f"{folder} was exported for another model ({meta['system']})")
@@ -192,9 +207,9 @@ def main(argv=None) -> dict:
     print(f"observer: {meta['variant']} ({meta['preset']} preset) from {folder}; "
           f"dt = {meta['dt']}, MPC horizon {args.horizon} x {args.Ts} s, |u| <= {args.u_max}, "
           f"sigma_v = {args.sigma}")
-    print("the KKL observer sees only y (trained for u = 0); the EKF uses the model with u\n")
-    res = {name: closed_loop(name, obs, meta, ekf, plant, mpc, args, args.horizon)
-           for name in ("true state", "kkl", "ekf")}
+    print("kkl sees only y (trained for u = 0); kkl (input) and the EKF are told u\n")
+    res = {name: closed_loop(name, obs, meta, ekf, plant, mpc, args, args.horizon, obs_u)
+           for name in ("true state", "kkl", "kkl (input)", "ekf")}
     ref = res["true state"]["cost"]
     print(f"{'MPC fed by':<12} {'closed-loop cost':>16} {'/ true':>7} {'RMSE u=0':>9} "
           f"{'RMSE MPC':>9} {'|x(T)|':>8} {'max|u|':>7} {'time [s]':>9}")

@@ -400,8 +400,55 @@ def test_mpc_example_runs_short(tmp_path, capsys):
     res = mod.main(["--preset", "smoke", "--work", str(tmp_path), "--t-final", "1.0",
                     "--horizon", "5"])
     out = capsys.readouterr().out
-    assert set(res) == {"true state", "kkl", "ekf"}
+    assert set(res) == {"true state", "kkl", "kkl (input)", "ekf"}
     for r in res.values():
         assert np.isfinite(r["cost"]) and r["cost"] > 0
     assert res["true state"]["est_rmse"] == 0.0
     assert "closed-loop cost" in out
+
+
+def test_observer_with_inputs_exports_to_casadi_and_c(tmp_path):
+    """ż = φ̂(z, y, u): ``step(z, y, u, dt)`` over 2000 multisine-driven Test-M steps, P̂⁻¹ of
+    the joint point (x, u), and the compiled C reading ``y u`` per line, against torch."""
+    from kkl_casadi.evaluation.inputs import Multisine
+    system = get_system("forced_vdp")
+    run = tmp_path / "run"
+    info, _ = train_info(system, preset="smoke", out=run / "stage1", progress=False,
+                         overrides={"epochs": 2})
+    obs, _ = train_observer(system, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                            progress=False, out=run / "stage2", config={"dtype": "float64"})
+    atomic_write_json(run / "run.json", {
+        "system": "forced_vdp", "system_name": system.name, "fingerprint": system.fingerprint,
+        "preset": "smoke", "seed": 0, "Q": np.eye(2), "R": np.eye(1), "compare_R": False})
+    K = 2000
+    x0, xhat0 = draw_initial_states(system, 1, seed=3)
+    u = Multisine().sample(system, 1, K, DT, seed=4)
+    plant = simulate_plant(system, x0, "M", n_steps=K, dt=DT, seed=3, u=u)
+    with torch.no_grad():
+        ref = obs.simulate(plant.y, xhat0, DT, u=u)[0].numpy()
+    F = to_casadi(obs)
+    assert F["step"].name_in() == ["z", "y", "u", "dt"]
+    z0 = np.asarray(F["T"](xhat0[0].numpy()))
+    zs = np.hstack([z0, np.asarray(F["step"].mapaccum("roll", K)(
+        z0, plant.y[0].numpy().T, u[0].numpy().T, np.full((1, K), DT)))])
+    assert _rel(np.asarray(F["tau"].map(K + 1)(zs)).T, ref) < TRAJ_TOL
+    P = to_casadi(info)
+    xi = np.array([0.3, -1.2, 0.7])
+    with torch.no_grad():
+        Pref = info(torch.as_tensor(xi)[None])[0].numpy()
+    assert _rel(np.asarray(P(xi)), Pref) < VALUE_TOL
+    try:
+        find_c_compiler()
+    except CompilerNotFoundError:
+        return
+    res = export_run(run, variant="kkl_opt_latent", out=tmp_path / "c", c=True)
+    assert res["nu"] == 1 and res["input_domain"] == [[-1.0], [1.0]]
+    lines = "\n".join(f"{yk[0]:.17g} {uk[0]:.17g}"
+                      for yk, uk in zip(plant.y[0].tolist(), u[0].tolist()))
+    proc = subprocess.run([res["binary"]] + [f"{v:.17g}" for v in xhat0[0].tolist()],
+                          input=lines + "\n", capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    got = np.array([[float(v) for v in ln.split()] for ln in proc.stdout.splitlines()])
+    assert _rel(got, ref) < TRAJ_TOL
+    bad = subprocess.run([res["binary"]], input="1\n", capture_output=True, text=True)
+    assert bad.returncode == 1 and "expected 2 number" in bad.stderr

@@ -178,6 +178,23 @@ def test_two_outputs_get_two_styles():
     _assert_legends_off_data(fig)
 
 
+def test_known_inputs_get_their_own_row():
+    t, x, est, y = _synthetic(ny=1)
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-1, 1, (*y.shape[:2], 2))
+    fig = F.make_trajectory_figure(t, x, est, y, index=1, u=u)
+    assert len(fig.axes) == 4                    # two states, the output, the input
+    lines = _lines_by_label(fig.axes[3])
+    assert sorted(lines) == ["known input $u_1$", "known input $u_2$"]
+    for i, name in enumerate(sorted(lines)):
+        np.testing.assert_array_equal(lines[name].get_ydata(), u[1, :, i])
+        assert _same_color(lines[name].get_color(), F.INPUT_STYLES[i]["color"])
+    _assert_legends_off_data(fig)
+    _assert_text_inside(fig)
+    with pytest.raises(DataError, match="u has"):
+        F.make_trajectory_figure(t, x, est, y, u=u[:, :5])
+
+
 def test_weight_comparison_layout():
     t, x, est, y = _synthetic()
     panel = {"t": t, "x": x, "xhat": {"kkl_opt": est["kkl_opt"]}, "y": y}

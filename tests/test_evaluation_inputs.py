@@ -1,6 +1,7 @@
 """Known inputs u(t) (kkl_casadi.evaluation.inputs): signals, checks, the driven plant and the
 baselines driven by the same input."""
 
+import json
 import math
 
 import casadi as ca
@@ -9,9 +10,9 @@ import pytest
 import torch
 
 from kkl_casadi import SymbolicSystem, systems
-from kkl_casadi.errors import ConfigError, DataError
-from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop, PGain
-from kkl_casadi.evaluation.inputs import Multisine, check_input
+from kkl_casadi.errors import ConfigError, DataError, SystemDefinitionError
+from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop
+from kkl_casadi.evaluation.inputs import Multisine, check_input, signal_from_dict
 from kkl_casadi.evaluation.metrics import evaluate_observers
 from kkl_casadi.evaluation.mhe import MHE
 from kkl_casadi.evaluation.plant import simulate_plant
@@ -144,9 +145,6 @@ def test_open_loop_and_ekf_follow_the_input():
     assert err["u"] < 0.02 and err["zero"] > 10 * err["u"], err
     with pytest.raises(DataError, match="known input"):
         EKF(sysm).simulate(run.y, x0, dt)
-    with pytest.raises(ConfigError, match="P̂⁻¹\\(x, u\\)"):
-        PGain(sysm, lambda x: torch.eye(2, dtype=x.dtype).expand(x.shape[0], 2, 2)).simulate(
-            run.y, x0, dt, u=u)
 
 
 def test_evaluation_drives_plant_and_observers_with_one_multisine():
@@ -162,10 +160,71 @@ def test_evaluation_drives_plant_and_observers_with_one_multisine():
                            n_traj=2, u=Multisine(), progress=False)
 
 
-def test_the_learning_pipeline_refuses_inputs_in_one_line(tmp_path, capsys):
+def test_signals_from_their_command_line_form_and_back():
+    from kkl_casadi.evaluation.inputs import Constant, parse_input, signal_from_dict
+    assert parse_input("multisine") == Multisine()
+    ms = parse_input("multisine:0.1,0.3@0.5")
+    assert ms.freqs == (0.1, 0.3) and ms.fill == 0.5
+    assert parse_input("constant:0.25") == Constant((0.25,))
+    for sig in (Multisine(), ms, Constant((1.0, -2.0))):
+        assert signal_from_dict(sig.to_dict()) == sig
+    for bad in ("square:1", "constant:", "constant:a", "multisine:0.1,x", "multisine:-1"):
+        with pytest.raises(ConfigError) as exc:
+            parse_input(bad)
+        assert len(str(exc.value).splitlines()) == 1
+    from kkl_casadi.evaluation.report import _input_line
+    assert "constant input u = (0.25)" in _input_line(Constant((0.25,)).to_dict())
+    assert "f = 0.1, 0.3 Hz" in _input_line(dict(ms.to_dict(), seed=0))
+    sysm = systems.get_system("forced_vdp")
+    u = Constant((0.25,)).sample(sysm, 3, 7, 0.01)
+    assert u.shape == (3, 7, 1) and bool((u == 0.25).all())
+    with pytest.raises(ConfigError, match="1 input"):
+        Constant((0.1, 0.2)).sample(sysm, 1, 2, 0.01)
+
+
+def test_a_system_carries_its_default_test_signal():
+    from kkl_casadi.evaluation.inputs import Constant
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    f = ca.mtimes(ca.DM(A), x) + ca.mtimes(ca.DM(B), u)
+    sysm = SymbolicSystem(x, f, ca.mtimes(ca.DM(C), x), u=u, input_domain=([-1.0], [1.0]),
+                          domain=([-5.0, -5.0], [5.0, 5.0]), test_input=Constant((0.5,)))
+    ev = evaluate_observers(sysm, {"ekf": EKF(sysm)}, test="N", n_traj=2, horizon=2.0,
+                            t_window=(1.0, 2.0), progress=False)
+    assert ev.block["protocol"]["input"]["kind"] == "constant"
+    assert bool((ev.runs["N"].plant.u == 0.5).all())
+    with pytest.raises(SystemDefinitionError, match="u="):
+        SymbolicSystem(x, ca.vertcat(x[1], -x[0]), x[0], domain=([-1, -1], [1, 1]),
+                       test_input=Constant((0.5,)))
+
+
+def test_cli_input_signal_is_checked_before_any_file(tmp_path, capsys):
     from kkl_casadi.job import cli
-    assert cli.main(["run", "forced_vdp", "--preset", "smoke", "--out",
-                     str(tmp_path / "f")]) == 2
-    err = capsys.readouterr().err
-    assert "known inputs (nu=1)" in err and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "f").exists()
+    for argv, msg in ((["vdp", "--input", "constant:0"], "has no inputs"),
+                      (["forced_vdp", "--input", "ramp:1"], "unknown input signal"),
+                      (["forced_vdp", "--input", "constant:5"], "leaves input_domain"),
+                      (["forced_vdp", "--input", "constant:0", "--seeds", "0", "1"],
+                       "one run")):
+        out = tmp_path / "r"
+        assert cli.main(["run", *argv, "--preset", "smoke", "--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()
+
+
+def test_the_pipeline_runs_a_system_with_inputs(tmp_path, monkeypatch):
+    """`run` on a forced plant: every observer is driven by the given signal, run.json and
+    the report say which, and the stage-1 network takes the joint point (x, u)."""
+    from kkl_casadi.job import pipeline
+    monkeypatch.setattr(pipeline, "TESTS", ("M",))   # the wiring, not the protocol: one test
+    out = tmp_path / "f"
+    m = pipeline.run("forced_vdp", preset="smoke", out=out, progress=False,
+                     compare_R=False, test_input="multisine:0.1,0.2")
+    proto = m["evaluation"]["protocol"]
+    assert proto["input"]["kind"] == "multisine" and proto["input"]["freqs"] == [0.1, 0.2]
+    assert {"kkl_opt_latent", "pgain", "ekf"} <= set(m["evaluation"]["M"])
+    assert len(m["stage1"]["equilibrium"]) == 3   # (x_e, u_c)
+    report = (out / "report.md").read_text()
+    assert "Known input" in report and "f = 0.1, 0.2 Hz" in report
+    # recorded for `evaluate`, which re-draws the same signal from it
+    rec = json.loads((out / "run.json").read_text())["input"]
+    assert signal_from_dict(rec) == Multisine(freqs=(0.1, 0.2))

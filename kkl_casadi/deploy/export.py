@@ -51,11 +51,12 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
  *     cc -O2 -o main main.c $c_file -lm
  *     ./main [XHAT0_1 ... XHAT0_$nx] < y.txt
  *
- * stdin holds one measurement y_k per line: $ny number(s) separated by blanks or commas
- * (empty lines and lines starting with '#' are skipped).  The observer starts at
- * z_0 = T(xhat0) (default xhat0: the centre of the training domain) and prints
- * xhat_0 = tau(z_0); after each line it takes the RK4 step z_{k+1} = step(z_k, y_k, DT) with
- * y_k held over the step and prints xhat_{k+1} = tau(z_{k+1}): $nx numbers per line, %.17g.
+ * stdin holds one sample per line: the measurement y_k ($ny number(s))$input_doc,
+ * separated by blanks or commas (empty lines and lines starting with '#' are skipped).  The
+ * observer starts at z_0 = T(xhat0) (default xhat0: the centre of the training domain) and
+ * prints xhat_0 = tau(z_0); after each line it takes the RK4 step z_{k+1} = $step_doc with
+ * the sample held over the step and prints xhat_{k+1} = tau(z_{k+1}): $nx numbers per line,
+ * %.17g.
  */
 #include <stdio.h>
 #include <stdlib.h>
@@ -65,6 +66,7 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
 
 #define NX $nx
 #define NY $ny
+#define NU $nu
 #define NZ $nz
 #define LINE_MAX_CHARS 65536
 
@@ -82,7 +84,7 @@ static casadi_real *w;
 /* One work space large enough for T, step and tau. */
 static int setup(void) {
   work_t works[3] = {${prefix}_T_work, ${prefix}_step_work, ${prefix}_tau_work};
-  casadi_int n_arg = 3, n_res = 1, n_iw = 1, n_w = 1;
+  casadi_int n_arg = 4, n_res = 1, n_iw = 1, n_w = 1;
   for (int i = 0; i < 3; ++i) {
     casadi_int a, r, ii, ww;
     if (works[i](&a, &r, &ii, &ww)) return 1;
@@ -99,10 +101,11 @@ static int setup(void) {
 }
 
 static int call(eval_t f, const casadi_real *a0, const casadi_real *a1, const casadi_real *a2,
-                casadi_real *out) {
+                const casadi_real *a3, casadi_real *out) {
   arg[0] = a0;
   arg[1] = a1;
   arg[2] = a2;
+  arg[3] = a3;
   res[0] = out;
   return f(arg, res, iw, w, 0);
 }
@@ -112,12 +115,12 @@ static void print_vec(const casadi_real *v, int n) {
   putchar('\n');
 }
 
-/* Parse exactly NY numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
+/* Parse exactly NY + NU numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
 static int parse_line(char *line, casadi_real *y) {
   char *p = line;
   while (*p == ' ' || *p == '\t' || *p == '\r' || *p == '\n') ++p;
   if (*p == '\0' || *p == '#') return 0;
-  for (int i = 0; i < NY; ++i) {
+  for (int i = 0; i < NY + NU; ++i) {
     while (*p == ' ' || *p == '\t' || *p == ',') ++p;
     char *end;
     y[i] = strtod(p, &end);
@@ -129,7 +132,7 @@ static int parse_line(char *line, casadi_real *y) {
 }
 
 int main(int argc, char **argv) {
-  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY];
+  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY + NU];
   static char line[LINE_MAX_CHARS];
   if (argc != 1 && argc != NX + 1) {
     fprintf(stderr, "usage: %s [XHAT0_1 ... XHAT0_%d] < y.txt\n", argv[0], NX);
@@ -151,7 +154,7 @@ int main(int argc, char **argv) {
     fprintf(stderr, "cannot allocate the work space\n");
     return 1;
   }
-  if (call(${prefix}_T, xhat0, 0, 0, z) || call(${prefix}_tau, z, 0, 0, xhat)) return 1;
+  if (call(${prefix}_T, xhat0, 0, 0, 0, z) || call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
   print_vec(xhat, NX);
   long k = 0;
   while (fgets(line, sizeof line, stdin)) {
@@ -159,12 +162,12 @@ int main(int argc, char **argv) {
     int got = parse_line(line, y);
     if (got == 0) continue;
     if (got < 0) {
-      fprintf(stderr, "line %ld: expected %d number(s)\n", k, NY);
+      fprintf(stderr, "line %ld: expected %d number(s)\n", k, NY + NU);
       return 1;
     }
-    if (call(${prefix}_step, z, y, &DT, z_next)) return 1;
+    if ($step_call) return 1;
     memcpy(z, z_next, sizeof z);
-    if (call(${prefix}_tau, z, 0, 0, xhat)) return 1;
+    if (call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
     print_vec(xhat, NX);
   }
   return 0;
@@ -244,9 +247,15 @@ def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[
         cg.generate(tmp + os.sep)
         for fname in names:
             atomic_write_bytes(out / fname, (Path(tmp) / fname).read_bytes())
+    nu = int(meta.get("nu", 0))
+    p = FUNCTION_PREFIX
     main = _MAIN_C.substitute(
-        variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"],
-        nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=FUNCTION_PREFIX,
+        variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"], nu=nu,
+        nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=p,
+        input_doc=f" then the known input u_k ({nu} number(s))" if nu else "",
+        step_doc="step(z_k, y_k, u_k, DT)" if nu else "step(z_k, y_k, DT)",
+        step_call=(f"call({p}_step, z, y, y + NY, &DT, z_next)" if nu
+                   else f"call({p}_step, z, y, &DT, 0, z_next)"),
         xhat0=", ".join(repr(float(v)) for v in meta["xhat0_default"]),
         c_file=f"{C_BASENAME}.c", h_file=f"{C_BASENAME}.h")
     atomic_write_text(out / "main.c", main)
@@ -391,13 +400,21 @@ def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = 
             "preset": obs.meta.get("preset"), "seed": obs.meta.get("seed"),
             "trained_dtype": str(obs.dtype).replace("torch.", ""),
             "functions": functions,
-            "usage": "z = T(xhat0); per sample: z = step(z, y_k, dt); xhat = tau(z)",
+            "usage": ("z = T(xhat0); per sample: z = step(z, y_k, u_k, dt); xhat = tau(z)"
+                      if obs.nu else
+                      "z = T(xhat0); per sample: z = step(z, y_k, dt); xhat = tau(z)"),
             "versions": {"kkl_casadi": __version__, "casadi": ca.__version__}}
+    if obs.nu:
+        meta["nu"] = obs.nu
+        meta["input_domain"] = [np.asarray(b, float).tolist() for b in system.input_domain]
     if c:
         files += write_c_sources(out, fns, meta)
         meta["c"] = {"sources": [f"{C_BASENAME}.c", f"{C_BASENAME}.h", "main.c"],
                      "build": "cc " + " ".join(BUILD_CMD),
-                     "run": "./main [xhat0 ...] < y.txt  (one y per line; prints xhat per line)"}
+                     "run": ("./main [xhat0 ...] < yu.txt  (one 'y u' per line; prints xhat "
+                             "per line)" if obs.nu else
+                             "./main [xhat0 ...] < y.txt  (one y per line; prints xhat per "
+                             "line)")}
     atomic_write_json(out / "observer.json", meta)
     files.append("observer.json")
     result = dict(meta, out=str(out), files=files)

@@ -206,7 +206,7 @@ def _info_inv_net(mod: InfoInvNet, x: ca.SX, *, where: str) -> ca.SX:
     s = (x - ca.DM(_np(mod._centre, where))) / ca.DM(_np(mod._half, where))
     raw = _translate(_MAPS, mod.mlp, s, where=f"{where}.mlp")
     if mod._has_anchor:
-        sa = ca.SX.sym("s_anchor", nx)
+        sa = ca.SX.sym("s_anchor", mod.n_in)
         mlp = ca.Function("mlp", [sa], [_translate(_MAPS, mod.mlp, sa, where=f"{where}.mlp")])
         raw = raw - mlp(ca.DM(_np(mod._anchor_s, where)))
     E = _np(mod._scatter, f"{where}._scatter")
@@ -254,7 +254,9 @@ def observer_functions(observer: KKLObserver, *, name: str = "kkl") -> dict[str,
         ``"phi"``: ``(z (nz), y (ny)) -> zdot (nz)``, the latent dynamics φ̂;
         ``"tau"``: ``z -> xhat (nx)``; ``"T"``: ``x (nx) -> z``;
         ``"step"``: ``(z, y, dt) -> z_next``, one RK4 step of φ̂ with ``y`` held over the step
-        (the step of :meth:`KKLObserver.simulate_latent`).
+        (the step of :meth:`KKLObserver.simulate_latent`).  An observer of a system with known
+        inputs takes the input too, unscaled (the scaling to [−1, 1] is inside):
+        ``phi(z, y, u)`` and ``step(z, y, u, dt)``.
     """
     if not isinstance(observer, KKLObserver):
         raise DeployError(f"expected a KKLObserver, got {_type_name(observer)}")
@@ -271,34 +273,43 @@ def observer_functions(observer: KKLObserver, *, name: str = "kkl") -> dict[str,
     dt = ca.SX.sym("dt")
     T_expr = _translate(_MAPS, model.T, x, where="T")
     tau_expr = _translate(_MAPS, model.tau, z, where="tau")
-    phi_expr = _translate(_LATENTS, model.phi, z, y, where="phi")
+    ins, names = [z, y], ["z", "y"]
+    v = y
+    if observer.nu:  # φ̂'s input (y, ū), ū = (u − c)/r (KKLModel.latent_input)
+        u = ca.SX.sym("u", observer.nu)
+        c, r = _np(model.u_centre, "u_centre"), _np(model.u_scale, "u_scale")
+        v = ca.vertcat(y, (u - ca.DM(c)) / ca.DM(r))
+        ins, names = [z, y, u], ["z", "y", "u"]
+    phi_expr = _translate(_LATENTS, model.phi, z, v, where="phi")
     for what, e, n in (("T", T_expr, nz), ("tau", tau_expr, nx), ("phi", phi_expr, nz)):
         if e.shape != (n, 1):
             raise DeployError(f"{what} translates to shape {e.shape}, expected ({n}, 1)")
-    phi = ca.Function(f"{name}_phi", [z, y], [phi_expr], ["z", "y"], ["zdot"])
-    k1 = phi(z, y)
-    k2 = phi(z + 0.5 * dt * k1, y)
-    k3 = phi(z + 0.5 * dt * k2, y)
-    k4 = phi(z + dt * k3, y)
+    phi = ca.Function(f"{name}_phi", ins, [phi_expr], names, ["zdot"])
+    held = ins[1:]
+    k1 = phi(z, *held)
+    k2 = phi(z + 0.5 * dt * k1, *held)
+    k3 = phi(z + 0.5 * dt * k2, *held)
+    k4 = phi(z + dt * k3, *held)
     z_next = z + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return {
         "phi": phi,
         "tau": ca.Function(f"{name}_tau", [z], [tau_expr], ["z"], ["xhat"]),
         "T": ca.Function(f"{name}_T", [x], [T_expr], ["x"], ["z"]),
-        "step": ca.Function(f"{name}_step", [z, y, dt], [z_next], ["z", "y", "dt"],
+        "step": ca.Function(f"{name}_step", [*ins, dt], [z_next], [*names, "dt"],
                             ["z_next"]),
     }
 
 
 def info_inv_function(info_inv: InfoInvNet | ConstantInfoInv, *,
                       name: str = "P_inv") -> ca.Function:
-    """``x (nx) -> P̂⁻¹(x) (nx × nx)`` as a CasADi function (stage-1 network or constant)."""
+    """``x (nx) -> P̂⁻¹(x) (nx × nx)`` as a CasADi function (stage-1 network or constant);
+    for ``P̂⁻¹(x, u)`` of a system with inputs the argument is the joint point ``(x, u)``."""
     if type(info_inv) not in (InfoInvNet, ConstantInfoInv):
         raise DeployError(f"expected an InfoInvNet or ConstantInfoInv, got "
                           f"{_type_name(info_inv)}")
     name = _check_name(name)
     m = _f64(info_inv)
-    nx = m.nx if isinstance(m, InfoInvNet) else int(m.S.shape[0])
+    nx = m.n_in if isinstance(m, InfoInvNet) else int(m.S.shape[0])
     x = ca.SX.sym("x", nx)
     P = _translate(_MAPS, m, x, where=type(m).__name__)
     return ca.Function(name, [x], [P], ["x"], ["P_inv"])

@@ -215,7 +215,9 @@ class PGain(_ModelObserver):
     ----------
     system : SymbolicSystem (or torch model with ``f, h, C`` and ``nx, ny``)
     info_inv : callable / ``nn.Module`` mapping ``x (..., nx)`` to ``P̂⁻¹(x) (..., nx, nx)``;
-        it must accept the dtype/device of ``xhat0`` (e.g. call ``.double()`` on a module)
+        it must accept the dtype/device of ``xhat0`` (e.g. call ``.double()`` on a module).
+        For a system with known inputs it maps the joint point ``(x, u) (..., nx + nu)``
+        (stage 1 with the input frozen: the quasi-static gain ``P̂⁻¹(x̂, u)``).
     R : scalar, diagonal or ``(ny, ny)`` matrix, positive definite (the R used in stage 1)
     name : str, default ``"pgain"``
     """
@@ -232,27 +234,30 @@ class PGain(_ModelObserver):
         self.R_inv = 0.5 * (self.R_inv + self.R_inv.T)
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
-        """RK4 of the P̂⁻¹-gain observer from ``xhat0`` with ``y_k`` held on each step."""
+        """RK4 of the P̂⁻¹-gain observer from ``xhat0`` with ``y_k`` (and ``u_k``) held on each
+        step; with inputs the gain is ``P̂⁻¹(x̂, u_k)`` of the joint point."""
         self.check_inputs(y, xhat0, dt)
-        if self.nu or u is not None:
-            raise ConfigError(f"{self.name}: the P̂⁻¹-gain observer of a system with inputs "
-                              "needs P̂⁻¹(x, u), which stage 1 does not learn yet; use the "
-                              "EKF, UKF or MHE baselines")
-        f, h, C = self.model.f, self.model.h, self.model.C
+        u = self._input(y, u)
+        f, h, C = (self._fh(k) for k in ("f", "h", "C"))
         R_inv = torch.as_tensor(self.R_inv, dtype=xhat0.dtype, device=xhat0.device)
+
+        def info(x, uk):
+            return self.info_inv(x if uk is None else torch.cat([x, uk], -1))
+
         with torch.no_grad():
-            p = self.info_inv(xhat0[:1])
+            p = info(xhat0[:1], None if u is None else u[:1, 0])
         if not isinstance(p, torch.Tensor) or p.shape[-2:] != (self.nx, self.nx):
             raise ConfigError(f"info_inv must return (..., {self.nx}, {self.nx}), got "
                               f"{getattr(p, 'shape', type(p))}")
 
         def rhs(x, yu):
-            Ct = C(x).transpose(-1, -2)
-            innov = (R_inv @ (yu[0] - h(x)).unsqueeze(-1))
-            return f(x) + (self.info_inv(x) @ (Ct @ innov)).squeeze(-1)
+            yk, uk = yu
+            Ct = C(x, uk).transpose(-1, -2)
+            innov = (R_inv @ (yk - h(x, uk)).unsqueeze(-1))
+            return f(x, uk) + (info(x, uk) @ (Ct @ innov)).squeeze(-1)
 
         with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()):
-            return self._run(rhs, y, xhat0, dt)
+            return self._run(rhs, y, xhat0, dt, u)
 
 
 def discrete_weights(Q: np.ndarray, R: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

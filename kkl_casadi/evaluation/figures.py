@@ -43,7 +43,8 @@ from .metrics import as_numpy
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DPI", "OBSERVER_STYLES", "OKABE_ITO", "OUTPUT_STYLES", "TRUE_STYLE", "WIDTH",
+__all__ = ["DPI", "INPUT_STYLES", "OBSERVER_STYLES", "OKABE_ITO", "OUTPUT_STYLES", "TRUE_STYLE",
+           "WIDTH",
            "figures_from_evaluation", "make_error_norm_figure", "make_rmse_figure",
            "make_trajectory_figure", "make_weight_comparison_figure", "observer_styles",
            "pick_far_trajectory", "plot_error_norm", "plot_rmse_bars", "plot_trajectory",
@@ -101,6 +102,12 @@ OUTPUT_STYLES: tuple[dict[str, Any], ...] = (
     {"color": "#AA3377", "linestyle": (0, (4, 1.5))},
     {"color": "#228833", "linestyle": (0, (1.5, 1.5))},
     {"color": "#4477AA", "linestyle": (0, (6, 1.5, 1.5, 1.5))},
+)
+
+#: The known inputs ``u₁, u₂, …`` of a forced plant in turn (drawn as held steps).
+INPUT_STYLES: tuple[dict[str, Any], ...] = (
+    {"color": "#997700", "linestyle": "-"},
+    {"color": "#882255", "linestyle": (0, (4, 1.5))},
 )
 
 #: Bar colours of the tests in the RMSE chart (dark and light, distinct in greyscale).
@@ -168,8 +175,10 @@ def _figure(nrows: int, ncols: int, *, height: float, width: float = WIDTH, **kw
 
 
 def _legend_row(fig, handles, labels, *, max_cols: int = 5):
-    """One legend for the whole figure, in a row (or rows) below the axes."""
-    ncols = min(len(labels), max_cols)
+    """One legend for the whole figure, in a row (or rows) below the axes; fewer columns when
+    the labels are long, so that a row fits the figure's width."""
+    longest = max((len(lab) for lab in labels), default=0)
+    ncols = max(1, min(len(labels), max_cols, int(70 // max(longest + 6, 1))))
     return fig.legend(handles, labels, loc="outside lower center", ncols=ncols, frameon=False,
                       fontsize=8.5, handlelength=3.2, columnspacing=1.6)
 
@@ -246,6 +255,19 @@ def _draw_trajectory(axes_col, t, x, xhats: Mapping, y, y_t, state_labels, y_lab
     ax.grid(alpha=0.3)
 
 
+def _draw_input(ax, u_t, u) -> None:
+    """The known input, held over each step, in the row below the outputs."""
+    nu = u.shape[-1]
+    for i in range(nu):
+        st = INPUT_STYLES[i % len(INPUT_STYLES)]
+        ax.step(u_t, u[:, i], where="post", lw=1.2,
+                label=f"known input $u_{i + 1}$" if nu > 1 else "known input $u$",
+                color=st.get("color"), linestyle=st.get("linestyle", "-"))
+    ax.set_ylabel("input" if nu > 1 else "input $u$")
+    ax.set_xlabel("time t (s)")
+    ax.grid(alpha=0.3)
+
+
 def _check_traj(t, x, xhats, y, index):
     t = as_numpy(t).reshape(-1)
     x = _select(x, index, 2, "x")
@@ -271,21 +293,30 @@ def _default_y_labels(ny: int) -> list[str]:
 def make_trajectory_figure(t: Any, x: Any, xhat: Any, y: Any, *, index: int = 0,
                            title: str | None = None,
                            state_labels: Sequence[str] | None = None,
-                           y_labels: Sequence[str] | None = None):
+                           y_labels: Sequence[str] | None = None, u: Any = None):
     """The figure of :func:`plot_trajectory`, not written.
 
     Returns
     -------
     matplotlib.figure.Figure
         ``nx + 1`` rows sharing the time axis: one per state (truth and estimates), the
-        measured outputs in the last; the legend in a row below.
+        measured outputs in the last (and the known input below them, with ``u``); the legend
+        in a row below.
     """
     t, x, xh, y, y_t = _check_traj(t, x, xhat, y, index)
     nx = x.shape[1]
     state_labels = list(state_labels or [f"$x_{i + 1}$" for i in range(nx)])
     y_labels = list(y_labels or _default_y_labels(y.shape[1]))
-    fig, axes = _figure(nx + 1, 1, height=_ROW_HEIGHT * (nx + 1) + 0.9, sharex=True)
+    if u is not None:
+        u = _select(u, index, 2, "u")
+        if u.shape[0] != y.shape[0]:
+            raise DataError(f"u has {u.shape[0]} samples, y has {y.shape[0]}")
+    rows = nx + 1 + (u is not None)
+    fig, axes = _figure(rows, 1, height=_ROW_HEIGHT * rows + 0.9, sharex=True)
     _draw_trajectory(axes[:, 0], t, x, xh, y, y_t, state_labels, y_labels)
+    if u is not None:
+        axes[nx, 0].set_xlabel("")
+        _draw_input(axes[nx + 1, 0], y_t, u)
     _legend_row(fig, *_unique_handles(axes))
     if title:
         fig.suptitle(title)
@@ -295,7 +326,7 @@ def make_trajectory_figure(t: Any, x: Any, xhat: Any, y: Any, *, index: int = 0,
 def plot_trajectory(path: str | os.PathLike, t: Any, x: Any, xhat: Any, y: Any, *,
                     index: int = 0, title: str | None = None,
                     state_labels: Sequence[str] | None = None,
-                    y_labels: Sequence[str] | None = None) -> Path:
+                    y_labels: Sequence[str] | None = None, u: Any = None) -> Path:
     """Figs 1–2 style: each state with its estimate(s), and the noisy measurement below.
 
     Parameters
@@ -305,6 +336,8 @@ def plot_trajectory(path: str | os.PathLike, t: Any, x: Any, xhat: Any, y: Any, 
     x : ``(K+1, nx)`` or a batch ``(B, K+1, nx)`` (then ``index`` picks the trajectory)
     xhat : the same shape, or a mapping ``label -> estimate`` to overlay several observers
     y : ``(K, ny)`` / ``(K+1, ny)`` or a batch thereof — the measured (noisy) output
+    u : like ``y`` with ``nu`` columns, optional — the known input of a forced plant (a row
+        below the outputs)
     title, state_labels, y_labels : text
 
     Returns
@@ -313,7 +346,7 @@ def plot_trajectory(path: str | os.PathLike, t: Any, x: Any, xhat: Any, y: Any, 
         The file written.
     """
     fig = make_trajectory_figure(t, x, xhat, y, index=index, title=title,
-                                 state_labels=state_labels, y_labels=y_labels)
+                                 state_labels=state_labels, y_labels=y_labels, u=u)
     return save_figure(fig, path)
 
 
@@ -641,7 +674,7 @@ def figures_from_evaluation(result: Any, out_dir: str | os.PathLike, *,
             f"w ~ N(0, {spec.sigma_w:g}² I)" if spec.sigma_w else "w = 0")
         written.append(plot_trajectory(
             out_dir / f"{prefix}trajectory_{name}.png", plant.t, plant.x,
-            {s: run.estimates[s] for s in sel}, plant.y, index=i,
+            {s: run.estimates[s] for s in sel}, plant.y, index=i, u=plant.u,
             title=f"{system_name} — Test {name} ({noise}), trajectory {i}"))
         err = list(error_observers or names)
         written.append(plot_error_norm(

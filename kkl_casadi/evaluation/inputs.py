@@ -22,7 +22,7 @@ from ..seeding import generator as _seeded
 
 Tensor = torch.Tensor
 
-__all__ = ["Multisine", "check_input"]
+__all__ = ["Constant", "Multisine", "check_input", "parse_input", "signal_from_dict"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +83,73 @@ class Multisine:
     def to_dict(self) -> dict:
         return {"kind": "multisine", "freqs": list(self.freqs), "amps": list(self.amps),
                 "fill": float(self.fill)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Constant:
+    """``u(t) ≡ value`` (one number per input channel): a set point, or the unforced reference
+    of a forced plant (``Constant((0.0,))`` for forced Van der Pol)."""
+
+    value: tuple[float, ...]
+
+    def __post_init__(self):
+        v = tuple(float(a) for a in np.atleast_1d(np.asarray(self.value, float)))
+        if not v or not all(math.isfinite(a) for a in v):
+            raise ConfigError(f"Constant input must be finite numbers, got {self.value!r}")
+        object.__setattr__(self, "value", v)
+
+    def sample(self, system: Any, n_traj: int, n_steps: int, dt: float, *, seed: int = 0,
+               dtype: torch.dtype = torch.float64, device=None) -> Tensor:
+        """``u_k = value`` as a tensor ``(n_traj, n_steps, nu)``."""
+        lo, _ = _input_box(system)
+        if len(self.value) != lo.size:
+            raise ConfigError(f"Constant input has {len(self.value)} value(s), the system "
+                              f"{lo.size} input(s)")
+        u = torch.as_tensor(self.value, dtype=torch.float64)
+        return u.expand(int(n_traj), int(n_steps), lo.size).to(dtype=dtype, device=device)
+
+    def to_dict(self) -> dict:
+        return {"kind": "constant", "value": list(self.value)}
+
+
+def parse_input(spec: str):
+    """A test signal from its command-line form.
+
+    ``multisine`` (the default signal), ``multisine:F1,F2,...`` (frequencies in Hz, optional
+    ``@FILL``), or ``constant:V1,V2,...`` (one value per input).
+
+    Raises
+    ------
+    ConfigError
+        An unknown kind or numbers that do not parse.
+    """
+    kind, _, rest = str(spec).strip().partition(":")
+    try:
+        if kind == "multisine":
+            if not rest:
+                return Multisine()
+            freqs, _, fill = rest.partition("@")
+            return Multisine(freqs=tuple(float(f) for f in freqs.split(",")),
+                             fill=float(fill) if fill else 0.9)
+        if kind == "constant" and rest:
+            return Constant(tuple(float(v) for v in rest.split(",")))
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"cannot read the input signal {spec!r}: {exc}") from None
+    raise ConfigError(f"unknown input signal {spec!r}; give multisine, multisine:F1,F2,...[@FILL]"
+                      " or constant:V1,...")
+
+
+def signal_from_dict(desc: dict):
+    """The signal that :meth:`Multisine.to_dict` / :meth:`Constant.to_dict` describe."""
+    kind = desc.get("kind")
+    if kind == "multisine":
+        return Multisine(freqs=tuple(desc["freqs"]), amps=tuple(desc["amps"]),
+                         fill=desc["fill"])
+    if kind == "constant":
+        return Constant(tuple(desc["value"]))
+    raise ConfigError(f"unknown input signal record {desc!r}")
 
 
 def _input_box(system: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -302,8 +302,9 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     n_boot, ci_level : bootstrap of the RMSE interval
     u : input signal of a system with inputs: a :class:`~kkl_casadi.evaluation.inputs.
         Multisine` (or anything with its ``sample``), or a tensor ``(n_traj, K, nu)``;
-        default ``Multisine()`` sampled with the seed.  The plant and every observer are
-        driven by the same one; refused for an autonomous system.
+        default the system's ``test_input`` or ``Multisine()``, sampled with the seed.  The
+        plant and every observer are driven by the same one; refused for an autonomous
+        system.
     dtype, device : where the simulation runs
     x0, xhat0 : optional explicit initial states ``(B, nx)`` (override the draw)
     progress : show a tqdm bar over (test, observer)
@@ -399,7 +400,7 @@ def _input_signal(system, u, n_traj, n_steps, dt, seed, like):
             raise ConfigError(f"{getattr(system, 'name', 'the system')} has no inputs; drop u")
         return None, None
     if u is None:
-        u = Multisine()
+        u = getattr(system, "test_input", None) or Multisine()
     if isinstance(u, Tensor):
         desc = {"kind": "tensor", "shape": list(u.shape)}
     elif callable(getattr(u, "sample", None)):
@@ -426,7 +427,7 @@ def _certificate(observer: Any, certificate: Any):
 
 def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt: float, *,
                          certificate: Any = None, t_skip: float = 0.0,
-                         floor: float = 1e-10) -> dict:
+                         floor: float = 1e-10, u: Tensor | None = None) -> dict:
     """Contraction of the latent dynamics observed along trajectories, vs the certified rate.
 
     Two latent trajectories ``z_a, z_b`` driven by the same ``y``
@@ -443,6 +444,8 @@ def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt:
         ``(P, rate)`` unless ``certificate`` is passed
     y : Tensor ``(B, K, ny)``; z0a, z0b : Tensor ``(B, nz)``
     dt : float; t_skip : ignore ``t < t_skip`` for the fitted rate; floor : relative floor
+    u : Tensor ``(B, K, nu)``, optional
+        The known input driving both trajectories (an observer of a system with inputs).
 
     Returns
     -------
@@ -462,9 +465,10 @@ def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt:
     if not torch.isfinite(y).all():
         raise DataError("y contains NaN or inf")
     P, rate = _certificate(observer, certificate)
+    kw = {} if u is None else {"u": u}
     with torch.no_grad():
-        za = observer.simulate_latent(y, z0a, dt)
-        zb = observer.simulate_latent(y, z0b, dt)
+        za = observer.simulate_latent(y, z0a, dt, **kw)
+        zb = observer.simulate_latent(y, z0b, dt, **kw)
     dz = as_numpy(za - zb)
     if P is None:
         d = np.sqrt(np.sum(dz ** 2, axis=-1))

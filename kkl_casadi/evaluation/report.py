@@ -107,6 +107,23 @@ def _opt(block: Mapping, key: str, nd: int = 4) -> str:
     return _num(block[key], nd) if key in block else "—"
 
 
+def _input_line(desc: dict) -> str:
+    """The protocol's known input, in words."""
+    if desc.get("kind") == "multisine":
+        freqs = ", ".join(_num(f) for f in desc.get("freqs", []))
+        return ("**Known input**: plant and every observer are driven by the same multisine "
+                f"u(t) = c + r Σ a_k sin(2π f_k t + φ_k) / Σ a_k with f = {freqs} Hz, r = "
+                f"{_num(desc.get('fill'))} × the half-width of input_domain, phases per "
+                f"trajectory and channel from the input stream of seed {desc.get('seed')}; "
+                "u_k is held over each step like y_k.")
+    if desc.get("kind") == "constant":
+        vals = ", ".join(_num(v) for v in desc.get("value", []))
+        return (f"**Known input**: plant and every observer are driven by the same constant "
+                f"input u = ({vals}).")
+    return (f"**Known input**: plant and every observer are driven by the same given signal "
+            f"({desc.get('kind')}, shape {desc.get('shape')}), held over each step.")
+
+
 def _noise(spec: Mapping) -> str:
     sv, sw = float(spec.get("sigma_v", 0.0)), float(spec.get("sigma_w", 0.0))
     parts = []
@@ -144,6 +161,8 @@ def _protocol(ev: Mapping) -> list[str]:
              f"{p.get('seed')}) and starts from the same initial guess x̂0 on each. "
              f"Initial states: {p.get('x0', 'not recorded')}. "
              f"Integration: {p.get('integrator', 'not recorded')}.", ""]
+    if p.get("input"):
+        lines += [_input_line(p["input"]), ""]
     for name in sorted(tests, key=lambda t: ({"M": 0, "W": 1}.get(t, 2), t)):
         lines.append(f"- **Test {name}**: {_noise(tests[name])}.")
     if left:

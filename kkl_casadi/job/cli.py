@@ -9,9 +9,10 @@
     kkl-casadi train-observer SYSTEM --info DIR [--variant opt|opt_latent|contract|heuristic]
                           [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR]
 
-SYSTEM is a catalogue name (vdp, duffing, lorenz, rossler) or ``package.module:function``
-returning a :class:`kkl_casadi.SymbolicSystem`.  R and Q are a number (times the identity) or a
-JSON matrix such as ``"[[1, 0], [0, 2]]"``.
+SYSTEM is a catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, rossler, forced_vdp,
+...: the table in README.md) or ``package.module:function`` returning a
+:class:`kkl_casadi.SymbolicSystem`.  R and Q are a number (times the identity) or a JSON
+matrix such as ``"[[1, 0], [0, 2]]"``.
 
 Exit status: 0 on success; 2 for an error the user can fix (bad option, bad system, unusable
 checkpoint, an exception raised by the user's own system module or function), reported as one
@@ -29,15 +30,16 @@ import sys
 import sysconfig
 import traceback
 
-from ..errors import KKLError, UserCodeError
+from ..errors import ConfigError, KKLError, UserCodeError
 
 PRESETS = ("smoke", "quick", "paper")
 #: exit status for errors the user can fix, and on Ctrl-C (128 + SIGINT)
 EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
 
 _EPILOG = """\
-SYSTEM is a catalogue name (vdp, duffing, lorenz, rossler) or package.module:function
-returning a kkl_casadi.SymbolicSystem (the current directory is searched last).
+SYSTEM is a catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, rossler, forced_vdp,
+...: the table in README.md) or package.module:function returning a
+kkl_casadi.SymbolicSystem (the current directory is searched last).
 R and Q are a number (times the identity) or a JSON matrix such as "[[1, 0], [0, 2]]".
 
 Exit status: 0 success; 2 an error you can fix (one line on stderr says what to change);
@@ -66,7 +68,8 @@ def _matrix(text: str):
 def _common(p: argparse.ArgumentParser, system: bool = True) -> None:
     if system:
         p.add_argument("system", metavar="SYSTEM",
-                       help="catalogue name (vdp, duffing, lorenz, rossler) or "
+                       help="catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, "
+                            "rossler, forced_vdp, ...: the table in README.md) or "
                             "package.module:function returning a SymbolicSystem")
         p.add_argument("--preset", choices=PRESETS, default="quick",
                        help="training budget: smoke = untrained plumbing check (a minute "
@@ -102,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoints (default: runs/SYSTEM_PRESET)")
     p.add_argument("--no-compare-R", action="store_true",
                    help="skip the second kkl_opt trained with the other R (weight comparison)")
+    p.add_argument("--input", default=None, metavar="SIGNAL",
+                   help="systems with known inputs: the test signal driving plant and "
+                        "observers, multisine[:F1,F2,...[@FILL]] or constant:V1,... "
+                        "(default: the system's own, else the protocol's multisine)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="S",
                    help="a sweep: one run per training seed in OUT/seed_<S>, then summary.json, "
                         "report.md and sweep_ratios.png in OUT (default: one run, --seed; "
@@ -323,6 +330,8 @@ def _dispatch(args, progress: bool) -> int:
     resolve_device(args.device)  # every subcommand: refused before any work or file
 
     if args.cmd == "run" and args.seeds is not None:
+        if args.input is not None:
+            raise ConfigError("--input applies to one run; drop --seeds or --input")
         from .sweep import sweep
         s = sweep(args.system, args.seeds, jobs=args.jobs, backend=args.backend, out=args.out,
                   preset=args.preset, R=args.R, Q=args.Q, device=args.device,
@@ -332,7 +341,7 @@ def _dispatch(args, progress: bool) -> int:
     if args.cmd == "run":
         m = pipeline.run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=args.seed,
                          out=args.out, device=args.device, progress=progress,
-                         compare_R=not args.no_compare_R)
+                         compare_R=not args.no_compare_R, test_input=args.input)
         _summary(m)
         return 0
     if args.cmd == "evaluate":

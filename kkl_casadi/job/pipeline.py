@@ -31,9 +31,9 @@ from .. import __version__
 from ..storage import atomic_write_json, atomic_write_text
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError
+from ..evaluation.inputs import Multisine, check_input, parse_input, signal_from_dict
 from ..seeding import check_seed
 from ..systems import get_system
-from ..systems.symbolic import require_autonomous
 from ..weights import check_weights, same_weight
 
 log = logging.getLogger(__name__)
@@ -118,7 +118,7 @@ def _baselines(system, info, Q, R):
 
 def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int = 0,
         out=None, device: str = "cpu", progress: bool = True, compare_R: bool = True,
-        spec: str | None = None) -> dict:
+        spec: str | None = None, test_input: Any = None) -> dict:
     """The whole pipeline for one system; returns the metrics dict written to metrics.json.
 
     Parameters
@@ -134,6 +134,11 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     compare_R : bool
         Also train the :data:`COMPARE` observers with the other weight (R = 1 ↔ 10⁻²) for
         Figs 3–4 and the §6.3 claim.
+    test_input : signal or str, optional
+        For a system with known inputs, the signal that drives the plant and every observer
+        in the evaluation (a :class:`~kkl_casadi.evaluation.inputs.Multisine`, ``Constant``,
+        or its command-line form, :func:`~kkl_casadi.evaluation.inputs.parse_input`);
+        default the system's ``test_input`` or ``Multisine()``.  Recorded in run.json.
     """
     if preset not in EVAL:
         raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(EVAL)}")
@@ -142,13 +147,15 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     spec = spec if spec is not None else (system if isinstance(system, str) else None)
     system = get_system(system)
     Qm, Rm = check_weights(1.0 if Q is None else Q, R, system.nx, system.ny)
-    require_autonomous(system, "the learning pipeline (stages 1 and 2)")
     obs_check = system.check_observability()   # refuses y ⟂ x and unobservable systems
     for w in obs_check.warnings:
         log.warning("%s: %s", system.name, w)
+    signal = _test_input(system, test_input)
     record = {"system": spec, "system_name": system.name, "fingerprint": system.fingerprint,
               "preset": preset, "seed": seed, "Q": Qm.tolist(), "R": Rm.tolist(),
               "compare_R": compare_R}
+    if signal is not None:
+        record["input"] = signal.to_dict()
     _check_run_dir(out, record)  # a refused run changes nothing on disk
     out = _out_dir(out, system.name, preset)
     atomic_write_json(out / "run.json", record)
@@ -163,7 +170,7 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
                                        device, progress, list(COMPARE[preset]))
         extra = {"R": R2, "observers": kkl2, "info": info2}
     metrics = _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out,
-                        device, progress, obs_check.to_dict())
+                        device, progress, obs_check.to_dict(), signal)
     metrics["total_seconds"] = time.perf_counter() - t0
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
@@ -215,14 +222,34 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
         info2, kkl2 = _load_all(system, out / "compare_R", list(COMPARE[cfg["preset"]]),
                                 device)
         extra = {"R": R2, "observers": kkl2, "info": info2}
+    signal = (signal_from_dict(cfg["input"]) if cfg.get("input")
+              else _test_input(system, None))
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
-                        extra, out, device, progress)
+                        extra, out, device, progress, None, signal)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
 
 
+def _test_input(system, test_input):
+    """The evaluation's input signal: ``test_input`` (a signal or its command-line form), the
+    system's own, or ``Multisine()``; None for an autonomous system."""
+    if not getattr(system, "nu", 0):
+        if test_input is not None:
+            raise ConfigError(f"{system.name} has no inputs; drop --input")
+        return None
+    if isinstance(test_input, str):
+        test_input = parse_input(test_input)
+    if test_input is not None and not callable(getattr(test_input, "sample", None)):
+        raise ConfigError(f"test_input must be a signal with sample(...) or its "
+                          f"command-line form, got {test_input!r}")
+    signal = test_input or getattr(system, "test_input", None) or Multisine()
+    # refused now (a value outside input_domain, a wrong length), not after the training
+    check_input(system, signal.sample(system, 2, 100, 0.01, seed=0), 2, 100)
+    return signal
+
+
 def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
-              device, progress, observability=None) -> dict:
+              device, progress, observability=None, signal=None) -> dict:
     from ..evaluation.figures import (figures_from_evaluation, pick_far_trajectory,
                                       plot_weight_comparison)
     from ..evaluation.metrics import evaluate_observers, observed_contraction
@@ -237,7 +264,7 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
         refs = _baselines(system, extra["info"], Qm, extra["R"])
         for name in ("pgain", "ekf"):
             observers[compare_name(extra["R"], name)] = refs[name]
-    ev = evaluate_observers(system, observers, test=TESTS, seed=seed,
+    ev = evaluate_observers(system, observers, test=TESTS, seed=seed, u=signal,
                             device=device, progress=progress, **EVAL[preset])
     figs = figures_from_evaluation(ev, out, system_name=system.name,
                                    trajectory_observers=["kkl_opt_latent", "kkl_opt", "ekf"])
@@ -248,7 +275,7 @@ def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out:
                                         observed_contraction)
     if extra:
         figs.append(_weight_figure(system, Rm, extra, seed, out, plot_weight_comparison,
-                                   pick_far_trajectory, kkl, device))
+                                   pick_far_trajectory, kkl, device, signal))
     stage2 = dict(s2["kkl_opt"])
     stage2["variants"] = s2
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
@@ -266,18 +293,22 @@ def _contraction(obs, y, run, observed_contraction) -> dict:
     with torch.no_grad():
         za = obs.model.T(run.xhat0.to(obs.dtype))
         zb = obs.model.T(run.plant.x[:, 0].to(obs.dtype))
-    res = observed_contraction(obs, y, za, zb, run.plant.dt)
+    res = observed_contraction(obs, y, za, zb, run.plant.dt, u=run.plant.u)
     res.pop("d", None)
     return res
 
 
 def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_far, kkl,
-                   device):
+                   device, signal=None):
     """Figs 3–4: the first :data:`COMPARE` observer trained with R and with the other R, under
     Test W."""
-    from ..evaluation.plant import draw_initial_states, simulate_plant
+    from ..evaluation.plant import draw_initial_states, input_seed, n_steps_for, simulate_plant
     x0, xhat0 = draw_initial_states(system, 8, seed + 1, device=device)
-    plant = simulate_plant(system, x0, "W", seed=seed + 1)
+    u = None
+    if signal is not None:  # the evaluation's input, drawn from this figure's seed
+        u = signal.sample(system, 8, n_steps_for(0.01, 30.0), 0.01, seed=input_seed(seed + 1),
+                          dtype=x0.dtype, device=x0.device)
+    plant = simulate_plant(system, x0, "W", seed=seed + 1, u=u)
     y = plant.y
     idx = pick_far(x0, xhat0, ~plant.left_domain)
     name = next(iter(extra["observers"]))
@@ -285,7 +316,8 @@ def _weight_figure(system, Rm, extra, seed, out, plot_weight_comparison, pick_fa
     for label, obs in [(_r_label(Rm), kkl[name]), (_r_label(extra["R"]),
                                                    extra["observers"][name])]:
         with torch.no_grad():
-            xh = obs.simulate(y, xhat0, plant.dt)
+            xh = (obs.simulate(y, xhat0, plant.dt) if u is None
+                  else obs.simulate(y, xhat0, plant.dt, u=plant.u))
         panels[label] = {"t": plant.t, "x": plant.x, "xhat": {name: xh}, "y": plant.y}
     path = out / "weights_R_comparison_W.png"
     return plot_weight_comparison(path, panels, index=idx,

@@ -24,13 +24,18 @@ def _meta_for(system, Q, R, variant, preset, seed, cfg, info_hash):
     arch = {k: cfg[k] for k in _ARCH_KEYS}
     arch["nz"] = int(cfg["nz"] or default_nz(system.nx, system.ny))
     arch["latent"] = VARIANTS[variant]["latent"]
-    return {"system": system.name, "fingerprint": system.fingerprint, "nx": system.nx,
+    meta = {"system": system.name, "fingerprint": system.fingerprint, "nx": system.nx,
             "ny": system.ny, "domain": [list(map(float, system.domain[0])),
                                         list(map(float, system.domain[1]))],
             "Q": Q.tolist(), "R": R.tolist(), "variant": variant,
             "name": VARIANTS[variant]["name"], "l_opt": VARIANTS[variant]["l_opt"],
             "preset": preset, "seed": int(seed), "config": cfg, "architecture": arch,
             "info_inv_hash": info_hash}
+    if getattr(system, "nu", 0):
+        meta["nu"] = int(system.nu)
+        meta["input_domain"] = [list(map(float, system.input_domain[0])),
+                                list(map(float, system.input_domain[1]))]
+    return meta
 
 
 def _model_from_meta(meta: dict, generator=None) -> KKLModel:
@@ -38,7 +43,8 @@ def _model_from_meta(meta: dict, generator=None) -> KKLModel:
     cfg = dict(meta["config"], nz=arch["nz"])
     cfg["poles"] = _poles_arg(cfg["poles"])
     gen = generator or seeded(0)  # the weights are overwritten by the checkpoint's
-    return build_model(meta["nx"], meta["ny"], meta["domain"], cfg, arch["latent"], gen)
+    return build_model(meta["nx"], meta["ny"], meta["domain"], cfg, arch["latent"], gen,
+                       input_domain=meta.get("input_domain"))
 
 
 def load_observer(path, system=None, *, variant: str | None = None,

@@ -24,6 +24,7 @@ All functions are batched over a leading sample dimension and vectorised with ``
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 
@@ -33,6 +34,59 @@ from torch.func import jacrev, jvp, vmap
 from ..errors import ConfigError
 
 Tensor = torch.Tensor
+
+
+class Bound(NamedTuple):
+    """The stage-2 callables of one batch, functions of the state ``x`` alone (see
+    :func:`bind_input`)."""
+
+    x: Tensor
+    f: Callable
+    h: Callable
+    A: Callable
+    C: Callable
+    info_inv: Callable
+    phi: Callable
+    phi_jac: Callable | None
+    phi_jac_y: Callable | None
+
+
+def bind_input(xi: Tensor, nx: int, tsys, info_inv: Callable, phi: Callable,
+               phi_jac: Callable | None = None, phi_jac_y: Callable | None = None, *,
+               latent_input: Callable | None = None) -> Bound:
+    """Split a batch of samples into states and known inputs and bind the input.
+
+    For an autonomous system ``xi`` is ``x (B, nx)`` and the callables are returned as they
+    are.  With known inputs ``xi = (x, u) (B, nx + nu)``, a sample of ``domain ×
+    input_domain``: the input of every sample is held (the loss is taken pointwise in
+    ``(x, u)``, eq:loss_L with ``f(x, u)``, ``h(x, u)``, ``A(x, u)``, ``C(x, u)``,
+    ``P̂⁻¹(x, u)`` and ``φ̂(z, y, u)``), and ``∂φ̂/∂y`` keeps the ``ny`` measurement columns
+    of φ̂'s input Jacobian.  The bound callables act on the same batch (``B`` rows) only.
+
+    ``tsys`` is the exported system (:meth:`SymbolicSystem.to_torch`, modules of ``(x, u)``
+    with inputs); ``latent_input(y, u)`` makes φ̂'s input (:meth:`KKLModel.latent_input`).
+    With inputs ``phi_jac``, ``phi_jac_y`` and ``latent_input`` are required (the bound
+    callables act on the whole batch, so the generic per-sample ``vmap(jacrev)`` fallbacks
+    of :func:`psi_latent` and :func:`kkl_residuals` cannot be used).
+    """
+    if xi.shape[-1] == nx:
+        return Bound(xi, tsys.f, tsys.h, tsys.A, tsys.C, info_inv, phi, phi_jac, phi_jac_y)
+    if phi_jac is None or phi_jac_y is None or latent_input is None:
+        # the bound callables hold the whole batch's u: they cannot be vmapped per sample,
+        # and φ̂'s input must be scaled as the model scales it
+        raise ConfigError("with known inputs bind_input needs the closed-form phi_jac and "
+                          "phi_jac_y and the model's latent_input")
+    x, u = xi[..., :nx], xi[..., nx:]
+    ny = int(tsys.ny)
+    v = latent_input
+
+    def bind2(fn):
+        return None if fn is None else (lambda z, y: fn(z, v(y, u)))
+
+    jy = None if phi_jac_y is None else (lambda z, y: phi_jac_y(z, v(y, u))[..., :ny])
+    return Bound(x, lambda s: tsys.f(s, u), lambda s: tsys.h(s, u), lambda s: tsys.A(s, u),
+                 lambda s: tsys.C(s, u), lambda s: info_inv(torch.cat([s, u], -1)),
+                 bind2(phi), bind2(phi_jac), jy)
 
 
 def _mv(M: Tensor, v: Tensor) -> Tensor:

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError, DataError
+from ..evaluation.inputs import check_input
 from ..integrate import rollout
 from ..seeding import no_global_rng
 from ..observer import Observer
@@ -23,21 +24,44 @@ Tensor = torch.Tensor
 
 
 class KKLModel(nn.Module):
-    """Container of the three learned pieces: ``T`` (T̂), ``tau`` (τ̂), ``phi`` (φ̂)."""
+    """Container of the three learned pieces: ``T`` (T̂), ``tau`` (τ̂), ``phi`` (φ̂).
 
-    def __init__(self, T: nn.Module, tau: nn.Module, phi: nn.Module):
+    With known inputs (``input_domain`` given) φ̂ is driven by ``v = (y, ū)``, the input
+    scaled to ``ū = (u − c)/r ∈ [−1, 1]`` by the centre and half-widths of ``input_domain``
+    (saved buffers): ``ż = φ̂(z, y, u)`` (:meth:`latent_input`).
+    """
+
+    def __init__(self, T: nn.Module, tau: nn.Module, phi: nn.Module, input_domain=None):
         super().__init__()
         self.T, self.tau, self.phi = T, tau, phi
+        self.nu = 0
+        if input_domain is not None:
+            dt = _module_dtype(T)
+            lo = torch.as_tensor(np.asarray(input_domain[0], float), dtype=dt).reshape(-1)
+            hi = torch.as_tensor(np.asarray(input_domain[1], float), dtype=dt).reshape(-1)
+            self.nu = int(lo.numel())
+            self.register_buffer("u_centre", 0.5 * (lo + hi))
+            self.register_buffer("u_scale", 0.5 * (hi - lo))
+
+    def latent_input(self, y: Tensor, u: Tensor | None) -> Tensor:
+        """The input ``v`` of φ̂: ``y``, or ``(y, (u − c)/r)`` with known inputs."""
+        if not self.nu:
+            return y
+        return torch.cat([y, (u.to(y) - self.u_centre.to(y)) / self.u_scale.to(y)], -1)
 
 
 def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
-                generator: torch.Generator, x_ref: Tensor | None = None) -> KKLModel:
+                generator: torch.Generator, x_ref: Tensor | None = None,
+                input_domain=None) -> KKLModel:
     """Build T̂, τ̂ (scaled MLPs) and φ̂ (NodeREN or fixed linear) from a configuration.
 
     T̂'s input is scaled by the domain; τ̂'s output is rescaled to the domain and its input
     standardised with the statistics of ``T̂(x_ref)`` at initialisation (``x_ref``: training
-    points; the scalings are saved buffers, so a reloaded model is identical).
+    points; the scalings are saved buffers, so a reloaded model is identical).  With an
+    ``input_domain`` (known inputs) φ̂ takes ``(y, u)``: a NodeREN with ``ny + nu`` inputs, or
+    the fixed linear ``Dz + Fy`` with zero columns for u.
     """
+    nu = 0 if input_domain is None else int(np.asarray(input_domain[0]).size)
     dt = _dtype(cfg["dtype"])
     nz = int(cfg["nz"] or default_nz(nx, ny))
     if nz < nx:
@@ -58,15 +82,15 @@ def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
         tau = ScaledMLP(nz, nx, cfg["hidden"], cfg["layers"], in_center=zc, in_scale=zs,
                         out_center=c, out_scale=r, generator=generator, dtype=dt, skip=skip)
         if latent == "noderen":
-            phi = NodeREN(nz, ny, cfg["nq"], rate=cfg["rate"], eps=cfg["eps"],
+            phi = NodeREN(nz, ny + nu, cfg["nq"], rate=cfg["rate"], eps=cfg["eps"],
                           affine_injection=cfg["affine_injection"],
                           init_scale=cfg["init_scale"], generator=generator, dtype=dt)
         elif latent == "linear":
             phi = LinearLatent(nz, ny, poles=cfg["poles"], pole_scale=cfg["pole_scale"],
-                               dtype=dt)
+                               dtype=dt, nu=nu)
         else:
             raise ConfigError(f"unknown latent dynamics {latent!r}")
-    return KKLModel(T, tau, phi)
+    return KKLModel(T, tau, phi, input_domain=input_domain)
 
 
 def _module_dtype(m: nn.Module) -> torch.dtype | None:
@@ -110,7 +134,8 @@ class KKLObserver(Observer):
         self.meta = dict(meta or {})
         self.nx = model.tau.n_out
         self.nz = model.T.n_out
-        self.ny = model.phi.ny
+        self.nu = model.nu
+        self.ny = model.phi.ny - model.nu
 
     @property
     def dtype(self) -> torch.dtype:
@@ -121,32 +146,49 @@ class KKLObserver(Observer):
         apply = self.model.phi.apply
         return lambda z, y: apply(mats, z, y)
 
-    def _check(self, y: Tensor, s0: Tensor, n: int, what: str):
+    def _check(self, y: Tensor, s0: Tensor, n: int, what: str, u: Tensor | None = None):
         if not isinstance(y, Tensor) or y.ndim != 3 or y.shape[-1] != self.ny:
             raise DataError(f"y must be a tensor (B, K, {self.ny}), got "
                             f"{getattr(y, 'shape', type(y))}")
+        if self.system is not None:  # also: every u_k inside the training box U
+            check_input(self.system, u, y.shape[0], y.shape[1])
+        elif not self.nu and u is not None:
+            raise DataError(f"{self.name} was trained without inputs; drop u")
+        elif self.nu:
+            if u is None:
+                raise DataError(f"{self.name} has known inputs: pass u (B, K, {self.nu})")
+            if not isinstance(u, Tensor) or u.shape != (*y.shape[:2], self.nu):
+                raise DataError(f"u must be a tensor {(*y.shape[:2], self.nu)}, got "
+                                f"{getattr(u, 'shape', type(u))}")
+            if not torch.isfinite(u).all():
+                raise DataError("u must be finite")
         if not isinstance(s0, Tensor) or s0.ndim != 2 or s0.shape != (y.shape[0], n):
             raise DataError(f"{what} must be a tensor ({y.shape[0]}, {n}), got "
                             f"{getattr(s0, 'shape', type(s0))}")
         if not (torch.isfinite(y).all() and torch.isfinite(s0).all()):
             raise DataError(f"y and {what} must be finite")
 
-    def simulate_latent(self, y: Tensor, z0: Tensor, dt: float, *, grad: bool = False) -> Tensor:
-        """Latent trajectory ``(B, K+1, nz)`` from ``z0 (B, nz)``; RK4, y_k held on [t_k, t_k+1]."""
-        self._check(y, z0, self.nz, "z0")
+    def simulate_latent(self, y: Tensor, z0: Tensor, dt: float, *, grad: bool = False,
+                        u: Tensor | None = None) -> Tensor:
+        """Latent trajectory ``(B, K+1, nz)`` from ``z0 (B, nz)``; RK4, y_k (and the known
+        input u_k) held on [t_k, t_k+1]."""
+        self._check(y, z0, self.nz, "z0", u)
         dt = float(dt)
         if not dt > 0:
             raise DataError(f"dt must be > 0, got {dt}")
         d = self.dtype
         with torch.set_grad_enabled(grad):
-            return rollout(self._fun(), z0.to(d), y.to(d), dt)
+            v = self.model.latent_input(y.to(d), None if u is None else u.to(d))
+            return rollout(self._fun(), z0.to(d), v, dt)
 
-    def simulate(self, y: Tensor, xhat0: Tensor, dt: float, *, grad: bool = False) -> Tensor:
-        """Estimates ``(B, K+1, nx)`` from measurements ``y (B, K, ny)`` and ``x̂₀ (B, nx)``."""
-        self._check(y, xhat0, self.nx, "xhat0")
+    def simulate(self, y: Tensor, xhat0: Tensor, dt: float, *, grad: bool = False,
+                 u: Tensor | None = None) -> Tensor:
+        """Estimates ``(B, K+1, nx)`` from measurements ``y (B, K, ny)`` and ``x̂₀ (B, nx)``
+        (and the known input ``u (B, K, nu)`` of a system with inputs)."""
+        self._check(y, xhat0, self.nx, "xhat0", u)
         with torch.set_grad_enabled(grad):
             z0 = self.model.T(xhat0.to(self.dtype))
-            z = self.simulate_latent(y, z0, dt, grad=grad)
+            z = self.simulate_latent(y, z0, dt, grad=grad, u=u)
             return self.model.tau(z).to(y.dtype)
 
     def _sys(self):
@@ -160,19 +202,28 @@ class KKLObserver(Observer):
         apply, apply_jac = self.model.phi.apply, self.model.phi.apply_jac
         return (lambda z, y: apply(mats, z, y)), (lambda z, y: apply_jac(mats, z, y))
 
-    def psi_latent(self, xhat: Tensor) -> Tensor:
-        """ψ̂(x̂) of Prop. 2, ``(B, nx, nz)``."""
-        s = self._sys()
-        xhat = xhat.to(self.dtype)
+    def _bound(self, xhat: Tensor, u: Tensor | None):
+        from .losses import bind_input
+        if self.nu and u is None:
+            raise DataError(f"{self.name} has known inputs: pass u (B, {self.nu})")
+        xi = xhat.to(self.dtype)
+        if self.nu:
+            xi = torch.cat([xi, u.to(xi)], -1)
         phi, phi_jac = self._phi_fns()
-        return psi_latent(self.model.T, self.model.tau, phi, s.A, s.h, xhat, phi_jac=phi_jac)
+        mats, jac_y = self.model.phi.matrices(), self.model.phi.apply_jac_y
+        return bind_input(xi, self.nx, self._sys(), lambda x: x, phi, phi_jac,
+                          lambda z, y: jac_y(mats, z, y), latent_input=self.model.latent_input)
 
-    def psi_kkl(self, xhat: Tensor) -> Tensor:
+    def psi_latent(self, xhat: Tensor, u: Tensor | None = None) -> Tensor:
+        """ψ̂(x̂) of Prop. 2, ``(B, nx, nz)`` (at the known input ``u (B, nu)``, if any)."""
+        b = self._bound(xhat, u)
+        return psi_latent(self.model.T, self.model.tau, b.phi, b.A, b.h, b.x,
+                          phi_jac=b.phi_jac)
+
+    def psi_kkl(self, xhat: Tensor, u: Tensor | None = None) -> Tensor:
         """Ψ̂_KKL(x̂) = −ψ̂(x̂) ∂T̂/∂x(x̂) (eq:kkl_local_dynamics_Psi), ``(B, nx, nx)``."""
-        s = self._sys()
-        xhat = xhat.to(self.dtype)
-        phi, phi_jac = self._phi_fns()
-        return psi_kkl(self.model.T, self.model.tau, phi, s.A, s.h, xhat, phi_jac=phi_jac)
+        b = self._bound(xhat, u)
+        return psi_kkl(self.model.T, self.model.tau, b.phi, b.A, b.h, b.x, phi_jac=b.phi_jac)
 
     def certificate(self) -> tuple[Tensor, float]:
         """``(P, rate)`` of the latent dynamics (NodeREN or fixed linear)."""

@@ -400,6 +400,9 @@ class LinearLatent(nn.Module):
     Parameters
     ----------
     nz, ny : int
+    nu : int, optional
+        Known inputs appended to y with zero columns of F (the autonomous design applied as
+        is, blind to u); the module's input size ``self.ny`` is then ``ny + nu``.
     poles : "bessel", "butterworth" or a sequence of nz poles (closed under conjugation)
     pole_scale : float
         Multiplies the prototype poles (ignored for explicit poles).
@@ -410,20 +413,24 @@ class LinearLatent(nn.Module):
     """
 
     def __init__(self, nz: int, ny: int, *, poles="bessel", pole_scale: float = 1.0,
-                 dtype: torch.dtype | None = None):
+                 dtype: torch.dtype | None = None, nu: int = 0):
         super().__init__()
         dtype = torch.get_default_dtype() if dtype is None else dtype
         self.nz = _check_dim("nz", nz)
-        self.ny = _check_dim("ny", ny)
+        ny = _check_dim("ny", ny)
+        nu = _check_dim("nu", nu, minimum=0)
         if isinstance(poles, str):
             p = hurwitz_poles(poles, self.nz, pole_scale)
             self.poles_spec = {"family": poles, "scale": float(pole_scale)}
         else:
             p = np.asarray(poles, dtype=complex).ravel()
             self.poles_spec = {"re": p.real.tolist(), "im": p.imag.tolist()}
-        D, F = block_diagonal_from_poles(p, self.ny)
+        D, F = block_diagonal_from_poles(p, ny)
         if D.shape[0] != self.nz:
             raise ConfigError(f"{D.shape[0]} poles given for nz = {self.nz}")
+        # known inputs enter with zero columns: the textbook design ż = Dz + Fy ignores u
+        F = np.hstack([F, np.zeros((self.nz, nu))])
+        self.ny = ny + nu
         self.register_buffer("D", torch.as_tensor(D, dtype=dtype))
         self.register_buffer("F", torch.as_tensor(F, dtype=dtype))
         self._rate = float(-p.real.max())

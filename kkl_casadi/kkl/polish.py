@@ -28,15 +28,15 @@ from torch.func import functional_call
 
 from ..least_squares import ResidualBlock, lm_step
 from ..seeding import generator
-from .losses import gain_scale, kkl_residuals, sample_ball
+from .losses import bind_input, gain_scale, kkl_residuals, sample_ball
 from .model import _Cast
 
 Tensor = torch.Tensor
 
 
 class _PointRows(nn.Module):
-    """``(x (nx,), e (nz,)) -> rows`` of one training point (functional in the model's
-    parameters: :func:`torch.func.functional_call`)."""
+    """``(x (nx,) or (x, u) (nx + nu,), e (nz,)) -> rows`` of one training point (functional
+    in the model's parameters: :func:`torch.func.functional_call`)."""
 
     def __init__(self, model: nn.Module, tsys, info: nn.Module, R_inv: Tensor, l_opt, cfg):
         super().__init__()
@@ -49,12 +49,16 @@ class _PointRows(nn.Module):
                                     * gain_scale(ny, cfg["radius"]))}
 
     def forward(self, x: Tensor, e: Tensor) -> Tensor:
-        m, s = self.model, self.tsys
+        m = self.model
         mats = m.phi.matrices()
-        r = kkl_residuals(m.T, m.tau, lambda z, y: m.phi.apply(mats, z, y), s.f, s.h, s.A, s.C,
-                          self.info, self.R_inv, x[None], e[None], l_opt=self.l_opt,
-                          phi_jac=lambda z, y: m.phi.apply_jac(mats, z, y),
-                          phi_jac_y=lambda z, y: m.phi.apply_jac_y(mats, z, y))
+        b = bind_input(x[None], m.tau.n_out, self.tsys, self.info,
+                       lambda z, y: m.phi.apply(mats, z, y),
+                       lambda z, y: m.phi.apply_jac(mats, z, y),
+                       lambda z, y: m.phi.apply_jac_y(mats, z, y),
+                       latent_input=m.latent_input)
+        r = kkl_residuals(m.T, m.tau, b.phi, b.f, b.h, b.A, b.C, b.info_inv, self.R_inv, b.x,
+                          e[None], l_opt=self.l_opt, phi_jac=b.phi_jac,
+                          phi_jac_y=b.phi_jac_y)
         rows = [self.w["pde"] * r["pde"], self.w["inv"] * r["inv"]]
         if self.l_opt == "paper":
             rows.append(self.w["opt"] * r["paper"])

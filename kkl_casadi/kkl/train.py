@@ -26,11 +26,11 @@ from torch import nn
 from .. import storage as _io
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
-from ..systems.symbolic import require_autonomous
+from ..systems.frozen import joint_domain
 from ..seeding import check_seed, generator
 from ..weights import check_weights, same_weight, weight_matrix
 from .checkpoint import CKPT_KIND, _meta_for
-from .losses import kkl_losses, sample_ball
+from .losses import bind_input, kkl_losses, sample_ball
 from .model import KKLModel, KKLObserver, _Cast, build_model
 from .presets import PRESETS, VARIANTS, _dtype, _poles_arg
 
@@ -88,18 +88,20 @@ class _Ctx:
         self.w_gain, self.radius = float(w_gain), float(radius)
 
     def losses(self, x: Tensor, e: Tensor, *, l_opt, diagnostics: bool = False):
+        """eq:loss_L on the samples ``x`` (states, or joint points ``(x, u)`` with inputs)."""
         m = self.model
         mats = m.phi.matrices()
         apply, apply_jac, apply_jac_y = m.phi.apply, m.phi.apply_jac, m.phi.apply_jac_y
-        s = self.tsys
         # φ̂ is differentiated once in the parameters here (∂φ̂/∂z in closed form), so the
         # neuron loop runs without autograd (implicit-function gradient, see ren_apply)
-        return kkl_losses(m.T, m.tau, lambda z, y: apply(mats, z, y, implicit_grad=True),
-                          s.f, s.h, s.A, s.C, self.info, self.R_inv, x, e, l_opt=l_opt,
-                          with_diagnostics=diagnostics, w_gain=self.w_gain,
-                          y_radius=self.radius,
-                          phi_jac=lambda z, y: apply_jac(mats, z, y, implicit_grad=True),
-                          phi_jac_y=lambda z, y: apply_jac_y(mats, z, y, implicit_grad=True))
+        b = bind_input(x, m.tau.n_out, self.tsys, self.info,
+                       lambda z, y: apply(mats, z, y, implicit_grad=True),
+                       lambda z, y: apply_jac(mats, z, y, implicit_grad=True),
+                       lambda z, y: apply_jac_y(mats, z, y, implicit_grad=True),
+                       latent_input=m.latent_input)
+        return kkl_losses(m.T, m.tau, b.phi, b.f, b.h, b.A, b.C, b.info_inv, self.R_inv, b.x,
+                          e, l_opt=l_opt, with_diagnostics=diagnostics, w_gain=self.w_gain,
+                          y_radius=self.radius, phi_jac=b.phi_jac, phi_jac_y=b.phi_jac_y)
 
 
 def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
@@ -192,14 +194,19 @@ class _Run:
         dt = _dtype(cfg["dtype"])
         self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, _state_hash(info))
         # data (float64 draw, then cast: same points whatever the dtype)
+        # samples of the domain, or with known inputs of domain × input_domain: joint points
         gdata = generator(seed)
-        self.x_train = _uniform(cfg["n_train"], system.domain, gdata, dt).to(dev)
-        self.x_val = _uniform(cfg["n_val"], system.domain, gdata, dt).to(dev)
+        box = joint_domain(system)
+        self.x_train = _uniform(cfg["n_train"], box, gdata, dt).to(dev)
+        self.x_val = _uniform(cfg["n_val"], box, gdata, dt).to(dev)
         if not torch.isfinite(self.x_train).all():
             raise DataError("non-finite training points; check the domain")
         cfg_b = dict(cfg, poles=_poles_arg(cfg["poles"]))
         self.model = build_model(system.nx, system.ny, system.domain, cfg_b, spec["latent"],
-                                 generator(seed, offset=1), x_ref=self.x_train.cpu()).to(dev)
+                                 generator(seed, offset=1),
+                                 x_ref=self.x_train[:, :system.nx].cpu(),
+                                 input_domain=getattr(system, "input_domain", None)
+                                 if getattr(system, "nu", 0) else None).to(dev)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = torch.optim.Adam(self.params, lr=cfg["lr"])
         self.start, self.elapsed, self.history = 0, 0.0, []
@@ -310,11 +317,17 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     ``iters`` Adam steps on mini-batches, then ``lm_steps`` Levenberg–Marquardt steps on the
     residuals of the same loss (:mod:`.polish`; the preset's ``lm_steps``, 0 to skip).
 
+    For a system with known inputs the samples are joint points ``(x, u)`` of ``domain ×
+    input_domain`` and the observer is ``ż = φ̂(z, y, u)``, ``x̂ = τ̂(z)`` with a static
+    ``T̂(x)``: eq:loss_L pointwise in ``(x, u)`` (ℓ_pde ``= |∂T̂/∂x f(x, u) − φ̂(T̂(x), h(x, u),
+    u)|²``, Ψ̂_opt(x, u) with ``P̂⁻¹(x, u)``); the NodeREN's certificate holds for every input.
+
     Parameters
     ----------
     system : SymbolicSystem
     info_inv : nn.Module
-        ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``, frozen (its parameters are not trained).
+        ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``, frozen (its parameters are not trained); with
+        inputs ``(x, u) (..., nx + nu) -> P̂⁻¹(x, u)`` (stage 1 with the input frozen).
         A network from :func:`~kkl_casadi.riccati.load_info_inv` must have been trained for
         this system, Q and R (refused otherwise).
     Q, R : scalar, diagonal or matrix
@@ -348,9 +361,15 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     """
     if variant not in VARIANTS:
         raise ConfigError(f"unknown variant {variant!r}; choose from {sorted(VARIANTS)}")
-    require_autonomous(system, "stage 2 (a NodeREN driven by (y, u) is not built yet)")
     if not isinstance(info_inv, nn.Module):
-        raise ConfigError("info_inv must be an nn.Module x (..., nx) -> P̂⁻¹ (..., nx, nx)")
+        raise ConfigError("info_inv must be an nn.Module x (..., nx) -> P̂⁻¹ (..., nx, nx) "
+                          "(with known inputs (x, u) (..., nx + nu) -> P̂⁻¹(x, u))")
+    n_in = getattr(info_inv, "n_in", None)
+    want = int(system.nx) + int(getattr(system, "nu", 0) or 0)
+    if n_in is not None and n_in != want:
+        raise ConfigError(f"info_inv takes inputs of size {n_in}, {system.name} needs {want} "
+                          "(the state, and the known input when the system has one): train "
+                          "stage 1 for this system")
     cfg = _resolve_cfg(preset, config)
     seed = check_seed(seed)
     Qm, Rm = check_weights(Q, R, system.nx, system.ny)

@@ -36,8 +36,9 @@ def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None,
     Returns
     -------
     InfoInvNet
-        float64, eval mode; ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``; ``.meta`` holds the
-        checkpoint metadata (system, fingerprint, Q, R, preset, seed).
+        float64, eval mode; ``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)`` (for a system with known
+        inputs the joint point ``(x, u) (..., nx + nu)``); ``.meta`` holds the checkpoint
+        metadata (system, fingerprint, Q, R, preset, seed; ``nu``, ``input_domain``).
 
     Raises
     ------

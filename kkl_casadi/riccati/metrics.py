@@ -14,7 +14,7 @@ from torch import nn
 from ..errors import DataError
 from ..seeding import generator
 from ..weights import check_weights
-from .equilibria import detectable_equilibria
+from ..systems.frozen import stage1_view
 from .network import _as_domain
 from .pdre import pdre_residual
 
@@ -74,15 +74,19 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         ``equilibrium_are_rel_err`` = ``‖P̂⁻¹(x_eq) − S‖_F/‖S‖_F`` or None with a reason in
         ``equilibrium_note``; ``equilibria`` (all, with per-equilibrium errors or, for
         non-detectable ones, ``P̂⁻¹(x_eq)``, its eigenvalues and the residual near it).
+        With known inputs every point is a joint point ``(x, u)`` of ``domain ×
+        input_domain`` and the equilibria are those at the centre input
+        (:mod:`kkl_casadi.systems.frozen`).
     """
     Qn, Rn = check_weights(Q, R, system.nx, system.ny)
-    st = system.to_torch()
+    st = stage1_view(system)  # joint points (x, u) with the input frozen, for inputs
+    n_in = st.n_in
     model = copy.deepcopy(model).double().eval()
-    lower, upper = _as_domain(system.domain, system.nx)
+    lower, upper = _as_domain(st.domain, n_in)
     lo, hi = torch.as_tensor(lower), torch.as_tensor(upper)
     if x_val is None:
         g = generator(seed, offset=7919)  # a stream of its own: held out from training
-        x_val = lo + (hi - lo) * torch.rand(n_val, system.nx, generator=g, dtype=torch.float64)
+        x_val = lo + (hi - lo) * torch.rand(n_val, n_in, generator=g, dtype=torch.float64)
     x_val = x_val.double()
 
     def res_sq(xb):
@@ -90,7 +94,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
 
     with torch.no_grad():
         r2 = _batched(res_sq, x_val)
-        xg = torch.as_tensor(_grid(lower, upper, _grid_size(system.nx, grid)))
+        xg = torch.as_tensor(_grid(lower, upper, _grid_size(n_in, grid)))
         lam = _batched(lambda xb: torch.linalg.eigvalsh(model(xb)), xg)
     qn = float(np.sum(Qn ** 2))
     out: dict[str, Any] = {
@@ -102,7 +106,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         "lambda_grid_points": int(xg.shape[0]),
         "n_val": int(x_val.shape[0]),
     }
-    eqs = detectable_equilibria(system, Qn, Rn, equilibria)
+    eqs = st.equilibria(Qn, Rn, equilibria)
     half = 0.5 * (upper - lower)
     recs = []
     for e in eqs:
@@ -123,7 +127,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
             g = generator(seed, offset=104729)
             for frac in (0.05, 0.2):
                 xb = torch.as_tensor(e.x) + torch.as_tensor(frac * half) * (
-                    2 * torch.rand(2000, system.nx, generator=g, dtype=torch.float64) - 1)
+                    2 * torch.rand(2000, n_in, generator=g, dtype=torch.float64) - 1)
                 with torch.no_grad():
                     rb = res_sq(xb)
                     lb = torch.linalg.eigvalsh(model(xb))

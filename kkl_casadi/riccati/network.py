@@ -33,7 +33,7 @@ def _as_domain(domain, nx: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 class InfoInvNet(nn.Module):
-    """``x (..., nx) -> P̂⁻¹(x) (..., nx, nx)``, symmetric positive definite by construction.
+    """``x (..., n_in) -> P̂⁻¹(x) (..., nx, nx)``, symmetric positive definite by construction.
 
     .. math::  \\hat P^{-1}(x) = M L(s) L(s)^T M^T + ε I, \\qquad s = (x - c) / w ,
 
@@ -47,9 +47,10 @@ class InfoInvNet(nn.Module):
     Parameters
     ----------
     nx : int
-        State dimension.
+        State dimension (the size of ``P̂⁻¹``).
     domain : (lower, upper)
-        The domain box; inputs are scaled to ``[-1, 1]^nx`` with it.
+        The box of the network's inputs (length ``n_in``); they are scaled to ``[-1, 1]`` with
+        it.
     hidden : sequence of int
         Hidden layer widths (tanh).
     eps : float, optional
@@ -60,19 +61,27 @@ class InfoInvNet(nn.Module):
         Hard constraint: with an anchor ``x_a`` the MLP output is shifted by its value at
         ``x_a`` (``raw(s) − raw(s_a)``) and ``M = chol(ref − εI)``, so that
         ``P̂⁻¹(x_a) = ref`` exactly for every parameter value (used with ``ref = S`` at a
-        detectable equilibrium, where eq:PDRE reduces to the ARE).
+        detectable equilibrium, where eq:PDRE reduces to the ARE).  Length ``n_in``.
+    n_in : int, optional
+        Input dimension (default ``nx``); ``nx + nu`` for ``P̂⁻¹(x, u)`` of a system with known
+        inputs, whose input is the joint point ``(x, u)`` (:mod:`kkl_casadi.systems.frozen`).
     """
 
     def __init__(self, nx: int, domain, hidden: Sequence[int] = (64, 64, 64),
-                 eps: float | None = None, ref: Any = None, anchor: Any = None):
+                 eps: float | None = None, ref: Any = None, anchor: Any = None,
+                 n_in: int | None = None):
         super().__init__()
         if not isinstance(nx, (int, np.integer)) or nx < 1:
             raise ConfigError(f"nx must be a positive integer, got {nx!r}")
         nx = int(nx)
+        n_in = nx if n_in is None else n_in
+        if not isinstance(n_in, (int, np.integer)) or n_in < nx:
+            raise ConfigError(f"n_in must be an integer >= nx = {nx}, got {n_in!r}")
+        n_in = int(n_in)
         hidden = tuple(int(h) for h in hidden)
         if not hidden or min(hidden) < 1:
             raise ConfigError(f"hidden must be a non-empty sequence of positive widths: {hidden}")
-        lower, upper = _as_domain(domain, nx)
+        lower, upper = _as_domain(domain, n_in)
         ref = np.eye(nx) if ref is None else np.asarray(ref, float)
         if ref.shape != (nx, nx) or not np.all(np.isfinite(ref)) or \
                 np.max(np.abs(ref - ref.T)) > 1e-10 * max(1.0, np.abs(ref).max()):
@@ -88,18 +97,21 @@ class InfoInvNet(nn.Module):
             raise ConfigError(f"eps must be a positive finite float, got {eps}")
         if anchor is not None:
             anchor = np.asarray(anchor, float).reshape(-1)
-            if anchor.shape != (nx,) or not np.all(np.isfinite(anchor)):
-                raise ConfigError(f"anchor must be a finite point of length {nx}, got {anchor}")
+            if anchor.shape != (n_in,) or not np.all(np.isfinite(anchor)):
+                raise ConfigError(f"anchor must be a finite point of length {n_in}, got "
+                                  f"{anchor}")
             if eps >= lam.min():
                 raise ConfigError(f"eps={eps} must be below lambda_min(ref)={lam.min()} "
                                   "when an anchor is used")
             chol = np.linalg.cholesky(ref - eps * np.eye(nx))
         else:
             chol = np.linalg.cholesky(ref)
-        self.nx, self.hidden, self.eps = nx, hidden, eps
+        self.nx, self.n_in, self.hidden, self.eps = nx, n_in, hidden, eps
         self._config = {"nx": nx, "domain": [lower.tolist(), upper.tolist()],
                         "hidden": list(hidden), "eps": eps, "ref": ref.tolist(),
                         "anchor": None if anchor is None else anchor.tolist()}
+        if n_in != nx:  # autonomous checkpoints keep their config unchanged
+            self._config["n_in"] = n_in
         m = nx * (nx + 1) // 2
         rows, cols = np.tril_indices(nx)
         E = torch.zeros(m, nx * nx, dtype=torch.float64)
@@ -111,11 +123,11 @@ class InfoInvNet(nn.Module):
         self.register_buffer("_ref_chol", torch.as_tensor(chol))
         self._has_anchor = anchor is not None
         self.register_buffer("_anchor_s", torch.as_tensor(
-            np.zeros(nx) if anchor is None else (anchor - 0.5 * (lower + upper))
+            np.zeros(n_in) if anchor is None else (anchor - 0.5 * (lower + upper))
             / (0.5 * (upper - lower))))
         self.register_buffer("_eye", torch.eye(nx, dtype=torch.float64))
         layers: list[nn.Module] = []
-        width = nx
+        width = n_in
         for h in hidden:
             layers += [nn.Linear(width, h), nn.Tanh()]
             width = h
@@ -156,8 +168,10 @@ class InfoInvNet(nn.Module):
         """``M L(s)`` so that ``P̂⁻¹ = (M L)(M L)ᵀ + εI``; shape ``(..., nx, nx)``."""
         if not isinstance(x, Tensor):
             raise DataError(f"x must be a torch.Tensor, got {type(x).__name__}")
-        if x.shape[-1:] != (self.nx,):
-            raise DataError(f"x must have shape (..., {self.nx}), got {tuple(x.shape)}")
+        if x.shape[-1:] != (self.n_in,):
+            raise DataError(f"x must have shape (..., {self.n_in}), got {tuple(x.shape)}"
+                            + ("; P̂⁻¹(x, u) takes the joint point (x, u)"
+                               if self.n_in != self.nx else ""))
         dt = self._half.dtype  # the module's dtype (buffers follow .to(dtype))
         s = (x.to(dt) - self._centre) / self._half
         raw = self.mlp(s)

@@ -33,7 +33,9 @@ def _as_matrix(M: Any, n: int, like: Tensor, name: str) -> Tensor:
 
 
 def pdre_terms(system_torch, x: Tensor, R: Any) -> tuple[Tensor, Tensor, Tensor]:
-    """The state-only factors of eq:P_residual at ``x``: ``f(x)``, ``A(x)``,
+    """The state-only factors of eq:P_residual at ``x``: ``f(x)`` (the tangent ``L_f`` follows:
+    ``(f(x, u), 0)`` for a joint point of a system with inputs,
+    :class:`~kkl_casadi.systems.frozen.FrozenInputView`), ``A(x)``,
     ``C(x)ᵀR⁻¹C(x)``; pass them as ``terms=`` to :func:`pdre_residual` to evaluate the residual
     on a fixed sample many times (the L-BFGS polish) without re-evaluating the model."""
     if not isinstance(x, Tensor):
@@ -41,8 +43,8 @@ def pdre_terms(system_torch, x: Tensor, R: Any) -> tuple[Tensor, Tensor, Tensor]
     if not torch.all(torch.isfinite(x)):
         raise DataError("x contains NaN or inf")
     fx, Ax, Cx = system_torch.f(x), system_torch.A(x), system_torch.C(x)
-    nx = x.shape[-1]
-    if fx.shape != x.shape or Ax.shape[-2:] != (nx, nx):
+    nx = Ax.shape[-1]  # the state part of x (all of it, or x of a joint point (x, u))
+    if fx.shape != x.shape or Ax.shape[-2:] != (nx, nx) or nx > x.shape[-1]:
         raise DataError(f"system shapes do not match x {tuple(x.shape)}: f {tuple(fx.shape)}, "
                         f"A {tuple(Ax.shape)}")
     Rm = _as_matrix(R, Cx.shape[-2], x, "R")
@@ -80,7 +82,7 @@ def pdre_residual(info_inv, system_torch, x: Tensor, Q: Any, R: Any, *,
     rho : Tensor ``(..., nx, nx)`` (and ``P̂⁻¹(x)`` if ``return_value``).
     """
     fx, Ax, CtRinvC = pdre_terms(system_torch, x, R) if terms is None else terms
-    Qm = _as_matrix(Q, x.shape[-1], x, "Q")
+    Qm = _as_matrix(Q, Ax.shape[-1], x, "Q")
     if isinstance(info_inv, InfoInvNet):
         Pi, LfPi = info_inv.jvp(x, fx)
     else:

@@ -55,7 +55,9 @@ def riccati_targets(system_torch, x: Tensor, Q: Any, R: Any, *, domain,
     ----------
     system_torch : object with ``f``, ``A``, ``C`` (``SymbolicSystem.to_torch()``)
     x : Tensor ``(N, nx)``
-        Samples (float64 recommended).
+        Samples (float64 recommended); for a system with inputs joint points ``(x, u)``
+        ``(N, nx + nu)`` with :class:`~kkl_casadi.systems.frozen.FrozenInputView` as
+        ``system_torch`` (its ``f`` leaves ``u`` constant: the frozen-input characteristics).
     Q, R : ``(nx, nx)``, ``(ny, ny)`` tensors or arrays (already validated).
     domain : (lower, upper)
     equilibria : sequence of ``(x_e, S_e)`` pairs
@@ -82,11 +84,11 @@ def riccati_targets(system_torch, x: Tensor, Q: Any, R: Any, *, domain,
     if not (T > 0 and dt > 0 and dx > 0 and tol > 0 and eq_radius > 0):
         raise ConfigError("riccati_targets needs T, dt, dx, tol, eq_radius > 0")
     if not isinstance(x, Tensor) or x.ndim != 2:
-        raise DataError("x must be a (N, nx) tensor")
+        raise DataError("x must be a (N, nx) tensor (or (N, nx + nu) joint points (x, u))")
     if not torch.all(torch.isfinite(x)):
         raise DataError("x contains NaN or inf")
-    nx = x.shape[1]
-    lower, upper = _as_domain(domain, nx)
+    lower, upper = _as_domain(domain, x.shape[1])
+    nx = system_torch.A(x[:1]).shape[-1]  # size of Π (x may be a joint point (x, u))
     lo = torch.as_tensor(lower, dtype=x.dtype, device=x.device)
     hi = torch.as_tensor(upper, dtype=x.dtype, device=x.device)
     half = 0.5 * (hi - lo)

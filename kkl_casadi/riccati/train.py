@@ -30,12 +30,11 @@ import torch
 
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
-from ..systems.symbolic import require_autonomous
+from ..systems.frozen import stage1_view
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
 from ..weights import check_weights, same_weight
 from .checkpoint import CHECKPOINT_NAME, KIND, METRICS_NAME
-from .equilibria import detectable_equilibria
 from .gram import FactoredBlock, FactoredRows
 from .metrics import _batched, _check_system_on, _grid, _grid_size, stage1_metrics
 from .network import InfoInvNet, _as_domain
@@ -155,11 +154,15 @@ def _reference(eqs, system_torch, x: Tensor, Qn: np.ndarray, Rn: np.ndarray) -> 
 
 
 def _meta(system, Qn, Rn, cfg, seed, net_cfg) -> dict:
-    return {"system": getattr(system, "name", "?"),
+    meta = {"system": getattr(system, "name", "?"),
             "fingerprint": str(getattr(system, "fingerprint", "")),
             "nx": int(system.nx), "ny": int(system.ny),
             "Q": Qn.tolist(), "R": Rn.tolist(), "architecture": net_cfg,
             "preset": cfg, "seed": int(seed)}
+    if getattr(system, "nu", 0):  # P̂⁻¹(x, u): the joint point (x, u) is the input
+        meta["nu"] = int(system.nu)
+        meta["input_domain"] = [np.asarray(b, float).tolist() for b in system.input_domain]
+    return meta
 
 
 class _Problem:
@@ -175,22 +178,25 @@ class _Problem:
         self.system, self.cfg, self.seed = system, cfg, int(seed)
         self.Qn, self.Rn = Qn, Rn
         self.nx = int(system.nx)
-        self.lower, self.upper = _as_domain(system.domain, self.nx)
-        self.st = system.to_torch()
+        # the samples are states, or joint points (x, u) of domain × input_domain with u
+        # frozen for a system with known inputs (kkl_casadi.systems.frozen)
+        self.st = stage1_view(system)
+        self.n_in = self.st.n_in
+        self.lower, self.upper = _as_domain(self.st.domain, self.n_in)
         self.dev = resolve_device(device)
         self.qn = float(np.sum(Qn ** 2)) or 1.0
         # data (eq:dataset), seeded; regenerated identically on resume
         g = generator(seed)
         lo, hi = torch.as_tensor(self.lower), torch.as_tensor(self.upper)
-        self.x_tr = lo + (hi - lo) * torch.rand(cfg["n_train"], self.nx, generator=g,
+        self.x_tr = lo + (hi - lo) * torch.rand(cfg["n_train"], self.n_in, generator=g,
                                                 dtype=torch.float64)
-        self.x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], self.nx, generator=g,
+        self.x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], self.n_in, generator=g,
                                                 dtype=torch.float64)
         _check_system_on(self.st, self.x_tr, "the training samples")
         _check_system_on(self.st, torch.as_tensor(_grid(self.lower, self.upper,
-                                                        _grid_size(self.nx, 21))),
+                                                        _grid_size(self.n_in, 21))),
                          "a grid of the domain")
-        self.eqs = detectable_equilibria(system, Qn, Rn, equilibria)
+        self.eqs = self.st.equilibria(Qn, Rn, equilibria)
         for e in self.eqs:
             if e.S is None:
                 log.warning("%s: %s", getattr(system, "name", "system"), e.note)
@@ -214,7 +220,7 @@ class _Problem:
         if cfg["sup_weight"] <= 0:
             return None
         gs = generator(self.seed, offset=_TARGETS)
-        xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], self.nx, generator=gs,
+        xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], self.n_in, generator=gs,
                                           dtype=torch.float64)
         tg = riccati_targets(self.st, xs0, self.Qn, self.Rn, domain=(self.lower, self.upper),
                              equilibria=[(e.x, e.S) for e in self.fit], pi0=self.ref,
@@ -232,7 +238,8 @@ class _Problem:
         self.Qt = torch.as_tensor(self.Qn, dtype=dt, device=dev)
         self.Rt = torch.as_tensor(self.Rn, dtype=dt, device=dev)
         fit = self.fit
-        self.xe = torch.as_tensor(np.stack([e.x for e in fit]) if fit else np.zeros((0, nx)),
+        self.xe = torch.as_tensor(np.stack([e.x for e in fit]) if fit
+                                  else np.zeros((0, self.n_in)),
                                   dtype=dt, device=dev)
         self.Se = torch.as_tensor(np.stack([e.S for e in fit]) if fit
                                   else np.zeros((0, nx, nx)), dtype=dt, device=dev)
@@ -340,7 +347,8 @@ def _init_model(problem: _Problem, cfg: dict, seed: int) -> InfoInvNet:
     anchor = problem.fit[0].x if (cfg["anchor"] and problem.fit) else None
     with no_global_rng():
         model = InfoInvNet(problem.nx, (problem.lower, problem.upper), hidden=cfg["hidden"],
-                           ref=problem.ref, anchor=anchor)
+                           ref=problem.ref, anchor=anchor,
+                           n_in=problem.n_in if problem.n_in != problem.nx else None)
     model.reset_parameters(generator(seed, offset=_INIT))
     return model
 
@@ -578,6 +586,11 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     ``‖ϱ‖²/‖Q‖²`` (+ ARE term) on the validation set, the quantity reported as
     ``pdre_residual_rel``.
 
+    For a system with known inputs the network is ``P̂⁻¹(x, u)``, sampled on
+    ``domain × input_domain`` and trained on the PDRE with the input frozen (the quasi-static
+    approximation, :mod:`kkl_casadi.systems.frozen`); the equilibria are those of the system
+    frozen at the centre of ``input_domain``.
+
     Parameters
     ----------
     system : SymbolicSystem
@@ -598,7 +611,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
         Continue from ``out/info_inv.pt`` if present (refused if made for another system,
         Q, R, preset or seed); ``False`` starts afresh and overwrites it.
     equilibria : sequence of points, optional
-        Replaces ``system.equilibria()``.
+        Replaces ``system.equilibria()`` (with inputs: states of the system frozen at the
+        centre of ``input_domain``).
     overrides : dict, optional
         Preset entries to change (e.g. ``{"epochs": 10}``).
     stop_after : int, optional
@@ -615,7 +629,6 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     ------
     ConfigError, DataError, CheckpointError
     """
-    require_autonomous(system, "stage 1 (P̂⁻¹(x, u) with u frozen is not learned yet)")
     cfg = _resolve_preset(preset, overrides, dtype)
     seed = check_seed(seed)
     Qn, Rn = check_weights(Q, R, int(system.nx), int(system.ny))

@@ -18,19 +18,7 @@ from torch import nn
 from ..errors import SystemDefinitionError
 from ..export import to_torch
 
-__all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable",
-           "require_autonomous"]
-
-
-def require_autonomous(system, what: str) -> None:
-    """Refuse a system with known inputs in a stage that does not take inputs yet."""
-    nu = int(getattr(system, "nu", 0) or 0)
-    if nu:
-        from ..errors import ConfigError
-        raise ConfigError(
-            f"{getattr(system, 'name', 'the system')} has known inputs (nu={nu}): {what} does "
-            "not take inputs yet; evaluate the EKF, UKF and MHE baselines on it with "
-            "kkl_casadi.evaluate_observers (a multisine drives plant and observers)")
+__all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable"]
 
 
 def _as_sx(expr, what: str) -> ca.SX:
@@ -182,6 +170,10 @@ class SymbolicSystem:
     input_domain : (lower, upper), optional
         Box ``U`` of the inputs (length ``nu``): where inputs are sampled for training and
         where a test signal must stay.
+    test_input : signal, optional
+        The system's default test signal (an object with ``sample(system, n_traj, n_steps,
+        dt, seed=...)`` and ``to_dict()``, e.g. :class:`~kkl_casadi.evaluation.inputs.
+        Multisine`); default ``Multisine()``.  ``run --input`` overrides it.
     domain : (lower, upper)
         Box ``X`` (the paper's compact set), sequences of length ``nx`` with lower < upper.
     name : str
@@ -191,7 +183,7 @@ class SymbolicSystem:
 
     Attributes
     ----------
-    nx, ny, nu, name, domain, init_box, input_domain
+    nx, ny, nu, name, domain, init_box, input_domain, test_input
     f, h, A, C : casadi.Function
         ``f(x)``, ``h(x)``, ``A(x) = ∂f/∂x`` and ``C(x) = ∂h/∂x`` (dense outputs); of
         ``(x, u)`` when the system has inputs.
@@ -202,7 +194,7 @@ class SymbolicSystem:
     """
 
     def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None, u=None,
-                 input_domain=None):
+                 input_domain=None, test_input=None):
         if not isinstance(x, ca.SX):
             raise SystemDefinitionError(
                 f"x must be a casadi.SX column of symbols (SX.sym('x', n)), got "
@@ -243,6 +235,13 @@ class SymbolicSystem:
         self.init_box = self._box(init_box, "init_box")
         self.input_domain = (None if u is None else
                              self._box(input_domain, "input_domain", self.nu))
+        if test_input is not None and (u is None or not callable(getattr(test_input, "sample",
+                                                                             None))):
+            raise SystemDefinitionError(
+                "test_input must be a signal with sample(...), e.g. "
+                "kkl_casadi.evaluation.inputs.Multisine(...)" if u is not None else
+                "test_input is given but u is not: declare the input symbols with u=")
+        self.test_input = test_input
         args, names_in = ([x], ["x"]) if u is None else ([x, u], ["x", "u"])
         self.f = ca.Function("f", args, [f], names_in, ["f"])
         self.h = ca.Function("h", args, [h], names_in, ["h"])

@@ -264,6 +264,11 @@ def test_observer_with_inputs_trains_round_trips_and_checks_u(tmp_path):
         obs.simulate(y, x0, dt, u=u[:, :10])
     with pytest.raises(DataError, match="leaves input_domain"):   # U = [−1, 2]
         obs.simulate(y, x0, dt, u=torch.full_like(u, 2.5))
+    from kkl_casadi.kkl import KKLObserver
+    bare = KKLObserver(obs.model, "bare")   # no system: U from the model's input scaling
+    torch.testing.assert_close(bare.simulate(y, x0, dt, u=u), xh, rtol=0, atol=0)
+    with pytest.raises(DataError, match=r"leaves input_domain \[-1.0\]..\[2.0\]"):
+        bare.simulate(y, x0, dt, u=torch.full_like(u, 2.5))
     psi = obs.psi_kkl(torch.zeros(2, 2, dtype=D64), torch.ones(2, 1, dtype=D64))
     assert psi.shape == (2, 2, 2)
 

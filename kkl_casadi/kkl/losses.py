@@ -79,14 +79,10 @@ def bind_input(xi: Tensor, nx: int, tsys, info_inv: Callable, phi: Callable,
     x, u = xi[..., :nx], xi[..., nx:]
     ny = int(tsys.ny)
     v = latent_input
-
-    def bind2(fn):
-        return None if fn is None else (lambda z, y: fn(z, v(y, u)))
-
-    jy = None if phi_jac_y is None else (lambda z, y: phi_jac_y(z, v(y, u))[..., :ny])
     return Bound(x, lambda s: tsys.f(s, u), lambda s: tsys.h(s, u), lambda s: tsys.A(s, u),
                  lambda s: tsys.C(s, u), lambda s: info_inv(torch.cat([s, u], -1)),
-                 bind2(phi), bind2(phi_jac), jy)
+                 lambda z, y: phi(z, v(y, u)), lambda z, y: phi_jac(z, v(y, u)),
+                 lambda z, y: phi_jac_y(z, v(y, u))[..., :ny])
 
 
 def _mv(M: Tensor, v: Tensor) -> Tensor:

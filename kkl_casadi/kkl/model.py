@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -146,22 +147,23 @@ class KKLObserver(Observer):
         apply = self.model.phi.apply
         return lambda z, y: apply(mats, z, y)
 
+    def _input_spec(self):
+        """What :func:`check_input` needs: the attached system, else the model's own record
+        (``nu`` and the training box U from its input scaling)."""
+        if self.system is not None:
+            return self.system
+        m = self.model
+        box = None
+        if self.nu:
+            c, r = m.u_centre.detach().cpu().double(), m.u_scale.detach().cpu().double()
+            box = ((c - r).numpy(), (c + r).numpy())
+        return SimpleNamespace(name=self.name, nu=self.nu, input_domain=box)
+
     def _check(self, y: Tensor, s0: Tensor, n: int, what: str, u: Tensor | None = None):
         if not isinstance(y, Tensor) or y.ndim != 3 or y.shape[-1] != self.ny:
             raise DataError(f"y must be a tensor (B, K, {self.ny}), got "
                             f"{getattr(y, 'shape', type(y))}")
-        if self.system is not None:  # also: every u_k inside the training box U
-            check_input(self.system, u, y.shape[0], y.shape[1])
-        elif not self.nu and u is not None:
-            raise DataError(f"{self.name} was trained without inputs; drop u")
-        elif self.nu:
-            if u is None:
-                raise DataError(f"{self.name} has known inputs: pass u (B, K, {self.nu})")
-            if not isinstance(u, Tensor) or u.shape != (*y.shape[:2], self.nu):
-                raise DataError(f"u must be a tensor {(*y.shape[:2], self.nu)}, got "
-                                f"{getattr(u, 'shape', type(u))}")
-            if not torch.isfinite(u).all():
-                raise DataError("u must be finite")
+        check_input(self._input_spec(), u, y.shape[0], y.shape[1])  # also: u_k inside U
         if not isinstance(s0, Tensor) or s0.ndim != 2 or s0.shape != (y.shape[0], n):
             raise DataError(f"{what} must be a tensor ({y.shape[0]}, {n}), got "
                             f"{getattr(s0, 'shape', type(s0))}")
@@ -198,9 +200,10 @@ class KKLObserver(Observer):
         return self.system.to_torch()
 
     def _phi_fns(self):
-        mats = self.model.phi.matrices()
-        apply, apply_jac = self.model.phi.apply, self.model.phi.apply_jac
-        return (lambda z, y: apply(mats, z, y)), (lambda z, y: apply_jac(mats, z, y))
+        """φ̂, ``(φ̂, ∂φ̂/∂z)`` and ``∂φ̂/∂y`` in closed form, the matrices built once."""
+        mats, phi = self.model.phi.matrices(), self.model.phi
+        return ((lambda z, y: phi.apply(mats, z, y)), (lambda z, y: phi.apply_jac(mats, z, y)),
+                (lambda z, y: phi.apply_jac_y(mats, z, y)))
 
     def _bound(self, xhat: Tensor, u: Tensor | None):
         from .losses import bind_input
@@ -209,10 +212,8 @@ class KKLObserver(Observer):
         xi = xhat.to(self.dtype)
         if self.nu:
             xi = torch.cat([xi, u.to(xi)], -1)
-        phi, phi_jac = self._phi_fns()
-        mats, jac_y = self.model.phi.matrices(), self.model.phi.apply_jac_y
-        return bind_input(xi, self.nx, self._sys(), lambda x: x, phi, phi_jac,
-                          lambda z, y: jac_y(mats, z, y), latent_input=self.model.latent_input)
+        return bind_input(xi, self.nx, self._sys(), lambda x: x, *self._phi_fns(),
+                          latent_input=self.model.latent_input)
 
     def psi_latent(self, xhat: Tensor, u: Tensor | None = None) -> Tensor:
         """ψ̂(x̂) of Prop. 2, ``(B, nx, nz)`` (at the known input ``u (B, nu)``, if any)."""

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kkl_casadi.evaluation.inputs import Multisine
+from kkl_casadi.evaluation.inputs import Constant, Multisine
 from kkl_casadi.evaluation.metrics import evaluate_observers, observer_metrics
 from kkl_casadi.evaluation.plant import (draw_initial_states, input_seed, n_steps_for,
                                          noise_seed, simulate_plant)
@@ -82,14 +82,9 @@ def _finite(v) -> bool:
     return v is not None and math.isfinite(v)
 
 
-def _constant(system, n_traj, n_steps, value) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(value, float)).expand(n_traj, n_steps, system.nu).clone()
-
-
 def _forced(out: Path) -> tuple:
     m, system, info, observers, R = _load(out)
     seed, n_traj = m["seed"], EVAL[m["preset"]]["n_traj"]
-    n_steps = n_steps_for(DT, HORIZON)
     names = [n for n in (*LEARNED, "pgain", "ekf") if n in observers]
     print(f"\n=== {system.name} (nx={system.nx}, ny={system.ny}, nu={system.nu}; "
           f"{m['preset']} preset, seed {seed}, {n_traj} trajectories)")
@@ -99,7 +94,7 @@ def _forced(out: Path) -> tuple:
     uc = 0.5 * (lo + hi)
     ev = evaluate_observers(system, {n: observers[n] for n in names}, test=("M", "W"),
                             seed=seed, n_traj=n_traj, progress=False, keep_trajectories=False,
-                            u=_constant(system, n_traj, n_steps, uc))
+                            u=Constant(tuple(uc)))
     _table(f"constant input u = {uc.tolist()} (the centre of input_domain):", ev.block, names)
     print("\ninput speed: Test M RMSE / EKF's under the multisine with its frequencies "
           "scaled by s (s = 0: the constant input above)")

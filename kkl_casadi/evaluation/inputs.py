@@ -22,7 +22,8 @@ from ..seeding import generator as _seeded
 
 Tensor = torch.Tensor
 
-__all__ = ["Constant", "Multisine", "check_input", "parse_input", "signal_from_dict"]
+__all__ = ["Constant", "Multisine", "check_input", "default_signal", "parse_input",
+           "signal_from_dict"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,6 +111,12 @@ class Constant:
 
     def to_dict(self) -> dict:
         return {"kind": "constant", "value": list(self.value)}
+
+
+def default_signal(system: Any):
+    """The test signal of a system with inputs when none is given: its own ``test_input``,
+    else ``Multisine()``."""
+    return getattr(system, "test_input", None) or Multisine()
 
 
 def parse_input(spec: str):

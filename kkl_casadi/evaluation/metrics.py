@@ -27,7 +27,7 @@ import torch
 from ..device import resolve_device
 from ..errors import ConfigError, DataError
 from ..observer import torch_model
-from .inputs import Multisine, check_input
+from .inputs import check_input, default_signal
 from .plant import (
     NoiseSpec,
     PlantTrajectory,
@@ -400,7 +400,7 @@ def _input_signal(system, u, n_traj, n_steps, dt, seed, like):
             raise ConfigError(f"{getattr(system, 'name', 'the system')} has no inputs; drop u")
         return None, None
     if u is None:
-        u = getattr(system, "test_input", None) or Multisine()
+        u = default_signal(system)
     if isinstance(u, Tensor):
         desc = {"kind": "tensor", "shape": list(u.shape)}
     elif callable(getattr(u, "sample", None)):

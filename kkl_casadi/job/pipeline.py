@@ -31,7 +31,7 @@ from .. import __version__
 from ..storage import atomic_write_json, atomic_write_text
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError
-from ..evaluation.inputs import Multisine, check_input, parse_input, signal_from_dict
+from ..evaluation.inputs import check_input, default_signal, parse_input, signal_from_dict
 from ..seeding import check_seed
 from ..systems import get_system
 from ..weights import check_weights, same_weight
@@ -242,7 +242,7 @@ def _test_input(system, test_input):
     if test_input is not None and not callable(getattr(test_input, "sample", None)):
         raise ConfigError(f"test_input must be a signal with sample(...) or its "
                           f"command-line form, got {test_input!r}")
-    signal = test_input or getattr(system, "test_input", None) or Multisine()
+    signal = test_input or default_signal(system)
     # refused now (a value outside input_domain, a wrong length), not after the training
     check_input(system, signal.sample(system, 2, 100, 0.01, seed=0), 2, 100)
     return signal

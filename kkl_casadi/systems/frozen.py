@@ -50,9 +50,8 @@ class FrozenInputView:
     def __init__(self, system):
         self.system = system
         self._st = system.to_torch()
-        self.nx, self.nu, self.ny = int(system.nx), int(system.nu), int(system.ny)
-        self.n_in = self.nx + self.nu
-        self.name = system.name
+        self.nx = int(system.nx)
+        self.n_in = self.nx + int(system.nu)
         self.domain = joint_domain(system)
         ulo, uhi = (np.asarray(b, float) for b in system.input_domain)
         self.u_centre = 0.5 * (ulo + uhi)
@@ -88,9 +87,7 @@ class _AutonomousView:
     def __post_init__(self):
         st = self.system.to_torch()
         self.f, self.A, self.C = st.f, st.A, st.C
-        self.nx, self.nu, self.ny = int(self.system.nx), 0, int(self.system.ny)
-        self.n_in = self.nx
-        self.name = self.system.name
+        self.n_in = int(self.system.nx)
         self.domain = joint_domain(self.system)
 
     def equilibria(self, Q, R, equilibria=None) -> list:
@@ -100,5 +97,5 @@ class _AutonomousView:
 
 def stage1_view(system):
     """The system as stage 1 sees it: :class:`FrozenInputView` with inputs, else the
-    exported modules (attributes ``f, A, C, nx, nu, ny, n_in, domain, equilibria``)."""
+    exported modules (attributes ``f, A, C, n_in, domain, equilibria``)."""
     return FrozenInputView(system) if getattr(system, "nu", 0) else _AutonomousView(system)

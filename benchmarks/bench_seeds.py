@@ -20,8 +20,10 @@ Run:  python benchmarks/bench_seeds.py [--preset quick] [--systems vdp duffing]
 ``--from-runs`` prints the tables from the ``metrics.json`` the runs under ROOT already wrote
 (e.g. by ``kkl-casadi run SYSTEM --seeds ... --out ROOT/SYSTEM``), without re-evaluating.
 
-Times measured with ``--jobs`` > 1 are those of runs sharing the machine (each run gets
-cores / jobs threads); a fresh run alone is timed with ``--jobs 1``.
+With ``--jobs 1`` (default) the seeds run one after the other, each with its trainings on
+``kkl_casadi.job.parallel.default_jobs()`` worker processes, as ``kkl-casadi run`` does: the
+wall times are those of a fresh run alone. With ``--jobs`` > 1 the runs share the machine.
+Every training runs on one torch thread either way, so the numbers do not depend on it.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import json
 import time
 from pathlib import Path
 
+from kkl_casadi.job.parallel import default_jobs
 from kkl_casadi.job.sweep import summarize, sweep
 
 TARGETS = {"quick": (1.15, 1.25), "paper": (1.08, 1.15), "smoke": (float("inf"),) * 2}
@@ -121,7 +124,7 @@ def main() -> None:
                            for k, d in dirs.items()}, dirs)
         else:
             s = sweep(system, args.seeds, jobs=args.jobs, out=root, preset=args.preset,
-                      progress=False)
+                      progress=False, run_jobs=default_jobs())
         report(system, s, args.preset)
         print(f"  sweep wall time {time.perf_counter() - t0:.0f} s (jobs={args.jobs})")
 

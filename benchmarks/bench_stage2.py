@@ -10,6 +10,9 @@ Run (one heavy job at a time on shared machines)::
         [--variants opt,opt_latent] [--set '{"iters": 4000}']
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py gain --preset paper \
         --stage1 'runs/bench_{system}_paper' --R 1 --w-gain 0 10 --seeds 0 1 --threads 2
+    flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py polish --systems duffing \
+        --stage1 'runs/bench_seeds/{system}/seed_1' --seeds 1 2 \
+        --polish '{"lm_steps": 150, "lm_points": 200}' '{"lm_steps": 600, "lm_points": 50}'
 
 ``injection``: VdP, variant ``opt`` trained with affine injection (D₁₂ = 0) and with y through
 the nonlinearity (D₁₂ free, the authors' choice); Test M (v ~ N(0, 0.5²), 100 trajectories,
@@ -25,6 +28,10 @@ the P̂⁻¹ of a pipeline run (``DIR/stage1`` for R = 1, ``DIR/compare_R/stage1
 ``gain``: ``kkl_opt_latent`` trained with each ``--w-gain`` (weight of the measurement-gain
 term of the latent ℓ_opt, :func:`kkl_casadi.kkl.losses.kkl_losses`) and stage-2 ``--seeds`` on
 one stage-1 P̂⁻¹, Test-M RMSE against the EKF and a noise-free run.
+``polish``: ``kkl_opt_latent`` trained with each ``--polish`` setting of the Levenberg–Marquardt
+polish (JSON overrides of the preset) and stage-2 ``--seeds`` on one stage-1 P̂⁻¹, scored
+against the EKF on **validation** trajectories: 50 per test, seed ``--val-seed`` (default 9001),
+never a run seed, so the test trajectories of the runs stay untouched by the choice.
 ``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
 1 000. Numbers are printed; nothing is timed in tests.
 """
@@ -335,9 +342,38 @@ def bench_gain(args):
                       f"({time.perf_counter() - t:.0f} s)")
 
 
+def bench_polish(args):
+    """The LM polish settings of kkl_opt_latent, scored on validation trajectories."""
+    from kkl_casadi.evaluation.metrics import evaluate_observers
+    from kkl_casadi.evaluation.baselines import EKF
+    settings = [json.loads(p) for p in args.polish]
+    for name in args.systems:
+        sysm = systems.get_system(name)
+        R = args.R[0]
+        info = stage1(sysm, R, args.stage1)
+        val = dict(test=("M", "N"), n_traj=50, seed=args.val_seed, progress=False)
+        ev = evaluate_observers(sysm, {"ekf": EKF(sysm, 1.0, R)}, **val).block
+        em, en = ev["M"]["ekf"]["rmse"], ev["N"]["ekf"]["rmse"]
+        print(f"[polish] {name} R={R:g}, validation seed {args.val_seed}: ekf M {em:.4f} "
+              f"N {en:.4f}")
+        for over in settings:
+            for seed in args.seeds:
+                t = time.perf_counter()
+                obs, m = train_observer(sysm, info, 1.0, R, variant="opt_latent",
+                                        preset=args.preset, seed=seed, progress=False,
+                                        config=dict(args.overrides, **over))
+                e = evaluate_observers(sysm, {"k": obs}, **val).block
+                print(f"[polish] {name} {json.dumps(over)} seed={seed}: M / ekf "
+                      f"{e['M']['k']['rmse'] / em:.3f}, N / ekf {e['N']['k']['rmse'] / en:.3f}"
+                      f", l_pde {m['l_pde']:.1e}, l_inv {m['l_inv']:.1e}, l_opt "
+                      f"{m['l_opt']:.1e}, train {m['train_seconds']:.0f} s "
+                      f"({time.perf_counter() - t:.0f} s)", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "gain", "all"])
+    ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "gain", "polish",
+                                     "all"])
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--stage1", default="const",
                     help="const | smoke | quick | paper (train it), or a run directory pattern "
@@ -348,6 +384,11 @@ def main():
     ap.add_argument("--w-gain", type=float, nargs="+", default=[0.0, 10.0],
                     help="gain: values of w_gain")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="gain: stage-2 seeds")
+    ap.add_argument("--polish", nargs="+", default=['{"lm_steps": 150, "lm_points": 200}',
+                                                    '{"lm_steps": 600, "lm_points": 50}'],
+                    metavar="JSON", help="polish: LM settings to compare")
+    ap.add_argument("--val-seed", type=int, default=9001,
+                    help="polish: seed of the validation trajectories (not a run seed)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", default=None, metavar="JSON",
                     help="stage-2 config overrides for oracle/losses, e.g. '{\"iters\": 4000}'")
@@ -358,7 +399,7 @@ def main():
     parts = ["step", "injection", "oracle", "losses"] if args.part == "all" else [args.part]
     for p in parts:
         {"step": bench_step, "injection": bench_injection, "oracle": bench_oracle,
-         "losses": bench_losses, "gain": bench_gain}[p](args)
+         "losses": bench_losses, "gain": bench_gain, "polish": bench_polish}[p](args)
 
 
 if __name__ == "__main__":

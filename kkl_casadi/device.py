@@ -5,11 +5,29 @@ before any work or any file is written."""
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from .errors import ConfigError
 
-__all__ = ["resolve_device"]
+__all__ = ["resolve_device", "torch_threads"]
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run the block with ``n`` torch CPU threads, then restore the previous count.
+
+    The count changes the order of floating-point reductions, so a training's result depends
+    on it; the pipeline trains with a fixed count for numbers that do not depend on the
+    machine's cores or on ``--jobs`` (docs/design.md, reproducibility).
+    """
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def resolve_device(device) -> torch.device:

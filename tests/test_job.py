@@ -19,7 +19,7 @@ OBSERVERS = {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "pgai
 def vdp_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("vdp") / "run"
     rc = cli.main(["run", "vdp", "--preset", "smoke", "--seed", "3", "--out", str(out),
-                   "--quiet"])
+                   "--quiet", "--jobs", "2"])
     assert rc == 0
     return out
 
@@ -62,6 +62,8 @@ def test_metrics_json_follows_the_schema(vdp_run):
     # an observer that uses the measurement beats the open-loop model under measurement noise
     assert ev["M"]["ekf"]["rmse"] < ev["M"]["open_loop"]["rmse"]
     assert m["evaluation"]["contraction"]["certified_rate"] > 0
+    w = m["wall_seconds"]  # the CLI's --jobs reached the run
+    assert w["jobs"] == 2 and 0 < w["training"] < m["total_seconds"]
 
 
 def test_figures_and_report_are_written(vdp_run):
@@ -106,6 +108,55 @@ def test_run_resumes_from_checkpoints(vdp_run, tmp_path):
     assert m["stage1"]["pdre_residual_mse"] == before["stage1"]["pdre_residual_mse"]
 
 
+def test_parallel_trainings_give_the_serial_numbers(vdp_run, tmp_path):
+    # vdp_run trained in two worker processes (--jobs 2); the same trainings in this process
+    # give the same weights bit for bit: every training runs on pipeline.TRAIN_THREADS
+    # threads, in the workers and here alike
+    import torch
+
+    from kkl_casadi.device import torch_threads
+    from kkl_casadi.kkl import load_observer, train_observer
+    from kkl_casadi.riccati import load_info_inv, train_info
+    vdp = systems.van_der_pol()
+    with torch_threads(pipeline.TRAIN_THREADS):
+        info, _ = train_info(vdp, 1.0, 1.0, preset="smoke", seed=3, out=tmp_path / "s1",
+                             progress=False)
+        obs, _ = train_observer(vdp, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                                seed=3, progress=False)
+    ref_info = load_info_inv(vdp_run / "stage1")
+    ref_obs = load_observer(vdp_run / "stage2" / "observer_opt_latent.pt", vdp)
+    for mine, ref in ((info, ref_info), (obs.model, ref_obs.model)):
+        a, b = mine.state_dict(), ref.state_dict()
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    # the comparison-weight branch was trained by the workers too
+    assert (vdp_run / "compare_R" / "stage2" / "observer_opt_latent.pt").is_file()
+
+
+def test_a_failing_worker_is_one_line_and_stops_the_run(tmp_path, monkeypatch, capfd):
+    # f is not finite on part of the domain: stage 1 refuses it inside a worker process
+    import concurrent.futures.process as cfp
+
+    from kkl_casadi.errors import DataError
+    (tmp_path / "singular_plant.py").write_text(
+        "import casadi as ca\nfrom kkl_casadi import SymbolicSystem\n"
+        "def p():\n    x = ca.SX.sym('x', 2)\n"
+        "    f = ca.vertcat(x[1], -x[0] + 1e-3 * ca.log(x[0] + 1.5))\n"
+        "    return SymbolicSystem(x, f, x[0], domain=([-2, -2], [2, 2]))\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(DataError, match="not finite on the training samples") as info:
+        pipeline.run("singular_plant:p", preset="smoke", jobs=2, out=tmp_path / "api",
+                     progress=False)
+    assert isinstance(info.value.__cause__, cfp._RemoteTraceback)  # raised in a worker
+    capfd.readouterr()
+    out = tmp_path / "run"
+    assert cli.main(["run", "singular_plant:p", "--preset", "smoke", "--jobs", "2", "--out",
+                     str(out), "--quiet"]) == 2
+    err = capfd.readouterr().err.strip().splitlines()   # the workers' stderr included
+    assert len(err) == 1 and "f(x) is not finite on the training samples" in err[0]
+    assert not (out / "stage2").exists()
+
+
 def test_user_system_module_function(tmp_path, monkeypatch):
     (tmp_path / "user_plant.py").write_text(
         "import casadi as ca\nfrom kkl_casadi import SymbolicSystem\n"
@@ -142,6 +193,12 @@ def test_bad_input_gives_clear_errors(tmp_path, capsys, monkeypatch):
                      str(tmp_path / "c")]) == 2
     assert "positive definite" in capsys.readouterr().err
     assert not (tmp_path / "c" / "stage1").exists()   # nothing half-written
+    assert cli.main(["run", "vdp", "--preset", "smoke", "--jobs", "0", "--out",
+                     str(tmp_path / "j")]) == 2
+    assert "jobs must be a positive integer" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="module:function"):
+        pipeline.run(systems.van_der_pol(), preset="smoke", jobs=2, out=tmp_path / "k")
+    assert not (tmp_path / "j").exists() and not (tmp_path / "k").exists()
     assert cli.main(["evaluate", str(tmp_path / "nothing_here")]) == 2
     assert "run.json" in capsys.readouterr().err
     # an output that ignores the state, and a state that never reaches the output, are

@@ -426,3 +426,15 @@ def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype, m
                 {"lm_rows": 0}, {"lm_mu": -1.0}):
         with pytest.raises(ConfigError):
             train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)
+
+
+def test_loaded_network_equals_the_returned_one_after_a_float32_adam(tmp_path):
+    # best weights from a float32 Adam phase (no polish): the loaded network must rebuild its
+    # constant buffers in float64 exactly as train_info's returned network does, else
+    # stage 2 trained on the loaded one (a --jobs worker, evaluate, export) sees another P̂⁻¹
+    cfg = dict(PRESETS["smoke"], name="smoke", dtype="float32", polish_iters=0)
+    vdp = systems.van_der_pol()
+    net, _ = train_info(vdp, np.eye(2), 1.0, preset=cfg, seed=1, out=tmp_path, progress=False)
+    loaded = load_info_inv(tmp_path)
+    a, b = net.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

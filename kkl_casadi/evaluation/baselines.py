@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..device import torch_threads
 from ..errors import ConfigError, SystemDefinitionError
 from ..integrate import rk4_step
 from ..observer import Observer, torch_model
@@ -102,12 +103,8 @@ def _one_thread(device):
     if torch.device(device).type != "cpu":
         yield
         return
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         yield
-    finally:
-        torch.set_num_threads(n)
 
 
 class _CovFilter(_ModelObserver):

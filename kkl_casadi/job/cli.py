@@ -113,9 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a sweep: one run per training seed in OUT/seed_<S>, then summary.json, "
                         "report.md and sweep_ratios.png in OUT (default: one run, --seed; "
                         "OUT defaults to runs/SYSTEM_PRESET_sweep)")
-    p.add_argument("--jobs", type=int, default=1,
-                   help="with --seeds: runs in parallel (processes on this machine, or Ray "
-                        "tasks with --backend ray)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes: with --seeds, seeds in parallel (processes on this "
+                        "machine, or Ray tasks with --backend ray); without, the trainings of "
+                        "the one run (both stage 1, then the stage-2 variants). The numbers "
+                        "do not depend on it (default: 1 with --seeds, else the cores, at most "
+                        "4, and 1 on a GPU)")
     p.add_argument("--backend", choices=("process", "ray"), default="process",
                    help="with --seeds: where the runs execute; ray needs "
                         "pip install \"kkl-casadi[ray]\" and uses RAY_ADDRESS if set")
@@ -323,6 +326,7 @@ def _dispatch(args, progress: bool) -> int:
     from pathlib import Path
 
     from . import pipeline
+    from .parallel import default_jobs
     from ..device import resolve_device
     from ..systems import get_system
     from ..weights import check_weights
@@ -333,7 +337,8 @@ def _dispatch(args, progress: bool) -> int:
         if args.input is not None:
             raise ConfigError("--input applies to one run; drop --seeds or --input")
         from .sweep import sweep
-        s = sweep(args.system, args.seeds, jobs=args.jobs, backend=args.backend, out=args.out,
+        s = sweep(args.system, args.seeds, jobs=1 if args.jobs is None else args.jobs,
+                  run_jobs=default_jobs(args.device), backend=args.backend, out=args.out,
                   preset=args.preset, R=args.R, Q=args.Q, device=args.device,
                   progress=progress, compare_R=not args.no_compare_R)
         _sweep_summary(s)
@@ -341,7 +346,8 @@ def _dispatch(args, progress: bool) -> int:
     if args.cmd == "run":
         m = pipeline.run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=args.seed,
                          out=args.out, device=args.device, progress=progress,
-                         compare_R=not args.no_compare_R, test_input=args.input)
+                         compare_R=not args.no_compare_R, test_input=args.input,
+                         jobs=default_jobs(args.device) if args.jobs is None else args.jobs)
         _summary(m)
         return 0
     if args.cmd == "evaluate":

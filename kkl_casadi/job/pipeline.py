@@ -29,7 +29,7 @@ import torch
 
 from .. import __version__
 from ..storage import atomic_write_json, atomic_write_text
-from ..device import resolve_device
+from ..device import resolve_device, torch_threads
 from ..errors import CheckpointError, ConfigError
 from ..evaluation.inputs import check_input, default_signal, parse_input, signal_from_dict
 from ..seeding import check_seed
@@ -45,6 +45,10 @@ VARIANTS = {"kkl_opt": "opt", "kkl_opt_latent": "opt_latent", "kkl_contract": "c
 EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
 #: the tests of a run: the protocol's M and W, and N (Test M without its noise: the bias)
 TESTS = ("M", "W", "N")
+#: torch CPU threads of every training of a run, in this process and in the workers of
+#: ``jobs > 1`` alike: the result of a training depends on the thread count (reduction order),
+#: so a fixed count gives the same numbers for a seed on any machine and any ``jobs``
+TRAIN_THREADS = 1
 #: learned observers also trained with the comparison weight R (§6.3), per preset: the best
 #: variant everywhere, and the paper's own form on the paper preset; the first is drawn in
 #: weights_R_comparison_W.png
@@ -90,14 +94,15 @@ def _r_label(R: np.ndarray) -> str:
 def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants):
     from ..riccati import train_info
     from ..kkl import train_observer
-    info, s1 = train_info(system, Q, R, preset=preset, seed=seed, out=out / "stage1",
-                          device=device, progress=progress)
-    observers, s2 = {}, {}
-    for name in variants:
-        obs, m = train_observer(system, info, Q, R, variant=VARIANTS[name], preset=preset,
-                                seed=seed, out=out / "stage2", device=device,
-                                progress=progress)
-        observers[name], s2[name] = obs, m
+    with torch_threads(TRAIN_THREADS):
+        info, s1 = train_info(system, Q, R, preset=preset, seed=seed, out=out / "stage1",
+                              device=device, progress=progress)
+        observers, s2 = {}, {}
+        for name in variants:
+            obs, m = train_observer(system, info, Q, R, variant=VARIANTS[name],
+                                    preset=preset, seed=seed, out=out / "stage2",
+                                    device=device, progress=progress)
+            observers[name], s2[name] = obs, m
     return info, s1, observers, s2
 
 
@@ -118,7 +123,7 @@ def _baselines(system, info, Q, R):
 
 def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int = 0,
         out=None, device: str = "cpu", progress: bool = True, compare_R: bool = True,
-        spec: str | None = None, test_input: Any = None) -> dict:
+        spec: str | None = None, test_input: Any = None, jobs: int = 1) -> dict:
     """The whole pipeline for one system; returns the metrics dict written to metrics.json.
 
     Parameters
@@ -139,6 +144,12 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
         in the evaluation (a :class:`~kkl_casadi.evaluation.inputs.Multisine`, ``Constant``,
         or its command-line form, :func:`~kkl_casadi.evaluation.inputs.parse_input`);
         default the system's ``test_input`` or ``Multisine()``.  Recorded in run.json.
+    jobs : int
+        Worker processes for the trainings (:mod:`.parallel`): both stage-1 networks, then
+        every stage-2 variant as soon as its stage 1 is done.  1 (default) trains in this
+        process.  Every training runs on :data:`TRAIN_THREADS` torch threads, so the numbers
+        do not depend on ``jobs``.  ``jobs > 1`` needs ``system`` as a name or
+        ``module:function`` string.
     """
     if preset not in EVAL:
         raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(EVAL)}")
@@ -151,6 +162,7 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     for w in obs_check.warnings:
         log.warning("%s: %s", system.name, w)
     signal = _test_input(system, test_input)
+    _check_jobs(jobs, spec)
     record = {"system": spec, "system_name": system.name, "fingerprint": system.fingerprint,
               "preset": preset, "seed": seed, "Q": Qm.tolist(), "R": Rm.tolist(),
               "compare_R": compare_R}
@@ -161,19 +173,38 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     atomic_write_json(out / "run.json", record)
     t0 = time.perf_counter()
     log.info("run %s preset=%s seed=%d -> %s", system.name, preset, seed, out)
+    R2 = _other_R(Rm) if compare_R else None
+    if jobs > 1:  # the trainings in worker processes; the calls below then resume from them
+        from .parallel import train_parallel
+        branches = {"R": {"Q": Qm, "R": Rm, "out": out, "variants": list(VARIANTS.values())}}
+        if compare_R:
+            branches["compare_R"] = {"Q": Qm, "R": R2, "out": out / "compare_R",
+                                     "variants": [VARIANTS[n] for n in COMPARE[preset]]}
+        train_parallel(spec, branches, preset=preset, seed=seed, device=device, jobs=jobs,
+                       threads=TRAIN_THREADS, progress=progress)
     info, s1, kkl, s2 = _train_all(system, Qm, Rm, preset, seed, out, device, progress,
                                    list(VARIANTS))
     extra = {}
     if compare_R:
-        R2 = _other_R(Rm)
         info2, _, kkl2, _ = _train_all(system, Qm, R2, preset, seed, out / "compare_R",
                                        device, progress, list(COMPARE[preset]))
         extra = {"R": R2, "observers": kkl2, "info": info2}
+    t_train = time.perf_counter() - t0
     metrics = _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out,
                         device, progress, obs_check.to_dict(), signal)
     metrics["total_seconds"] = time.perf_counter() - t0
+    metrics["wall_seconds"] = {"jobs": jobs, "training": t_train,
+                               "evaluation": metrics["total_seconds"] - t_train}
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def _check_jobs(jobs, spec) -> None:
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs must be a positive integer, got {jobs!r}")
+    if jobs > 1 and not isinstance(spec, str):
+        raise ConfigError("jobs > 1 needs the system as a name or 'module:function' string "
+                          "(each worker builds it itself), not a SymbolicSystem object")
 
 
 def _check_run_dir(out, record: dict) -> None:

@@ -74,7 +74,7 @@ def _check(seeds, jobs, backend, system) -> list[int]:
 
 def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "process",
           out=None, preset: str = "quick", R: Any = 1.0, Q: Any = None, device: str = "cpu",
-          progress: bool = True, compare_R: bool = True) -> dict:
+          progress: bool = True, compare_R: bool = True, run_jobs: int = 1) -> dict:
     """Run the pipeline once per training seed and summarize over seeds.
 
     Parameters
@@ -86,7 +86,8 @@ def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "p
         Distinct non-negative training seeds; seed ``s`` runs in ``out/seed_<s>``.
     jobs : int
         Parallel runs (``backend="process"``: worker processes on this machine, each with
-        ``cores // jobs`` torch threads; ``"ray"``: concurrent Ray tasks).
+        ``cores // jobs`` torch threads for its evaluation; ``"ray"``: concurrent Ray tasks).
+        The numbers do not depend on it (:data:`~.pipeline.TRAIN_THREADS`).
     backend : {"process", "ray"}
         ``"ray"`` connects to the cluster given by ``RAY_ADDRESS`` (or starts a local one);
         it needs ``pip install "kkl-casadi[ray]"``.
@@ -95,6 +96,10 @@ def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "p
         As :func:`~.pipeline.run`.
     progress : bool
         Progress bars (only for ``jobs=1``; parallel runs log instead).
+    run_jobs : int
+        With ``jobs=1`` (one seed after the other, in this process): worker processes for the
+        trainings of each run (``pipeline.run(jobs=...)``; the command line passes
+        :func:`~.parallel.default_jobs`).  Needs the system as a string when above 1.
 
     Returns
     -------
@@ -112,9 +117,11 @@ def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "p
     log.info("sweep %s over seeds %s (%d jobs, %s) -> %s", name, seeds, jobs, backend, out)
     if backend == "ray":
         results = _sweep_ray(system, seeds, dirs, kw, jobs)
-    elif jobs == 1:
+    elif jobs == 1:  # one seed after the other, each with its trainings on run_jobs workers
         from .pipeline import run
-        results = {s: run(system, seed=s, out=dirs[s], progress=progress, **kw) for s in seeds}
+        inner = run_jobs if isinstance(system, str) else 1
+        results = {s: run(system, seed=s, out=dirs[s], progress=progress, jobs=inner, **kw)
+                   for s in seeds}
     else:
         results = _sweep_processes(system, seeds, dirs, kw, jobs)
     out.mkdir(parents=True, exist_ok=True)

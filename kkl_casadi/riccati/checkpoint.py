@@ -53,6 +53,7 @@ def load_info_inv(path: str | Path, *, expect: Mapping[str, Any] | None = None,
         with no_global_rng():  # the weights are overwritten: the user's RNG stays as it was
             net = InfoInvNet(**meta["architecture"])
         net.load_state_dict({k: v.to(torch.float64) for k, v in state["model"].items()})
+        net.restore_buffers()  # in float64, as the network train_info returns
     except (KeyError, TypeError, RuntimeError, ConfigError, DataError) as exc:
         raise CheckpointError(f"{p} is an info_inv checkpoint but cannot be rebuilt: {exc}") \
             from exc

@@ -1,0 +1,175 @@
+"""The trainings of one run in parallel worker processes (``kkl-casadi run --jobs N``).
+
+A run trains two stage-1 networks (the main R and, for §6.3, the comparison R) and, on each,
+its stage-2 variants.  They form a small task graph: every stage-2 variant waits only for the
+stage-1 network of its R.  :func:`train_parallel` executes that graph on ``jobs`` worker
+processes of this machine, longest tasks first, each with the run's fixed torch thread count
+(:data:`~.pipeline.TRAIN_THREADS`, so that the numbers equal those of a serial run).
+Every task writes its checkpoint into the run directory exactly as the serial run does; the
+pipeline then resumes from those checkpoints (:func:`~.pipeline.run` loads them, nothing is
+trained twice), so the parallel path adds no second way of producing a result.
+
+A stage-2 task is handed to a worker only after the stage-1 task of its R has returned, so a
+worker only ever reads a finished, atomically written stage-1 checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: stage-2 variants in the order they are handed to free workers (longest first, measured on
+#: the quick preset: docs/results.md, wall time); both stage-1 trainings come before them
+_ORDER = ("opt_latent", "opt", "contract", "heuristic")
+
+
+def default_jobs(device: str = "cpu") -> int:
+    """Workers of ``kkl-casadi run`` without ``--jobs``: on CPU the machine's cores, at most 4
+    (the longest chain, stage 1 then the slowest variant, bounds the gain beyond that); 1 on
+    a GPU, which the trainings would only share."""
+    if str(device).split(":")[0] != "cpu":
+        return 1
+    return max(1, min(os.cpu_count() or 1, 4))
+
+
+def _stop(signum, frame):
+    # SIGTERM from the parent: unwind the task (an atomic write in progress removes its temp
+    # file), hand the exception back, and leave the pool cleanly on its shutdown sentinel
+    raise SystemExit(128 + signum)
+
+
+def _worker_init(threads: int, level: int) -> None:
+    import signal
+
+    import torch
+
+    # Ctrl-C reaches the parent, which stops the workers (SIGTERM); a worker must not die of
+    # it on its own, half-way through a task the parent still waits for
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop)
+    logging.basicConfig(level=level, format="%(asctime)s worker %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    torch.set_num_threads(threads)
+
+
+def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str) -> float:
+    from ..riccati import train_info
+    from ..systems import get_system
+
+    t0 = time.perf_counter()
+    train_info(get_system(spec), Q, R, preset=preset, seed=seed, out=Path(out),
+               device=device, progress=False)
+    return time.perf_counter() - t0
+
+
+def _stage2_task(spec: str, Q, R, preset: str, seed: int, stage1: str, out: str,
+                 variant: str, device: str) -> float:
+    from ..kkl import train_observer
+    from ..riccati import load_info_inv
+    from ..systems import get_system
+
+    t0 = time.perf_counter()
+    info = load_info_inv(stage1, map_location=device)
+    train_observer(get_system(spec), info, Q, R, variant=variant, preset=preset, seed=seed,
+                   out=Path(out), device=device, progress=False)
+    return time.perf_counter() - t0
+
+
+def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: str, seed: int,
+                   device: str, jobs: int, threads: int = 1, progress: bool = True
+                   ) -> dict[str, float]:
+    """Train every branch's stage 1 and stage-2 variants on ``jobs`` worker processes.
+
+    Parameters
+    ----------
+    spec : str
+        The system as a catalogue name or ``package.module:function`` (each worker builds it).
+    branches : {key: {"Q": ..., "R": ..., "out": Path, "variants": [variant, ...]}}
+        One entry per weight R; ``out`` is the directory holding ``stage1/`` and ``stage2/``.
+    preset, seed, device : as :func:`~.pipeline.run`
+    jobs : int
+        Worker processes (≥ 2).
+    threads : int
+        torch threads of each worker.
+    progress : bool
+        A tqdm bar over the trainings (the workers log instead of drawing bars).
+
+    Returns
+    -------
+    dict
+        Seconds of each task, keyed ``"<key>/stage1"`` and ``"<key>/<variant>"``.
+
+    Raises
+    ------
+    The first error of a worker (or KeyboardInterrupt), after the other workers are stopped;
+    their finished checkpoints stay, so rerunning resumes.
+    """
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from tqdm.auto import tqdm
+
+    level = logging.getLogger().getEffectiveLevel()
+    seconds: dict[str, float] = {}
+    # ready tasks, handed to a worker only when one is free, the longest first: queued in
+    # the executor they would run first come, first served
+    ready = [(key, "stage1") for key in branches]
+    n_tasks = len(branches) + sum(len(b["variants"]) for b in branches.values())
+    bar = tqdm(total=n_tasks, desc=f"trainings ({jobs} workers)", disable=not progress,
+               leave=False, dynamic_ncols=True)
+    with bar, cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init,
+                                     initargs=(threads, level)) as ex:
+        log.info("run: %d trainings on %d worker processes (%d torch thread(s) each)",
+                 n_tasks, jobs, threads)
+        running: dict = {}
+        try:
+            while ready or running:
+                ready.sort(key=lambda kt: -1 if kt[1] == "stage1" else _ORDER.index(kt[1]))
+                while ready and len(running) < jobs:
+                    key, task = ready.pop(0)
+                    b = branches[key]
+                    if task == "stage1":
+                        fut = ex.submit(_stage1_task, spec, b["Q"], b["R"], preset, seed,
+                                        str(b["out"] / "stage1"), device)
+                    else:
+                        fut = ex.submit(_stage2_task, spec, b["Q"], b["R"], preset, seed,
+                                        str(b["out"] / "stage1"), str(b["out"] / "stage2"),
+                                        task, device)
+                    running[fut] = (key, task)
+                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    key, task = running.pop(fut)
+                    try:
+                        seconds[f"{key}/{task}"] = fut.result()  # a worker's error is raised
+                    except cf.process.BrokenProcessPool as exc:
+                        raise ConfigError(
+                            f"a training worker process died during {key} {task} ({exc}); "
+                            "out of memory? Rerun with fewer --jobs: finished trainings are "
+                            "kept") from exc
+                    log.info("run: %s %s done in %.0f s", key, task, seconds[f"{key}/{task}"])
+                    bar.update(1)
+                    bar.set_postfix_str(f"{key} {task} done")
+                    if task == "stage1":
+                        ready += [(key, v) for v in branches[key]["variants"]]
+        except BaseException:
+            # a failed training or Ctrl-C: stop now instead of waiting for the other
+            # trainings (every checkpoint is written by an atomic rename, so a killed worker
+            # leaves its last one intact, and rerunning the command resumes from it)
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for proc in procs:
+                proc.terminate()
+            for proc in procs:
+                proc.join(timeout=30)
+                if proc.is_alive():  # stuck outside Python code: no clean exit possible
+                    proc.kill()
+            raise
+    return seconds

@@ -20,7 +20,7 @@ architecture counts a few percent more), or a trained one with ``--run DIR``.  T
 medians over ``--repeat`` blocks of ``--calls`` calls after a warm-up.  l4casadi is not timed:
 the script reports whether it can be imported (it is built from source against libtorch).
 
-Run:  python benchmarks/bench_deploy.py [--preset quick paper] [--run DIR --variant V]
+Run:  python benchmarks/bench_deploy.py [--preset quick] [--run DIR --variant V]
 """
 
 from __future__ import annotations
@@ -211,7 +211,7 @@ def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", nargs="*", default=["quick", "paper"],
+    p.add_argument("--preset", nargs="*", default=["quick"],
                    help="stage-2 architectures to build (untrained)")
     p.add_argument("--run", type=Path, help="a run folder: time its trained observer instead")
     p.add_argument("--variant", default="opt_latent")

@@ -16,7 +16,7 @@ run here when absent, with ``--preset``), prints
   and its state error at t = 15 s, and the median ‖∂τ̂/∂z‖ along the true trajectories.
 
 Run:  python benchmarks/bench_plants.py --root runs/plants [--systems quadtank rossler lorenz]
-      [--preset quick] [--oracle-points 12]
+      [--preset quick] [--oracle-points 12] [--R 1]
 """
 
 from __future__ import annotations
@@ -127,11 +127,14 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle-points", type=int, default=12)
     ap.add_argument("--transient", type=float, default=None,
                     help="seconds before the oracle starts (default: per plant)")
+    ap.add_argument("--R", type=float, default=None,
+                    help="measurement weight of the runs made here (default: each plant's, "
+                         "1 except lorenz 0.01)")
     a = ap.parse_args(argv)
     for name in a.systems:
         out = a.root / name
         if not (out / "metrics.json").is_file():
-            run(name, preset=a.preset, out=out)
+            run(name, preset=a.preset, R=a.R, out=out)
         _table(name, out, a.oracle_points, a.transient)
         _conditioning(get_system(name), out)
     return 0

@@ -24,7 +24,8 @@ the observer (Lyapunov equation of the linearised latent error) against Kalman's
 The stage-1 P̂⁻¹ is, by default (``--stage1 const``), the constant ARE solution at the
 equilibrium (exact for the linear plant, a proxy for VdP); ``--stage1 smoke|quick|paper`` trains
 it with ``kkl_casadi.riccati.train_info``; a directory pattern containing ``{system}`` reuses
-the P̂⁻¹ of a pipeline run (``DIR/stage1`` for R = 1, ``DIR/compare_R/stage1`` for R = 10⁻²).
+the P̂⁻¹ of a pipeline run (``DIR/stage1`` or ``DIR/compare_R/stage1``, whichever was trained
+with ``--R``).
 ``gain``: ``kkl_opt_latent`` trained with each ``--w-gain`` (weight of the measurement-gain
 term of the latent ℓ_opt, :func:`kkl_casadi.kkl.losses.kkl_losses`) and stage-2 ``--seeds`` on
 one stage-1 P̂⁻¹, Test-M RMSE against the EKF and a noise-free run.
@@ -63,8 +64,8 @@ def are_S(A, C, Q, R):
 
 
 def stage1(sysm, R, how):
-    if "{system}" in how:  # stage-1 networks of a pipeline run: DIR/stage1 (R = 1) and
-        # DIR/compare_R/stage1 (the §6.3 comparison weight)
+    if "{system}" in how:  # stage-1 networks of a pipeline run: DIR/stage1 (the run's R) and
+        # DIR/compare_R/stage1 (the §6.3 comparison weight), picked by the R they record
         from kkl_casadi import load_info_inv
         run = Path(how.format(system=sysm.name))
         for sub in ("stage1", "compare_R/stage1"):
@@ -308,66 +309,56 @@ def bench_losses(args):
                       f"({time.perf_counter() - t:.0f} s)")
 
 
+def _score_opt_latent(tag, sysm, info, R, settings, args, tests, names, **val):
+    """Train ``kkl_opt_latent`` with each override dict of ``settings`` and each stage-2 seed of
+    ``args.seeds`` on the fixed stage-1 ``info``; print its RMSE on ``tests`` (whose blocks
+    are named ``names``) over the EKF's with the same Q, R, and the losses reached."""
+    from kkl_casadi.evaluation.metrics import evaluate_observers
+    from kkl_casadi.evaluation.baselines import EKF
+    ref = evaluate_observers(sysm, {"ekf": EKF(sysm, 1.0, R)}, test=tests, progress=False,
+                             **val).block
+    print(f"[{tag}] {sysm.name} R={R:g} stage1={args.stage1}"
+          + (f", validation seed {val['seed']}" if "seed" in val else "") + ": ekf "
+          + ", ".join(f"{n} {ref[n]['ekf']['rmse']:.4f}" for n in names))
+    for over in settings:
+        for seed in args.seeds:
+            t = time.perf_counter()
+            obs, m = train_observer(sysm, info, 1.0, R, variant="opt_latent",
+                                    preset=args.preset, seed=seed, progress=False,
+                                    config=dict(args.overrides, **over))
+            e = evaluate_observers(sysm, {"k": obs}, test=tests, progress=False, **val).block
+            ratios = ", ".join(f"{n} {e[n]['k']['rmse']:.4f} (/ ekf "
+                               f"{e[n]['k']['rmse'] / ref[n]['ekf']['rmse']:.3f})"
+                               for n in names)
+            print(f"[{tag}] {sysm.name} {json.dumps(over)} seed={seed}: {ratios}, gain_rel "
+                  f"{m['gain_rel']:.2e}, l_pde {m['l_pde']:.2e}, l_inv {m['l_inv']:.2e}, "
+                  f"l_opt {m['l_opt']:.2e}, l_opt_rel {m['l_opt_rel']:.3f}, train "
+                  f"{m['train_seconds']:.0f} s ({time.perf_counter() - t:.0f} s)", flush=True)
+
+
 def bench_gain(args):
     """kkl_opt_latent against w_gain (the measurement-gain term of the latent ℓ_opt) and the
     stage-2 seed, on a fixed stage-1 P̂⁻¹; Test M and a noise-free run (v = w = 0: what is left
-    is the bias of ℓ_pde / ℓ_inv and the zero-order hold), EKF and pgain as yardsticks."""
-    from kkl_casadi.evaluation.metrics import evaluate_observers
-    from kkl_casadi.evaluation.baselines import EKF, PGain
+    is the bias of ℓ_pde / ℓ_inv and the zero-order hold), EKF as the yardstick."""
     from kkl_casadi.evaluation.plant import TEST_M, NoiseSpec
     clean = NoiseSpec("N0", 0.0, 0.0, description="noise-free")
     for name in args.systems:
         sysm = systems.get_system(name)
         R = args.R[0]
         info = stage1(sysm, R, args.stage1)
-        base = {"ekf": EKF(sysm, 1.0, R), "pgain": PGain(sysm, info, R)}
-        ev = evaluate_observers(sysm, base, test=(TEST_M, clean), progress=False)
-        ekf_m = ev.block["M"]["ekf"]["rmse"]
-        print(f"[gain] {name} R={R:g} stage1={args.stage1}: ekf M {ekf_m:.4f} "
-              f"N0 {ev.block['N0']['ekf']['rmse']:.4f}; pgain M "
-              f"{ev.block['M']['pgain']['rmse']:.4f}")
-        for w in args.w_gain:
-            for seed in args.seeds:
-                t = time.perf_counter()
-                obs, m = train_observer(sysm, info, 1.0, R, variant="opt_latent",
-                                        preset=args.preset, seed=seed, progress=False,
-                                        config=dict(args.overrides, w_gain=w))
-                e = evaluate_observers(sysm, {"kkl": obs}, test=(TEST_M, clean),
-                                       progress=False).block
-                print(f"[gain] {name} w_gain={w:g} seed={seed}: Test M {e['M']['kkl']['rmse']:.4f}"
-                      f" (/ekf {e['M']['kkl']['rmse'] / ekf_m:.3f}), N0 "
-                      f"{e['N0']['kkl']['rmse']:.4f}, gain_rel {m['gain_rel']:.2e}, "
-                      f"l_pde {m['l_pde']:.2e}, l_inv {m['l_inv']:.2e}, l_opt_rel "
-                      f"{m['l_opt_rel']:.3f}, {m['train_seconds']:.0f} s "
-                      f"({time.perf_counter() - t:.0f} s)")
+        _score_opt_latent("gain", sysm, info, R, [{"w_gain": w} for w in args.w_gain], args,
+                          (TEST_M, clean), ("M", "N0"))
 
 
 def bench_polish(args):
     """The LM polish settings of kkl_opt_latent, scored on validation trajectories."""
-    from kkl_casadi.evaluation.metrics import evaluate_observers
-    from kkl_casadi.evaluation.baselines import EKF
     settings = [json.loads(p) for p in args.polish]
     for name in args.systems:
         sysm = systems.get_system(name)
         R = args.R[0]
         info = stage1(sysm, R, args.stage1)
-        val = dict(test=("M", "N"), n_traj=50, seed=args.val_seed, progress=False)
-        ev = evaluate_observers(sysm, {"ekf": EKF(sysm, 1.0, R)}, **val).block
-        em, en = ev["M"]["ekf"]["rmse"], ev["N"]["ekf"]["rmse"]
-        print(f"[polish] {name} R={R:g}, validation seed {args.val_seed}: ekf M {em:.4f} "
-              f"N {en:.4f}")
-        for over in settings:
-            for seed in args.seeds:
-                t = time.perf_counter()
-                obs, m = train_observer(sysm, info, 1.0, R, variant="opt_latent",
-                                        preset=args.preset, seed=seed, progress=False,
-                                        config=dict(args.overrides, **over))
-                e = evaluate_observers(sysm, {"k": obs}, **val).block
-                print(f"[polish] {name} {json.dumps(over)} seed={seed}: M / ekf "
-                      f"{e['M']['k']['rmse'] / em:.3f}, N / ekf {e['N']['k']['rmse'] / en:.3f}"
-                      f", l_pde {m['l_pde']:.1e}, l_inv {m['l_inv']:.1e}, l_opt "
-                      f"{m['l_opt']:.1e}, train {m['train_seconds']:.0f} s "
-                      f"({time.perf_counter() - t:.0f} s)", flush=True)
+        _score_opt_latent("polish", sysm, info, R, settings, args, ("M", "N"), ("M", "N"),
+                          n_traj=50, seed=args.val_seed)
 
 
 def main():

@@ -8,7 +8,7 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["weight_matrix", "check_weights", "same_weight"]
+__all__ = ["weight_matrix", "check_weights", "same_weight", "plant_weights"]
 
 
 def weight_matrix(M: Any, n: int, name: str, *, definite: bool) -> np.ndarray:
@@ -45,6 +45,14 @@ def weight_matrix(M: Any, n: int, name: str, *, definite: bool) -> np.ndarray:
 def check_weights(Q: Any, R: Any, nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
     """``(Q, R)`` as checked matrices: Q ⪰ 0 (nx × nx), R ≻ 0 (ny × ny)."""
     return (weight_matrix(Q, nx, "Q", definite=False), weight_matrix(R, ny, "R", definite=True))
+
+
+def plant_weights(system: Any, Q: Any = None, R: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q, R)`` checked, where ``None`` takes the plant's default (``system.weights``, set
+    by the catalogue where the unit weights do not suit the plant; else Q = I, R = 1)."""
+    default = getattr(system, "weights", None) or {}
+    return check_weights(default.get("Q", 1.0) if Q is None else Q,
+                         default.get("R", 1.0) if R is None else R, system.nx, system.ny)
 
 
 def same_weight(recorded: Any, M: np.ndarray) -> bool:

@@ -9,7 +9,7 @@ import pytest
 
 from kkl_casadi import systems
 from kkl_casadi.job import cli, pipeline
-from kkl_casadi.errors import ConfigError
+from kkl_casadi.errors import CheckpointError, ConfigError
 
 OBSERVERS = {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "pgain", "ekf",
              "open_loop"}
@@ -133,21 +133,28 @@ def test_parallel_trainings_give_the_serial_numbers(vdp_run, tmp_path):
     assert (vdp_run / "compare_R" / "stage2" / "observer_opt_latent.pt").is_file()
 
 
-def test_a_failing_worker_is_one_line_and_stops_the_run(tmp_path, monkeypatch, capfd):
+def test_a_failing_worker_is_one_line_and_stops_the_run(tmp_path, monkeypatch, capfd, caplog):
     # f is not finite on part of the domain: stage 1 refuses it inside a worker process
     import concurrent.futures.process as cfp
+    import logging
 
     from kkl_casadi.errors import DataError
     (tmp_path / "singular_plant.py").write_text(
-        "import casadi as ca\nfrom kkl_casadi import SymbolicSystem\n"
-        "def p():\n    x = ca.SX.sym('x', 2)\n"
+        "import logging\nimport casadi as ca\nfrom kkl_casadi import SymbolicSystem\n"
+        "def p():\n    logging.getLogger('singular_plant').info('building the plant')\n"
+        "    x = ca.SX.sym('x', 2)\n"
         "    f = ca.vertcat(x[1], -x[0] + 1e-3 * ca.log(x[0] + 1.5))\n"
         "    return SymbolicSystem(x, f, x[0], domain=([-2, -2], [2, 2]))\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    with pytest.raises(DataError, match="not finite on the training samples") as info:
+    with caplog.at_level(logging.INFO), \
+            pytest.raises(DataError, match="not finite on the training samples") as info:
         pipeline.run("singular_plant:p", preset="smoke", jobs=2, out=tmp_path / "api",
                      progress=False)
     assert isinstance(info.value.__cause__, cfp._RemoteTraceback)  # raised in a worker
+    # the workers' log records reach this process's loggers, labelled with their task
+    worker = [r.getMessage() for r in caplog.records if r.processName != "MainProcess"]
+    assert "[R stage1] building the plant" in worker
+    assert all(m.startswith(("[R stage1] ", "[compare_R stage1] ")) for m in worker)
     capfd.readouterr()
     out = tmp_path / "run"
     assert cli.main(["run", "singular_plant:p", "--preset", "smoke", "--jobs", "2", "--out",
@@ -391,6 +398,30 @@ def test_refused_run_leaves_the_directory_as_it_was(vdp_run, tmp_path, capsys):
         assert rc == 2
         assert "choose another --out" in capsys.readouterr().err
         assert _tree(copy) == before
+
+
+def test_run_takes_the_plants_default_weight(tmp_path, capsys):
+    """lorenz carries R = 10⁻²: a run without --R is a run with it (the refusal of a directory
+    made with R = 1 shows which R the run would record, before anything is trained)."""
+    lor = systems.get_system("lorenz")
+    d = tmp_path / "lor"
+    d.mkdir()
+    rec = {"system": "lorenz", "system_name": "lorenz", "fingerprint": lor.fingerprint,
+           "preset": "smoke", "seed": 0, "Q": np.eye(3).tolist(), "R": [[1.0]]}
+    (d / "run.json").write_text(json.dumps(rec))
+    before = _tree(d)
+    assert cli.main(["run", "lorenz", "--preset", "smoke", "--out", str(d), "--quiet"]) == 2
+    assert "R = [[1.0]], not [[0.01]]" in capsys.readouterr().err
+    assert _tree(d) == before
+    rec["R"] = [[0.01]]
+    (d / "run.json").write_text(json.dumps(rec))
+    before = _tree(d)
+    assert cli.main(["run", "lorenz", "--preset", "smoke", "--R", "1", "--out", str(d),
+                     "--quiet"]) == 2
+    assert "R = [[0.01]], not [[1.0]]" in capsys.readouterr().err
+    with pytest.raises(CheckpointError, match=r"R = \[\[0.01\]\], not \[\[1.0\]\]"):
+        pipeline.run("lorenz", preset="smoke", R=1.0, out=d, progress=False)
+    assert _tree(d) == before
 
 
 def test_every_subcommand_refuses_an_unusable_device(tmp_path, capsys):

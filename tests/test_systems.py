@@ -128,6 +128,9 @@ def test_fingerprint_identifies_the_model():
     (lambda x: dict(domain=5), "pair"),
     (lambda x: dict(name=""), "name"),
     (lambda x: dict(f="x"), "casadi.SX"),
+    (lambda x: dict(weights={"S": 1.0}), "keys 'Q' and/or 'R'"),
+    (lambda x: dict(weights={"R": 0.0}), "weights: .*positive definite"),
+    (lambda x: dict(weights={"Q": np.eye(3)}), "weights: .*2x2"),
 ])
 def test_bad_definitions_are_refused(bad, match):
     x = ca.SX.sym("x", 2)
@@ -135,6 +138,30 @@ def test_bad_definitions_are_refused(bad, match):
     kw.update(bad(x))
     with pytest.raises(SystemDefinitionError, match=match):
         SymbolicSystem(kw.pop("x"), kw.pop("f"), kw.pop("h"), **kw)
+
+
+def test_plant_default_weights():
+    from kkl_casadi.weights import plant_weights
+    lor = systems.lorenz()
+    np.testing.assert_array_equal(lor.weights["R"], [[0.01]])
+    np.testing.assert_array_equal(lor.weights["Q"], np.eye(3))
+    Q, R = plant_weights(lor)
+    np.testing.assert_array_equal(R, [[0.01]])
+    np.testing.assert_array_equal(plant_weights(lor, R=2.0)[1], [[2.0]])   # the user's wins
+    np.testing.assert_array_equal(plant_weights(lor, Q=[1, 2, 3])[0], np.diag([1.0, 2, 3]))
+    vdp = systems.van_der_pol()
+    np.testing.assert_array_equal(plant_weights(vdp)[0], np.eye(2))
+    np.testing.assert_array_equal(plant_weights(vdp)[1], [[1.0]])
+    tank = systems.get_system("quadtank_pumps")
+    x = ca.SX.sym("x", 2)
+    own = SymbolicSystem(x, ca.vertcat(x[1], -x[0]), x[0], domain=([-1, -1], [1, 1]),
+                         weights={"Q": [0.5, 2.0]})
+    np.testing.assert_array_equal(plant_weights(own)[0], np.diag([0.5, 2.0]))
+    np.testing.assert_array_equal(plant_weights(own)[1], [[1.0]])
+    frozen = SymbolicSystem(tank.x, tank.f_expr, tank.h_expr, u=tank.u,
+                            input_domain=tank.input_domain, domain=tank.domain,
+                            weights={"R": 0.3}).frozen([3.0, 3.0])
+    np.testing.assert_array_equal(frozen.weights["R"], 0.3 * np.eye(2))
 
 
 def test_get_system_resolves_names_and_user_functions(tmp_path, monkeypatch):

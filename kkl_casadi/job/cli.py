@@ -73,12 +73,14 @@ def _common(p: argparse.ArgumentParser, system: bool = True) -> None:
                             "package.module:function returning a SymbolicSystem")
         p.add_argument("--preset", choices=PRESETS, default="quick",
                        help="training budget: smoke = untrained plumbing check (a minute "
-                            "or two), quick = minutes, paper = the paper's settings")
-        p.add_argument("--R", type=_matrix, default=1.0,
-                       help="measurement weight: a number (R·I) or a JSON matrix")
+                            "or two), quick = about 10 min, paper = the paper's N = 5e4 samples, "
+                            "about 20 min per plant on 2 cores")
+        p.add_argument("--R", type=_matrix, default=None,
+                       help="measurement weight: a number (R·I) or a JSON matrix (default: "
+                            "the plant's, 1 unless the plant sets its own, e.g. lorenz 0.01)")
         p.add_argument("--Q", type=_matrix, default=None,
                        help="process weight: a number (Q·I) or a JSON matrix (default: the "
-                            "identity)")
+                            "plant's, the identity unless the plant sets its own)")
         p.add_argument("--seed", type=int, default=0,
                        help="seed of the training data, initialisation and evaluation draws")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
@@ -329,7 +331,7 @@ def _dispatch(args, progress: bool) -> int:
     from .parallel import default_jobs
     from ..device import resolve_device
     from ..systems import get_system
-    from ..weights import check_weights
+    from ..weights import plant_weights
 
     resolve_device(args.device)  # every subcommand: refused before any work or file
 
@@ -360,7 +362,7 @@ def _dispatch(args, progress: bool) -> int:
         print(f"wrote {res['out']}: {', '.join(res['files'])}")
         return 0
     system = get_system(args.system)
-    Q, R = check_weights(1.0 if args.Q is None else args.Q, args.R, system.nx, system.ny)
+    Q, R = plant_weights(system, args.Q, args.R)
     if args.cmd == "train-info":
         from ..riccati import train_info
         out = Path(args.out or f"runs/{system.name}_info")

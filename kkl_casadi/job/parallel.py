@@ -45,7 +45,18 @@ def _stop(signum, frame):
     raise SystemExit(128 + signum)
 
 
-def _worker_init(threads: int, level: int) -> None:
+#: the task a worker is running, for its log records ("R stage1", "compare_R opt", ...)
+_TASK = "idle"
+
+
+class _TaskLabel(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.msg = f"[{_TASK}] {record.msg}"
+        return True
+
+
+def _worker_init(threads: int, level: int, queue) -> None:
+    import logging.handlers
     import signal
 
     import torch
@@ -54,15 +65,62 @@ def _worker_init(threads: int, level: int) -> None:
     # it on its own, half-way through a task the parent still waits for
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _stop)
-    logging.basicConfig(level=level, format="%(asctime)s worker %(name)s: %(message)s",
-                        datefmt="%H:%M:%S")
+    # log records go to the parent, which prints them through its own handlers (above its
+    # progress bar), labelled with the task they come from
+    handler = logging.handlers.QueueHandler(queue)
+    handler.addFilter(_TaskLabel())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
     torch.set_num_threads(threads)
 
 
-def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str) -> float:
+def _set_task(label: str) -> None:
+    global _TASK
+    _TASK = label
+
+
+class _Relay:
+    """Parent side of the workers' log queue: a daemon thread hands each record to the logger
+    of its name in this process (so its handlers and level apply).  :meth:`stop` waits a few
+    seconds at most: a worker killed half-way through a write cannot hang the run."""
+
+    def __init__(self, queue):
+        import threading
+
+        self.queue, self.done = queue, threading.Event()
+        self.thread = threading.Thread(target=self._loop, name="kkl-log-relay", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        import queue as q
+
+        while True:
+            try:
+                record = self.queue.get(timeout=0.1)
+            except q.Empty:
+                if self.done.is_set():
+                    return
+                continue
+            except (EOFError, OSError):
+                return
+            logger = logging.getLogger(record.name)
+            if logger.isEnabledFor(record.levelno):
+                logger.handle(record)
+
+    def stop(self) -> None:
+        self.done.set()
+        self.thread.join(timeout=5.0)
+        self.queue.cancel_join_thread()
+        self.queue.close()
+
+
+def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str,
+                 label: str = "stage1") -> float:
     from ..riccati import train_info
     from ..systems import get_system
 
+    _set_task(label)
     t0 = time.perf_counter()
     train_info(get_system(spec), Q, R, preset=preset, seed=seed, out=Path(out),
                device=device, progress=False)
@@ -70,11 +128,12 @@ def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str)
 
 
 def _stage2_task(spec: str, Q, R, preset: str, seed: int, stage1: str, out: str,
-                 variant: str, device: str) -> float:
+                 variant: str, device: str, label: str = "stage2") -> float:
     from ..kkl import train_observer
     from ..riccati import load_info_inv
     from ..systems import get_system
 
+    _set_task(label)
     t0 = time.perf_counter()
     info = load_info_inv(stage1, map_location=device)
     train_observer(get_system(spec), info, Q, R, variant=variant, preset=preset, seed=seed,
@@ -115,6 +174,7 @@ def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: st
     import multiprocessing as mp
 
     from tqdm.auto import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
 
     level = logging.getLogger().getEffectiveLevel()
     seconds: dict[str, float] = {}
@@ -124,52 +184,71 @@ def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: st
     n_tasks = len(branches) + sum(len(b["variants"]) for b in branches.values())
     bar = tqdm(total=n_tasks, desc=f"trainings ({jobs} workers)", disable=not progress,
                leave=False, dynamic_ncols=True)
-    with bar, cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
-                                     initializer=_worker_init,
-                                     initargs=(threads, level)) as ex:
-        log.info("run: %d trainings on %d worker processes (%d torch thread(s) each)",
-                 n_tasks, jobs, threads)
-        running: dict = {}
-        try:
-            while ready or running:
-                ready.sort(key=lambda kt: -1 if kt[1] == "stage1" else _ORDER.index(kt[1]))
-                while ready and len(running) < jobs:
-                    key, task = ready.pop(0)
-                    b = branches[key]
-                    if task == "stage1":
-                        fut = ex.submit(_stage1_task, spec, b["Q"], b["R"], preset, seed,
-                                        str(b["out"] / "stage1"), device)
-                    else:
-                        fut = ex.submit(_stage2_task, spec, b["Q"], b["R"], preset, seed,
-                                        str(b["out"] / "stage1"), str(b["out"] / "stage2"),
-                                        task, device)
-                    running[fut] = (key, task)
-                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                for fut in done:
-                    key, task = running.pop(fut)
-                    try:
-                        seconds[f"{key}/{task}"] = fut.result()  # a worker's error is raised
-                    except cf.process.BrokenProcessPool as exc:
-                        raise ConfigError(
-                            f"a training worker process died during {key} {task} ({exc}); "
-                            "out of memory? Rerun with fewer --jobs: finished trainings are "
-                            "kept") from exc
-                    log.info("run: %s %s done in %.0f s", key, task, seconds[f"{key}/{task}"])
-                    bar.update(1)
-                    bar.set_postfix_str(f"{key} {task} done")
-                    if task == "stage1":
-                        ready += [(key, v) for v in branches[key]["variants"]]
-        except BaseException:
-            # a failed training or Ctrl-C: stop now instead of waiting for the other
-            # trainings (every checkpoint is written by an atomic rename, so a killed worker
-            # leaves its last one intact, and rerunning the command resumes from it)
-            procs = list((getattr(ex, "_processes", None) or {}).values())
-            ex.shutdown(wait=False, cancel_futures=True)
-            for proc in procs:
-                proc.terminate()
-            for proc in procs:
-                proc.join(timeout=30)
-                if proc.is_alive():  # stuck outside Python code: no clean exit possible
-                    proc.kill()
-            raise
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    relay = _Relay(queue)
+    try:
+        with logging_redirect_tqdm(tqdm_class=tqdm), bar, cf.ProcessPoolExecutor(
+                max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                initargs=(threads, level, queue)) as ex:
+            log.info("run: %d trainings on %d worker processes (%d torch thread(s) each)",
+                     n_tasks, jobs, threads)
+            try:
+                _run_graph(ex, jobs, branches, ready, seconds, bar,
+                           (spec, preset, seed, device))
+            except BaseException:
+                _stop_workers(ex)
+                raise
+    finally:
+        relay.stop()  # after the pool: what the workers logged last is printed
     return seconds
+
+
+def _run_graph(ex, jobs: int, branches: dict, ready: list, seconds: dict, bar, args) -> None:
+    """Hand the ready tasks to free workers, longest first, until every task has returned;
+    a stage-1 task that returns makes the stage-2 variants of its R ready."""
+    import concurrent.futures as cf
+
+    spec, preset, seed, device = args
+    running: dict = {}
+    while ready or running:
+        ready.sort(key=lambda kt: -1 if kt[1] == "stage1" else _ORDER.index(kt[1]))
+        while ready and len(running) < jobs:
+            key, task = ready.pop(0)
+            b = branches[key]
+            if task == "stage1":
+                fut = ex.submit(_stage1_task, spec, b["Q"], b["R"], preset, seed,
+                                str(b["out"] / "stage1"), device, f"{key} {task}")
+            else:
+                fut = ex.submit(_stage2_task, spec, b["Q"], b["R"], preset, seed,
+                                str(b["out"] / "stage1"), str(b["out"] / "stage2"), task,
+                                device, f"{key} {task}")
+            running[fut] = (key, task)
+        done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+        for fut in done:
+            key, task = running.pop(fut)
+            try:
+                seconds[f"{key}/{task}"] = fut.result()  # a worker's error is raised here
+            except cf.process.BrokenProcessPool as exc:
+                raise ConfigError(
+                    f"a training worker process died during {key} {task} ({exc}); out of "
+                    "memory? Rerun with fewer --jobs: finished trainings are kept") from exc
+            log.info("run: %s %s done in %.0f s", key, task, seconds[f"{key}/{task}"])
+            bar.update(1)
+            bar.set_postfix_str(f"{key} {task} done")
+            if task == "stage1":
+                ready += [(key, v) for v in branches[key]["variants"]]
+
+
+def _stop_workers(ex) -> None:
+    """A failed training or Ctrl-C: stop now instead of waiting for the other trainings
+    (every checkpoint is written by an atomic rename, so a killed worker leaves its last one
+    intact, and rerunning the command resumes from it)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=30)
+        if proc.is_alive():  # stuck outside Python code: no clean exit possible
+            proc.kill()

@@ -34,7 +34,7 @@ from ..errors import CheckpointError, ConfigError
 from ..evaluation.inputs import check_input, default_signal, parse_input, signal_from_dict
 from ..seeding import check_seed
 from ..systems import get_system
-from ..weights import check_weights, same_weight
+from ..weights import plant_weights, same_weight
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +121,7 @@ def _baselines(system, info, Q, R):
             "open_loop": OpenLoop(system)}
 
 
-def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int = 0,
+def run(system, *, preset: str = "quick", R: Any = None, Q: Any = None, seed: int = 0,
         out=None, device: str = "cpu", progress: bool = True, compare_R: bool = True,
         spec: str | None = None, test_input: Any = None, jobs: int = 1) -> dict:
     """The whole pipeline for one system; returns the metrics dict written to metrics.json.
@@ -131,8 +131,9 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     system : str or SymbolicSystem
         Catalogue name (``vdp``, ``duffing``, ...) or ``package.module:function``.
     preset : {"smoke", "quick", "paper"}
-    R, Q : scalar or matrix
-        Measurement / process weights (default Q = I, R = 1).
+    R, Q : scalar or matrix, optional
+        Measurement / process weights; default the plant's ``system.weights`` (Q = I, R = 1
+        unless the plant sets its own, e.g. R = 10⁻² for ``lorenz``).
     seed : int
     out : path-like, default ``runs/<system>_<preset>``
     device : {"cpu", "cuda"}
@@ -157,7 +158,7 @@ def run(system, *, preset: str = "quick", R: Any = 1.0, Q: Any = None, seed: int
     seed = check_seed(seed)
     spec = spec if spec is not None else (system if isinstance(system, str) else None)
     system = get_system(system)
-    Qm, Rm = check_weights(1.0 if Q is None else Q, R, system.nx, system.ny)
+    Qm, Rm = plant_weights(system, Q, R)
     obs_check = system.check_observability()   # refuses y ⟂ x and unobservable systems
     for w in obs_check.warnings:
         log.warning("%s: %s", system.name, w)

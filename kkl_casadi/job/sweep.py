@@ -73,7 +73,7 @@ def _check(seeds, jobs, backend, system) -> list[int]:
 
 
 def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "process",
-          out=None, preset: str = "quick", R: Any = 1.0, Q: Any = None, device: str = "cpu",
+          out=None, preset: str = "quick", R: Any = None, Q: Any = None, device: str = "cpu",
           progress: bool = True, compare_R: bool = True, run_jobs: int = 1) -> dict:
     """Run the pipeline once per training seed and summarize over seeds.
 

@@ -91,9 +91,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(_COMMON, n_train=5000, n_val=1000, iters=2000, batch=256, lr=3e-3,
                   hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32",
                   lm_steps=600, lm_points=50, lm_chunk=50),
-    "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=12000, batch=512, lr=1e-3,
-                  hidden=64, layers=3, nq=32, val_every=1000, ckpt_every=500,
-                  dtype="float32"),
+    # the paper's N = 5·10⁴ samples; the quick networks trained twice as long (the choice,
+    # on validation trajectories, against 64 × 2 maps and longer runs: docs/results.md)
+    "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=4000, batch=256, lr=3e-3,
+                  hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32",
+                  lm_steps=1200, lm_points=50, lm_chunk=50),
 }
 
 #: architecture options recorded in a checkpoint (the model is rebuilt from them)

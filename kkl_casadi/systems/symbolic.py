@@ -15,8 +15,9 @@ import casadi as ca
 import numpy as np
 from torch import nn
 
-from ..errors import SystemDefinitionError
+from ..errors import ConfigError, SystemDefinitionError
 from ..export import to_torch
+from ..weights import check_weights
 
 __all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable"]
 
@@ -180,10 +181,17 @@ class SymbolicSystem:
         A short identifier (used in file names and metrics).
     init_box : (lower, upper), optional
         Box of initial states for evaluation; default: the domain shrunk by 0.8 about its centre.
+    weights : dict, optional
+        The plant's default weights ``{"Q": ..., "R": ...}`` (either may be left out; a
+        scalar means a multiple of the identity), used by :func:`kkl_casadi.run` and the CLI
+        when the user gives none; else ``Q = I``, ``R = 1``.  For a plant whose scale makes
+        the unit weights a poor filter design (Lorenz, in the catalogue).
 
     Attributes
     ----------
     nx, ny, nu, name, domain, init_box, input_domain, test_input
+    weights : dict
+        ``{"Q": (nx, nx) array, "R": (ny, ny) array}``: the default weights, checked.
     f, h, A, C : casadi.Function
         ``f(x)``, ``h(x)``, ``A(x) = ∂f/∂x`` and ``C(x) = ∂h/∂x`` (dense outputs); of
         ``(x, u)`` when the system has inputs.
@@ -194,7 +202,7 @@ class SymbolicSystem:
     """
 
     def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None, u=None,
-                 input_domain=None, test_input=None):
+                 input_domain=None, test_input=None, weights=None):
         if not isinstance(x, ca.SX):
             raise SystemDefinitionError(
                 f"x must be a casadi.SX column of symbols (SX.sym('x', n)), got "
@@ -242,6 +250,7 @@ class SymbolicSystem:
                 "kkl_casadi.evaluation.inputs.Multisine(...)" if u is not None else
                 "test_input is given but u is not: declare the input symbols with u=")
         self.test_input = test_input
+        self.weights = self._weights(weights)
         args, names_in = ([x], ["x"]) if u is None else ([x, u], ["x", "u"])
         self.f = ca.Function("f", args, [f], names_in, ["f"])
         self.h = ca.Function("h", args, [h], names_in, ["h"])
@@ -275,6 +284,22 @@ class SymbolicSystem:
             raise SystemDefinitionError("a system with inputs needs input_domain=(lower, upper)"
                                         ", the box U where the inputs live")
         return u
+
+    def _weights(self, weights):
+        if weights is None:
+            weights = {}
+        if not isinstance(weights, dict):
+            raise SystemDefinitionError("weights must be a dict with the keys 'Q' and/or 'R', "
+                                        f"got a {type(weights).__name__}")
+        if set(weights) - {"Q", "R"}:
+            raise SystemDefinitionError("weights must be a dict with the keys 'Q' and/or 'R', "
+                                        f"got the keys {sorted(map(str, weights))}")
+        try:
+            Q, R = check_weights(weights.get("Q", 1.0), weights.get("R", 1.0), self.nx,
+                                 self.ny)
+        except ConfigError as exc:
+            raise SystemDefinitionError(f"weights: {exc}") from None
+        return {"Q": Q, "R": R}
 
     def _box(self, box, what, n=None):
         n = self.nx if n is None else n
@@ -524,7 +549,8 @@ class SymbolicSystem:
         f = ca.substitute(self.f_expr, self.u, ca.DM(u0))
         h = ca.substitute(self.h_expr, self.u, ca.DM(u0))
         return SymbolicSystem(self.x, f, h, domain=self.domain, init_box=self.init_box,
-                              name=f"{self.name}@u={np.array2string(u0, precision=4)}")
+                              name=f"{self.name}@u={np.array2string(u0, precision=4)}",
+                              weights=self.weights)
 
     def __repr__(self) -> str:
         inputs = "" if self.u is None else (

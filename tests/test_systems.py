@@ -145,8 +145,7 @@ def test_plant_default_weights():
     lor = systems.lorenz()
     np.testing.assert_array_equal(lor.weights["R"], [[0.01]])
     np.testing.assert_array_equal(lor.weights["Q"], np.eye(3))
-    Q, R = plant_weights(lor)
-    np.testing.assert_array_equal(R, [[0.01]])
+    np.testing.assert_array_equal(plant_weights(lor)[1], [[0.01]])
     np.testing.assert_array_equal(plant_weights(lor, R=2.0)[1], [[2.0]])   # the user's wins
     np.testing.assert_array_equal(plant_weights(lor, Q=[1, 2, 3])[0], np.diag([1.0, 2, 3]))
     vdp = systems.van_der_pol()

@@ -116,7 +116,7 @@ class _Relay:
 
 
 def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str,
-                 label: str = "stage1") -> float:
+                 label: str) -> float:
     from ..riccati import train_info
     from ..systems import get_system
 
@@ -128,7 +128,7 @@ def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str,
 
 
 def _stage2_task(spec: str, Q, R, preset: str, seed: int, stage1: str, out: str,
-                 variant: str, device: str, label: str = "stage2") -> float:
+                 variant: str, device: str, label: str) -> float:
     from ..kkl import train_observer
     from ..riccati import load_info_inv
     from ..systems import get_system

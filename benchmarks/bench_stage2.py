@@ -10,6 +10,7 @@ Run (one heavy job at a time on shared machines)::
         [--variants opt,opt_latent] [--set '{"iters": 4000}']
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py gain --preset paper \
         --stage1 'runs/bench_{system}_paper' --R 1 --w-gain 0 10 --seeds 0 1 --threads 2
+    python benchmarks/bench_stage2.py where --run runs/plants/rossler
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py polish --systems duffing \
         --stage1 'runs/bench_seeds/{system}/seed_1' --seeds 1 2 \
         --polish '{"lm_steps": 150, "lm_points": 200}' '{"lm_steps": 600, "lm_points": 50}'
@@ -33,6 +34,11 @@ one stage-1 P̂⁻¹, Test-M RMSE against the EKF and a noise-free run.
 polish (JSON overrides of the preset) and stage-2 ``--seeds`` on one stage-1 P̂⁻¹, scored
 against the EKF on **validation** trajectories: 50 per test, seed ``--val-seed`` (default 9001),
 never a run seed, so the test trajectories of the runs stay untouched by the choice.
+``where``: for the observers of a pipeline run (``--run DIR``), the fit and the conditioning
+of the maps on two sets of states: along noise-free trajectories from the init box (after
+5 s) and uniform in the domain (the training distribution unless ``traj_fraction`` > 0).
+Per set: the relative ℓ_pde (mean |∂T̂/∂x f − φ̂(T̂, h)|² / mean |∂T̂/∂x f|²), ℓ_inv, and the
+medians of σ_min(∂T̂/∂x) and ‖∂τ̂/∂z‖₂ (how much τ̂ amplifies a latent error).
 ``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
 1 000. Numbers are printed; nothing is timed in tests.
 """
@@ -361,10 +367,52 @@ def bench_polish(args):
                           n_traj=50, seed=args.val_seed)
 
 
+def bench_where(args):
+    """Where the maps of a run fit, and how well conditioned they are (see the docstring)."""
+    from torch.func import jacrev, vmap
+    from kkl_casadi.evaluation.plant import draw_initial_states, simulate_plant
+    from kkl_casadi.kkl import VARIANTS, load_observer
+    run = Path(args.run)
+    spec = json.loads((run / "run.json").read_text())["system"]
+    sysm = systems.get_system(spec)
+    x0 = draw_initial_states(sysm, 20, args.val_seed)[0]
+    tr = simulate_plant(sysm, x0, "N", horizon=30.0, seed=args.val_seed)
+    X = tr.x[:, 500:, :].reshape(-1, sysm.nx)[::7]
+    lo, hi = (torch.as_tensor(np.asarray(b, float), dtype=D64) for b in sysm.domain)
+    g = torch.Generator().manual_seed(args.val_seed)
+    U = lo + (hi - lo) * torch.rand(X.shape[0], sysm.nx, generator=g, dtype=D64)
+    ts = sysm.to_torch()
+    print(f"[where] {sysm.name} run {run}: {X.shape[0]} trajectory states (20 trajectories, "
+          f"t >= 5 s) and as many uniform ones")
+    print(f"{'observer':16s} {'states':10s} {'l_pde rel':>10s} {'l_inv':>9s} "
+          f"{'sig_min dT/dx':>13s} {'|dtau/dz|':>9s}")
+    for v in VARIANTS:
+        p = run / "stage2" / f"observer_{v}.pt"
+        if not p.is_file():
+            continue
+        m = load_observer(p, sysm).model.double()
+        mats = m.phi.matrices()
+        for name, P in (("trajectory", X), ("uniform", U)):
+            with torch.enable_grad():
+                z = m.T(P)
+                JT = vmap(jacrev(m.T))(P)
+                Jtau = vmap(jacrev(m.tau))(z)
+                dTf = (JT @ ts.f(P).unsqueeze(-1)).squeeze(-1)
+                r = dTf - m.phi.apply(mats, z, ts.h(P))
+                inv = ((m.tau(z) - P) ** 2).sum(-1).mean()
+            r, dTf, JT, Jtau, inv = (t.detach() for t in (r, dTf, JT, Jtau, inv))
+            rel = float((r ** 2).sum(-1).mean() / (dTf ** 2).sum(-1).mean())
+            smin = torch.linalg.svdvals(JT)[:, -1].median()
+            amp = torch.linalg.matrix_norm(Jtau, 2).median()
+            print(f"{VARIANTS[v]['name']:16s} {name:10s} {rel:10.2e} {float(inv):9.2e} "
+                  f"{float(smin):13.3g} {float(amp):9.3g}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "gain", "polish",
-                                     "all"])
+                                     "where", "all"])
+    ap.add_argument("--run", default=None, help="where: a pipeline run directory")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--stage1", default="const",
                     help="const | smoke | quick | paper (train it), or a run directory pattern "
@@ -390,7 +438,8 @@ def main():
     parts = ["step", "injection", "oracle", "losses"] if args.part == "all" else [args.part]
     for p in parts:
         {"step": bench_step, "injection": bench_injection, "oracle": bench_oracle,
-         "losses": bench_losses, "gain": bench_gain, "polish": bench_polish}[p](args)
+         "losses": bench_losses, "gain": bench_gain, "polish": bench_polish,
+         "where": bench_where}[p](args)
 
 
 if __name__ == "__main__":

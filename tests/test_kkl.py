@@ -422,3 +422,100 @@ def test_checkpoint_roundtrip_resume_and_refusals(tmp_path, monkeypatch):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError):
         load_observer(tmp_path / "junk.pt")
+
+
+def _oscillator(domain_hi=2.0):
+    """Harmonic oscillator x₁' = x₂, x₂' = −x₁: |x| is conserved along its trajectories."""
+    import casadi as ca
+    x = ca.SX.sym("x", 2)
+    return systems.SymbolicSystem(x, ca.vertcat(x[1], -x[0]), x[0],
+                                  domain=([-2.0, -2.0], [domain_hi, 2.0]), name="oscillator",
+                                  init_box=([0.999, -1e-3], [1.001, 1e-3]))
+
+
+def test_trajectory_samples_lie_on_the_plants_orbits():
+    """Samples along trajectories: on the oscillator's unit circle (|x| = 1 to RK4's error),
+    spread around it, and replaced by domain samples where the orbit leaves the domain."""
+    sysm = _oscillator()
+    g = torch.Generator().manual_seed(3)
+    pts = kkl._trajectory_points(sysm, 500, 30.0, g)
+    assert pts.shape == (500, 2) and pts.dtype == D64
+    r = pts.norm(dim=-1)
+    assert torch.all((r - 1).abs() < 2e-3)            # init box: |x₀| within 1e-3·√2 of 1
+    ang = torch.atan2(pts[:, 1], pts[:, 0])
+    counts = torch.histc(ang, bins=8, min=-np.pi, max=np.pi)
+    assert counts.min() > 30                          # all of the circle is visited
+    cut = _oscillator(domain_hi=0.5)                  # the orbit leaves x₁ ≤ 0.5
+    pts = kkl._trajectory_points(cut, 500, 30.0, torch.Generator().manual_seed(3))
+    lo, hi = (torch.as_tensor(b, dtype=D64) for b in cut.domain)
+    assert torch.all((pts >= lo) & (pts <= hi))
+    on = ((pts.norm(dim=-1) - 1).abs() < 2e-3)
+    assert 0.3 < on.double().mean() < 0.95            # the rest: uniform replacements
+
+
+def test_traj_fraction_sets_the_share_and_zero_keeps_uniform_draws():
+    sysm = _oscillator()
+    cfg0 = kkl._resolve_cfg("smoke", None)
+    tr0, va0 = kkl._draw_samples(sysm, cfg0, torch.Generator().manual_seed(5), D64)
+    g = torch.Generator().manual_seed(5)                # the plain uniform draws, by hand
+    lo, hi = (torch.as_tensor(b, dtype=D64) for b in sysm.domain)
+    ref = lo + (hi - lo) * torch.rand(cfg0["n_train"], 2, generator=g, dtype=D64)
+    assert torch.equal(tr0, ref)
+    cfg = kkl._resolve_cfg("smoke", {"traj_fraction": 0.25})
+    tr, va = kkl._draw_samples(sysm, cfg, torch.Generator().manual_seed(5), D64)
+    for xs, n in ((tr, cfg["n_train"]), (va, cfg["n_val"])):
+        on = (xs.norm(dim=-1) - 1).abs() < 2e-3
+        m = round(0.25 * n)
+        assert on[:m].all() and on[m:].double().mean() < 0.1
+    assert torch.equal(tr[round(0.25 * cfg["n_train"]):], tr0[round(0.25 * cfg["n_train"]):])
+    for bad in ({"traj_fraction": 1.5}, {"traj_fraction": -0.1}, {"traj_horizon": 0}):
+        with pytest.raises(ConfigError, match="traj_"):
+            kkl._resolve_cfg("smoke", bad)
+    forced = systems.get_system("forced_vdp")
+    with pytest.raises(ConfigError, match="autonomous"):
+        kkl._draw_samples(forced, cfg, torch.Generator().manual_seed(0), D64)
+
+
+def test_checkpoint_from_before_an_added_option_resumes(tmp_path):
+    """A checkpoint written before ``traj_fraction`` existed has no such key: it resumes when
+    the option keeps its default and is refused, naming the option, when it does not."""
+    from kkl_casadi import storage as _io
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    _, m = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+                          out=tmp_path, progress=False)
+    path = tmp_path / "observer_contract.pt"
+    meta, st = _io.load_checkpoint(path, "kkl_observer")
+    for k in kkl._ADDED_OPTIONS:
+        del meta["config"][k]
+    _io.save_checkpoint(path, "kkl_observer", meta, st)
+    _, m2 = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+                           out=tmp_path, progress=False)
+    assert m2["train_seconds"] == pytest.approx(m["train_seconds"])
+    with pytest.raises(CheckpointError, match="traj_fraction"):
+        train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+                       out=tmp_path, progress=False, config={"traj_fraction": 0.5})
+
+
+def test_plant_stage2_options_sit_between_preset_and_config(tmp_path):
+    """SymbolicSystem(stage2_options=...) overrides the preset; an explicit config overrides
+    the plant; both reach the checkpoint's recorded options (and the data drawn)."""
+    base = _oscillator()
+    own = systems.SymbolicSystem(base.x, base.f_expr, base.h_expr, domain=base.domain,
+                                 init_box=base.init_box, name="oscillator",
+                                 stage2_options={"traj_fraction": 0.5, "iters": 4})
+    assert own.fingerprint == base.fingerprint      # a training default, not the model
+    info = ConstInfo(np.eye(2))
+    obs, _ = train_observer(own, info, 1.0, 1.0, variant="contract", preset="smoke",
+                            out=tmp_path / "a", progress=False)
+    cfg = obs.meta["config"]
+    assert (cfg["traj_fraction"], cfg["iters"], cfg["n_train"]) == \
+        (0.5, 4, PRESETS["smoke"]["n_train"])
+    obs, _ = train_observer(own, info, 1.0, 1.0, variant="contract", preset="smoke",
+                            out=tmp_path / "b", progress=False, config={"traj_fraction": 0.0})
+    assert (obs.meta["config"]["traj_fraction"], obs.meta["config"]["iters"]) == (0.0, 4)
+    u = systems.get_system("forced_vdp")
+    fz = systems.SymbolicSystem(u.x, u.f_expr, u.h_expr, u=u.u, input_domain=u.input_domain,
+                                domain=u.domain, name="f", stage2_options={"iters": 3}
+                                ).frozen([0.0])
+    assert fz.stage2_options == {"iters": 3}

@@ -131,6 +131,11 @@ def test_fingerprint_identifies_the_model():
     (lambda x: dict(weights={"S": 1.0}), "keys 'Q' and/or 'R'"),
     (lambda x: dict(weights={"R": 0.0}), "weights: .*positive definite"),
     (lambda x: dict(weights={"Q": np.eye(3)}), "weights: .*2x2"),
+    (lambda x: dict(stage2_options=[("iters", 5)]), "stage2_options must be a dict"),
+    (lambda x: dict(stage2_options={"iterations": 5}), "unknown stage-2 options .*iterations"),
+    (lambda x: dict(stage2_options={"traj_fraction": 2.0}), "stage2_options: traj_fraction"),
+    (lambda x: dict(u=ca.SX.sym("u"), input_domain=([-1], [1]),
+                    stage2_options={"traj_fraction": 0.5}), "needs an autonomous system"),
 ])
 def test_bad_definitions_are_refused(bad, match):
     x = ca.SX.sym("x", 2)

@@ -43,6 +43,9 @@ dtype             training dtype
 lm_steps,         Levenberg–Marquardt steps after Adam (:mod:`.polish`) and the training points
 lm_points         of each step (0 steps: no polish)
 lm_mu, lm_chunk   initial LM damping; checkpoint every ``lm_chunk`` LM steps
+traj_fraction,    share of the training and validation points drawn along noise-free plant
+traj_horizon      trajectories from the init box over ``traj_horizon`` seconds instead of
+                  uniformly in the domain (for a plant that lives on an attractor)
 ================  =============================================================================
 
 Why the values are what they are, with the measurements: docs/results.md (stage 2).
@@ -82,6 +85,8 @@ _COMMON = {
     "lm_points": 200,        # training points per LM step (their rows: nz + 2 nx + nx ny)
     "lm_mu": 1e-3,           # initial LM damping (relative to mean diag JᵀJ)
     "lm_chunk": 10,          # checkpoint every this many LM steps
+    "traj_fraction": 0.0,    # share of the samples taken along plant trajectories
+    "traj_horizon": 30.0,    # their length (s), from the init box
 }
 
 PRESETS: dict[str, dict[str, Any]] = {

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import json
 import logging
 import math
 import time
@@ -54,13 +55,25 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
     for k in ("lr", "radius", "rate", "eps", "lm_mu"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
-    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup"):
+    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup", "traj_fraction"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
             raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
+    if cfg["traj_fraction"] > 1:
+        raise ConfigError(f"traj_fraction is a fraction of the samples in [0, 1], got "
+                          f"{cfg['traj_fraction']!r}")
+    if not (isinstance(cfg["traj_horizon"], (int, float)) and math.isfinite(cfg["traj_horizon"])
+            and cfg["traj_horizon"] > 0):
+        raise ConfigError(f"traj_horizon must be a positive number of seconds, got "
+                          f"{cfg['traj_horizon']!r}")
     if not isinstance(cfg["poles"], str):
         p = np.asarray(cfg["poles"], dtype=complex).ravel()
         cfg["poles"] = [[float(a.real), float(a.imag)] for a in p]
     return cfg
+
+
+#: options introduced after checkpoints were first written, with the value that reproduces
+#: the behaviour before them (a checkpoint without the key resumes under that value)
+_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0}
 
 
 def _state_hash(mod: nn.Module) -> str:
@@ -76,6 +89,55 @@ def _uniform(n: int, domain, gen: torch.Generator, dtype) -> Tensor:
     hi = torch.as_tensor(np.asarray(domain[1], float), dtype=torch.float64)
     u = torch.rand(n, lo.numel(), generator=gen, dtype=torch.float64)
     return (lo + (hi - lo) * u).to(dtype)
+
+
+def _trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
+                       dt: float = 0.01, per_traj: int = 50) -> Tensor:
+    """``n`` states visited by noise-free trajectories of ``system`` (float64, CPU).
+
+    ``ceil(n / per_traj)`` initial states uniform in ``system.init_box`` are integrated with
+    RK4 (step ``dt``) over ``[0, horizon]``; each trajectory gives ``per_traj`` states at
+    times drawn uniformly from its grid.  States outside ``system.domain`` (or non-finite) are
+    replaced by uniform samples of the domain, so every point stays where the maps are
+    defined.
+    """
+    from ..integrate import rollout
+    n_traj = -(-n // per_traj)
+    lo, hi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
+              for b in system.init_box)
+    x0 = lo + (hi - lo) * torch.rand(n_traj, system.nx, generator=gen, dtype=torch.float64)
+    f = system.to_torch().f
+    n_steps = max(1, int(round(horizon / dt)))
+    with torch.no_grad():
+        xs = rollout(lambda x, _u: f(x), x0, x0.new_zeros(n_traj, n_steps, 0), dt)
+    k = torch.randint(0, n_steps + 1, (n_traj, per_traj), generator=gen)
+    pts = torch.gather(xs, 1, k.unsqueeze(-1).expand(-1, -1, system.nx)).reshape(-1, system.nx)
+    pts = pts[:n]
+    dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
+                for b in system.domain)
+    out = ~(torch.isfinite(pts).all(-1) & (pts >= dlo).all(-1) & (pts <= dhi).all(-1))
+    if out.any():
+        pts[out] = _uniform(int(out.sum()), system.domain, gen, torch.float64)
+    return pts
+
+
+def _draw_samples(system, cfg, gen: torch.Generator, dt) -> tuple[Tensor, Tensor]:
+    """Training and validation points: uniform in the (joint) domain, with the fraction
+    ``traj_fraction`` of each set replaced by states along the plant's trajectories
+    (:func:`_trajectory_points`)."""
+    box = joint_domain(system)
+    x_train = _uniform(cfg["n_train"], box, gen, torch.float64)
+    x_val = _uniform(cfg["n_val"], box, gen, torch.float64)
+    frac = float(cfg["traj_fraction"])
+    if frac > 0:
+        if getattr(system, "nu", 0):
+            raise ConfigError("traj_fraction > 0 needs an autonomous system (the trajectories "
+                              "of a system with inputs depend on the signal); set it to 0")
+        for xs in (x_train, x_val):
+            m = int(round(frac * xs.shape[0]))
+            if m:
+                xs[:m] = _trajectory_points(system, m, cfg["traj_horizon"], gen)
+    return x_train.to(dt), x_val.to(dt)
 
 
 class _Ctx:
@@ -195,10 +257,8 @@ class _Run:
         self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, _state_hash(info))
         # data (float64 draw, then cast: same points whatever the dtype)
         # samples of the domain, or with known inputs of domain × input_domain: joint points
-        gdata = generator(seed)
-        box = joint_domain(system)
-        self.x_train = _uniform(cfg["n_train"], box, gdata, dt).to(dev)
-        self.x_val = _uniform(cfg["n_val"], box, gdata, dt).to(dev)
+        self.x_train, self.x_val = (v.to(dev) for v in _draw_samples(system, cfg,
+                                                                     generator(seed), dt))
         if not torch.isfinite(self.x_train).all():
             raise DataError("non-finite training points; check the domain")
         cfg_b = dict(cfg, poles=_poles_arg(cfg["poles"]))
@@ -225,9 +285,17 @@ class _Run:
         if self.ckpt is None or not self.ckpt.is_file():
             return
         expect = {k: self.meta[k] for k in ("fingerprint", "Q", "R", "variant", "preset",
-                                            "seed", "config", "info_inv_hash")}
+                                            "seed", "info_inv_hash")}
         m_old, st = _io.load_checkpoint(self.ckpt, CKPT_KIND, expect=expect,
                                         map_location=self.dev)
+        # an option added after the checkpoint was written had its default's effect there
+        old_cfg = dict(_ADDED_OPTIONS, **m_old.get("config", {}))
+        if json.loads(json.dumps(self.cfg)) != old_cfg:
+            diff = sorted(k for k in set(old_cfg) | set(self.cfg)
+                          if old_cfg.get(k) != json.loads(json.dumps(self.cfg.get(k))))
+            raise CheckpointError(
+                f"{self.ckpt} was trained with other stage-2 options ({', '.join(diff)}); use "
+                "another --out directory or retrain")
         self.model.load_state_dict(st["model"])
         self.start, self.elapsed = int(st["iteration"]), float(st["train_seconds"])
         self.history = list(m_old.get("history", []))
@@ -348,7 +416,8 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     resume : bool
         Continue from (or return) an existing checkpoint with matching metadata.
     config : mapping, optional
-        Overrides of the preset entries (e.g. ``{"nz": 4, "rate": 0.05, "iters": 500}``).
+        Overrides of the preset entries (e.g. ``{"nz": 4, "rate": 0.05, "iters": 500}``),
+        applied after the plant's ``system.stage2_options``.
 
     Returns
     -------
@@ -370,7 +439,10 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
         raise ConfigError(f"info_inv takes inputs of size {n_in}, {system.name} needs {want} "
                           "(the state, and the known input when the system has one): train "
                           "stage 1 for this system")
-    cfg = _resolve_cfg(preset, config)
+    # the preset, under the plant's own defaults (SymbolicSystem(stage2_options=...)), under
+    # the caller's overrides
+    cfg = _resolve_cfg(preset, dict(getattr(system, "stage2_options", None) or {},
+                                    **(config or {})))
     seed = check_seed(seed)
     Qm, Rm = check_weights(Q, R, system.nx, system.ny)
     _check_provenance(info_inv, system, Qm, Rm)

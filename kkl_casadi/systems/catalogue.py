@@ -84,11 +84,19 @@ def forced_van_der_pol_exo(mu: float = 1.0, omega: float = 2 * math.pi * 0.11,
 
 
 def reverse_duffing() -> SymbolicSystem:
-    """Reverse Duffing: ẋ₁ = x₂³, ẋ₂ = −x₁, y = x₁; X = [−4, 4]²."""
+    """Reverse Duffing: ẋ₁ = x₂³, ẋ₂ = −x₁, y = x₁; X = [−4, 4]².
+
+    Its orbits keep the energy x₁²/2 + x₂⁴/4, so from the init box [−2, 2]² they stay in
+    |x₁| ≤ 3.47, |x₂| ≤ 2.22, while |f| reaches 64 in the corners of X that no trajectory
+    visits and that dominate a uniform ℓ_pde. Half of the stage-2 samples are therefore taken
+    along trajectories (``stage2_options``; measured on validation trajectories in
+    docs/results.md).
+    """
     x = ca.SX.sym("x", 2)
     f = ca.vertcat(x[1] ** 3, -x[0])
     return SymbolicSystem(x, f, x[0], domain=([-4.0, -4.0], [4.0, 4.0]), name="duffing",
-                          init_box=([-2.0, -2.0], [2.0, 2.0]))
+                          init_box=([-2.0, -2.0], [2.0, 2.0]),
+                          stage2_options={"traj_fraction": 0.5})
 
 
 def linear(A, C, domain=None, *, name: str = "linear") -> SymbolicSystem:
@@ -196,11 +204,15 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     spikes); the domain [−12, 14] × [−14, 11] × [−0.5, 40] was chosen to contain the
     trajectories from it, spikes included (simulated for 30 s, also under Test W; x₃ > 0
     without noise, since ẋ₃ = b > 0 at x₃ = 0, and process noise can push it just below).
+    The attractor fills little of that box (x₃ < 2 on 91 % of its states, on 6 % of the
+    domain), so 90 % of the stage-2 samples are taken along trajectories
+    (``stage2_options``; measured on validation trajectories in docs/results.md).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))
     return SymbolicSystem(x, f, x[1], domain=([-12.0, -14.0, -0.5], [14.0, 11.0, 40.0]),
-                          name="rossler", init_box=([-6.0, -6.0, 0.0], [6.0, 6.0, 2.0]))
+                          name="rossler", init_box=([-6.0, -6.0, 0.0], [6.0, 6.0, 2.0]),
+                          stage2_options={"traj_fraction": 0.9})
 
 
 CATALOGUE = {

@@ -382,8 +382,12 @@ def bench_where(args):
     g = torch.Generator().manual_seed(args.val_seed)
     U = lo + (hi - lo) * torch.rand(X.shape[0], sysm.nx, generator=g, dtype=D64)
     ts = sysm.to_torch()
+    ilo, ihi = (torch.as_tensor(np.asarray(b, float), dtype=D64) for b in sysm.init_box)
+    inside = ((X >= ilo) & (X <= ihi)).all(-1).double().mean()
+    share = float(torch.prod((ihi - ilo) / (hi - lo)))
     print(f"[where] {sysm.name} run {run}: {X.shape[0]} trajectory states (20 trajectories, "
-          f"t >= 5 s) and as many uniform ones")
+          f"t >= 5 s) and as many uniform ones; {100 * float(inside):.0f} % of the trajectory "
+          f"states lie in the init box, {100 * share:.1f} % of the domain's volume")
     print(f"{'observer':16s} {'states':10s} {'l_pde rel':>10s} {'l_inv':>9s} "
           f"{'sig_min dT/dx':>13s} {'|dtau/dz|':>9s}")
     for v in VARIANTS:

@@ -27,6 +27,7 @@ from torch import nn
 from .. import storage as _io
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
+from ..integrate import rollout
 from ..systems.frozen import joint_domain
 from ..seeding import check_seed, generator
 from ..weights import check_weights, same_weight, weight_matrix
@@ -101,7 +102,6 @@ def _trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
     replaced by uniform samples of the domain, so every point stays where the maps are
     defined.
     """
-    from ..integrate import rollout
     n_traj = -(-n // per_traj)
     lo, hi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
               for b in system.init_box)
@@ -290,9 +290,10 @@ class _Run:
                                         map_location=self.dev)
         # an option added after the checkpoint was written had its default's effect there
         old_cfg = dict(_ADDED_OPTIONS, **m_old.get("config", {}))
-        if json.loads(json.dumps(self.cfg)) != old_cfg:
-            diff = sorted(k for k in set(old_cfg) | set(self.cfg)
-                          if old_cfg.get(k) != json.loads(json.dumps(self.cfg.get(k))))
+        new_cfg = json.loads(json.dumps(self.cfg))  # as recorded (lists, not tuples)
+        if new_cfg != old_cfg:
+            diff = sorted(k for k in set(old_cfg) | set(new_cfg)
+                          if old_cfg.get(k) != new_cfg.get(k))
             raise CheckpointError(
                 f"{self.ckpt} was trained with other stage-2 options ({', '.join(diff)}); use "
                 "another --out directory or retrain")

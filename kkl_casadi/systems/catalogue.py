@@ -204,9 +204,10 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     spikes); the domain [−12, 14] × [−14, 11] × [−0.5, 40] was chosen to contain the
     trajectories from it, spikes included (simulated for 30 s, also under Test W; x₃ > 0
     without noise, since ẋ₃ = b > 0 at x₃ = 0, and process noise can push it just below).
-    The attractor fills little of that box (x₃ < 2 on 91 % of its states, on 6 % of the
-    domain), so 90 % of the stage-2 samples are taken along trajectories
-    (``stage2_options``; measured on validation trajectories in docs/results.md).
+    The attractor fills little of that box (42 % of its states after 5 s lie in the init box,
+    1.1 % of the domain's volume: ``bench_stage2.py where``), so 90 % of the stage-2 samples
+    are taken along trajectories (``stage2_options``; measured on validation trajectories in
+    docs/results.md).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))

@@ -12,8 +12,9 @@ run here when absent, with ``--preset``), prints
 * every observer's Test-M / Test-W RMSE (``(finite)`` = over the non-diverged trajectories
   when one diverged), trajectories settled (|x̂ − x| < 0.5 until the end) and diverged;
 * best learned KKL / EKF on Test M, ``kkl_opt*`` below ``kkl_contract``, the run's wall time;
-* the conditioning of ``kkl_contract``: started on the manifold z₀ = T̂(x₀), its latent error
-  and its state error at t = 15 s, and the median ‖∂τ̂/∂z‖ along the true trajectories.
+* the conditioning of ``kkl_contract`` and ``kkl_opt_latent``: started on the manifold
+  z₀ = T̂(x₀), the latent error and the state error at t = 15 s, and the median ‖∂τ̂/∂z‖
+  along the true trajectories.
 
 Run:  python benchmarks/bench_plants.py --root runs/plants [--systems quadtank rossler lorenz]
       [--preset quick] [--oracle-points 12] [--R 1]
@@ -72,7 +73,10 @@ def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None
     eq = s1.get("equilibrium_are_rel_err")
     print(f"\n=== {system.name} (nx={system.nx}, ny={system.ny}, {m['preset']} preset, "
           f"seed {m['seed']}; wall time {m.get('total_seconds', float('nan')) / 60:.1f} min)")
-    print(f"stage 1: PDRE residual MSE {s1['pdre_residual_mse']:.3g}, λ_min(P̂⁻¹) "
+    rel_traj = s1.get("pdre_residual_rel_traj")
+    print(f"stage 1: PDRE residual MSE {s1['pdre_residual_mse']:.3g} (relative to ‖Q‖²: "
+          f"{_g(s1.get('pdre_residual_rel'))} on the domain, {_g(rel_traj)} along "
+          f"trajectories), λ_min(P̂⁻¹) "
           f"{s1['lambda_min_pinv']:.3g}, at the equilibrium vs ARE: "
           f"{'—' if eq is None else f'{eq:.2e}'}; along trajectories vs the forgetting oracle "
           f"({orc['n_scored']} of {orc['n']} points scored, transient {tr:g} s): median "
@@ -136,7 +140,8 @@ def main(argv=None) -> int:
         if not (out / "metrics.json").is_file():
             run(name, preset=a.preset, R=a.R, out=out)
         _table(name, out, a.oracle_points, a.transient)
-        _conditioning(get_system(name), out)
+        for variant in ("contract", "opt_latent"):
+            _conditioning(get_system(name), out, variant)
     return 0
 
 

@@ -13,6 +13,8 @@ from kkl_casadi import systems
 from kkl_casadi.riccati import ConstantInfoInv as ConstInfo
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.integrate import rk4_step
+from kkl_casadi.sampling import trajectory_points
+from helpers import oscillator
 from kkl_casadi.kkl import (PRESETS, VARIANTS, KKLModel, KKLObserver, build_model,
                             load_observer, train_observer)
 from kkl_casadi.kkl import ScaledMLP, kkl_losses, sample_ball
@@ -426,11 +428,7 @@ def test_checkpoint_roundtrip_resume_and_refusals(tmp_path, monkeypatch):
 
 def _oscillator(domain_hi=2.0):
     """Harmonic oscillator x₁' = x₂, x₂' = −x₁: |x| is conserved along its trajectories."""
-    import casadi as ca
-    x = ca.SX.sym("x", 2)
-    return systems.SymbolicSystem(x, ca.vertcat(x[1], -x[0]), x[0],
-                                  domain=([-2.0, -2.0], [domain_hi, 2.0]), name="oscillator",
-                                  init_box=([0.999, -1e-3], [1.001, 1e-3]))
+    return oscillator(domain_hi)
 
 
 def test_trajectory_samples_lie_on_the_plants_orbits():
@@ -438,7 +436,7 @@ def test_trajectory_samples_lie_on_the_plants_orbits():
     spread around it, and replaced by domain samples where the orbit leaves the domain."""
     sysm = _oscillator()
     g = torch.Generator().manual_seed(3)
-    pts = kkl._trajectory_points(sysm, 500, 30.0, g)
+    pts = trajectory_points(sysm, 500, 30.0, g)
     assert pts.shape == (500, 2) and pts.dtype == D64
     r = pts.norm(dim=-1)
     assert torch.all((r - 1).abs() < 2e-3)            # init box: |x₀| within 1e-3·√2 of 1
@@ -446,7 +444,7 @@ def test_trajectory_samples_lie_on_the_plants_orbits():
     counts = torch.histc(ang, bins=8, min=-np.pi, max=np.pi)
     assert counts.min() > 30                          # all of the circle is visited
     cut = _oscillator(domain_hi=0.5)                  # the orbit leaves x₁ ≤ 0.5
-    pts = kkl._trajectory_points(cut, 500, 30.0, torch.Generator().manual_seed(3))
+    pts = trajectory_points(cut, 500, 30.0, torch.Generator().manual_seed(3))
     lo, hi = (torch.as_tensor(b, dtype=D64) for b in cut.domain)
     assert torch.all((pts >= lo) & (pts <= hi))
     on = ((pts.norm(dim=-1) - 1).abs() < 2e-3)

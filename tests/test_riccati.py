@@ -438,3 +438,80 @@ def test_loaded_network_equals_the_returned_one_after_a_float32_adam(tmp_path):
     loaded = load_info_inv(tmp_path)
     a, b = net.state_dict(), loaded.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_stage1_traj_fraction_samples_the_orbits_and_zero_keeps_uniform_draws():
+    """traj_fraction: the first share of the training / validation samples and of the Riccati
+    targets' starts lie on the oscillator's unit circle; 0 leaves the uniform draws bit for
+    bit; bad values and systems with inputs are refused."""
+    from helpers import oscillator
+    from kkl_casadi.riccati.train import _Problem, _resolve_preset
+    from kkl_casadi.seeding import generator
+    sysm = oscillator()
+    Qn, Rn = np.eye(2), np.eye(1)
+    p0 = _Problem(sysm, Qn, Rn, _resolve_preset("smoke", None), 4, None, "cpu")
+    g = generator(4)
+    lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in sysm.domain)
+    n_tr, n_va = PRESETS["smoke"]["n_train"], PRESETS["smoke"]["n_val"]
+    assert torch.equal(p0.x_tr, lo + (hi - lo) * torch.rand(n_tr, 2, generator=g,
+                                                            dtype=torch.float64))
+    assert torch.equal(p0.x_va, lo + (hi - lo) * torch.rand(n_va, 2, generator=g,
+                                                            dtype=torch.float64))
+    cfg = _resolve_preset("smoke", {"traj_fraction": 0.25})
+    p = _Problem(sysm, Qn, Rn, cfg, 4, None, "cpu")
+    for xs, n in ((p.x_tr, n_tr), (p.x_va, n_va)):
+        on = (xs.norm(dim=-1) - 1).abs() < 2e-3
+        m = round(0.25 * n)
+        assert on[:m].all() and on[m:].double().mean() < 0.1
+    assert torch.equal(p.x_tr[round(0.25 * n_tr):], p0.x_tr[round(0.25 * n_tr):])
+    tg = p._riccati_targets(*p._box)      # the flow keeps |x|: the targets stay on the circle
+    on = (tg["x"].norm(dim=-1) - 1).abs() < 5e-3
+    m = round(0.25 * cfg["sup_n"])
+    assert on[:m].all() and on[m:].double().mean() < 0.1
+    for bad in ({"traj_fraction": 1.5}, {"traj_fraction": -0.1}, {"traj_horizon": 0.0}):
+        with pytest.raises(ConfigError, match="traj_"):
+            _resolve_preset("smoke", bad)
+    with pytest.raises(ConfigError, match="autonomous"):
+        train_info(systems.get_system("forced_vdp"), preset="smoke", progress=False,
+                   overrides={"traj_fraction": 0.5})
+
+
+def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):
+    """A stage-1 checkpoint written before traj_fraction existed resumes under its default
+    and is refused, naming the option, under another value; a finished run's metrics are
+    reused only for the same options."""
+    from kkl_casadi.storage import load_checkpoint
+    from kkl_casadi.riccati.train import _ADDED_OPTIONS
+    from kkl_casadi.riccati.checkpoint import CHECKPOINT_NAME, KIND
+    vdp = systems.van_der_pol()
+    _, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+                           progress=False, stop_after=2)
+    path = tmp_path / CHECKPOINT_NAME
+    meta, st = load_checkpoint(path, KIND)
+    for k in _ADDED_OPTIONS:
+        del meta["preset"][k]
+    save_checkpoint(path, KIND, meta, st)
+    with pytest.raises(kkl_casadi.errors.CheckpointError, match="traj_fraction"):
+        train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+                   progress=False, overrides={"traj_fraction": 0.5})
+    _, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+                      progress=False)
+    assert m["completed"] and m["epochs_run"] == PRESETS["smoke"]["epochs"]
+    assert (m["traj_fraction"], m["traj_horizon"]) == (0.0, 30.0)
+    with pytest.raises(kkl_casadi.errors.CheckpointError, match="traj_fraction"):
+        train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+                   progress=False, overrides={"traj_fraction": 0.5})
+
+
+def test_plant_stage1_options_sit_under_the_overrides():
+    from helpers import oscillator
+    base = oscillator()
+    own = systems.SymbolicSystem(base.x, base.f_expr, base.h_expr, domain=base.domain,
+                                 init_box=base.init_box, name="oscillator",
+                                 stage1_options={"traj_fraction": 0.5, "epochs": 2})
+    assert own.fingerprint == base.fingerprint
+    _, m = train_info(own, preset="smoke", progress=False)
+    assert (m["traj_fraction"], m["epochs_run"]) == (0.5, 2)
+    _, m = train_info(own, preset="smoke", progress=False, overrides={"traj_fraction": 0.0})
+    assert (m["traj_fraction"], m["epochs_run"]) == (0.0, 2)
+    assert systems.get_system("rossler").stage1_options["traj_fraction"] > 0

@@ -134,8 +134,14 @@ def test_fingerprint_identifies_the_model():
     (lambda x: dict(stage2_options=[("iters", 5)]), "stage2_options must be a dict"),
     (lambda x: dict(stage2_options={"iterations": 5}), "unknown stage-2 options .*iterations"),
     (lambda x: dict(stage2_options={"traj_fraction": 2.0}), "stage2_options: traj_fraction"),
+    (lambda x: dict(stage1_options=[("epochs", 5)]), "stage1_options must be a dict"),
+    (lambda x: dict(stage1_options={"iters": 5}), "unknown stage-1 options .*iters"),
+    (lambda x: dict(stage1_options={"traj_horizon": -1.0}), "stage1_options: traj_horizon"),
     (lambda x: dict(u=ca.SX.sym("u"), input_domain=([-1], [1]),
                     stage2_options={"traj_fraction": 0.5}), "needs an autonomous system"),
+    (lambda x: dict(u=ca.SX.sym("u"), input_domain=([-1], [1]),
+                    stage1_options={"traj_fraction": 0.5}),
+     "stage1_options: traj_fraction > 0 needs an autonomous system"),
 ])
 def test_bad_definitions_are_refused(bad, match):
     x = ca.SX.sym("x", 2)

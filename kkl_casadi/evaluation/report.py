@@ -242,9 +242,14 @@ def _stages(m: Mapping) -> list[str]:
     s1, s2 = m.get("stage1", {}), m.get("stage2", {})
     lines = ["## Stage 1: the inverse information matrix P̂⁻¹", "",
              f"- PDRE residual MSE (mean squared residual of the Riccati PDE that P̂⁻¹ solves, "
-             f"lower is better): {_opt(s1, 'pdre_residual_mse')}",
-             f"- smallest eigenvalue of P̂⁻¹ over the domain (must be > 0): "
-             f"{_opt(s1, 'lambda_min_pinv')}"]
+             f"lower is better): {_opt(s1, 'pdre_residual_mse')}"]
+    if s1.get("pdre_residual_rel_traj") is not None:
+        lines.append("- the same relative to ‖Q‖², on held-out samples of the domain / on states "
+                     "along the plant's noise-free trajectories from the initial box (where the "
+                     f"observers run): {_opt(s1, 'pdre_residual_rel')} / "
+                     f"{_num(s1['pdre_residual_rel_traj'])}")
+    lines += ["- smallest eigenvalue of P̂⁻¹ over the domain (must be > 0): "
+              f"{_opt(s1, 'lambda_min_pinv')}"]
     if s1.get("equilibrium_are_rel_err") is not None:
         lines.append("- relative error of P̂⁻¹ at the equilibrium against the algebraic Riccati "
                      f"solution there: {_num(s1['equilibrium_are_rel_err'])}")

@@ -27,8 +27,9 @@ from torch import nn
 from .. import storage as _io
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
-from ..integrate import rollout
 from ..systems.frozen import joint_domain
+from ..sampling import replace_by_trajectories
+from ..sampling import uniform_points as _uniform
 from ..seeding import check_seed, generator
 from ..weights import check_weights, same_weight, weight_matrix
 from .checkpoint import CKPT_KIND, _meta_for
@@ -85,46 +86,10 @@ def _state_hash(mod: nn.Module) -> str:
     return hsh.hexdigest()[:16]
 
 
-def _uniform(n: int, domain, gen: torch.Generator, dtype) -> Tensor:
-    lo = torch.as_tensor(np.asarray(domain[0], float), dtype=torch.float64)
-    hi = torch.as_tensor(np.asarray(domain[1], float), dtype=torch.float64)
-    u = torch.rand(n, lo.numel(), generator=gen, dtype=torch.float64)
-    return (lo + (hi - lo) * u).to(dtype)
-
-
-def _trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
-                       dt: float = 0.01, per_traj: int = 50) -> Tensor:
-    """``n`` states visited by noise-free trajectories of ``system`` (float64, CPU).
-
-    ``ceil(n / per_traj)`` initial states uniform in ``system.init_box`` are integrated with
-    RK4 (step ``dt``) over ``[0, horizon]``; each trajectory gives ``per_traj`` states at
-    times drawn uniformly from its grid.  States outside ``system.domain`` (or non-finite) are
-    replaced by uniform samples of the domain, so every point stays where the maps are
-    defined.
-    """
-    n_traj = -(-n // per_traj)
-    lo, hi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
-              for b in system.init_box)
-    x0 = lo + (hi - lo) * torch.rand(n_traj, system.nx, generator=gen, dtype=torch.float64)
-    f = system.to_torch().f
-    n_steps = max(1, int(round(horizon / dt)))
-    with torch.no_grad():
-        xs = rollout(lambda x, _u: f(x), x0, x0.new_zeros(n_traj, n_steps, 0), dt)
-    k = torch.randint(0, n_steps + 1, (n_traj, per_traj), generator=gen)
-    pts = torch.gather(xs, 1, k.unsqueeze(-1).expand(-1, -1, system.nx)).reshape(-1, system.nx)
-    pts = pts[:n]
-    dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
-                for b in system.domain)
-    out = ~(torch.isfinite(pts).all(-1) & (pts >= dlo).all(-1) & (pts <= dhi).all(-1))
-    if out.any():
-        pts[out] = _uniform(int(out.sum()), system.domain, gen, torch.float64)
-    return pts
-
-
 def _draw_samples(system, cfg, gen: torch.Generator, dt) -> tuple[Tensor, Tensor]:
     """Training and validation points: uniform in the (joint) domain, with the fraction
     ``traj_fraction`` of each set replaced by states along the plant's trajectories
-    (:func:`_trajectory_points`)."""
+    (:func:`kkl_casadi.sampling.trajectory_points`)."""
     box = joint_domain(system)
     x_train = _uniform(cfg["n_train"], box, gen, torch.float64)
     x_val = _uniform(cfg["n_val"], box, gen, torch.float64)
@@ -134,9 +99,7 @@ def _draw_samples(system, cfg, gen: torch.Generator, dt) -> tuple[Tensor, Tensor
             raise ConfigError("traj_fraction > 0 needs an autonomous system (the trajectories "
                               "of a system with inputs depend on the signal); set it to 0")
         for xs in (x_train, x_val):
-            m = int(round(frac * xs.shape[0]))
-            if m:
-                xs[:m] = _trajectory_points(system, m, cfg["traj_horizon"], gen)
+            replace_by_trajectories(system, xs, frac, cfg["traj_horizon"], gen)
     return x_train.to(dt), x_val.to(dt)
 
 

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from ..errors import DataError
+from ..sampling import trajectory_points
 from ..seeding import generator
 from ..weights import check_weights
 from ..systems.frozen import stage1_view
@@ -68,7 +69,10 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         ``pdre_residual_mse`` = mean ``‖ϱ‖_F²`` (eq:P_residual) over ``x_val`` (default:
         ``n_val`` uniform samples from a stream of ``seed`` that :func:`~.train.train_info`
         uses for nothing else — held out from training and from the choice of weights);
-        ``pdre_residual_rel`` = that divided by ``‖Q‖_F²``; ``lambda_min_pinv`` /
+        ``pdre_residual_rel`` = that divided by ``‖Q‖_F²``; ``pdre_residual_rel_traj``, the
+        same over ``min(n_val, 2000)`` states along noise-free trajectories from the init box
+        (:func:`kkl_casadi.sampling.trajectory_points`, 30 s, another held-out stream; None
+        with known inputs), where the observers run; ``lambda_min_pinv`` /
         ``lambda_max_pinv`` over a ``grid``-per-axis grid of the domain; ``equilibrium``
         (the first equilibrium, closest to the domain centre, or None),
         ``equilibrium_are_rel_err`` = ``‖P̂⁻¹(x_eq) − S‖_F/‖S‖_F`` or None with a reason in
@@ -92,8 +96,13 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
     def res_sq(xb):
         return pdre_residual(model, st, xb, Qn, Rn).square().sum((-1, -2)).detach()
 
+    x_traj = None
+    if not getattr(system, "nu", 0) and getattr(system, "init_box", None) is not None:
+        x_traj = trajectory_points(system, min(int(n_val), 2000), 30.0,
+                                   generator(seed, offset=7927))
     with torch.no_grad():
         r2 = _batched(res_sq, x_val)
+        r2_traj = None if x_traj is None else _batched(res_sq, x_traj)
         xg = torch.as_tensor(_grid(lower, upper, _grid_size(n_in, grid)))
         lam = _batched(lambda xb: torch.linalg.eigvalsh(model(xb)), xg)
     qn = float(np.sum(Qn ** 2))
@@ -101,6 +110,8 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         "pdre_residual_mse": float(r2.mean()),
         "pdre_residual_rel": float(r2.mean()) / qn if qn > 0 else None,
         "pdre_residual_max": float(r2.max()),
+        "pdre_residual_rel_traj": (None if r2_traj is None or qn <= 0
+                                   else float(r2_traj.mean()) / qn),
         "lambda_min_pinv": float(lam[:, 0].min()),
         "lambda_max_pinv": float(lam[:, -1].max()),
         "lambda_grid_points": int(xg.shape[0]),

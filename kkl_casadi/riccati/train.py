@@ -31,6 +31,7 @@ import torch
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
 from ..systems.frozen import stage1_view
+from ..sampling import replace_by_trajectories
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
 from ..weights import check_weights, same_weight
@@ -52,6 +53,10 @@ __all__ = ["Stage1Result", "train_info"]
 _INIT, _TARGETS = 1, 31337
 _EPOCH_PERM, _SUP_PERM, _LM_ROWS = 100003, 7919, 1_000_033
 
+#: options added after checkpoints were first written, with the value an older checkpoint
+#: was trained under (it resumes when the run keeps that value)
+_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0}
+
 
 class Stage1Result(NamedTuple):
     """What :func:`train_info` returns (unpacks as ``info_inv, metrics``).
@@ -65,8 +70,8 @@ class Stage1Result(NamedTuple):
         ``n_val`` held-out samples that neither trained nor selected the weights) plus
         ``train_seconds``, ``epochs_run``, ``best_epoch``, ``best_val_loss`` (the validation
         loss that chose the weights), ``completed``, ``preset``, ``seed``, ``dtype``, ``Q``,
-        ``R``, ``system``, ``n_train``, ``riccati_targets`` (``n``, ``valid``, ``from_eq``) and
-        ``polish_evals``.
+        ``R``, ``system``, ``n_train``, ``traj_fraction``, ``traj_horizon``,
+        ``riccati_targets`` (``n``, ``valid``, ``from_eq``) and ``polish_evals``.
     """
 
     info_inv: InfoInvNet
@@ -124,6 +129,14 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None, dtype=None
     if not (cfg["lm_mu"] > 0 and math.isfinite(cfg["lm_mu"])):
         raise ConfigError(f"lm_mu must be a positive finite float, got {cfg['lm_mu']!r}")
     cfg["hidden"] = [int(h) for h in cfg["hidden"]]
+    frac, hor = cfg["traj_fraction"], cfg["traj_horizon"]
+    if isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 <= frac <= 1:
+        raise ConfigError(f"traj_fraction must be a number in [0, 1], got {frac!r}")
+    if isinstance(hor, bool) or not isinstance(hor, (int, float)) or not (
+            hor > 0 and math.isfinite(hor)):
+        raise ConfigError(f"traj_horizon must be a positive finite number of seconds, got "
+                          f"{hor!r}")
+    cfg["traj_fraction"], cfg["traj_horizon"] = float(frac), float(hor)
     if dtype is not None:
         if isinstance(dtype, str):
             if dtype not in _DTYPES:
@@ -192,6 +205,15 @@ class _Problem:
                                                 dtype=torch.float64)
         self.x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], self.n_in, generator=g,
                                                 dtype=torch.float64)
+        if cfg["traj_fraction"] > 0:  # a share along the plant's trajectories (after the
+            # uniform draws: with 0 nothing else is drawn)
+            if self.n_in != self.nx:
+                raise ConfigError("traj_fraction > 0 needs an autonomous system (the "
+                                  "trajectories of a system with inputs depend on the "
+                                  "signal); set it to 0")
+            for xs in (self.x_tr, self.x_va):
+                replace_by_trajectories(system, xs, cfg["traj_fraction"], cfg["traj_horizon"],
+                                        g)
         _check_system_on(self.st, self.x_tr, "the training samples")
         _check_system_on(self.st, torch.as_tensor(_grid(self.lower, self.upper,
                                                         _grid_size(self.n_in, 21))),
@@ -222,6 +244,9 @@ class _Problem:
         gs = generator(self.seed, offset=_TARGETS)
         xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], self.n_in, generator=gs,
                                           dtype=torch.float64)
+        if cfg["traj_fraction"] > 0:  # targets started on the trajectories too
+            replace_by_trajectories(self.system, xs0, cfg["traj_fraction"],
+                                    cfg["traj_horizon"], gs)
         tg = riccati_targets(self.st, xs0, self.Qn, self.Rn, domain=(self.lower, self.upper),
                              equilibria=[(e.x, e.S) for e in self.fit], pi0=self.ref,
                              T=cfg["sup_T"], dt=cfg["sup_dt"], tol=cfg["sup_tol"])
@@ -373,8 +398,15 @@ class _Run:
         if self.ckpt is None or not self.ckpt.exists():
             return
         expect = {k: self.meta[k] for k in ("fingerprint", "system", "nx", "Q", "R",
-                                            "architecture", "preset", "seed")}
-        _, saved = load_checkpoint(self.ckpt, KIND, expect=expect)
+                                            "architecture", "seed")}
+        meta, saved = load_checkpoint(self.ckpt, KIND, expect=expect)
+        old = dict(_ADDED_OPTIONS, **(meta.get("preset") or {}))
+        new = json.loads(json.dumps(self.meta["preset"]))  # as recorded (lists, not tuples)
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise CheckpointError(f"{self.ckpt} was trained with other stage-1 options "
+                                  f"({', '.join(diff)}); use another --out directory or "
+                                  "retrain")
         try:
             self.state.update(saved["train"]["state"])
             if self.state["adam_done"]:
@@ -536,6 +568,7 @@ def _saved_metrics(out, cfg, seed, Qn, Rn) -> dict | None:
         return None
     same = (m.get("completed") is True and m.get("seed") == seed
             and m.get("preset") == cfg["name"] and m.get("n_train") == cfg["n_train"]
+            and all(m.get(k, d) == cfg[k] for k, d in _ADDED_OPTIONS.items())
             and same_weight(m.get("Q"), Qn) and same_weight(m.get("R"), Rn))
     return m if same else None
 
@@ -554,6 +587,7 @@ def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
                     "completed": bool(completed), "preset": cfg["name"], "seed": int(seed),
                     "dtype": cfg["dtype"], "Q": problem.Qn.tolist(), "R": problem.Rn.tolist(),
                     "system": run.meta["system"], "n_train": cfg["n_train"],
+                    "traj_fraction": cfg["traj_fraction"], "traj_horizon": cfg["traj_horizon"],
                     "riccati_targets": problem.sup_info,
                     "polish_evals": int(state["polish_evals"])})
     if out is not None:
@@ -577,7 +611,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                  \\frac{\\|\\hat P^{-1}(x) - Π\\|_F^2}{\\|Π\\|_F^2}
 
     with the detached scale ``ω = 1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ + ‖L_f P̂⁻¹‖)/‖Q‖`` and
-    ``p = res_norm``, over ``n_train`` uniform samples of ``system.domain`` (eq:dataset),
+    ``p = res_norm``, over ``n_train`` uniform samples of ``system.domain`` (eq:dataset; the
+    share ``traj_fraction`` of them, and of the targets' starts, along the plant's trajectories),
     Adam, cosine learning rate per iteration, early stopping on a fresh validation set (best
     weights kept); then, with ``polish_iters > 0``, a float64 polish of the same loss with
     ``p = 0`` and ``w_sup = polish_sup``: full-batch L-BFGS (``polish_method="lbfgs"``) or
@@ -614,7 +649,8 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
         Replaces ``system.equilibria()`` (with inputs: states of the system frozen at the
         centre of ``input_domain``).
     overrides : dict, optional
-        Preset entries to change (e.g. ``{"epochs": 10}``).
+        Preset entries to change (e.g. ``{"epochs": 10}``), applied after the plant's
+        ``system.stage1_options``.
     stop_after : int, optional
         Run at most this many units in this call (Adam epochs, then polish chunks of
         ``polish_chunk`` iterations), then checkpoint and return (resumable).
@@ -629,7 +665,10 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     ------
     ConfigError, DataError, CheckpointError
     """
-    cfg = _resolve_preset(preset, overrides, dtype)
+    # the preset, under the plant's own defaults (SymbolicSystem(stage1_options=...)), under
+    # the caller's overrides
+    cfg = _resolve_preset(preset, dict(getattr(system, "stage1_options", None) or {},
+                                       **(overrides or {})), dtype)
     seed = check_seed(seed)
     Qn, Rn = check_weights(Q, R, int(system.nx), int(system.ny))
     t_setup = time.perf_counter()

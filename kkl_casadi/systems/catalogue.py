@@ -205,15 +205,17 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     trajectories from it, spikes included (simulated for 30 s, also under Test W; x₃ > 0
     without noise, since ẋ₃ = b > 0 at x₃ = 0, and process noise can push it just below).
     The attractor fills little of that box (42 % of its states after 5 s lie in the init box,
-    1.1 % of the domain's volume: ``bench_stage2.py where``), so 90 % of the stage-2 samples
-    are taken along trajectories (``stage2_options``; measured on validation trajectories in
-    docs/results.md).
+    1.1 % of the domain's volume: ``bench_stage2.py where``), so 90 % of the samples of both
+    stages are taken along trajectories (``stage2_options``, ``stage1_options``; measured on
+    validation trajectories in docs/results.md: in stage 1 it brings P̂⁻¹ onto the Riccati
+    flow of the attractor, in stage 2 the maps' fit where the observer runs).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))
     return SymbolicSystem(x, f, x[1], domain=([-12.0, -14.0, -0.5], [14.0, 11.0, 40.0]),
                           name="rossler", init_box=([-6.0, -6.0, 0.0], [6.0, 6.0, 2.0]),
-                          stage2_options={"traj_fraction": 0.9})
+                          stage2_options={"traj_fraction": 0.9},
+                          stage1_options={"traj_fraction": 0.9})
 
 
 CATALOGUE = {

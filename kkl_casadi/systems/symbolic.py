@@ -191,14 +191,17 @@ class SymbolicSystem:
         over every preset's values and under a caller's ``config``: e.g.
         ``{"traj_fraction": 0.5}`` for a plant whose trajectories fill a small part of the
         domain (Rössler, Duffing in the catalogue).  Recorded in each stage-2 checkpoint.
+    stage1_options : dict, optional
+        The same for stage 1 (:data:`kkl_casadi.riccati.PRESETS`), under the caller's
+        ``overrides`` of :func:`~kkl_casadi.riccati.train_info` (Rössler in the catalogue).
 
     Attributes
     ----------
     nx, ny, nu, name, domain, init_box, input_domain, test_input
     weights : dict
         ``{"Q": (nx, nx) array, "R": (ny, ny) array}``: the default weights, checked.
-    stage2_options : dict
-        The plant's stage-2 defaults (empty unless given).
+    stage2_options, stage1_options : dict
+        The plant's stage-2 and stage-1 defaults (empty unless given).
     f, h, A, C : casadi.Function
         ``f(x)``, ``h(x)``, ``A(x) = ∂f/∂x`` and ``C(x) = ∂h/∂x`` (dense outputs); of
         ``(x, u)`` when the system has inputs.
@@ -209,7 +212,8 @@ class SymbolicSystem:
     """
 
     def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None, u=None,
-                 input_domain=None, test_input=None, weights=None, stage2_options=None):
+                 input_domain=None, test_input=None, weights=None, stage2_options=None,
+                 stage1_options=None):
         if not isinstance(x, ca.SX):
             raise SystemDefinitionError(
                 f"x must be a casadi.SX column of symbols (SX.sym('x', n)), got "
@@ -258,11 +262,13 @@ class SymbolicSystem:
                 "test_input is given but u is not: declare the input symbols with u=")
         self.test_input = test_input
         self.weights = self._weights(weights)
-        self.stage2_options = self._stage2_options(stage2_options)
-        if self.nu and self.stage2_options.get("traj_fraction", 0):
-            raise SystemDefinitionError("stage2_options: traj_fraction > 0 needs an autonomous "
-                                        "system (trajectories with inputs depend on the "
-                                        "signal); leave it out")
+        self.stage2_options = self._stage_options(stage2_options, 2)
+        self.stage1_options = self._stage_options(stage1_options, 1)
+        for what in ("stage2_options", "stage1_options"):
+            if self.nu and getattr(self, what).get("traj_fraction", 0):
+                raise SystemDefinitionError(f"{what}: traj_fraction > 0 needs an autonomous "
+                                            "system (trajectories with inputs depend on the "
+                                            "signal); leave it out")
         args, names_in = ([x], ["x"]) if u is None else ([x, u], ["x", "u"])
         self.f = ca.Function("f", args, [f], names_in, ["f"])
         self.h = ca.Function("h", args, [h], names_in, ["h"])
@@ -314,22 +320,29 @@ class SymbolicSystem:
         return {"Q": Q, "R": R}
 
     @staticmethod
-    def _stage2_options(opts):
-        from ..kkl.presets import PRESETS  # the options' table (a leaf module)
+    def _stage_options(opts, stage: int):
+        """The plant's defaults for stage ``stage`` (1 or 2), each key and value checked as
+        that stage's training checks them."""
         if opts is None:
             return {}
+        if stage == 1:  # the options' tables are leaf modules; the resolvers import lazily
+            from ..riccati.presets import PRESETS
+            from ..riccati.train import _resolve_preset as resolve
+        else:
+            from ..kkl.presets import PRESETS
+            from ..kkl.train import _resolve_cfg as resolve
+        what = f"stage{stage}_options"
         if not isinstance(opts, dict):
-            raise SystemDefinitionError(f"stage2_options must be a dict of stage-2 options, "
+            raise SystemDefinitionError(f"{what} must be a dict of stage-{stage} options, "
                                         f"got a {type(opts).__name__}")
         unknown = sorted(map(str, set(opts) - set(PRESETS["quick"])))
         if unknown:
-            raise SystemDefinitionError(f"stage2_options: unknown stage-2 options {unknown}; "
+            raise SystemDefinitionError(f"{what}: unknown stage-{stage} options {unknown}; "
                                         f"known: {sorted(PRESETS['quick'])}")
-        from ..kkl.train import _resolve_cfg  # the values, checked as training checks them
         try:
-            _resolve_cfg("quick", opts)
+            resolve("quick", opts)
         except ConfigError as exc:
-            raise SystemDefinitionError(f"stage2_options: {exc}") from None
+            raise SystemDefinitionError(f"{what}: {exc}") from None
         return dict(opts)
 
     def _box(self, box, what, n=None):
@@ -581,7 +594,8 @@ class SymbolicSystem:
         h = ca.substitute(self.h_expr, self.u, ca.DM(u0))
         return SymbolicSystem(self.x, f, h, domain=self.domain, init_box=self.init_box,
                               name=f"{self.name}@u={np.array2string(u0, precision=4)}",
-                              weights=self.weights, stage2_options=self.stage2_options)
+                              weights=self.weights, stage2_options=self.stage2_options,
+                              stage1_options=self.stage1_options)
 
     def __repr__(self) -> str:
         inputs = "" if self.u is None else (

@@ -189,12 +189,15 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
     give a filter too slow to catch the attractor — with R = 1 the EKF's Test-M RMSE is 3.7
     and stage 1 fails (its gain observer no better than the open loop), with R = 10⁻² the EKF
     reaches 0.64 and stage 1 works (docs/results.md, beyond the paper's two plants).
+    90 % of the stage-2 samples are taken along trajectories (``stage2_options``): on
+    validation trajectories the learned observer went from 11.6× to 1.68× the EKF with it
+    (docs/results.md).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(sigma * (x[1] - x[0]), x[0] * (rho - x[2]) - x[1], x[0] * x[1] - beta * x[2])
     return SymbolicSystem(x, f, x[0], domain=([-22.0, -30.0, 0.0], [22.0, 30.0, 52.0]),
                           name="lorenz", init_box=([-16.0, -20.0, 5.0], [16.0, 20.0, 45.0]),
-                          weights={"R": 1e-2})
+                          weights={"R": 1e-2}, stage2_options={"traj_fraction": 0.9})
 
 
 def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:

@@ -484,8 +484,8 @@ def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):
     from kkl_casadi.riccati.train import _ADDED_OPTIONS
     from kkl_casadi.riccati.checkpoint import CHECKPOINT_NAME, KIND
     vdp = systems.van_der_pol()
-    _, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
-                           progress=False, stop_after=2)
+    train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path, progress=False,
+               stop_after=2)
     path = tmp_path / CHECKPOINT_NAME
     meta, st = load_checkpoint(path, KIND)
     for k in _ADDED_OPTIONS:

@@ -31,7 +31,7 @@ import torch
 from ..device import resolve_device
 from ..errors import CheckpointError, ConfigError, DataError
 from ..systems.frozen import stage1_view
-from ..sampling import replace_by_trajectories
+from ..sampling import replace_by_trajectories, uniform_points
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
 from ..weights import check_weights, same_weight
@@ -201,10 +201,9 @@ class _Problem:
         # data (eq:dataset), seeded; regenerated identically on resume
         g = generator(seed)
         lo, hi = torch.as_tensor(self.lower), torch.as_tensor(self.upper)
-        self.x_tr = lo + (hi - lo) * torch.rand(cfg["n_train"], self.n_in, generator=g,
-                                                dtype=torch.float64)
-        self.x_va = lo + (hi - lo) * torch.rand(cfg["n_val"], self.n_in, generator=g,
-                                                dtype=torch.float64)
+        box = (self.lower, self.upper)
+        self.x_tr = uniform_points(cfg["n_train"], box, g)
+        self.x_va = uniform_points(cfg["n_val"], box, g)
         if cfg["traj_fraction"] > 0:  # a share along the plant's trajectories (after the
             # uniform draws: with 0 nothing else is drawn)
             if self.n_in != self.nx:
@@ -242,8 +241,7 @@ class _Problem:
         if cfg["sup_weight"] <= 0:
             return None
         gs = generator(self.seed, offset=_TARGETS)
-        xs0 = lo + (hi - lo) * torch.rand(cfg["sup_n"], self.n_in, generator=gs,
-                                          dtype=torch.float64)
+        xs0 = uniform_points(cfg["sup_n"], (lo, hi), gs)
         if cfg["traj_fraction"] > 0:  # targets started on the trajectories too
             replace_by_trajectories(self.system, xs0, cfg["traj_fraction"],
                                     cfg["traj_horizon"], gs)

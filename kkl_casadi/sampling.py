@@ -24,14 +24,18 @@ def uniform_points(n: int, box, gen: torch.Generator, dtype=torch.float64) -> Te
 
 
 def trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
-                      dt: float = 0.01, per_traj: int = 50) -> Tensor:
+                      dt: float = 0.01, per_traj: int = 50, speed_share: float = 0.0) -> Tensor:
     """``n`` states visited by noise-free trajectories of ``system`` (float64, CPU).
 
     ``ceil(n / per_traj)`` initial states uniform in ``system.init_box`` are integrated with
     RK4 (step ``dt``) over ``[0, horizon]``; each trajectory gives ``per_traj`` states at
-    times drawn uniformly from its grid.  States outside ``system.domain`` (or non-finite) are
-    replaced by uniform samples of the domain, so every point stays where the maps are
-    defined.
+    times drawn from its grid: the last ``round(speed_share · per_traj)`` of them uniformly in
+    arc length, the others uniformly in time.  Arc length is measured in the state scaled by
+    the domain's half-widths r, ``ds = |r⁻¹ f(x)| dt``: it puts samples where the state moves
+    fast (a plant whose orbits spend little time in fast excursions, such as Rössler's spikes
+    in x₃, would otherwise leave them almost unsampled).  States outside ``system.domain`` (or
+    non-finite) are replaced by uniform samples of the domain, so every point stays where the
+    maps are defined.
     """
     n_traj = -(-n // per_traj)
     lo, hi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
@@ -41,7 +45,15 @@ def trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
     n_steps = max(1, int(round(horizon / dt)))
     with torch.no_grad():
         xs = rollout(lambda x, _u: f(x), x0, x0.new_zeros(n_traj, n_steps, 0), dt)
-    k = torch.randint(0, n_steps + 1, (n_traj, per_traj), generator=gen)
+    n_speed = int(round(float(speed_share) * per_traj))
+    k = torch.randint(0, n_steps + 1, (n_traj, per_traj - n_speed), generator=gen)
+    if n_speed:
+        dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
+                    for b in system.domain)
+        speed = (f(xs.reshape(-1, system.nx)) / (0.5 * (dhi - dlo))).norm(dim=-1)
+        speed = torch.nan_to_num(speed.reshape(n_traj, n_steps + 1), nan=0.0, posinf=0.0)
+        w = speed + 1e-12 * speed.amax(1, keepdim=True).clamp_min(1e-300)  # never all zero
+        k = torch.cat([k, torch.multinomial(w, n_speed, replacement=True, generator=gen)], 1)
     pts = torch.gather(xs, 1, k.unsqueeze(-1).expand(-1, -1, system.nx)).reshape(-1, system.nx)
     pts = pts[:n]
     dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
@@ -53,10 +65,11 @@ def trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
 
 
 def replace_by_trajectories(system, xs: Tensor, fraction: float, horizon: float,
-                            gen: torch.Generator) -> Tensor:
+                            gen: torch.Generator, speed_share: float = 0.0) -> Tensor:
     """Overwrite the first ``round(fraction · len(xs))`` rows of ``xs`` (in place) with
-    :func:`trajectory_points`; nothing is drawn when that count is 0."""
+    :func:`trajectory_points` (``speed_share`` of them in arc length); nothing is drawn when
+    that count is 0."""
     m = int(round(float(fraction) * xs.shape[0]))
     if m:
-        xs[:m] = trajectory_points(system, m, horizon, gen).to(xs)
+        xs[:m] = trajectory_points(system, m, horizon, gen, speed_share=speed_share).to(xs)
     return xs

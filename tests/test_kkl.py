@@ -2,6 +2,7 @@
 
 import copy
 
+import casadi as ca
 import numpy as np
 import pytest
 import torch
@@ -449,6 +450,37 @@ def test_trajectory_samples_lie_on_the_plants_orbits():
     assert torch.all((pts >= lo) & (pts <= hi))
     on = ((pts.norm(dim=-1) - 1).abs() < 2e-3)
     assert 0.3 < on.double().mean() < 0.95            # the rest: uniform replacements
+
+
+def test_trajectory_samples_in_arc_length_follow_the_closed_form():
+    """x' = −x from x₀ = 1 over 5 s: states drawn uniformly in time have the CDF
+    1 + ln(x)/5 on [e⁻⁵, 1]; drawn uniformly in arc length (speed |x|) they are uniform there.
+    ``speed_share`` 0.5 takes the last half of each trajectory's states in arc length."""
+    from scipy import stats
+    x = ca.SX.sym("x", 1)
+    decay = systems.SymbolicSystem(x, -x, x, domain=([-0.5], [1.5]), name="decay",
+                                   init_box=([1.0], [1.0 + 1e-12]))
+    lo = np.exp(-5.0)
+    uniform = stats.uniform(loc=lo, scale=1.0 - lo).cdf
+
+    def log_uniform(v):
+        return np.clip(1.0 + np.log(np.clip(v, lo, 1.0)) / 5.0, 0.0, 1.0)
+
+    def ks(v, cdf):
+        return stats.kstest(v.numpy().ravel(), cdf).statistic
+
+    gen = torch.Generator().manual_seed(1)
+    arc = trajectory_points(decay, 4000, 5.0, gen, speed_share=1.0)
+    time = trajectory_points(decay, 4000, 5.0, torch.Generator().manual_seed(1))
+    assert ks(arc, uniform) < 0.04 and ks(arc, log_uniform) > 0.3
+    assert ks(time, log_uniform) < 0.04 and ks(time, uniform) > 0.3
+    mix = trajectory_points(decay, 4000, 5.0, gen, speed_share=0.5).reshape(-1, 50)
+    assert ks(mix[:, :25], log_uniform) < 0.05 and ks(mix[:, 25:], uniform) < 0.05
+    assert torch.equal(time, trajectory_points(decay, 4000, 5.0,
+                                               torch.Generator().manual_seed(1),
+                                               speed_share=0.0))
+    with pytest.raises(ConfigError, match="traj_speed"):
+        kkl._resolve_cfg("smoke", {"traj_speed": 1.5})
 
 
 def test_traj_fraction_sets_the_share_and_zero_keeps_uniform_draws():

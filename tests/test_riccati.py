@@ -468,7 +468,15 @@ def test_stage1_traj_fraction_samples_the_orbits_and_zero_keeps_uniform_draws():
     on = (tg["x"].norm(dim=-1) - 1).abs() < 5e-3
     m = round(0.25 * cfg["sup_n"])
     assert on[:m].all() and on[m:].double().mean() < 0.1
-    for bad in ({"traj_fraction": 1.5}, {"traj_fraction": -0.1}, {"traj_horizon": 0.0}):
+    # traj_speed reaches the sampler: other states of the same orbits (the oscillator's speed
+    # is constant, so arc length and time give the same law)
+    ps = _Problem(sysm, Qn, Rn, _resolve_preset("smoke", {"traj_fraction": 0.25,
+                                                          "traj_speed": 1.0}), 4, None, "cpu")
+    m = round(0.25 * n_tr)
+    assert ((ps.x_tr[:m].norm(dim=-1) - 1).abs() < 2e-3).all()
+    assert not torch.equal(ps.x_tr[:m], p.x_tr[:m])
+    for bad in ({"traj_fraction": 1.5}, {"traj_fraction": -0.1}, {"traj_horizon": 0.0},
+                {"traj_speed": 1.5}, {"traj_speed": -0.5}):
         with pytest.raises(ConfigError, match="traj_"):
             _resolve_preset("smoke", bad)
     with pytest.raises(ConfigError, match="autonomous"):
@@ -497,7 +505,7 @@ def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):
     _, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
                       progress=False)
     assert m["completed"] and m["epochs_run"] == PRESETS["smoke"]["epochs"]
-    assert (m["traj_fraction"], m["traj_horizon"]) == (0.0, 30.0)
+    assert (m["traj_fraction"], m["traj_horizon"], m["traj_speed"]) == (0.0, 30.0, 0.0)
     with pytest.raises(kkl_casadi.errors.CheckpointError, match="traj_fraction"):
         train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
                    progress=False, overrides={"traj_fraction": 0.5})

@@ -139,3 +139,20 @@ def test_forgetting_oracle_agrees_with_the_characteristics_oracle_on_van_der_pol
     assert spread < 1e-8
     ref, _ = info_inv_along_characteristic(vdp, x_end, 1.0, 1.0)
     np.testing.assert_allclose(Pi, ref, rtol=1e-7)
+
+
+def test_forgetting_oracle_forgets_on_a_chaotic_plant():
+    """On Lorenz two copies of x(t) integrated apart separate within 30 s (their rounding
+    grows at the largest Lyapunov exponent, about 0.9 /s); the flows share one trajectory, so
+    what their gap measures is the Riccati flow's forgetting.  Over 12 s (where two copies of
+    x(t) still agree) a second pair of starts gives the same Π at the same end state."""
+    from kkl_casadi.riccati.oracle import info_inv_by_forgetting
+    lorenz = systems.lorenz()
+    Q, R = np.eye(3), 1e-2
+    _, _, spread = info_inv_by_forgetting(lorenz, [1.0, 2.0, 20.0], Q, R, T=30.0)
+    assert spread < 1e-9
+    x_a, Pi_a, _ = info_inv_by_forgetting(lorenz, [1.0, 2.0, 20.0], Q, R, T=12.0)
+    x_b, Pi_b, _ = info_inv_by_forgetting(lorenz, [1.0, 2.0, 20.0], Q, R, T=12.0,
+                                          scales=(1.0, 3.0))
+    np.testing.assert_allclose(x_b, x_a, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(Pi_b, Pi_a, rtol=1e-6)

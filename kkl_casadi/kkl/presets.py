@@ -46,6 +46,9 @@ lm_mu, lm_chunk   initial LM damping; checkpoint every ``lm_chunk`` LM steps
 traj_fraction,    share of the training and validation points drawn along noise-free plant
 traj_horizon      trajectories from the init box over ``traj_horizon`` seconds instead of
                   uniformly in the domain (for a plant that lives on an attractor)
+traj_speed        share of those trajectory points drawn uniformly in arc length (the state
+                  scaled by the domain) instead of in time: more samples where the state moves
+                  fast (:func:`kkl_casadi.sampling.trajectory_points`)
 ================  =============================================================================
 
 Why the values are what they are, with the measurements: docs/results.md (stage 2).
@@ -87,6 +90,7 @@ _COMMON = {
     "lm_chunk": 10,          # checkpoint every this many LM steps
     "traj_fraction": 0.0,    # share of the samples taken along plant trajectories
     "traj_horizon": 30.0,    # their length (s), from the init box
+    "traj_speed": 0.0,       # share of those drawn uniformly in arc length, not in time
 }
 
 PRESETS: dict[str, dict[str, Any]] = {

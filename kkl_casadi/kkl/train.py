@@ -57,12 +57,12 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
     for k in ("lr", "radius", "rate", "eps", "lm_mu"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
-    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup", "traj_fraction"):
+    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup", "traj_fraction", "traj_speed"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
             raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
-    if cfg["traj_fraction"] > 1:
-        raise ConfigError(f"traj_fraction is a fraction of the samples in [0, 1], got "
-                          f"{cfg['traj_fraction']!r}")
+    for k in ("traj_fraction", "traj_speed"):
+        if cfg[k] > 1:
+            raise ConfigError(f"{k} is a fraction of the samples in [0, 1], got {cfg[k]!r}")
     if not (isinstance(cfg["traj_horizon"], (int, float)) and math.isfinite(cfg["traj_horizon"])
             and cfg["traj_horizon"] > 0):
         raise ConfigError(f"traj_horizon must be a positive number of seconds, got "
@@ -75,7 +75,7 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
 
 #: options introduced after checkpoints were first written, with the value that reproduces
 #: the behaviour before them (a checkpoint without the key resumes under that value)
-_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0}
+_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0}
 
 
 def _state_hash(mod: nn.Module) -> str:
@@ -99,7 +99,8 @@ def _draw_samples(system, cfg, gen: torch.Generator, dt) -> tuple[Tensor, Tensor
             raise ConfigError("traj_fraction > 0 needs an autonomous system (the trajectories "
                               "of a system with inputs depend on the signal); set it to 0")
         for xs in (x_train, x_val):
-            replace_by_trajectories(system, xs, frac, cfg["traj_horizon"], gen)
+            replace_by_trajectories(system, xs, frac, cfg["traj_horizon"], gen,
+                                    speed_share=cfg["traj_speed"])
     return x_train.to(dt), x_val.to(dt)
 
 

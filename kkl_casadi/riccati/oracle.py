@@ -254,22 +254,26 @@ def info_inv_by_forgetting(system, x0: Sequence[float], Q: Any, R: Any, *,
     f, A, C = _numeric(system)
     Rinv = np.linalg.inv(R)
 
+    m = len(scales)
+
     def rhs(t, s):
-        x, Pi = s[:nx], s[nx:].reshape(nx, nx)
+        # one state trajectory drives every flow: integrated apart, the copies of a chaotic
+        # x(t) would separate (rounding grows at the largest Lyapunov exponent) and the gap
+        # would measure that instead of the flow's forgetting
+        x, Pis = s[:nx], s[nx:].reshape(m, nx, nx)
         Ax, Cx = A(x), C(x)
-        dPi = Ax @ Pi + Pi @ Ax.T + Q - Pi @ Cx.T @ Rinv @ Cx @ Pi
+        G = Cx.T @ Rinv @ Cx
+        dPi = Ax @ Pis + Pis @ Ax.T + Q - Pis @ G @ Pis
         return np.concatenate([f(x), dPi.reshape(-1)])
 
-    ends = []
-    for s in scales:
-        sol = scipy.integrate.solve_ivp(rhs, (0.0, float(T)),
-                                        np.concatenate([x0, (s * np.eye(nx)).reshape(-1)]),
-                                        method="DOP853", rtol=rtol, atol=atol)
-        if sol.status != 0 or not np.all(np.isfinite(sol.y[:, -1])):
-            raise KKLError(f"Riccati integration from {x0.tolist()} failed: {sol.message}")
-        ends.append(sol.y[:, -1])
-    x_end = ends[0][:nx]
-    Pa, Pb = (0.5 * (e[nx:].reshape(nx, nx) + e[nx:].reshape(nx, nx).T) for e in ends)
+    s0 = np.concatenate([x0] + [(s * np.eye(nx)).reshape(-1) for s in scales])
+    sol = scipy.integrate.solve_ivp(rhs, (0.0, float(T)), s0, method="DOP853", rtol=rtol,
+                                    atol=atol)
+    if sol.status != 0 or not np.all(np.isfinite(sol.y[:, -1])):
+        raise KKLError(f"Riccati integration from {x0.tolist()} failed: {sol.message}")
+    end = sol.y[:, -1]
+    x_end = end[:nx]
+    Pa, Pb = (0.5 * (P + P.T) for P in end[nx:].reshape(m, nx, nx)[[0, -1]])
     Pi = 0.5 * (Pa + Pb)
     return x_end, Pi, float(np.linalg.norm(Pa - Pb) / np.linalg.norm(Pi))
 

@@ -55,7 +55,7 @@ _EPOCH_PERM, _SUP_PERM, _LM_ROWS = 100003, 7919, 1_000_033
 
 #: options added after checkpoints were first written, with the value an older checkpoint
 #: was trained under (it resumes when the run keeps that value)
-_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0}
+_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0}
 
 
 class Stage1Result(NamedTuple):
@@ -70,7 +70,7 @@ class Stage1Result(NamedTuple):
         ``n_val`` held-out samples that neither trained nor selected the weights) plus
         ``train_seconds``, ``epochs_run``, ``best_epoch``, ``best_val_loss`` (the validation
         loss that chose the weights), ``completed``, ``preset``, ``seed``, ``dtype``, ``Q``,
-        ``R``, ``system``, ``n_train``, ``traj_fraction``, ``traj_horizon``,
+        ``R``, ``system``, ``n_train``, ``traj_fraction``, ``traj_horizon``, ``traj_speed``,
         ``riccati_targets`` (``n``, ``valid``, ``from_eq``) and ``polish_evals``.
     """
 
@@ -130,13 +130,16 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None, dtype=None
         raise ConfigError(f"lm_mu must be a positive finite float, got {cfg['lm_mu']!r}")
     cfg["hidden"] = [int(h) for h in cfg["hidden"]]
     frac, hor = cfg["traj_fraction"], cfg["traj_horizon"]
-    if isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 <= frac <= 1:
-        raise ConfigError(f"traj_fraction must be a number in [0, 1], got {frac!r}")
+    for k in ("traj_fraction", "traj_speed"):
+        v = cfg[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+            raise ConfigError(f"{k} must be a number in [0, 1], got {v!r}")
     if isinstance(hor, bool) or not isinstance(hor, (int, float)) or not (
             hor > 0 and math.isfinite(hor)):
         raise ConfigError(f"traj_horizon must be a positive finite number of seconds, got "
                           f"{hor!r}")
     cfg["traj_fraction"], cfg["traj_horizon"] = float(frac), float(hor)
+    cfg["traj_speed"] = float(cfg["traj_speed"])
     if dtype is not None:
         if isinstance(dtype, str):
             if dtype not in _DTYPES:
@@ -212,7 +215,7 @@ class _Problem:
                                   "signal); set it to 0")
             for xs in (self.x_tr, self.x_va):
                 replace_by_trajectories(system, xs, cfg["traj_fraction"], cfg["traj_horizon"],
-                                        g)
+                                        g, speed_share=cfg["traj_speed"])
         _check_system_on(self.st, self.x_tr, "the training samples")
         _check_system_on(self.st, torch.as_tensor(_grid(self.lower, self.upper,
                                                         _grid_size(self.n_in, 21))),
@@ -244,7 +247,7 @@ class _Problem:
         xs0 = uniform_points(cfg["sup_n"], (lo, hi), gs)
         if cfg["traj_fraction"] > 0:  # targets started on the trajectories too
             replace_by_trajectories(self.system, xs0, cfg["traj_fraction"],
-                                    cfg["traj_horizon"], gs)
+                                    cfg["traj_horizon"], gs, speed_share=cfg["traj_speed"])
         tg = riccati_targets(self.st, xs0, self.Qn, self.Rn, domain=(self.lower, self.upper),
                              equilibria=[(e.x, e.S) for e in self.fit], pi0=self.ref,
                              T=cfg["sup_T"], dt=cfg["sup_dt"], tol=cfg["sup_tol"])
@@ -586,6 +589,7 @@ def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
                     "dtype": cfg["dtype"], "Q": problem.Qn.tolist(), "R": problem.Rn.tolist(),
                     "system": run.meta["system"], "n_train": cfg["n_train"],
                     "traj_fraction": cfg["traj_fraction"], "traj_horizon": cfg["traj_horizon"],
+                    "traj_speed": cfg["traj_speed"],
                     "riccati_targets": problem.sup_info,
                     "polish_evals": int(state["polish_evals"])})
     if out is not None:

@@ -190,14 +190,16 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
     and stage 1 fails (its gain observer no better than the open loop), with R = 10⁻² the EKF
     reaches 0.64 and stage 1 works (docs/results.md, beyond the paper's two plants).
     90 % of the stage-2 samples are taken along trajectories (``stage2_options``): on
-    validation trajectories the learned observer went from 11.6× to 1.68× the EKF with it
-    (docs/results.md).
+    validation trajectories the learned observer went from 11.6× to 1.68× the EKF with it;
+    drawn uniformly in arc length (``traj_speed``) rather than in time, from a median of 1.53×
+    to 1.39× over three stage-2 seeds (worst 3.21× to 1.45×; docs/results.md).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(sigma * (x[1] - x[0]), x[0] * (rho - x[2]) - x[1], x[0] * x[1] - beta * x[2])
     return SymbolicSystem(x, f, x[0], domain=([-22.0, -30.0, 0.0], [22.0, 30.0, 52.0]),
                           name="lorenz", init_box=([-16.0, -20.0, 5.0], [16.0, 20.0, 45.0]),
-                          weights={"R": 1e-2}, stage2_options={"traj_fraction": 0.9})
+                          weights={"R": 1e-2},
+                          stage2_options={"traj_fraction": 0.9, "traj_speed": 1.0})
 
 
 def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
@@ -211,13 +213,17 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     1.1 % of the domain's volume: ``bench_stage2.py where``), so 90 % of the samples of both
     stages are taken along trajectories (``stage2_options``, ``stage1_options``; measured on
     validation trajectories in docs/results.md: in stage 1 it brings P̂⁻¹ onto the Riccati
-    flow of the attractor, in stage 2 the maps' fit where the observer runs).
+    flow of the attractor, in stage 2 the maps' fit where the observer runs).  Those stage-2
+    samples are drawn uniformly in arc length (``traj_speed``): the spikes are a small share
+    of the time and most of an observer's squared error, and sampled in time they held few
+    of the samples (the learned observer went from 3.9× to 1.9× the EKF on validation
+    trajectories, median over three stage-2 seeds).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))
     return SymbolicSystem(x, f, x[1], domain=([-12.0, -14.0, -0.5], [14.0, 11.0, 40.0]),
                           name="rossler", init_box=([-6.0, -6.0, 0.0], [6.0, 6.0, 2.0]),
-                          stage2_options={"traj_fraction": 0.9},
+                          stage2_options={"traj_fraction": 0.9, "traj_speed": 1.0},
                           stage1_options={"traj_fraction": 0.9})
 
 

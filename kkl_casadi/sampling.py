@@ -33,7 +33,7 @@ def trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
     arc length, the others uniformly in time.  Arc length is measured in the state scaled by
     the domain's half-widths r, ``ds = |r⁻¹ f(x)| dt``: it puts samples where the state moves
     fast (a plant whose orbits spend little time in fast excursions, such as Rössler's spikes
-    in x₃, would otherwise leave them almost unsampled).  States outside ``system.domain`` (or
+    in x₃, would otherwise get few samples there).  States outside ``system.domain`` (or
     non-finite) are replaced by uniform samples of the domain, so every point stays where the
     maps are defined.
     """
@@ -45,19 +45,18 @@ def trajectory_points(system, n: int, horizon: float, gen: torch.Generator, *,
     n_steps = max(1, int(round(horizon / dt)))
     with torch.no_grad():
         xs = rollout(lambda x, _u: f(x), x0, x0.new_zeros(n_traj, n_steps, 0), dt)
+    dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
+                for b in system.domain)
     n_speed = int(round(float(speed_share) * per_traj))
     k = torch.randint(0, n_steps + 1, (n_traj, per_traj - n_speed), generator=gen)
     if n_speed:
-        dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
-                    for b in system.domain)
         speed = (f(xs.reshape(-1, system.nx)) / (0.5 * (dhi - dlo))).norm(dim=-1)
         speed = torch.nan_to_num(speed.reshape(n_traj, n_steps + 1), nan=0.0, posinf=0.0)
-        w = speed + 1e-12 * speed.amax(1, keepdim=True).clamp_min(1e-300)  # never all zero
+        w = speed + 1e-12 * speed.amax(1, keepdim=True)
+        w[w.sum(1) == 0] = 1.0  # a trajectory at rest: uniform in time
         k = torch.cat([k, torch.multinomial(w, n_speed, replacement=True, generator=gen)], 1)
     pts = torch.gather(xs, 1, k.unsqueeze(-1).expand(-1, -1, system.nx)).reshape(-1, system.nx)
     pts = pts[:n]
-    dlo, dhi = (torch.as_tensor(np.asarray(b, float), dtype=torch.float64)
-                for b in system.domain)
     out = ~(torch.isfinite(pts).all(-1) & (pts >= dlo).all(-1) & (pts <= dhi).all(-1))
     if out.any():
         pts[out] = uniform_points(int(out.sum()), system.domain, gen)

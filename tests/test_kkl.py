@@ -479,6 +479,13 @@ def test_trajectory_samples_in_arc_length_follow_the_closed_form():
     assert torch.equal(time, trajectory_points(decay, 4000, 5.0,
                                                torch.Generator().manual_seed(1),
                                                speed_share=0.0))
+    still = systems.SymbolicSystem(x, 0 * x, x, domain=([-0.5], [1.5]), name="still",
+                                   init_box=([0.2], [0.8]))     # at rest: uniform in time
+    pts = trajectory_points(still, 100, 1.0, torch.Generator().manual_seed(2), speed_share=1.0)
+    a, b = torch.tensor([0.2], dtype=D64), torch.tensor([0.8], dtype=D64)
+    x0 = a + (b - a) * torch.rand(2, 1, generator=torch.Generator().manual_seed(2), dtype=D64)
+    assert torch.equal(pts[:50], x0[0].expand(50, 1)) and torch.equal(pts[50:],
+                                                                      x0[1].expand(50, 1))
     with pytest.raises(ConfigError, match="traj_speed"):
         kkl._resolve_cfg("smoke", {"traj_speed": 1.5})
 

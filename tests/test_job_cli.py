@@ -216,6 +216,61 @@ def test_sigint_during_a_real_run(tmp_path):
     assert last.startswith("kkl-casadi: interrupted") and "resume" in last
 
 
+def _descendants(pid: int) -> list[int]:
+    kids = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as fh:
+            kids += [int(c) for c in fh.read().split()]
+    return kids + [d for k in kids for d in _descendants(k)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not os.path.isfile(f"/proc/{os.getpid()}/task/{os.getpid()}/children"),
+                    reason="needs Linux /proc")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_killed_run_leaves_no_worker_running(tmp_path, sig):
+    # a batch scheduler's time limit sends SIGTERM: the run stops its worker processes and
+    # exits 143 with the resume line; after SIGKILL the workers notice and stop themselves
+    out = tmp_path / "run"
+    with open(tmp_path / "err", "w") as err_f:  # a file: a lingering worker holds no pipe
+        proc = subprocess.Popen([sys.executable, "-m", "kkl_casadi", "run", "vdp", "--preset",
+                                 "smoke", "--out", str(out), "--jobs", "2"],
+                                stdout=subprocess.DEVNULL, stderr=err_f)
+    workers = []
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "stage1" / "info_inv.pt").is_file():  # both workers are training
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
+        workers = _descendants(proc.pid)
+        assert len(workers) >= 2
+        proc.send_signal(getattr(signal, sig))
+        rc = proc.wait(timeout=120)
+        deadline = time.monotonic() + 30
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = [w for w in workers if _alive(w)]
+    finally:
+        for pid in [proc.pid] + workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait()
+    assert not left, f"{len(left)} worker process(es) still running after the parent's exit"
+    err = (tmp_path / "err").read_text()
+    if sig == "SIGTERM":
+        assert rc == 143 and "Traceback" not in err, err[-2000:]
+        last = err.replace("\r", "\n").strip().splitlines()[-1]
+        assert last.startswith("kkl-casadi: terminated (SIGTERM)") and "resume" in last
+    assert (out / "stage1" / "info_inv.pt").is_file()  # what was written is kept
+
+
 # --------------------------------------------------------------------------- help
 @pytest.mark.parametrize("cmd", ["run", "evaluate", "train-info", "train-observer"])
 def test_help_shows_every_default_and_no_missing_file(cmd, capsys):

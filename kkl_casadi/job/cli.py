@@ -16,13 +16,16 @@ matrix such as ``"[[1, 0], [0, 2]]"``.
 
 Exit status: 0 on success; 2 for an error the user can fix (bad option, bad system, unusable
 checkpoint, an exception raised by the user's own system module or function), reported as one
-line ``kkl-casadi: error: ...`` on stderr; 130 when interrupted (Ctrl-C), with one line saying
-how to resume.  Any other exception is a bug of kkl-casadi and shows its traceback.
+line ``kkl-casadi: error: ...`` on stderr; 130 when interrupted (Ctrl-C) and 143 when
+terminated (SIGTERM, e.g. a batch scheduler's time limit), with one line saying how to resume:
+the worker processes are stopped first, and the checkpoints written so far are kept.  Any
+other exception is a bug of kkl-casadi and shows its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -33,8 +36,19 @@ import traceback
 from ..errors import ConfigError, KKLError, UserCodeError
 
 PRESETS = ("smoke", "quick", "paper")
-#: exit status for errors the user can fix, and on Ctrl-C (128 + SIGINT)
-EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
+#: exit status for errors the user can fix, on Ctrl-C (128 + SIGINT) and SIGTERM (128 + 15)
+EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 2, 130, 143
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread: it unwinds the run exactly as Ctrl-C does."""
+
+
+def _on_sigterm(signum, frame):
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the cleanup
+    raise _Terminated
 
 _EPILOG = """\
 SYSTEM is a catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, rossler, forced_vdp,
@@ -43,7 +57,8 @@ kkl_casadi.SymbolicSystem (the current directory is searched last).
 R and Q are a number (times the identity) or a JSON matrix such as "[[1, 0], [0, 2]]".
 
 Exit status: 0 success; 2 an error you can fix (one line on stderr says what to change);
-130 interrupted (rerun the same command to resume from the checkpoints).
+130 interrupted (Ctrl-C), 143 terminated (SIGTERM): rerun the same command to resume
+from the checkpoints.
 Contracts and file formats: docs/design.md."""
 
 
@@ -161,40 +176,62 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    with _sigterm_as_interrupt():
+        try:
+            # log records go through tqdm.write, so they never glue onto a progress bar
+            with logging_redirect_tqdm():
+                return _dispatch(args, not args.quiet)
+        except KKLError as exc:
+            return _error(_with_user_location(exc))
+        except KeyboardInterrupt as exc:
+            return _interrupted(args, exc)
+        except Exception as exc:
+            interrupt = _caused_by_interrupt(exc)
+            if interrupt is not None:  # Ctrl-C inside an import shows up as another error
+                return _interrupted(args, interrupt)
+            user = user_code_error(exc)
+            if user is None:
+                raise           # a bug of kkl-casadi: the traceback is what a report needs
+            return _error(str(user))
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises :class:`_Terminated` in the main thread while the command runs (its
+    default would end the process at once, leaving the worker processes running)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        # log records go through tqdm.write, so they never glue onto a progress bar
-        with logging_redirect_tqdm():
-            return _dispatch(args, not args.quiet)
-    except KKLError as exc:
-        return _error(_with_user_location(exc))
-    except KeyboardInterrupt:
-        return _interrupted(args)
-    except Exception as exc:
-        if _caused_by_interrupt(exc):  # Ctrl-C inside an import shows up as another error
-            return _interrupted(args)
-        user = user_code_error(exc)
-        if user is None:
-            raise           # a bug of kkl-casadi: the traceback is what a report needs
-        return _error(str(user))
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
-def _interrupted(args) -> int:
+def _interrupted(args, exc: BaseException) -> int:
     from tqdm import tqdm
 
     for bar in list(getattr(tqdm, "_instances", ())):  # end open bars: the line is ours
         bar.close()
+    if isinstance(exc, _Terminated):
+        print(f"kkl-casadi: terminated (SIGTERM); {_resume_hint(args)}", file=sys.stderr)
+        return EXIT_TERMINATED
     print(f"kkl-casadi: interrupted; {_resume_hint(args)}", file=sys.stderr)
     return EXIT_INTERRUPTED
 
 
-def _caused_by_interrupt(exc: BaseException) -> bool:
+def _caused_by_interrupt(exc: BaseException) -> KeyboardInterrupt | None:
     seen = set()
     while exc is not None and id(exc) not in seen:
         if isinstance(exc, KeyboardInterrupt):
-            return True
+            return exc
         seen.add(id(exc))
         exc = exc.__cause__ or exc.__context__
-    return False
+    return None
 
 
 def _one_line(text: str) -> str:

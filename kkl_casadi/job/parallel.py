@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -55,16 +56,38 @@ class _TaskLabel(logging.Filter):
         return True
 
 
-def _worker_init(threads: int, level: int, queue) -> None:
+def _watch_parent(parent: int, grace: float) -> None:
+    # a parent killed without stopping its workers (SIGKILL, an uncaught signal) leaves them
+    # orphaned: stop as the parent would have, then leave for good, whatever the task does
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(grace)
+    os._exit(128 + signal.SIGTERM)
+
+
+def guard_worker(parent: int, grace: float = 10.0) -> None:
+    """Signal handling of a worker process started by ``parent`` (a pool initializer).
+
+    Ctrl-C reaches the parent, which stops the workers (SIGTERM); a worker must not die of it
+    on its own, half-way through a task the parent still waits for.  SIGTERM unwinds the task
+    (:func:`_stop`).  A daemon thread watches the parent: once it is gone, the worker stops
+    itself the same way and exits ``grace`` seconds later at the latest.
+    """
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop)
+    threading.Thread(target=_watch_parent, args=(parent, grace), name="kkl-parent-watch",
+                     daemon=True).start()
+
+
+def _worker_init(threads: int, level: int, queue, parent: int) -> None:
     import logging.handlers
-    import signal
 
     import torch
 
-    # Ctrl-C reaches the parent, which stops the workers (SIGTERM); a worker must not die of
-    # it on its own, half-way through a task the parent still waits for
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _stop)
+    guard_worker(parent)
     # log records go to the parent, which prints them through its own handlers (above its
     # progress bar), labelled with the task they come from
     handler = logging.handlers.QueueHandler(queue)
@@ -190,14 +213,14 @@ def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: st
     try:
         with logging_redirect_tqdm(tqdm_class=tqdm), bar, cf.ProcessPoolExecutor(
                 max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                initargs=(threads, level, queue)) as ex:
+                initargs=(threads, level, queue, os.getpid())) as ex:
             log.info("run: %d trainings on %d worker processes (%d torch thread(s) each)",
                      n_tasks, jobs, threads)
             try:
                 _run_graph(ex, jobs, branches, ready, seconds, bar,
                            (spec, preset, seed, device))
             except BaseException:
-                _stop_workers(ex)
+                stop_workers(ex)
                 raise
     finally:
         relay.stop()  # after the pool: what the workers logged last is printed
@@ -240,10 +263,10 @@ def _run_graph(ex, jobs: int, branches: dict, ready: list, seconds: dict, bar, a
                 ready += [(key, v) for v in branches[key]["variants"]]
 
 
-def _stop_workers(ex) -> None:
-    """A failed training or Ctrl-C: stop now instead of waiting for the other trainings
-    (every checkpoint is written by an atomic rename, so a killed worker leaves its last one
-    intact, and rerunning the command resumes from it)."""
+def stop_workers(ex) -> None:
+    """Stop the workers of ``ex`` now (a failed training, Ctrl-C or SIGTERM) instead of
+    waiting for their trainings (every checkpoint is written by an atomic rename, so a killed
+    worker leaves its last one intact, and rerunning the command resumes from it)."""
     procs = list((getattr(ex, "_processes", None) or {}).values())
     ex.shutdown(wait=False, cancel_futures=True)
     for proc in procs:

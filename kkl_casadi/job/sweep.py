@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..seeding import check_seed
 from ..storage import atomic_write_json, atomic_write_text
+from .parallel import stop_workers, guard_worker
 
 log = logging.getLogger(__name__)
 
@@ -139,15 +140,20 @@ def _sweep_processes(spec, seeds, dirs, kw, jobs) -> dict:
     threads = max(1, (os.cpu_count() or 1) // jobs)
     args = dict(kw, progress=False)
     level = logging.getLogger().getEffectiveLevel()
-    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(_run_one, spec, s, dict(args, out=str(dirs[s])), threads, level): s
-                for s in seeds}
-        results = {}
-        for f in cf.as_completed(futs):
-            s = futs[f]
-            results[s] = f.result()
-            log.info("sweep: seed %d finished (%d of %d) -> %s", s, len(results), len(seeds),
-                     dirs[s])
+    with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
+                                initializer=guard_worker, initargs=(os.getpid(),)) as ex:
+        try:
+            futs = {ex.submit(_run_one, spec, s, dict(args, out=str(dirs[s])), threads, level):
+                    s for s in seeds}
+            results = {}
+            for f in cf.as_completed(futs):
+                s = futs[f]
+                results[s] = f.result()
+                log.info("sweep: seed %d finished (%d of %d) -> %s", s, len(results),
+                         len(seeds), dirs[s])
+        except BaseException:  # a failed seed, Ctrl-C or SIGTERM: stop the others now
+            stop_workers(ex)
+            raise
         return results
 
 

@@ -1,6 +1,7 @@
 """Stage 1 (kkl_casadi.info): SPD network, inverse-PDRE residual, training, checkpoints."""
 
 import json
+import logging
 
 import casadi as ca
 import numpy as np
@@ -482,6 +483,71 @@ def test_stage1_traj_fraction_samples_the_orbits_and_zero_keeps_uniform_draws():
     with pytest.raises(ConfigError, match="autonomous"):
         train_info(systems.get_system("forced_vdp"), preset="smoke", progress=False,
                    overrides={"traj_fraction": 0.5})
+
+
+def test_val_metric_relative_weights_each_validation_sample_as_the_adam_loss():
+    """val_metric="relative": the validation loss is the mean over the validation samples of
+    ‖ϱ‖²/ω² (res_norm = 1), ω = 1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ + ‖L_f P̂⁻¹‖)/‖Q‖, with
+    L_f P̂⁻¹ by central differences and A, C from CasADi, plus the ARE term at the equilibrium;
+    "plain" the unweighted mean; other values are refused."""
+    from kkl_casadi.riccati.train import _init_model, _Problem, _resolve_preset
+    vdp = systems.van_der_pol()
+    Qn, Rn = np.diag([1.0, 2.0]), np.array([[0.5]])
+    out = {}
+    for metric in ("plain", "relative"):
+        cfg = _resolve_preset("smoke", {"val_metric": metric})
+        prob = _Problem(vdp, Qn, Rn, cfg, 3, None, "cpu")
+        prob.bind(torch.float64)
+        model = _init_model(prob, cfg, 3).double()
+        with torch.no_grad():
+            eq = float(prob.eq_loss(model)) if prob.use_eq else 0.0
+        out[metric] = (prob.val_loss(model), eq)
+    x = prob.x_va.double().numpy()
+    fA = ca.Function("A", [vdp.x], [ca.jacobian(vdp.f_expr, vdp.x)])
+    fC = ca.Function("C", [vdp.x], [ca.jacobian(vdp.h_expr, vdp.x)])
+    ff = ca.Function("f", [vdp.x], [vdp.f_expr])
+
+    def net(v):
+        return model(torch.as_tensor(v)[None]).detach().numpy()[0]
+    Rinv, qn, h = np.linalg.inv(Rn), float(np.sum(Qn ** 2)), 1e-6
+    plain, rel = [], []
+    for xi in x:
+        A, C = np.array(fA(xi)), np.array(fC(xi))
+        f = np.array(ff(xi)).ravel()
+        Pi = net(xi)
+        Lf = (net(xi + h * f) - net(xi - h * f)) / (2 * h)
+        PiAt, PiGPi = Pi @ A.T, Pi @ C.T @ Rinv @ C @ Pi
+        rho = PiAt + PiAt.T - PiGPi + Qn - Lf
+        w = 1 + (2 * np.linalg.norm(PiAt) + np.linalg.norm(PiGPi) + np.linalg.norm(Lf)) \
+            / np.sqrt(qn)
+        plain.append(np.sum(rho ** 2))
+        rel.append(np.sum(rho ** 2) / w ** 2)
+    for metric, ref in (("plain", plain), ("relative", rel)):
+        val, eq = out[metric]
+        expect = np.mean(ref) / qn + eq
+        # central differences of the network: O(h²) + O(eps/h) on L_f, measured ~1e-9 relative
+        assert abs(val - expect) <= 1e-7 * expect, (metric, val, expect)
+    assert out["relative"][0] < out["plain"][0]
+    with pytest.raises(ConfigError, match="val_metric"):
+        _resolve_preset("smoke", {"val_metric": "median"})
+
+
+def test_weights_kept_from_a_first_epoch_are_a_warning(monkeypatch, caplog):
+    """A validation loss that only rises after the first epoch stops Adam after ``patience``
+    epochs, keeps epoch 0 and says so in a warning that names the epoch and val_metric."""
+    from kkl_casadi.riccati import train as tr
+    calls = []
+
+    def rising(self, model):
+        calls.append(1)
+        return float(len(calls))
+    monkeypatch.setattr(tr._Problem, "val_loss", rising)
+    with caplog.at_level(logging.WARNING, logger="kkl_casadi.riccati.train"):
+        _, m = train_info(systems.van_der_pol(), preset="smoke", progress=False,
+                          overrides={"epochs": 12, "patience": 5, "polish_iters": 0})
+    assert (m["best_epoch"], m["epochs_run"]) == (0, 6)
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any("lowest at epoch 0" in w and "val_metric" in w for w in warned), warned
 
 
 def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):

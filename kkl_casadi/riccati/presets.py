@@ -44,6 +44,10 @@ traj_horizon       Riccati targets, drawn along noise-free plant trajectories fr
                    plant that lives on an attractor; :mod:`kkl_casadi.sampling`)
 traj_speed         share of those trajectory points drawn uniformly in arc length instead of
                    in time (more of them where the state moves fast)
+val_metric         the validation loss that picks the weights (early stopping, polish):
+                   ``"plain"`` mean ‖ϱ‖²/‖Q‖² (the reported ``pdre_residual_rel``) or
+                   ``"relative"``, each sample weighted as in the Adam loss (``res_norm``), so
+                   that a few samples with huge terms do not decide alone
 =================  ===========================================================================
 """
 
@@ -58,7 +62,7 @@ _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, 
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
                polish_chunk=100, polish_history=50, polish_method="lbfgs", lm_mu=1e-3,
                lm_rows=1000, lm_sup_rows=500, lm_gram="float64", traj_fraction=0.0,
-               traj_horizon=30.0, traj_speed=0.0)
+               traj_horizon=30.0, traj_speed=0.0, val_metric="plain")
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
                   patience=50, hidden=(32, 32), grid=41, ckpt_every=1, sup_n=128, sup_T=8.0,

@@ -55,7 +55,8 @@ _EPOCH_PERM, _SUP_PERM, _LM_ROWS = 100003, 7919, 1_000_033
 
 #: options added after checkpoints were first written, with the value an older checkpoint
 #: was trained under (it resumes when the run keeps that value)
-_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0}
+_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
+                  "val_metric": "plain"}
 
 
 class Stage1Result(NamedTuple):
@@ -124,6 +125,9 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None, dtype=None
         if int(cfg[k]) != cfg[k] or int(cfg[k]) < 1:
             raise ConfigError(f"{k} must be an integer >= 1, got {cfg[k]!r}")
         cfg[k] = int(cfg[k])
+    if cfg["val_metric"] not in ("plain", "relative"):
+        raise ConfigError(f"val_metric must be 'plain' or 'relative', got "
+                          f"{cfg['val_metric']!r}")
     if cfg["lm_gram"] not in _DTYPES:
         raise ConfigError(f"lm_gram must be one of {sorted(_DTYPES)}, got {cfg['lm_gram']!r}")
     if not (cfg["lm_mu"] > 0 and math.isfinite(cfg["lm_mu"])):
@@ -284,9 +288,9 @@ class _Problem:
         return bool(self.fit) and self.cfg["eq_weight"] > 0
 
     # ---- loss terms --------------------------------------------------------------------
-    def res_loss(self, model, xb):
-        """Mean ‖ϱ‖²/‖Q‖² (eq:P_residual), per sample divided by the size of ϱ's terms
-        (detached) to the power ``res_norm``."""
+    def _res_weighted(self, model, xb):
+        """Per sample ‖ϱ‖² (eq:P_residual) divided by the size of ϱ's terms (detached) to
+        the power ``res_norm``."""
         st, cfg, qn = self.st, self.cfg, self.qn
         r, Pi = pdre_residual(model, st, xb, self.Qt, self.Rt, return_value=True)
         r2 = r.square().sum((-1, -2))
@@ -298,8 +302,12 @@ class _Problem:
                 LfPi = PiAt + PiAt.transpose(-1, -2) - PiGPi + self.Qt - r
                 fro = torch.linalg.matrix_norm
                 scale = (1.0 + (2 * fro(PiAt) + fro(PiGPi) + fro(LfPi)) / math.sqrt(qn)) ** 2
-            return (r2 / scale ** cfg["res_norm"]).mean() / qn
-        return r2.mean() / qn
+            return r2 / scale ** cfg["res_norm"]
+        return r2
+
+    def res_loss(self, model, xb):
+        """Mean ‖ϱ‖²/‖Q‖², per sample weighted as in :meth:`_res_weighted`."""
+        return self._res_weighted(model, xb).mean() / self.qn
 
     def eq_loss(self, model):
         """``w_eq Σ ‖P̂⁻¹(x_e) − S_e‖²/‖S_e‖²`` over the detectable equilibria."""
@@ -357,10 +365,15 @@ class _Problem:
         return FactoredRows(model, blocks)
 
     def val_loss(self, model) -> float:
-        """Plain mean ‖ϱ‖²/‖Q‖² (+ ARE term) on the validation samples: picks the weights."""
+        """Mean ‖ϱ‖²/‖Q‖² (+ ARE term) on the validation samples: picks the weights.  Plain
+        (``val_metric="plain"``) or weighted per sample as the Adam residual term
+        (``"relative"``)."""
         with torch.no_grad():
-            r2 = _batched(lambda xb: pdre_residual(model, self.st, xb, self.Qt, self.Rt)
-                          .square().sum((-1, -2)), self.x_va_d)
+            if self.cfg["val_metric"] == "relative":
+                r2 = _batched(lambda xb: self._res_weighted(model, xb), self.x_va_d)
+            else:
+                r2 = _batched(lambda xb: pdre_residual(model, self.st, xb, self.Qt, self.Rt)
+                              .square().sum((-1, -2)), self.x_va_d)
             v = float(r2.mean()) / self.qn
             if self.use_eq:
                 v += float(self.eq_loss(model))
@@ -511,6 +524,13 @@ def _adam_phase(problem: _Problem, run: _Run, max_epochs: int, progress: bool) -
         log.debug("epoch %d train %.4g val %.4g", ep, train_loss, v)
         if state["bad_epochs"] >= cfg["patience"]:
             log.info("stage 1: early stop at epoch %d (best %d)", ep, state["best_epoch"])
+            if state["best_epoch"] < 0.1 * cfg["patience"]:
+                hint = (" (val_metric='relative' would weight the validation samples as "
+                        "the training loss does)" if cfg["val_metric"] == "plain" else "")
+                log.warning("stage 1: the validation loss was lowest at epoch %d and did "
+                            "not improve in the %d epochs after it: the weights of epoch %d "
+                            "are kept%s", state["best_epoch"], cfg["patience"],
+                            state["best_epoch"], hint)
             stop = True
         state["seconds"] += time.perf_counter() - t_start
         t_start = time.perf_counter()
@@ -589,7 +609,7 @@ def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
                     "dtype": cfg["dtype"], "Q": problem.Qn.tolist(), "R": problem.Rn.tolist(),
                     "system": run.meta["system"], "n_train": cfg["n_train"],
                     "traj_fraction": cfg["traj_fraction"], "traj_horizon": cfg["traj_horizon"],
-                    "traj_speed": cfg["traj_speed"],
+                    "traj_speed": cfg["traj_speed"], "val_metric": cfg["val_metric"],
                     "riccati_targets": problem.sup_info,
                     "polish_evals": int(state["polish_evals"])})
     if out is not None:

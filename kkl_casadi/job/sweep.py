@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..seeding import check_seed
 from ..storage import atomic_write_json, atomic_write_text
-from .parallel import stop_workers, guard_worker
+from .parallel import guard_worker, stop_workers
 
 log = logging.getLogger(__name__)
 

@@ -34,7 +34,7 @@ from kkl_casadi.riccati.oracle import compare_by_forgetting
 from kkl_casadi.systems import get_system
 from kkl_casadi.weights import plant_weights
 
-TRANSIENT = {"lorenz": 5.0, "rossler": 20.0}
+from bench_plants import TRANSIENT  # the oracle's per-plant transient (run from benchmarks/)
 
 
 def main(argv=None) -> int:

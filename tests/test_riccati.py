@@ -525,7 +525,7 @@ def test_val_metric_relative_weights_each_validation_sample_as_the_adam_loss():
     for metric, ref in (("plain", plain), ("relative", rel)):
         val, eq = out[metric]
         expect = np.mean(ref) / qn + eq
-        # central differences of the network: O(h²) + O(eps/h) on L_f, measured ~1e-9 relative
+        # central differences of the network: O(h²) + O(eps/h) on L_f, measured 7e-12 relative
         assert abs(val - expect) <= 1e-7 * expect, (metric, val, expect)
     assert out["relative"][0] < out["plain"][0]
     with pytest.raises(ConfigError, match="val_metric"):

@@ -577,6 +577,56 @@ def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):
                    progress=False, overrides={"traj_fraction": 0.5})
 
 
+def test_lm_max_rows_shrinks_both_lm_subsets_in_proportion():
+    """(lm_rows + lm_sup_rows)·nx(nx+1)/2 Gram rows above lm_max_rows: both counts scale by
+    cap / rows (floored, at least 1); the paper cap leaves nx <= 3 alone."""
+    from kkl_casadi.riccati.train import _resolve_preset, lm_sizes
+    cfg = dict(PRESETS["paper"])
+    assert cfg["lm_max_rows"] == 10_500
+    for nx, want in ((2, (1500, 250)), (3, (1500, 250)), (4, (900, 150)), (5, (600, 100))):
+        assert lm_sizes(cfg, nx) == want
+        assert sum(want) * nx * (nx + 1) // 2 <= 10_500
+    assert lm_sizes(dict(cfg, lm_max_rows=0), 6) == (1500, 250)
+    assert lm_sizes(dict(cfg, lm_max_rows=1), 4) == (1, 1)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ConfigError, match="lm_max_rows"):
+            _resolve_preset("paper", {"lm_max_rows": bad})
+
+
+def test_lm_steps_under_a_cap_equal_lm_steps_on_the_smaller_subsets(tmp_path):
+    """A capped LM step draws the same subsets as lm_rows / lm_sup_rows set to the capped
+    counts (bit for bit), not the uncapped ones; a checkpoint from before the option resumes
+    under a cap that leaves its sizes alone and is refused under one that does not."""
+    from kkl_casadi.storage import load_checkpoint
+    from kkl_casadi.riccati.checkpoint import CHECKPOINT_NAME, KIND
+    vdp = systems.van_der_pol()
+    x = torch.as_tensor(np.random.default_rng(4).uniform(-2, 2, size=(20, 2)))
+
+    def run(**ov):
+        net, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False,
+                            overrides=dict(_LM, **ov))
+        return net(x), m
+
+    # vdp: 3 rows a sample, 200 + 64 samples = 792 rows; a cap of 396 halves both
+    capped, m = run(lm_max_rows=396)
+    small, _ = run(lm_rows=100, lm_sup_rows=32)
+    full, m_full = run()
+    assert m["lm_step_samples"] == [100, 32] and m_full["lm_step_samples"] == [200, 64]
+    assert torch.equal(capped, small) and not torch.equal(capped, full)
+    train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path, progress=False,
+               overrides=_LM, stop_after=PRESETS["smoke"]["epochs"] + 1)
+    path = tmp_path / CHECKPOINT_NAME
+    meta, st = load_checkpoint(path, KIND)
+    del meta["preset"]["lm_max_rows"]
+    save_checkpoint(path, KIND, meta, st)
+    with pytest.raises(kkl_casadi.errors.CheckpointError, match="lm_max_rows"):
+        train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                   progress=False, overrides=dict(_LM, lm_max_rows=396))
+    net, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                        progress=False, overrides=dict(_LM, lm_max_rows=792))
+    assert m["completed"] and torch.equal(net(x), full)
+
+
 def test_plant_stage1_options_sit_under_the_overrides():
     from helpers import oscillator
     base = oscillator()

@@ -89,8 +89,9 @@ def _common(p: argparse.ArgumentParser, system: bool = True) -> None:
         p.add_argument("--preset", choices=PRESETS, default="quick",
                        help="training budget: smoke = untrained plumbing check (a minute "
                             "or two), quick = about 10 min for 2 states, paper = the paper's "
-                            "N = 5e4 samples, about 20 min for 2 states on 2 cores and an hour "
-                            "or more for 3 (stage 1's polish grows with the entries of P⁻¹)")
+                            "N = 5e4 samples, about 20 min for 2 states on 2 cores, an hour "
+                            "or more for 3 and about 2 h for 4 (stage 1's polish grows with "
+                            "the entries of P⁻¹)")
         p.add_argument("--R", type=_matrix, default=None,
                        help="measurement weight: a number (R·I) or a JSON matrix (default: "
                             "the plant's, 1 unless the plant sets its own, e.g. lorenz 0.01)")

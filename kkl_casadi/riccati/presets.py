@@ -37,6 +37,9 @@ polish_history     L-BFGS curvature pairs
 lm_mu              initial LM damping
 lm_rows,           residual rows and Riccati-target rows of one LM step
 lm_sup_rows
+lm_max_rows        cap on the Gram rows of one LM step, (lm_rows + lm_sup_rows)·nx(nx + 1)/2;
+                   above it both counts shrink in proportion (0: no cap). Paper: 10 500, which
+                   leaves plants with nx ≤ 3 at 1500 + 250 and gives nx = 4 900 + 150
 lm_gram            dtype of the Gram matrix J Jᵀ
 traj_fraction,     share of the training and validation samples, and of the starts of the
 traj_horizon       Riccati targets, drawn along noise-free plant trajectories from the init box
@@ -61,8 +64,8 @@ _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, 
                dtype="float64", res_norm=1.0, sup_weight=1.0, sup_n=20_000, sup_T=20.0,
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
                polish_chunk=100, polish_history=50, polish_method="lbfgs", lm_mu=1e-3,
-               lm_rows=1000, lm_sup_rows=500, lm_gram="float64", traj_fraction=0.0,
-               traj_horizon=30.0, traj_speed=0.0, val_metric="plain")
+               lm_rows=1000, lm_sup_rows=500, lm_max_rows=0, lm_gram="float64",
+               traj_fraction=0.0, traj_horizon=30.0, traj_speed=0.0, val_metric="plain")
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
                   patience=50, hidden=(32, 32), grid=41, ckpt_every=1, sup_n=128, sup_T=8.0,
@@ -73,7 +76,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(_COMMON, n_train=50_000, n_val=10_000, epochs=350, batch=1000, patience=80,
                   hidden=(64, 64, 64), grid=201, ckpt_every=5, dtype="float32",
                   polish_method="lm", polish_iters=80, polish_chunk=10, polish_n=20_000,
-                  polish_sup=1.0, lm_rows=1500, lm_sup_rows=250, lm_gram="float32"),
+                  polish_sup=1.0, lm_rows=1500, lm_sup_rows=250, lm_max_rows=10_500,
+                  lm_gram="float32"),
 }
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}

@@ -56,7 +56,35 @@ _EPOCH_PERM, _SUP_PERM, _LM_ROWS = 100003, 7919, 1_000_033
 #: options added after checkpoints were first written, with the value an older checkpoint
 #: was trained under (it resumes when the run keeps that value)
 _ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
-                  "val_metric": "plain"}
+                  "val_metric": "plain", "lm_max_rows": 0}
+
+
+def lm_sizes(cfg, nx: int) -> tuple[int, int]:
+    """Residual and Riccati-target samples of one LM step for a plant with ``nx`` states.
+
+    One sample gives nx(nx + 1)/2 rows of the Gram matrix J Jᵀ. When ``lm_max_rows`` > 0 and
+    (``lm_rows`` + ``lm_sup_rows``)·nx(nx + 1)/2 exceeds it, both counts shrink in proportion
+    (each at least 1): the Gram product grows with the square of the rows and its Cholesky
+    factor with the cube, so uncapped a step's cost grows with nx⁴ to nx⁶.
+    """
+    n_res, n_sup, cap = cfg["lm_rows"], cfg["lm_sup_rows"], cfg.get("lm_max_rows", 0)
+    m = nx * (nx + 1) // 2
+    if cap and (n_res + n_sup) * m > cap:
+        scale = cap / ((n_res + n_sup) * m)
+        n_res, n_sup = max(1, int(n_res * scale)), max(1, int(n_sup * scale))
+    return n_res, n_sup
+
+
+def _as_trained(old: dict, new: dict, nx: int) -> dict:
+    """The options a stage 1 recorded in ``old`` was trained under, keys added since filled in
+    (``_ADDED_OPTIONS``). A run from before ``lm_max_rows`` had no cap: it counts as trained
+    under the new cap when that cap leaves its LM sizes unchanged."""
+    full = dict(_ADDED_OPTIONS, **old)
+    if "lm_max_rows" not in old and "lm_rows" in full:
+        capped = dict(full, lm_max_rows=new.get("lm_max_rows", 0))
+        if lm_sizes(capped, nx) == lm_sizes(full, nx):
+            full["lm_max_rows"] = capped["lm_max_rows"]
+    return full
 
 
 class Stage1Result(NamedTuple):
@@ -72,7 +100,9 @@ class Stage1Result(NamedTuple):
         ``train_seconds``, ``epochs_run``, ``best_epoch``, ``best_val_loss`` (the validation
         loss that chose the weights), ``completed``, ``preset``, ``seed``, ``dtype``, ``Q``,
         ``R``, ``system``, ``n_train``, ``traj_fraction``, ``traj_horizon``, ``traj_speed``,
-        ``riccati_targets`` (``n``, ``valid``, ``from_eq``) and ``polish_evals``.
+        ``val_metric``, ``lm_max_rows``, ``lm_step_samples`` (residual and target samples of
+        one LM step, :func:`lm_sizes`), ``riccati_targets`` (``n``, ``valid``,
+        ``from_eq``) and ``polish_evals``.
     """
 
     info_inv: InfoInvNet
@@ -121,9 +151,11 @@ def _resolve_preset(preset: str | Mapping, overrides: Mapping | None, dtype=None
         raise ConfigError(f"polish_sup must be >= 0, got {cfg['polish_sup']!r}")
     if cfg["polish_method"] not in ("lbfgs", "lm"):
         raise ConfigError(f"polish_method must be 'lbfgs' or 'lm', got {cfg['polish_method']!r}")
-    for k in ("lm_rows", "lm_sup_rows"):
-        if int(cfg[k]) != cfg[k] or int(cfg[k]) < 1:
-            raise ConfigError(f"{k} must be an integer >= 1, got {cfg[k]!r}")
+    for k in ("lm_rows", "lm_sup_rows", "lm_max_rows"):
+        lo = 0 if k == "lm_max_rows" else 1
+        if isinstance(cfg[k], bool) or int(cfg[k]) != cfg[k] or int(cfg[k]) < lo:
+            raise ConfigError(f"{k} must be an integer >= {lo}, got {cfg[k]!r}"
+                              + (" (0: no cap)" if lo == 0 else ""))
         cfg[k] = int(cfg[k])
     if cfg["val_metric"] not in ("plain", "relative"):
         raise ConfigError(f"val_metric must be 'plain' or 'relative', got "
@@ -349,12 +381,13 @@ class _Problem:
         P̂⁻¹(x_e) − S_e; the subsets are drawn from (seed, k), so a resume is exact."""
         cfg, dev = self.cfg, self.dev
         gk = generator(self.seed, mult=_LM_ROWS, offset=k)
-        ir = torch.randperm(x_po.shape[0], generator=gk)[:cfg["lm_rows"]].to(dev)
+        n_res, n_sup = lm_sizes(cfg, self.nx)
+        ir = torch.randperm(x_po.shape[0], generator=gk)[:n_res].to(dev)
         fx, Ax, G = (t[ir] for t in terms)
         blocks = [FactoredBlock(self._res_row, x_po[ir], fx, (Ax, G),
                                 1.0 / math.sqrt(ir.numel() * self.qn))]
         if self.sup_x is not None and cfg["polish_sup"] > 0:
-            js = torch.randperm(self.sup_x.shape[0], generator=gk)[:cfg["lm_sup_rows"]].to(dev)
+            js = torch.randperm(self.sup_x.shape[0], generator=gk)[:n_sup].to(dev)
             blocks.append(FactoredBlock(self._value_row, self.sup_x[js], None,
                                         (self.sup_P[js], self.sup_n2[js].sqrt()),
                                         math.sqrt(cfg["polish_sup"] / js.numel())))
@@ -414,8 +447,8 @@ class _Run:
         expect = {k: self.meta[k] for k in ("fingerprint", "system", "nx", "Q", "R",
                                             "architecture", "seed")}
         meta, saved = load_checkpoint(self.ckpt, KIND, expect=expect)
-        old = dict(_ADDED_OPTIONS, **(meta.get("preset") or {}))
         new = json.loads(json.dumps(self.meta["preset"]))  # as recorded (lists, not tuples)
+        old = _as_trained(meta.get("preset") or {}, new, self.meta["nx"])
         if old != new:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise CheckpointError(f"{self.ckpt} was trained with other stage-1 options "
@@ -555,6 +588,11 @@ def _polish_phase(problem: _Problem, run: _Run, units, progress: bool):
         state["lm_mu"] = cfg["lm_mu"]
     lbfgs = None
     if cfg["polish_method"] == "lm":
+        n_res, n_sup = lm_sizes(cfg, problem.nx)
+        if (n_res, n_sup) != (cfg["lm_rows"], cfg["lm_sup_rows"]):
+            log.info("stage 1: LM steps on %d + %d samples instead of %d + %d (lm_max_rows=%d "
+                     "Gram rows for nx=%d)", n_res, n_sup, cfg["lm_rows"], cfg["lm_sup_rows"],
+                     cfg["lm_max_rows"], problem.nx)
         step = _lm_chunks(model, state, lambda k: problem.lm_rows(model, k, x_po, terms),
                           cfg["lm_gram"])
     else:
@@ -578,7 +616,7 @@ def _final_net(run: _Run) -> InfoInvNet:
     return final
 
 
-def _saved_metrics(out, cfg, seed, Qn, Rn) -> dict | None:
+def _saved_metrics(out, cfg, seed, Qn, Rn, nx) -> dict | None:
     """The ``stage1.json`` of a finished run made with these options, or None."""
     path = Path(out) / METRICS_NAME if out is not None else None
     if path is None or not path.is_file():
@@ -587,9 +625,13 @@ def _saved_metrics(out, cfg, seed, Qn, Rn) -> dict | None:
         m = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    # the LM sizes are not in stage1.json: the checkpoint that resumed had this preset's
+    recorded = dict({k: m[k] for k in _ADDED_OPTIONS if k in m}, lm_rows=cfg["lm_rows"],
+                    lm_sup_rows=cfg["lm_sup_rows"])
+    trained = _as_trained(recorded, cfg, nx)
     same = (m.get("completed") is True and m.get("seed") == seed
             and m.get("preset") == cfg["name"] and m.get("n_train") == cfg["n_train"]
-            and all(m.get(k, d) == cfg[k] for k, d in _ADDED_OPTIONS.items())
+            and all(trained[k] == cfg[k] for k in _ADDED_OPTIONS)
             and same_weight(m.get("Q"), Qn) and same_weight(m.get("R"), Rn))
     return m if same else None
 
@@ -610,6 +652,8 @@ def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
                     "system": run.meta["system"], "n_train": cfg["n_train"],
                     "traj_fraction": cfg["traj_fraction"], "traj_horizon": cfg["traj_horizon"],
                     "traj_speed": cfg["traj_speed"], "val_metric": cfg["val_metric"],
+                    "lm_max_rows": cfg["lm_max_rows"],
+                    "lm_step_samples": list(lm_sizes(cfg, problem.nx)),
                     "riccati_targets": problem.sup_info,
                     "polish_evals": int(state["polish_evals"])})
     if out is not None:
@@ -702,7 +746,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     if resume:
         run.resume()
     if run.state["completed"]:
-        saved = _saved_metrics(out, cfg, seed, Qn, Rn)
+        saved = _saved_metrics(out, cfg, seed, Qn, Rn, problem.nx)
         if saved is not None:  # a finished run: nothing to train or to measure again
             return Stage1Result(_final_net(run), saved)
     problem.prepare_targets()

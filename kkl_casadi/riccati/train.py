@@ -67,7 +67,7 @@ def lm_sizes(cfg, nx: int) -> tuple[int, int]:
     (each at least 1): the Gram product grows with the square of the rows and its Cholesky
     factor with the cube, so uncapped a step's cost grows with nx⁴ to nx⁶.
     """
-    n_res, n_sup, cap = cfg["lm_rows"], cfg["lm_sup_rows"], cfg.get("lm_max_rows", 0)
+    n_res, n_sup, cap = cfg["lm_rows"], cfg["lm_sup_rows"], cfg["lm_max_rows"]
     m = nx * (nx + 1) // 2
     if cap and (n_res + n_sup) * m > cap:
         scale = cap / ((n_res + n_sup) * m)
@@ -80,8 +80,8 @@ def _as_trained(old: dict, new: dict, nx: int) -> dict:
     (``_ADDED_OPTIONS``). A run from before ``lm_max_rows`` had no cap: it counts as trained
     under the new cap when that cap leaves its LM sizes unchanged."""
     full = dict(_ADDED_OPTIONS, **old)
-    if "lm_max_rows" not in old and "lm_rows" in full:
-        capped = dict(full, lm_max_rows=new.get("lm_max_rows", 0))
+    if "lm_max_rows" not in old:
+        capped = dict(full, lm_max_rows=new["lm_max_rows"])
         if lm_sizes(capped, nx) == lm_sizes(full, nx):
             full["lm_max_rows"] = capped["lm_max_rows"]
     return full
@@ -625,7 +625,7 @@ def _saved_metrics(out, cfg, seed, Qn, Rn, nx) -> dict | None:
         m = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    # the LM sizes are not in stage1.json: the checkpoint that resumed had this preset's
+    # stage1.json has no LM sizes; they are this preset's, as the checkpoint's resume checked
     recorded = dict({k: m[k] for k in _ADDED_OPTIONS if k in m}, lm_rows=cfg["lm_rows"],
                     lm_sup_rows=cfg["lm_sup_rows"])
     trained = _as_trained(recorded, cfg, nx)

@@ -11,6 +11,7 @@ Run (one heavy job at a time on shared machines)::
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py gain --preset paper \
         --stage1 'runs/bench_{system}_paper' --R 1 --w-gain 0 10 --seeds 0 1 --threads 2
     python benchmarks/bench_stage2.py where --run runs/plants/rossler
+    python benchmarks/bench_stage2.py restarts --run runs/plants/lorenz
     flock /tmp/kkl_cpu.lock python benchmarks/bench_stage2.py polish --systems duffing \
         --stage1 'runs/bench_seeds/{system}/seed_1' --seeds 1 2 \
         --polish '{"lm_steps": 150, "lm_points": 200}' '{"lm_steps": 600, "lm_points": 50}'
@@ -39,6 +40,9 @@ of the maps on two sets of states: along noise-free trajectories from the init b
 5 s) and uniform in the domain (the training distribution unless ``traj_fraction`` > 0).
 Per set: the relative ℓ_pde (mean |∂T̂/∂x f − φ̂(T̂, h)|² / mean |∂T̂/∂x f|²), ℓ_inv, and the
 medians of σ_min(∂T̂/∂x) and ‖∂τ̂/∂z‖₂ (how much τ̂ amplifies a latent error).
+``restarts``: for a pipeline run trained with ``restarts`` > 1 (``--run DIR``), every restart
+of every variant on the validation trajectories above (seed ``--val-seed``), beside the score
+that chose among them (docs/design.md §8) and which was kept.
 ``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
 1 000. Numbers are printed; nothing is timed in tests.
 """
@@ -412,10 +416,43 @@ def bench_where(args):
                   f"{float(smin):13.3g} {float(amp):9.3g}", flush=True)
 
 
+def bench_restarts(args):
+    """Every restart of a pipeline run (``--run DIR``, trained with ``restarts`` > 1) on
+    validation trajectories (``--val-seed``), beside the score that chose among them."""
+    from kkl_casadi.evaluation.baselines import EKF
+    from kkl_casadi.evaluation.metrics import evaluate_observers
+    from kkl_casadi.kkl import VARIANTS, load_observer
+    run = Path(args.run)
+    spec = json.loads((run / "run.json").read_text())
+    sysm = systems.get_system(spec["system"])
+    R = np.asarray(spec["R"], float)
+    val = dict(n_traj=50, seed=args.val_seed)
+    ref = evaluate_observers(sysm, {"ekf": EKF(sysm, np.asarray(spec["Q"], float), R)},
+                             test=("M", "N"), progress=False, **val).block
+    print(f"[restarts] {sysm.name} run {run}, validation seed {args.val_seed}: ekf M "
+          f"{ref['M']['ekf']['rmse']:.4f}, N {ref['N']['ekf']['rmse']:.4f}")
+    for v in VARIANTS:
+        js = run / "stage2" / f"stage2_{v}.json"
+        if not js.is_file() or "restart" not in json.loads(js.read_text()):
+            continue
+        info = json.loads(js.read_text())["restart"]
+        obs = {f"r{r}": load_observer(run / "stage2" / f"restarts_{v}" / f"r{r}" /
+                                      f"observer_{v}.pt", sysm)
+               for r in range(len(info["seeds"]))}
+        e = evaluate_observers(sysm, obs, test=("M", "N"), progress=False, **val).block
+        for r, name in enumerate(obs):
+            ratio = {t: e[t][name]["rmse"] / ref[t]["ekf"]["rmse"] for t in ("M", "N")}
+            print(f"[restarts] {VARIANTS[v]['name']} restart {r} (seed {info['seeds'][r]})"
+                  f"{' kept' if r == info['chosen'] else '     '}: {info['select']} score "
+                  f"{info['score'][r]:.4e}, M {e['M'][name]['rmse']:.4f} (/ ekf "
+                  f"{ratio['M']:.3f}), N {e['N'][name]['rmse']:.4f} (/ ekf {ratio['N']:.3f}), "
+                  f"diverged M {e['M'][name]['diverged']}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("part", choices=["step", "injection", "oracle", "losses", "gain", "polish",
-                                     "where", "all"])
+                                     "where", "restarts", "all"])
     ap.add_argument("--run", default=None, help="where: a pipeline run directory")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--stage1", default="const",
@@ -443,7 +480,7 @@ def main():
     for p in parts:
         {"step": bench_step, "injection": bench_injection, "oracle": bench_oracle,
          "losses": bench_losses, "gain": bench_gain, "polish": bench_polish,
-         "where": bench_where}[p](args)
+         "restarts": bench_restarts, "where": bench_where}[p](args)
 
 
 if __name__ == "__main__":

@@ -556,3 +556,93 @@ def test_plant_stage2_options_sit_between_preset_and_config(tmp_path):
                                 domain=u.domain, name="f", stage2_options={"iters": 3}
                                 ).frozen([0.0])
     assert fz.stage2_options == {"iters": 3}
+
+
+def _same_state(a: nn.Module, b: nn.Module) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_restarts_keep_the_lowest_validation_objective(tmp_path):
+    """``restarts = 3`` with ``restart_select = "loss"`` trains from ``restart_seed(seed, r)``
+    (r = 0 is the plain training) and keeps, bit for bit, the restart whose ℓ_pde + ℓ_inv +
+    ℓ_opt on the run's own validation points is lowest; the losses are recomputed here from
+    separate trainings."""
+    from kkl_casadi import storage as _io
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                            seed=5, out=tmp_path, progress=False,
+                            config={"restarts": 3, "restart_select": "loss"})
+    cfg = kkl._resolve_cfg("smoke", {})
+    x_val = kkl._draw_samples(sysm, cfg, kkl.generator(5), D64)[1]
+    losses, singles = [], []
+    for r in range(3):
+        o, _ = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                              seed=kkl.restart_seed(5, r), progress=False)
+        v = kkl.evaluate_losses(o, info, 1.0, x_val, radius=cfg["radius"], seed=5)
+        losses.append(v["l_pde"] + v["l_inv"] + v["l_opt"])
+        singles.append(o)
+    best = int(np.argmin(losses))
+    assert len(set(losses)) == 3                      # three different trainings
+    assert m["restart"]["chosen"] == best
+    assert m["restart"]["seeds"] == [5] + [kkl.restart_seed(5, r) for r in (1, 2)]
+    assert np.allclose(m["restart"]["score"], losses, rtol=1e-12, atol=0)
+    assert m["restart"]["select"] == "loss"
+    assert _same_state(obs.model, singles[best].model)
+    # restart 0 is the plain training with the run's seed; every restart stays on disk
+    _, st0 = _io.load_checkpoint(tmp_path / "restarts_opt_latent" / "r0" /
+                                 "observer_opt_latent.pt", "kkl_observer")
+    plain, _ = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+                              seed=5, progress=False)
+    assert all(torch.equal(st0["model"][k], v) for k, v in plain.model.state_dict().items())
+    assert len(set(m["restart"]["seeds"])) == 3 and min(m["restart"]["seeds"]) >= 0
+
+
+def test_restarts_by_trajectories_keep_the_lowest_validation_rmse():
+    """The default choice: Test-M RMSE on validation trajectories drawn with
+    ``validation_seed(seed)`` (never the run seed, which draws the test trajectories),
+    recomputed here with the evaluation protocol on separately trained observers."""
+    from kkl_casadi.evaluation.metrics import evaluate_observers
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke", seed=2,
+                            progress=False, config={"restarts": 2, "restart_traj": 8})
+    vs = kkl.validation_seed(2)
+    assert vs not in (0, 1, 2, 3) and vs == kkl.validation_seed(2) != kkl.validation_seed(3)
+    singles = [train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+                              seed=kkl.restart_seed(2, r), progress=False)[0] for r in (0, 1)]
+    e = evaluate_observers(sysm, {f"r{r}": o for r, o in enumerate(singles)}, test="M",
+                           n_traj=8, seed=vs, progress=False).block["M"]
+    rmse = [e["r0"]["rmse"], e["r1"]["rmse"]]
+    div = [e["r0"]["diverged"], e["r1"]["diverged"]]
+    assert m["restart"]["select"] == "trajectories"
+    assert np.allclose(m["restart"]["score"], rmse, rtol=1e-12, atol=0)
+    assert m["restart"]["diverged"] == div
+    assert m["restart"]["chosen"] == min((0, 1), key=lambda r: (div[r], rmse[r]))
+    assert rmse[0] != rmse[1]
+    assert _same_state(obs.model, singles[m["restart"]["chosen"]].model)
+
+
+def test_restarts_resume_from_their_checkpoints(tmp_path):
+    """A finished restart run is returned as it is; with its final checkpoint removed, the
+    kept restarts are reloaded (nothing retrained) and give the same observer."""
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    kw = dict(variant="contract", preset="smoke", seed=1, out=tmp_path, progress=False,
+              config={"restarts": 2, "restart_traj": 8})
+    obs, m = train_observer(sysm, info, 1.0, 1.0, **kw)
+    obs2, m2 = train_observer(sysm, info, 1.0, 1.0, **kw)
+    assert m2 == m and _same_state(obs.model, obs2.model)
+    (tmp_path / "observer_contract.pt").unlink()
+    obs3, m3 = train_observer(sysm, info, 1.0, 1.0, **kw)
+    assert _same_state(obs.model, obs3.model)
+    assert m3["restart"] == m["restart"] and m3["train_seconds"] == m["train_seconds"]
+
+
+@pytest.mark.parametrize("key, bad", [("restarts", 0), ("restarts", 1.5), ("restarts", True),
+                                      ("restarts", -2), ("restart_traj", 0),
+                                      ("restart_select", "rmse"), ("restart_select", None)])
+def test_restart_options_are_checked(key, bad):
+    with pytest.raises(ConfigError, match=key):
+        kkl._resolve_cfg("smoke", {key: bad})

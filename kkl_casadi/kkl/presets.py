@@ -49,6 +49,11 @@ traj_horizon      trajectories from the init box over ``traj_horizon`` seconds i
 traj_speed        share of those trajectory points drawn uniformly in arc length (the state
                   scaled by the domain) instead of in time: more samples where the state moves
                   fast (:func:`kkl_casadi.sampling.trajectory_points`)
+restarts,         trainings from as many seeds (:func:`~.train.restart_seed`; the first is the
+restart_select,   run's own); kept is the one of lowest Test-M RMSE on ``restart_traj``
+restart_traj      validation trajectories (``"trajectories"``, :func:`~.train.trajectory_score`)
+                  or of lowest training objective on the validation points (``"loss"``,
+                  :func:`~.train.selection_loss`); the others stay on disk
 ================  =============================================================================
 
 Why the values are what they are, with the measurements: docs/results.md (stage 2).
@@ -91,6 +96,9 @@ _COMMON = {
     "traj_fraction": 0.0,    # share of the samples taken along plant trajectories
     "traj_horizon": 30.0,    # their length (s), from the init box
     "traj_speed": 0.0,       # share of those drawn uniformly in arc length, not in time
+    "restarts": 1,           # trainings from different seeds, the best on validation kept
+    "restart_select": "trajectories",  # ... by Test-M RMSE on validation trajectories, or "loss"
+    "restart_traj": 50,      # how many validation trajectories
 }
 
 PRESETS: dict[str, dict[str, Any]] = {

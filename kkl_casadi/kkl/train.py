@@ -6,6 +6,9 @@ The steps, each a function of this module: :func:`_resolve_cfg` (the options, ch
 mini-batch of eq:loss_L), :func:`_polish_phase` (Levenberg–Marquardt steps on the same loss
 after Adam, :mod:`.polish`), :func:`evaluate_losses` (the ``stage2`` metrics on validation
 points); :func:`train_observer` strings them together and returns a :class:`Stage2Result`.
+With the option ``restarts`` > 1, :func:`_best_restart` trains from several seeds
+(:func:`restart_seed`) and keeps the best on validation trajectories (:func:`trajectory_score`)
+or by the training objective on validation points (:func:`selection_loss`).
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ from .presets import PRESETS, VARIANTS, _dtype, _poles_arg
 
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
+_RESTART = 104_729     # offset of the restart seeds' generator (restart_seed)
+_VALIDATION = 130_363  # offset of the validation trajectories' seed (validation_seed)
 
 
 def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
@@ -50,7 +55,7 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
             raise ConfigError(f"unknown stage-2 option {k!r}; known: {sorted(cfg)}")
         cfg[k] = v
     for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq", "lm_points",
-              "lm_chunk", "lm_steps"):
+              "lm_chunk", "lm_steps", "restarts", "restart_traj"):
         low = 0 if k == "lm_steps" else 1
         if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < low:
             raise ConfigError(f"{k} must be an integer >= {low}, got {cfg[k]!r}")
@@ -67,6 +72,9 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
             and cfg["traj_horizon"] > 0):
         raise ConfigError(f"traj_horizon must be a positive number of seconds, got "
                           f"{cfg['traj_horizon']!r}")
+    if cfg["restart_select"] not in _RESTART_SELECT:
+        raise ConfigError(f"restart_select must be one of {sorted(_RESTART_SELECT)}, got "
+                          f"{cfg['restart_select']!r}")
     if not isinstance(cfg["poles"], str):
         p = np.asarray(cfg["poles"], dtype=complex).ravel()
         cfg["poles"] = [[float(a.real), float(a.imag)] for a in p]
@@ -75,7 +83,12 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
 
 #: options introduced after checkpoints were first written, with the value that reproduces
 #: the behaviour before them (a checkpoint without the key resumes under that value)
-_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0}
+_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
+                  "restarts": 1, "restart_select": "trajectories", "restart_traj": 50}
+#: how :func:`_best_restart` scores a restart
+_RESTART_SELECT = ("trajectories", "loss")
+#: the options of the choice among restarts, left out of each restart's own training
+_RESTART_KEYS = ("restarts", "restart_select", "restart_traj")
 
 
 def _state_hash(mod: nn.Module) -> str:
@@ -267,6 +280,8 @@ class _Run:
         if st.get("optimizer"):
             self.opt.load_state_dict(st["optimizer"])
         self.lm_state = dict(st.get("lm") or {})
+        if "restart" in m_old:
+            self.meta["restart"] = m_old["restart"]
         log.info("stage 2 %s: resuming from %s at iteration %d", self.variant, self.ckpt,
                  self.start)
 
@@ -348,7 +363,9 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     """Train a stage-2 KKL observer (eq:loss_L) with the frozen stage-1 ``P̂⁻¹``.
 
     ``iters`` Adam steps on mini-batches, then ``lm_steps`` Levenberg–Marquardt steps on the
-    residuals of the same loss (:mod:`.polish`; the preset's ``lm_steps``, 0 to skip).
+    residuals of the same loss (:mod:`.polish`; the preset's ``lm_steps``, 0 to skip).  With
+    ``restarts`` = k > 1 this is done from k seeds and the best of them on validation data is
+    returned (``restart_select``, ``metrics["restart"]``; docs/design.md §8).
 
     For a system with known inputs the samples are joint points ``(x, u)`` of ``domain ×
     input_domain`` and the observer is ``ż = φ̂(z, y, u)``, ``x̂ = τ̂(z)`` with a static
@@ -419,9 +436,18 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     run = _Run(system, info, Qm, Rm, variant, preset, seed, cfg, out, dev)
     if resume:
         run.resume()
+    if cfg["restarts"] > 1 and run.start < cfg["iters"] + cfg["lm_steps"]:
+        _best_restart(run, system, info, Qm, Rm, preset, out, dev, progress, resume)
+    else:
+        _train(run, progress)
+    return _finish(run, info, preset)
+
+
+def _train(run: _Run, progress: bool) -> None:
+    """Adam iterations, then the LM polish, from ``run.start`` on (in place on ``run``)."""
+    cfg, variant, info = run.cfg, run.variant, run.ctx.info.mod
     iters, l_opt = cfg["iters"], VARIANTS[variant]["l_opt"]
     total = iters + cfg["lm_steps"]
-
     bar = None
     if progress and run.start < total:
         from tqdm.auto import tqdm
@@ -437,8 +463,8 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
             if done % 10 == 0 or done == iters:  # reading the loss syncs a GPU: not every step
                 bar.set_postfix(loss=f"{float(loss):.3e}")
         if done % cfg["val_every"] == 0 or done == iters:
-            vm = evaluate_losses(run.observer, info, Rm, run.x_val, radius=cfg["radius"],
-                                 seed=seed)
+            vm = evaluate_losses(run.observer, info, run.Rm, run.x_val, radius=cfg["radius"],
+                                 seed=run.seed)
             run.history.append({"iteration": done, **{k: vm[k] for k in
                                                       ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
             log.info("stage 2 %s it %d: %s", variant, done, run.history[-1])
@@ -448,17 +474,120 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
         _polish_phase(run, l_opt, bar, t0)
     if bar is not None:
         bar.close()
-    elapsed = run.elapsed + (time.perf_counter() - t0 if run.start < total else 0.0)
+    if run.start < total:
+        run.elapsed += time.perf_counter() - t0
+        run.start = total
+
+
+def _finish(run: _Run, info: nn.Module, preset: str) -> Stage2Result:
+    """The validation metrics of a trained run, its final checkpoint and ``stage2_*.json``."""
+    cfg, variant = run.cfg, run.variant
+    total = cfg["iters"] + cfg["lm_steps"]
     run.model.eval()
-    metrics = evaluate_losses(run.observer, info, Rm, run.x_val, radius=cfg["radius"],
-                              seed=seed)
+    metrics = evaluate_losses(run.observer, info, run.Rm, run.x_val, radius=cfg["radius"],
+                              seed=run.seed)
     if cfg["lm_steps"] and (not run.history or run.history[-1]["iteration"] != total):
         run.history.append({"iteration": total, **{k: metrics[k] for k in
                                                    ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
-    metrics.update(train_seconds=elapsed, variant=variant, name=VARIANTS[variant]["name"],
-                   iters=iters, lm_steps=cfg["lm_steps"],
+    metrics.update(train_seconds=run.elapsed, variant=variant, name=VARIANTS[variant]["name"],
+                   iters=cfg["iters"], lm_steps=cfg["lm_steps"],
                    lm_accepted=int(run.lm_state.get("accepted", 0)), preset=preset)
+    if "restart" in run.meta:
+        metrics["restart"] = run.meta["restart"]
     if run.ckpt is not None:
-        run.save(total, True, elapsed)
+        run.save(total, True, run.elapsed)
         _io.atomic_write_json(run.json_path, metrics)
     return Stage2Result(run.observer, metrics)
+
+
+def restart_seed(seed: int, r: int) -> int:
+    """Seed of restart ``r`` of a stage-2 training with ``seed``: ``seed`` itself for
+    ``r = 0`` (one restart is the plain training), else a draw of ``(seed, r)`` that no small
+    run seed repeats."""
+    if r == 0:
+        return int(seed)
+    g = generator(seed, mult=4_000_037, offset=_RESTART + r)
+    return int(torch.randint(0, 2 ** 62, (1,), generator=g))
+
+
+def selection_loss(metrics: Mapping[str, float], cfg: Mapping[str, Any], variant: str) -> float:
+    """The training objective ``w_pde ℓ_pde + w_inv ℓ_inv (+ w_opt ℓ_opt)`` (eq:loss_L) from
+    validation metrics (:func:`evaluate_losses`); ℓ_opt counts only for the variants trained
+    on it."""
+    loss = cfg["w_pde"] * metrics["l_pde"] + cfg["w_inv"] * metrics["l_inv"]
+    if VARIANTS[variant]["l_opt"] is not None and cfg["w_opt"] > 0:
+        loss += cfg["w_opt"] * metrics["l_opt"]
+    return float(loss)
+
+
+def validation_seed(seed: int) -> int:
+    """Seed of the validation trajectories that choose among the restarts of a run with
+    ``seed``: a draw of ``seed``, never a small run seed, so the test trajectories of a run
+    (drawn with the run seed itself) take no part in the choice."""
+    g = generator(seed, mult=6_000_011, offset=_VALIDATION)
+    return int(torch.randint(0, 2 ** 62, (1,), generator=g))
+
+
+def trajectory_score(observer: KKLObserver, system, seed: int, n_traj: int,
+                     device=None) -> tuple[float, int]:
+    """``(rmse, diverged)`` of ``observer`` in Test M (the evaluation protocol: measurement
+    noise, RMSE over t ∈ [15, 30] s, diverged = trajectories with |x̂| > 100 or not finite) on
+    ``n_traj`` validation trajectories drawn with :func:`validation_seed` ``(seed)``."""
+    from ..evaluation.metrics import evaluate_observers
+    block = evaluate_observers(system, {"k": observer}, test="M", n_traj=n_traj,
+                               seed=validation_seed(seed), progress=False,
+                               keep_trajectories=False, device=device).block
+    return float(block["M"]["k"]["rmse"]), int(block["M"]["k"]["diverged"])
+
+
+def _best_restart(run: _Run, system, info, Qm, Rm, preset, out, dev, progress, resume) -> None:
+    """Train ``restarts`` observers from the seeds :func:`restart_seed` (each resumable, in
+    ``out/restarts_<variant>/r<k>``, a plain training with its seed) and put the best into
+    ``run``.
+
+    ``restart_select = "trajectories"`` (default): the fewest diverged, then the lowest RMSE
+    of :func:`trajectory_score` on ``restart_traj`` validation trajectories.  ``"loss"``: the
+    lowest :func:`selection_loss` on the validation points of ``run`` (drawn from the run's
+    seed; no restart trains on them: restart 0 draws them as its validation set, the others
+    draw their own data), with the same ball perturbations of ℓ_opt for every restart.
+    """
+    cfg, variant = run.cfg, run.variant
+    one = dict(cfg, **{k: _ADDED_OPTIONS[k] for k in _RESTART_KEYS})
+    scores, diverged, seeds, secs = [], [], [], 0.0
+    best = None
+    for r in range(cfg["restarts"]):
+        s_r = restart_seed(run.seed, r)
+        log.info("stage 2 %s: restart %d of %d (seed %d)", variant, r + 1, cfg["restarts"], s_r)
+        sub = _Run(system, info, Qm, Rm, variant, preset, s_r, one,
+                   None if out is None else Path(out) / f"restarts_{variant}" / f"r{r}", dev)
+        if resume:
+            sub.resume()
+        _train(sub, progress)
+        if sub.ckpt is not None:
+            _finish(sub, info, preset)
+        sub.model.eval()
+        if cfg["restart_select"] == "trajectories":
+            sc, dv = trajectory_score(sub.observer, system, run.seed, cfg["restart_traj"],
+                                      device=dev)
+        else:
+            m = evaluate_losses(sub.observer, info, Rm, run.x_val, radius=cfg["radius"],
+                                seed=run.seed)
+            sc, dv = selection_loss(m, cfg, variant), 0
+        scores.append(sc)
+        diverged.append(dv)
+        seeds.append(s_r)
+        secs += sub.elapsed
+        if best is None or (dv, sc) < (diverged[best[0]], scores[best[0]]):  # first of ties
+            best = (r, sub)
+        log.info("stage 2 %s: restart %d %s score %.4e", variant, r + 1,
+                 cfg["restart_select"], scores[-1])
+    r, sub = best
+    run.model.load_state_dict(sub.model.state_dict())
+    run.history, run.lm_state = list(sub.history), dict(sub.lm_state)
+    run.start, run.elapsed = cfg["iters"] + cfg["lm_steps"], secs
+    run.meta["restart"] = {"chosen": r, "seeds": seeds, "select": cfg["restart_select"],
+                           "score": scores}
+    if cfg["restart_select"] == "trajectories":
+        run.meta["restart"]["diverged"] = diverged
+    log.info("stage 2 %s: kept restart %d of %d (%s score %.4e)", variant, r + 1,
+             cfg["restarts"], cfg["restart_select"], scores[r])

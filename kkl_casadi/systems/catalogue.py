@@ -192,14 +192,18 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
     90 % of the stage-2 samples are taken along trajectories (``stage2_options``): on
     validation trajectories the learned observer went from 11.6× to 1.68× the EKF with it;
     drawn uniformly in arc length (``traj_speed``) rather than in time, from a median of 1.53×
-    to 1.39× over three stage-2 seeds (worst 3.21× to 1.45×; docs/results.md).
+    to 1.39× over three stage-2 seeds (worst 3.21× to 1.45×; docs/results.md).  The stage-2
+    seed still moves the observer's accuracy by a factor 1.6 on one stage 1, so each variant is
+    trained from 3 seeds and the best on validation trajectories kept (``restarts``; the
+    measurements in docs/results.md).
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(sigma * (x[1] - x[0]), x[0] * (rho - x[2]) - x[1], x[0] * x[1] - beta * x[2])
     return SymbolicSystem(x, f, x[0], domain=([-22.0, -30.0, 0.0], [22.0, 30.0, 52.0]),
                           name="lorenz", init_box=([-16.0, -20.0, 5.0], [16.0, 20.0, 45.0]),
                           weights={"R": 1e-2},
-                          stage2_options={"traj_fraction": 0.9, "traj_speed": 1.0})
+                          stage2_options={"traj_fraction": 0.9, "traj_speed": 1.0,
+                                          "restarts": 3})
 
 
 def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:

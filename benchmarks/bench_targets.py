@@ -8,7 +8,7 @@ A Riccati target (:func:`kkl_casadi.riccati.targets.riccati_targets`) integrates
 backward from a sample for up to ``sup_T`` seconds while it stays in the domain, then the
 Riccati flow forward from two starts; it is kept where the two agree to ``sup_tol`` (the flow
 has forgotten its start) or where the backward run reached a detectable equilibrium.  For
-each plant this prints, on ``--n`` samples drawn as stage 1 draws them (uniform in the
+each plant this prints, on ``--n`` samples from stage 1's distribution (uniform in the
 domain, the plant's ``traj_fraction`` of them along trajectories; its default Q, R; the
 preset's ``sup_T``, ``sup_dt``, ``sup_tol``; both starts scaled from the first detectable
 equilibrium's S, as in stage 1):
@@ -36,6 +36,7 @@ import torch
 from kkl_casadi import systems
 from kkl_casadi.riccati.presets import PRESETS
 from kkl_casadi.riccati.targets import riccati_targets
+from kkl_casadi.riccati.train import _resolve_preset
 from kkl_casadi.sampling import replace_by_trajectories, uniform_points
 from kkl_casadi.seeding import generator
 from kkl_casadi.systems.frozen import stage1_view
@@ -44,7 +45,7 @@ from kkl_casadi.weights import plant_weights
 
 def report(name: str, n: int, preset: str, seed: int) -> None:
     sysm = systems.get_system(name)
-    cfg = dict(PRESETS[preset], **(sysm.stage1_options or {}))
+    cfg = _resolve_preset(preset, sysm.stage1_options)  # preset under the plant's options
     Qn, Rn = plant_weights(sysm)
     st = sysm.to_torch()
     g = generator(seed)

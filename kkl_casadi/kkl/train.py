@@ -562,9 +562,10 @@ def _best_restart(run: _Run, system, info, Qm, Rm, preset, out, dev, progress, r
                    None if out is None else Path(out) / f"restarts_{variant}" / f"r{r}", dev)
         if resume:
             sub.resume()
-        _train(sub, progress)
-        if sub.ckpt is not None:
-            _finish(sub, info, preset)
+        if sub.start < cfg["iters"] + cfg["lm_steps"]:  # a finished restart is only reloaded
+            _train(sub, progress)
+            if sub.ckpt is not None:
+                _finish(sub, info, preset)
         sub.model.eval()
         if cfg["restart_select"] == "trajectories":
             sc, dv = trajectory_score(sub.observer, system, run.seed, cfg["restart_traj"],

@@ -107,13 +107,13 @@ def test_evaluate_observers_tiny():
         xw = run.plant.x[:, 100:].numpy()
         assert block[k]["zero"]["rmse"] == pytest.approx(
             math.sqrt(np.mean(np.sum(xw ** 2, -1))), rel=1e-12)
-    # every observer saw the same y of each test
-    assert torch.equal(rec.seen[0], runs["M"].plant.y)
-    assert torch.equal(rec.seen[1], runs["W"].plant.y)
+    # every observer ran once, on the y of every test stacked along the batch
+    assert len(rec.seen) == 1
+    assert torch.equal(rec.seen[0], torch.cat([runs["M"].plant.y, runs["W"].plant.y]))
     # same x0 and xhat0 in both tests, different noise
     assert torch.equal(runs["M"].plant.x[:, 0], runs["W"].plant.x[:, 0])
     assert torch.equal(runs["M"].xhat0, runs["W"].xhat0)
-    # reproducible
+    # reproducible, and the same estimates when Test M runs alone (a batch of 4, not 8)
     res2 = evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", **kw)
     assert torch.equal(res2.runs["M"].estimates["ekf"], runs["M"].estimates["ekf"])
     assert res2.block["M"]["ekf"]["rmse"] == block["M"]["ekf"]["rmse"]

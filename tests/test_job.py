@@ -6,6 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from kkl_casadi import systems
 from kkl_casadi.job import cli, pipeline
@@ -97,23 +98,47 @@ def test_evaluate_reproduces_the_metrics_from_saved_models(vdp_run, tmp_path):
     assert _numbers(after["evaluation"]) == _numbers(before["evaluation"])
 
 
-def test_run_resumes_from_checkpoints(vdp_run, tmp_path):
+def test_run_resumes_from_checkpoints(vdp_run, tmp_path, monkeypatch):
+    # a rerun into a finished run directory trains nothing: it reloads every checkpoint and
+    # evaluates those models (that the evaluation of saved models gives the saved numbers is
+    # test_evaluate_reproduces_the_metrics_from_saved_models; here it is replaced by a probe)
+    from kkl_casadi.kkl import load_observer
+    from kkl_casadi.riccati import load_info_inv
     copy = tmp_path / "copy"
     shutil.copytree(vdp_run, copy)
     before = json.loads((copy / "metrics.json").read_text())
     (copy / "metrics.json").unlink()
+    seen = {}
+
+    def probe(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, *args, **kw):
+        seen.update(info=info, kkl=kkl, s1=s1, s2=s2, extra=extra)
+        return {}
+
+    monkeypatch.setattr(pipeline, "_evaluate", probe)
     pipeline.run("vdp", preset="smoke", seed=3, out=copy, progress=False)
+    # each training's record is the one of the first run (a retraining writes its own clock)
+    assert json.loads(json.dumps(seen["s1"])) == before["stage1"]
+    assert json.loads(json.dumps(seen["s2"])) == before["stage2"]["variants"]
+    vdp = systems.van_der_pol()
+    pairs = [(seen["info"], load_info_inv(vdp_run / "stage1")),
+             (seen["extra"]["info"], load_info_inv(vdp_run / "compare_R" / "stage1"))]
+    for name, variant in pipeline.VARIANTS.items():
+        ref = load_observer(vdp_run / "stage2" / f"observer_{variant}.pt", vdp)
+        pairs.append((seen["kkl"][name].model, ref.model))
+    ref = load_observer(vdp_run / "compare_R" / "stage2" / "observer_opt_latent.pt", vdp)
+    pairs.append((seen["extra"]["observers"]["kkl_opt_latent"].model, ref.model))
+    for mine, ref in pairs:
+        a, b = mine.state_dict(), ref.state_dict()
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # the run's clock covers only the reloading
     m = json.loads((copy / "metrics.json").read_text())
-    assert _numbers(m["evaluation"]) == _numbers(before["evaluation"])
-    assert m["stage1"]["pdre_residual_mse"] == before["stage1"]["pdre_residual_mse"]
+    assert m["wall_seconds"]["training"] < before["wall_seconds"]["training"]
 
 
 def test_parallel_trainings_give_the_serial_numbers(vdp_run, tmp_path):
     # vdp_run trained in two worker processes (--jobs 2); the same trainings in this process
     # give the same weights bit for bit: every training runs on pipeline.TRAIN_THREADS
     # threads, in the workers and here alike
-    import torch
-
     from kkl_casadi.device import torch_threads
     from kkl_casadi.kkl import load_observer, train_observer
     from kkl_casadi.riccati import load_info_inv, train_info
@@ -425,7 +450,6 @@ def test_run_takes_the_plants_default_weight(tmp_path, capsys):
 
 
 def test_every_subcommand_refuses_an_unusable_device(tmp_path, capsys):
-    import torch
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present: the refusal is for machines without one")
     for argv in (["run", "vdp"], ["train-info", "vdp"], ["evaluate", str(tmp_path)],
@@ -440,7 +464,6 @@ def test_every_subcommand_refuses_an_unusable_device(tmp_path, capsys):
 
 def test_export_subcommand_writes_loadable_functions(vdp_run, tmp_path, capsys):
     import casadi as ca
-    import torch
 
     from kkl_casadi.kkl import load_observer
 

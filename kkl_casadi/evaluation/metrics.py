@@ -289,7 +289,9 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     For each test (Test M / Test W, :mod:`kkl_casadi.evaluation.plant`): draw ``x0`` and ``x̂0``
     (:func:`draw_initial_states` with ``seed``; the same for every test), simulate the plant
     once (noise seed :func:`noise_seed` ``(seed, test)``), run every observer on the same
-    ``y`` from the same ``x̂0`` and compute :func:`observer_metrics`.
+    ``y`` from the same ``x̂0`` and compute :func:`observer_metrics`.  Each observer runs once
+    on the trajectories of all tests stacked along the batch; its ``sim_seconds`` is that
+    rollout's time divided by the number of tests.
 
     Parameters
     ----------
@@ -307,7 +309,7 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
         system.
     dtype, device : where the simulation runs
     x0, xhat0 : optional explicit initial states ``(B, nx)`` (override the draw)
-    progress : show a tqdm bar over (test, observer)
+    progress : show a tqdm bar over the observers
     keep_trajectories : keep the estimates in ``runs`` (for figures)
 
     Returns
@@ -350,45 +352,56 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     if u_desc is not None:
         block["protocol"]["input"] = u_desc
     runs: dict = {}
-    bar = tqdm(total=len(tests) * len(observers), desc="evaluate", disable=not progress,
-               leave=False)
+    plants = []
+    for spec in tests:
+        t0 = time.perf_counter()
+        plant = simulate_plant(system, x0, spec, dt=dt, horizon=horizon,
+                               seed=noise_seed(seed, spec), model=model, u=u_sig)
+        log.info("test %s: plant simulated (%d traj x %d steps) in %.2f s, %d left domain",
+                 spec.name, plant.n_traj, plant.n_steps, time.perf_counter() - t0,
+                 int(plant.left_domain.sum()))
+        plants.append(plant)
+    # every observer runs once on the measurements of all tests stacked along the batch: the
+    # trajectories are independent, and one rollout of len(tests) * B pays the per-step cost
+    # of the small tensors once instead of once per test
+    n_b = x0.shape[0]
+    y_all = torch.cat([p.y for p in plants])
+    u_all = None if plants[0].u is None else torch.cat([p.u for p in plants])
+    xhat0_all = xhat0.repeat(len(plants), 1)
+    res: dict = {spec.name: {} for spec in tests}
+    estimates: dict = {spec.name: {} for spec in tests}
+    bar = tqdm(total=len(observers), desc="evaluate", disable=not progress, leave=False)
     try:
-        for spec in tests:
-            t0 = time.perf_counter()
-            plant = simulate_plant(system, x0, spec, dt=dt, horizon=horizon,
-                                   seed=noise_seed(seed, spec), model=model, u=u_sig)
-            log.info("test %s: plant simulated (%d traj x %d steps) in %.2f s, %d left domain",
-                     spec.name, plant.n_traj, plant.n_steps, time.perf_counter() - t0,
-                     int(plant.left_domain.sum()))
-            res: dict = {}
-            estimates: dict = {}
-            for name, obs in observers.items():
-                bar.set_postfix_str(f"{spec.name}/{name}")
-                t1 = time.perf_counter()
-                xh = (obs.simulate(plant.y, xhat0, dt) if plant.u is None
-                      else obs.simulate(plant.y, xhat0, dt, u=plant.u))
-                secs = time.perf_counter() - t1
-                if not isinstance(xh, torch.Tensor) or tuple(xh.shape) != tuple(plant.x.shape):
-                    raise DataError(f"observer {name!r} returned shape "
-                                    f"{tuple(getattr(xh, 'shape', ()))}, expected "
-                                    f"{tuple(plant.x.shape)}")
+        for name, obs in observers.items():
+            bar.set_postfix_str(name)
+            t1 = time.perf_counter()
+            xh_all = (obs.simulate(y_all, xhat0_all, dt) if u_all is None
+                      else obs.simulate(y_all, xhat0_all, dt, u=u_all))
+            secs = (time.perf_counter() - t1) / len(plants)
+            want = (len(plants) * n_b, *plants[0].x.shape[1:])
+            if not isinstance(xh_all, torch.Tensor) or tuple(xh_all.shape) != want:
+                raise DataError(f"observer {name!r} returned shape "
+                                f"{tuple(getattr(xh_all, 'shape', ()))}, expected {want}")
+            for k, (spec, plant) in enumerate(zip(tests, plants)):
+                xh = xh_all[k * n_b:(k + 1) * n_b]
                 m = observer_metrics(plant.x, xh, plant.t, t_window=t_window,
                                      threshold=threshold, div_bound=div_bound, n_boot=n_boot,
                                      ci_level=ci_level, seed=seed)
                 m["sim_seconds"] = secs
-                res[name] = m
+                res[spec.name][name] = m
                 if keep_trajectories:
-                    estimates[name] = xh.detach()
+                    estimates[spec.name][name] = xh.detach()
                 log.info("test %s %-15s rmse %.4f [%.4f, %.4f] conv %.2f s diverged %d "
                          "(%.2f s)", spec.name, name, m["rmse"], *m["rmse_ci"],
                          m["conv_time_median"], m["diverged"], secs)
-                bar.update(1)
-            res_plant = plant.summary()
-            block[spec.name] = res
-            block["protocol"].setdefault("left_domain", {})[spec.name] = res_plant["left_domain"]
-            runs[spec.name] = TestRun(plant=plant, estimates=estimates, xhat0=xhat0)
+            bar.update(1)
     finally:
         bar.close()
+    for spec, plant in zip(tests, plants):
+        block[spec.name] = res[spec.name]
+        block["protocol"].setdefault("left_domain", {})[spec.name] = \
+            plant.summary()["left_domain"]
+        runs[spec.name] = TestRun(plant=plant, estimates=estimates[spec.name], xhat0=xhat0)
     return EvaluationResult(block=block, runs=runs)
 
 

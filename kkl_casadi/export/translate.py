@@ -216,8 +216,16 @@ def _generate(fun: ca.Function, ins: list[_Port], outs: list[_Port]):
     src = [f"def {fname}({', '.join([f'x{i}' for i in range(len(ins))] + ['_k'])}):"]
     body = []
     if ins:
-        shapes = ", ".join(f"x{i}.shape[:{-len(p.shape)}]" for i, p in enumerate(ins))
-        body.append(f"_shape = torch.broadcast_shapes({shapes})")
+        lead = [f"x{i}.shape[:{-len(p.shape)}]" for i, p in enumerate(ins)]
+        if len(lead) == 1:
+            body.append(f"_shape = {lead[0]}")
+        else:
+            # torch.broadcast_shapes costs more than a small function's arithmetic: it is
+            # only called when the leading shapes differ
+            body.append(f"_shape = {lead[0]}")
+            same = " and ".join(f"{e} == _shape" for e in lead[1:])
+            body.append(f"if not ({same}):")
+            body.append(f"    _shape = torch.broadcast_shapes({', '.join(lead)})")
         body.append("_dt, _dev = x0.dtype, x0.device")
     else:
         body.append("_shape, _dt, _dev = (), torch.get_default_dtype(), None")

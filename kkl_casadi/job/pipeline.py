@@ -47,7 +47,8 @@ EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj
 TESTS = ("M", "W", "N")
 #: torch CPU threads of every training of a run, in this process and in the workers of
 #: ``jobs > 1`` alike: the result of a training depends on the thread count (reduction order),
-#: so a fixed count gives the same numbers for a seed on any machine and any ``jobs``
+#: so a fixed count gives the same numbers for a seed on any machine and any ``jobs``; the
+#: evaluation runs on it too
 TRAIN_THREADS = 1
 #: learned observers also trained with the comparison weight R (§6.3), per preset: the best
 #: variant everywhere, and the paper's own form on the paper preset; the first is drawn in
@@ -280,8 +281,17 @@ def _test_input(system, test_input):
     return signal
 
 
-def _evaluate(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
-              device, progress, observability=None, signal=None) -> dict:
+def _evaluate(*args, **kwargs) -> dict:
+    """The evaluation of a run, on :data:`TRAIN_THREADS` torch threads: its tensors are a few
+    hundred trajectories of a few states, too small for intra-op threads to help, and threads
+    that wait on each other cost the most when other processes share the cores (the workers of
+    a sweep); a fixed count also keeps the numbers independent of the machine."""
+    with torch_threads(TRAIN_THREADS):
+        return _evaluate_run(*args, **kwargs)
+
+
+def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
+                  device, progress, observability=None, signal=None) -> dict:
     from ..evaluation.figures import (figures_from_evaluation, pick_far_trajectory,
                                       plot_weight_comparison)
     from ..evaluation.metrics import evaluate_observers, observed_contraction

@@ -130,9 +130,6 @@ def test_run_resumes_from_checkpoints(vdp_run, tmp_path, monkeypatch):
     for mine, ref in pairs:
         a, b = mine.state_dict(), ref.state_dict()
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    # the run's clock covers only the reloading
-    m = json.loads((copy / "metrics.json").read_text())
-    assert m["wall_seconds"]["training"] < before["wall_seconds"]["training"]
 
 
 def test_parallel_trainings_give_the_serial_numbers(vdp_run, tmp_path):

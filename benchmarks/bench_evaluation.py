@@ -54,15 +54,14 @@ def observers_of(system, run: Path | None):
     return {**kkl, "ekf": EKF(system), "pgain": PGain(system, info)}
 
 
-def timed(threads, system, obs, tests, kw):
-    """Seconds and results of one call with every test (``tests`` a tuple) or one call per
-    test (``tests`` a list)."""
+def timed(threads, system, obs, kw, stacked):
+    """Seconds and results of one call with every test (``stacked``) or one call per test."""
     with torch_threads(threads):
         t0 = time.perf_counter()
-        if isinstance(tests, tuple):
-            out = evaluate_observers(system, obs, tests, **kw)
+        if stacked:
+            out = evaluate_observers(system, obs, TESTS, **kw)
         else:
-            out = [evaluate_observers(system, obs, t, **kw) for t in tests]
+            out = [evaluate_observers(system, obs, t, **kw) for t in TESTS]
         return time.perf_counter() - t0, out
 
 
@@ -83,8 +82,8 @@ def main(argv=None) -> None:
     for n in a.n_traj:
         kw = dict(n_traj=n, seed=a.seed, n_boot=200, progress=False)
         for threads in sorted({1, default}):
-            t_st, st = timed(threads, system, obs, TESTS, kw)
-            t_pt, pt = timed(threads, system, obs, list(TESTS), kw)
+            t_st, st = timed(threads, system, obs, kw, stacked=True)
+            t_pt, pt = timed(threads, system, obs, kw, stacked=False)
             diff = max(abs(st.block[t][o]["rmse"] - r.block[t][o]["rmse"])
                        / abs(r.block[t][o]["rmse"])
                        for t, r in zip(TESTS, pt) for o in obs)

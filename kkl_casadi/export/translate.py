@@ -217,12 +217,10 @@ def _generate(fun: ca.Function, ins: list[_Port], outs: list[_Port]):
     body = []
     if ins:
         lead = [f"x{i}.shape[:{-len(p.shape)}]" for i, p in enumerate(ins)]
-        if len(lead) == 1:
-            body.append(f"_shape = {lead[0]}")
-        else:
+        body.append(f"_shape = {lead[0]}")
+        if len(lead) > 1:
             # torch.broadcast_shapes costs more than a small function's arithmetic: it is
             # only called when the leading shapes differ
-            body.append(f"_shape = {lead[0]}")
             same = " and ".join(f"{e} == _shape" for e in lead[1:])
             body.append(f"if not ({same}):")
             body.append(f"    _shape = torch.broadcast_shapes({', '.join(lead)})")

@@ -392,8 +392,8 @@ def bench_where(args):
     print(f"[where] {sysm.name} run {run}: {X.shape[0]} trajectory states (20 trajectories, "
           f"t >= 5 s) and as many uniform ones; {100 * float(inside):.0f} % of the trajectory "
           f"states lie in the init box, {100 * share:.1f} % of the domain's volume")
-    print(f"{'observer':16s} {'states':10s} {'l_pde rel':>10s} {'l_inv':>9s} "
-          f"{'sig_min dT/dx':>13s} {'|dtau/dz|':>9s}")
+    print(f"{'observer':16s} {'states':10s} {'l_pde rel':>10s} {'l_pde_state':>11s} "
+          f"{'l_inv':>9s} {'sig_min dT/dx':>13s} {'|dtau/dz|':>9s}")
     for v in VARIANTS:
         p = run / "stage2" / f"observer_{v}.pt"
         if not p.is_file():
@@ -410,9 +410,12 @@ def bench_where(args):
                 inv = ((m.tau(z) - P) ** 2).sum(-1).mean()
             r, dTf, JT, Jtau, inv = (t.detach() for t in (r, dTf, JT, Jtau, inv))
             rel = float((r ** 2).sum(-1).mean() / (dTf ** 2).sum(-1).mean())
+            # ℓ_pde in the state's units (kkl_losses' l_pde_state)
+            r_state = float(((Jtau @ r.unsqueeze(-1)).squeeze(-1) ** 2).sum(-1).mean())
             smin = torch.linalg.svdvals(JT)[:, -1].median()
             amp = torch.linalg.matrix_norm(Jtau, 2).median()
-            print(f"{VARIANTS[v]['name']:16s} {name:10s} {rel:10.2e} {float(inv):9.2e} "
+            print(f"{VARIANTS[v]['name']:16s} {name:10s} {rel:10.2e} {r_state:11.2e} "
+                  f"{float(inv):9.2e} "
                   f"{float(smin):13.3g} {float(amp):9.3g}", flush=True)
 
 

@@ -167,7 +167,7 @@ def test_linear_oracle_losses_vanish_for_the_optimal_observer():
         return kkl_losses(T, tau, lambda z, y: lat.apply(mats, z, y), ts.f, ts.h, ts.A, ts.C,
                           ConstInfo(S), R_inv, x, e, l_opt="paper", with_diagnostics=True)
     out = losses(Affine(np.eye(2)), Affine(np.eye(2)), LinearLatent.from_matrices(A - K @ C, K))
-    for k in ("l_pde", "l_inv", "l_opt_paper", "l_opt_latent", "l_gain"):
+    for k in ("l_pde", "l_inv", "l_pde_state", "l_opt_paper", "l_opt_latent", "l_gain"):
         assert float(out[k]) < 1e-24, (k, float(out[k]))
     assert float(out["opt_den"]) > 1e-4
     assert abs(float(out["gain_den"]) - float((K ** 2).sum())) < 1e-12
@@ -238,6 +238,78 @@ def test_gain_term_against_central_differences(affine):
     Jt0 = torch.func.vmap(torch.func.jacrev(model.tau))(z0).detach()
     on = float(((Jt0 @ Jy - K) ** 2).sum((-2, -1)).mean())
     assert abs(on - ref) > 1e-4 * ref
+
+
+def test_pde_state_against_central_differences_and_invariant_to_the_scale_of_z():
+    """ℓ_pde in the state's units on a nonlinear model: ∂T̂/∂x f and ∂τ̂/∂z(T̂(x)) by central
+    differences in float64 give the same mean |∂τ̂/∂z r_pde|²; rescaling the latent state
+    (T̂ → c T̂, τ̂ → τ̂(·/c), φ̂ → c φ̂(·/c, y), the same observer) scales ℓ_pde by c² and
+    leaves ℓ_pde_state as it is."""
+    sysm = systems.van_der_pol()
+    ts = sysm.to_torch()
+    model = _smoke_model(sysm, seed=5)
+    g = torch.Generator().manual_seed(6)
+    x = kkl._uniform(15, sysm.domain, g, D64)
+    e = sample_ball(15, 4, 0.1, g)
+    mats = model.phi.matrices()
+    phi = lambda z, y: model.phi.apply(mats, z, y)  # noqa: E731
+    info, R_inv = ConstInfo(np.eye(2)), torch.tensor([[1.0]], dtype=D64)
+
+    def losses(T, tau, ph):
+        return {k: float(v.detach()) for k, v in kkl_losses(
+            T, tau, ph, ts.f, ts.h, ts.A, ts.C, info, R_inv, x, e, l_opt=None,
+            pde_state=True).items()}
+    out = losses(model.T, model.tau, phi)
+    with torch.no_grad():
+        eps = 1e-5
+        fx, z = ts.f(x), model.T(x)
+        dTf = (model.T(x + eps * fx) - model.T(x - eps * fx)) / (2 * eps)
+        r = dTf - phi(z, ts.h(x))
+        Jt = torch.stack([(model.tau(z + eps * u) - model.tau(z - eps * u)) / (2 * eps)
+                          for u in torch.eye(4, dtype=D64)], -1)
+        ref = float(((Jt @ r.unsqueeze(-1)).squeeze(-1) ** 2).sum(-1).mean())
+        ref_pde = float((r ** 2).sum(-1).mean())
+    assert ref > 1e-3
+    assert abs(out["l_pde_state"] - ref) <= 1e-8 * ref
+    assert abs(out["l_pde"] - ref_pde) <= 1e-8 * ref_pde
+    c = 7.0
+    scaled = losses(lambda s: c * model.T(s), lambda w: model.tau(w / c),
+                    lambda w, y: c * phi(w / c, y))
+    assert abs(scaled["l_pde"] - c ** 2 * out["l_pde"]) <= 1e-12 * c ** 2 * out["l_pde"]
+    assert abs(scaled["l_pde_state"] - out["l_pde_state"]) <= 1e-12 * out["l_pde_state"]
+    # without the flag (and without diagnostics) nothing extra is computed
+    plain = kkl_losses(model.T, model.tau, phi, ts.f, ts.h, ts.A, ts.C, info, R_inv, x, e,
+                       l_opt=None)
+    assert "l_pde_state" not in plain
+
+
+def test_w_pde_state_enters_the_training_objective(monkeypatch):
+    """``w_pde_state`` > 0 asks every Adam step for ℓ_pde_state and adds it with its weight
+    (the rows of the LM polish: tests/test_kkl_polish.py); 0 leaves the loss as it was."""
+    sysm = systems.van_der_pol()
+    info = ConstInfo(np.eye(2))
+    real, seen = kkl.kkl_losses, []
+
+    def spy(*a, **k):
+        out = real(*a, **k)
+        seen.append((k.get("pde_state"), "l_pde_state" in out))
+        return out
+    monkeypatch.setattr(kkl, "kkl_losses", spy)
+    cfg = {"iters": 3, "lm_steps": 0, "val_every": 3, "ckpt_every": 3}
+    for w in (0.0, 2.5):
+        seen.clear()
+        _, m = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+                              seed=1, progress=False, config=dict(cfg, w_pde_state=w))
+        steps = [s for s in seen if s[0] is not None]
+        assert len(steps) >= 3 and all(s == (w > 0, w > 0) for s in steps[:3])
+        assert m["l_pde_state"] > 0  # reported whatever the weight
+    spec = dict(PRESETS["smoke"], w_pde_state=2.5)
+    metrics = {"l_pde": 1.0, "l_inv": 2.0, "l_opt": 4.0, "l_pde_state": 8.0}
+    assert kkl.selection_loss(metrics, spec, "contract") == pytest.approx(1.0 + 2.0 + 2.5 * 8.0)
+    assert kkl.selection_loss(metrics, PRESETS["smoke"], "contract") == pytest.approx(3.0)
+    with pytest.raises(ConfigError, match="w_pde_state"):
+        train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+                       progress=False, config={"w_pde_state": -1.0})
 
 
 def test_observer_simulate_is_rk4_zero_order_hold_and_causal():

@@ -37,24 +37,28 @@ def _setup(latent="noderen"):
     return system, tsys, model, info, R_inv, x
 
 
-@pytest.mark.parametrize("l_opt,latent", [("latent", "noderen"), ("paper", "noderen"),
-                                          (None, "noderen"), (None, "linear")])
-def test_rows_are_the_training_loss(l_opt, latent):
+@pytest.mark.parametrize("l_opt,latent,w_state", [
+    ("latent", "noderen", 0.0), ("paper", "noderen", 0.0), (None, "noderen", 0.0),
+    (None, "linear", 0.0), ("latent", "noderen", 0.8), (None, "noderen", 0.8)])
+def test_rows_are_the_training_loss(l_opt, latent, w_state):
     system, tsys, model, info, R_inv, x = _setup(latent)
     e = sample_ball(x.shape[0], 4, CFG["radius"], generator(7))
-    rows_mod = _PointRows(model, tsys, info, R_inv, l_opt, CFG)
+    cfg = dict(CFG, w_pde_state=w_state)
+    rows_mod = _PointRows(model, tsys, info, R_inv, l_opt, cfg)
     params = {k: v.detach() for k, v in rows_mod.named_parameters()}
     buffers = dict(rows_mod.named_buffers())
     rows = vmap(lambda xi, ei: functional_call(rows_mod, {**params, **buffers}, (xi, ei)))(x, e)
     mats = model.phi.matrices()
     ls = kkl_losses(model.T, model.tau, lambda z, y: model.phi.apply(mats, z, y), tsys.f, tsys.h,
                     tsys.A, tsys.C, info, R_inv, x, e, l_opt=l_opt, w_gain=CFG["w_gain"],
-                    y_radius=CFG["radius"])
-    want = CFG["w_pde"] * ls["l_pde"] + CFG["w_inv"] * ls["l_inv"]
+                    y_radius=CFG["radius"], pde_state=True)
+    want = CFG["w_pde"] * ls["l_pde"] + CFG["w_inv"] * ls["l_inv"] \
+        + w_state * ls["l_pde_state"]
     if l_opt is not None:
         want = want + CFG["w_opt"] * ls["l_opt"]
     got = rows.square().sum(-1).mean()
-    assert rows.shape[-1] == {"latent": 4 + 2 + 2 + 2, "paper": 4 + 2 + 2, None: 4 + 2}[l_opt]
+    assert rows.shape[-1] == {"latent": 4 + 2 + 2 + 2, "paper": 4 + 2 + 2,
+                              None: 4 + 2}[l_opt] + (2 if w_state else 0)
     assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-12)
 
 

@@ -152,8 +152,8 @@ def sample_ball(n: int, dim: int, radius: float, generator: torch.Generator | No
 
 def kkl_residuals(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
                   l_opt: str | None, with_diagnostics: bool = False,
-                  phi_jac: Callable | None = None, phi_jac_y: Callable | None = None
-                  ) -> dict[str, Tensor]:
+                  phi_jac: Callable | None = None, phi_jac_y: Callable | None = None,
+                  pde_state: bool = False) -> dict[str, Tensor]:
     """Per-sample residuals of eq:loss_L, whose squared norms :func:`kkl_losses` averages.
 
     Arguments as in :func:`kkl_losses`.  Returns ``pde`` ``(B, nz)`` (∂T̂/∂x f − φ̂(T̂, h)),
@@ -161,14 +161,19 @@ def kkl_residuals(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e
     ``paper`` ``(B, nx)`` ((Ψ̂_opt − Ψ̂_KKL)(x − x̂)), ``latent`` ``(B, nx)``
     ((ψ̂ + Ψ̂_opt ∂τ̂/∂z) e), ``gain`` ``(B, nx, ny)`` (∂τ̂/∂z ∂φ̂/∂y − K̂ at z + e; only for
     ``l_opt="latent"`` or ``with_diagnostics``), and with ``with_diagnostics`` ``K`` (K̂) and
-    ``opt_ref`` (Ψ̂_opt(x − x̂)).  A Gauss–Newton method (:mod:`.polish`) uses the residuals
-    themselves.
+    ``opt_ref`` (Ψ̂_opt(x − x̂)).  With ``pde_state`` (or ``with_diagnostics``) also
+    ``pde_state`` ``(B, nx)``: ∂τ̂/∂z(T̂(x)) (∂T̂/∂x f − φ̂(T̂, h)), the ℓ_pde residual in the
+    state's units (see :func:`kkl_losses`).  A Gauss–Newton method (:mod:`.polish`) uses the
+    residuals themselves.
     """
     if l_opt not in (None, "paper", "latent"):
         raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
     z, dTf = jvp(T, (x,), (f(x),))
     hx = h(x)
     out = {"pde": dTf - phi(z, hx), "inv": tau(z) - x}
+    if pde_state or with_diagnostics:
+        # the latent residual as the estimate sees it: x̂ = τ̂(z) moves by ∂τ̂/∂z δz
+        out["pde_state"] = _mv(vmap(jacrev(tau))(z), out["pde"])
     if l_opt is None and not with_diagnostics:
         return out
     xhat = tau(z + e)
@@ -202,9 +207,10 @@ def gain_scale(ny: int, y_radius: float) -> float:
 def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: Tensor, *,
                l_opt: str | None, with_diagnostics: bool = False,
                phi_jac: Callable | None = None, phi_jac_y: Callable | None = None,
-               w_gain: float = 1.0,
-               y_radius: float = 0.1) -> dict[str, Tensor]:
-    """Per-batch means of ℓ_pde, ℓ_inv and ℓ_opt (eq:loss_L).
+               w_gain: float = 1.0, y_radius: float = 0.1,
+               pde_state: bool = False) -> dict[str, Tensor]:
+    """Per-batch means of ℓ_pde, ℓ_inv and ℓ_opt (eq:loss_L), and optionally ℓ_pde in the
+    state's units.
 
     Parameters
     ----------
@@ -223,6 +229,9 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     w_gain, y_radius : float
         Weight and measurement-perturbation radius of the gain term of the latent ℓ_opt
         (below).
+    pde_state : bool
+        Also return ``l_pde_state = mean |∂τ̂/∂z(T̂(x)) (∂T̂/∂x f − φ̂(T̂(x), h(x)))|²``
+        (below); always with ``with_diagnostics``.
     with_diagnostics : bool
         Also return both ℓ_opt forms and the two means of ``l_opt_rel`` (docs/design.md):
         ``opt_num = mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|²``, ``opt_den = mean |Ψ̂_opt(x − x̂)|²``,
@@ -244,16 +253,25 @@ def kkl_losses(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e: T
     δy uniform in the ball of radius ``y_radius`` of ℝ^ny, whose expectation is taken in
     closed form, ``y_radius² / (ny + 2) · ‖·‖_F²``. On the manifold of an exact immersion
     (ℓ_pde = 0 with its x-derivative) and C of full row rank the gain condition follows from
-    the one in z; off it nothing else constrains it.  The residuals themselves:
+    the one in z; off it nothing else constrains it.
+
+    ℓ_pde weighs every latent direction alike, whatever the scale of z.  The estimate sees
+    the residual through τ̂: a latent drift δz moves x̂ by ∂τ̂/∂z δz, so where T̂ is nearly
+    flat (‖∂τ̂/∂z‖ large) a small ℓ_pde can still mean a large error in x.
+    ``l_pde_state`` is the residual in the state's units, invariant to a rescaling of z (an
+    option of the training, ``w_pde_state``, beyond the paper).  The residuals themselves:
     :func:`kkl_residuals`.
     """
     r = kkl_residuals(T, tau, phi, f, h, A, C, info_inv, R_inv, x, e, l_opt=l_opt,
-                      with_diagnostics=with_diagnostics, phi_jac=phi_jac, phi_jac_y=phi_jac_y)
+                      with_diagnostics=with_diagnostics, phi_jac=phi_jac, phi_jac_y=phi_jac_y,
+                      pde_state=pde_state)
 
     def msq(v, dims=-1):
         return (v ** 2).sum(dims).mean()
 
     out = {"l_pde": msq(r["pde"]), "l_inv": msq(r["inv"])}
+    if "pde_state" in r:
+        out["l_pde_state"] = msq(r["pde_state"])
     if l_opt is None and not with_diagnostics:
         return out
     paper, latent = msq(r["paper"]), msq(r["latent"])

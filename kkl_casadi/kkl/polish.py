@@ -9,7 +9,7 @@ varies from seed to seed.  A damped Gauss–Newton step
 least-squares structure instead of the gradient only.  The rows of one training point are
 
 .. math::  \\big[\\sqrt{w_{pde}}\\, r_{pde},\\; \\sqrt{w_{inv}}\\, r_{inv},\\;
-           \\sqrt{w_{opt}}\\, r_{opt}\\big],
+           (\\sqrt{w_{pde,state}}\\, r_{pde,state},)\\; \\sqrt{w_{opt}}\\, r_{opt}\\big],
 
 with ``r_opt`` the variant's ℓ_opt residual (for the latent form also the measurement-gain
 term, scaled by ``√(w_gain · y_radius² / (ny + 2))``), so ``‖rows‖²`` averaged over the points
@@ -46,7 +46,8 @@ class _PointRows(nn.Module):
         self.w = {"pde": math.sqrt(cfg["w_pde"]), "inv": math.sqrt(cfg["w_inv"]),
                   "opt": math.sqrt(cfg["w_opt"]),
                   "gain": math.sqrt(cfg["w_opt"] * cfg["w_gain"]
-                                    * gain_scale(ny, cfg["radius"]))}
+                                    * gain_scale(ny, cfg["radius"])),
+                  "pde_state": math.sqrt(cfg.get("w_pde_state", 0.0))}
 
     def forward(self, x: Tensor, e: Tensor) -> Tensor:
         m = self.model
@@ -58,8 +59,10 @@ class _PointRows(nn.Module):
                        latent_input=m.latent_input)
         r = kkl_residuals(m.T, m.tau, b.phi, b.f, b.h, b.A, b.C, b.info_inv, self.R_inv, b.x,
                           e[None], l_opt=self.l_opt, phi_jac=b.phi_jac,
-                          phi_jac_y=b.phi_jac_y)
+                          phi_jac_y=b.phi_jac_y, pde_state=self.w["pde_state"] > 0)
         rows = [self.w["pde"] * r["pde"], self.w["inv"] * r["inv"]]
+        if self.w["pde_state"] > 0:
+            rows.append(self.w["pde_state"] * r["pde_state"])
         if self.l_opt == "paper":
             rows.append(self.w["opt"] * r["paper"])
         elif self.l_opt == "latent":

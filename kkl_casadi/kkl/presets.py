@@ -28,6 +28,8 @@ pole_scale
 radius            r of the ball B_r(T̂(x)) of perturbed latent states for ℓ_opt
 w_pde, w_inv,     weights of ℓ_pde, ℓ_inv, ℓ_opt and of the measurement-gain term of the latent
 w_opt, w_gain     ℓ_opt
+w_pde_state       weight of ℓ_pde in the state's units, |∂τ̂/∂z (∂T̂/∂x f − φ̂)|² (beyond the paper;
+                  0: off)
 lr, lr_min_ratio  Adam learning rate, cosine decay to ``lr · lr_min_ratio``
 warmup            linear warm-up over this fraction of the iterations
 init_scale        scale of the random NodeREN initialisation
@@ -84,6 +86,7 @@ _COMMON = {
     "radius": 0.1,           # r of the ball B_r(T̂(x)) for ℓ_opt (and of δy, gain term)
     "w_gain": 10.0,          # weight of the measurement-gain term of the latent ℓ_opt
     "w_pde": 1.0, "w_inv": 1.0, "w_opt": 1.0,
+    "w_pde_state": 0.0,      # weight of ℓ_pde in the state's units (losses.kkl_losses; 0: off)
     "lr_min_ratio": 0.05,    # cosine decay to lr * lr_min_ratio
     "warmup": 0.05,          # linear lr warm-up over this fraction of the iterations
     "init_scale": 0.5,

@@ -62,7 +62,8 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
     for k in ("lr", "radius", "rate", "eps", "lm_mu"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
-    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "warmup", "traj_fraction", "traj_speed"):
+    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "w_pde_state", "warmup", "traj_fraction",
+              "traj_speed"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
             raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
     for k in ("traj_fraction", "traj_speed"):
@@ -84,7 +85,8 @@ def _resolve_cfg(preset: str, config: Mapping[str, Any] | None) -> dict:
 #: options introduced after checkpoints were first written, with the value that reproduces
 #: the behaviour before them (a checkpoint without the key resumes under that value)
 _ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
-                  "restarts": 1, "restart_select": "trajectories", "restart_traj": 50}
+                  "restarts": 1, "restart_select": "trajectories", "restart_traj": 50,
+                  "w_pde_state": 0.0}
 #: how :func:`_best_restart` scores a restart
 _RESTART_SELECT = ("trajectories", "loss")
 #: the options of the choice among restarts, left out of each restart's own training
@@ -121,10 +123,10 @@ class _Ctx:
     """Everything the loss needs, bound once."""
 
     def __init__(self, model: KKLModel, tsys, info_inv, R_inv: Tensor, l_opt, *,
-                 w_gain: float = 1.0, radius: float = 0.1):
+                 w_gain: float = 1.0, radius: float = 0.1, pde_state: bool = False):
         self.model, self.tsys, self.info, self.R_inv, self.l_opt = model, tsys, info_inv, \
             R_inv, l_opt
-        self.w_gain, self.radius = float(w_gain), float(radius)
+        self.w_gain, self.radius, self.pde_state = float(w_gain), float(radius), bool(pde_state)
 
     def losses(self, x: Tensor, e: Tensor, *, l_opt, diagnostics: bool = False):
         """eq:loss_L on the samples ``x`` (states, or joint points ``(x, u)`` with inputs)."""
@@ -140,14 +142,16 @@ class _Ctx:
                        latent_input=m.latent_input)
         return kkl_losses(m.T, m.tau, b.phi, b.f, b.h, b.A, b.C, b.info_inv, self.R_inv, b.x,
                           e, l_opt=l_opt, with_diagnostics=diagnostics, w_gain=self.w_gain,
-                          y_radius=self.radius, phi_jac=b.phi_jac, phi_jac_y=b.phi_jac_y)
+                          y_radius=self.radius, phi_jac=b.phi_jac, phi_jac_y=b.phi_jac_y,
+                          pde_state=self.pde_state)
 
 
 def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
                     radius: float = 0.1, seed: int = 0, chunk: int = 2048) -> dict[str, float]:
     """Validation metrics (the ``stage2`` block of metrics.json) of an observer on the points ``x``.
 
-    Returns ``l_pde``, ``l_inv``, ``l_opt`` (the variant's own form, or the paper's for the
+    Returns ``l_pde``, ``l_inv``, ``l_pde_state`` (ℓ_pde in the state's units,
+    :func:`~.losses.kkl_losses`), ``l_opt`` (the variant's own form, or the paper's for the
     variants trained without ℓ_opt), ``l_opt_paper``, ``l_opt_latent``, ``l_opt_rel`` =
     mean |(Ψ̂_opt − Ψ̂_KKL)(x − x̂)|² / mean |Ψ̂_opt (x − x̂)|², ``l_gain`` (the gain term of
     the latent ℓ_opt, unweighted), ``gain_rel`` = mean ‖∂τ̂/∂z ∂φ̂/∂y − P̂⁻¹CᵀR⁻¹‖_F² /
@@ -176,7 +180,7 @@ def evaluate_losses(observer: KKLObserver, info_inv: nn.Module, R, x: Tensor, *,
     res = {k: v / n for k, v in sums.items()}
     variant_lopt = observer.meta.get("l_opt") or "paper"
     metrics = {
-        "l_pde": res["l_pde"], "l_inv": res["l_inv"],
+        "l_pde": res["l_pde"], "l_inv": res["l_inv"], "l_pde_state": res["l_pde_state"],
         "l_opt": res["l_opt_latent"] if variant_lopt == "latent" else res["l_opt_paper"],
         "l_opt_rel": res["opt_num"] / res["opt_den"] if res["opt_den"] > 0 else float("nan"),
         "l_opt_paper": res["l_opt_paper"], "l_opt_latent": res["l_opt_latent"],
@@ -255,7 +259,8 @@ class _Run:
         self.observer = KKLObserver(self.model, spec["name"], system=system, meta=self.meta)
         R_inv = torch.as_tensor(np.linalg.inv(Rm), dtype=dt, device=dev)
         self.ctx = _Ctx(self.model, system.to_torch(), _Cast(info), R_inv, spec["l_opt"],
-                        w_gain=cfg["w_gain"], radius=cfg["radius"])
+                        w_gain=cfg["w_gain"], radius=cfg["radius"],
+                        pde_state=cfg["w_pde_state"] > 0)
 
     def resume(self) -> None:
         """Continue from (or return) a checkpoint with the same metadata."""
@@ -323,6 +328,8 @@ def _adam_step(run: _Run, it: int, l_opt) -> Tensor:
     loss = cfg["w_pde"] * ls["l_pde"] + cfg["w_inv"] * ls["l_inv"]
     if "l_opt" in ls:
         loss = loss + cfg["w_opt"] * ls["l_opt"]
+    if cfg["w_pde_state"] > 0:
+        loss = loss + cfg["w_pde_state"] * ls["l_pde_state"]
     if not torch.isfinite(loss):
         raise DataError(f"stage 2 {run.variant}: non-finite loss at iteration {it}; lower lr "
                         "(config={'lr': ...}) or check P̂⁻¹ / the system on the domain")
@@ -517,6 +524,8 @@ def selection_loss(metrics: Mapping[str, float], cfg: Mapping[str, Any], variant
     loss = cfg["w_pde"] * metrics["l_pde"] + cfg["w_inv"] * metrics["l_inv"]
     if VARIANTS[variant]["l_opt"] is not None and cfg["w_opt"] > 0:
         loss += cfg["w_opt"] * metrics["l_opt"]
+    if cfg.get("w_pde_state", 0.0) > 0:
+        loss += cfg["w_pde_state"] * metrics["l_pde_state"]
     return float(loss)
 
 

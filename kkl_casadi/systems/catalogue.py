@@ -195,7 +195,11 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
     to 1.39× over three stage-2 seeds (worst 3.21× to 1.45×; docs/results.md).  The stage-2
     seed still moves the observer's accuracy by a factor 1.6 on one stage 1, so each variant is
     trained from 3 seeds and the best on validation trajectories kept (``restarts``; the
-    measurements in docs/results.md).
+    measurements in docs/results.md).  ℓ_pde is also taken in the state's units
+    (``w_pde_state`` = 0.01): T̂ is nearly flat in some directions of the attractor, where
+    ‖∂τ̂/∂z‖ turns a small latent residual into a large error in x; on validation
+    trajectories ``kkl_opt_latent`` went from 1.90, 1.22, 1.34 to 1.08, 1.14, 1.07× the EKF
+    for stage-2 seeds 0, 1, 2 (docs/results.md, "ℓ_pde in the state's units").
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(sigma * (x[1] - x[0]), x[0] * (rho - x[2]) - x[1], x[0] * x[1] - beta * x[2])
@@ -203,7 +207,7 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
                           name="lorenz", init_box=([-16.0, -20.0, 5.0], [16.0, 20.0, 45.0]),
                           weights={"R": 1e-2},
                           stage2_options={"traj_fraction": 0.9, "traj_speed": 1.0,
-                                          "restarts": 3})
+                                          "restarts": 3, "w_pde_state": 0.01})
 
 
 def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:

@@ -170,10 +170,14 @@ def kkl_residuals(T, tau, phi, f, h, A, C, info_inv, R_inv: Tensor, x: Tensor, e
         raise ConfigError(f"l_opt must be 'paper', 'latent' or None, got {l_opt!r}")
     z, dTf = jvp(T, (x,), (f(x),))
     hx = h(x)
-    out = {"pde": dTf - phi(z, hx), "inv": tau(z) - x}
+    pde = dTf - phi(z, hx)
     if pde_state or with_diagnostics:
-        # the latent residual as the estimate sees it: x̂ = τ̂(z) moves by ∂τ̂/∂z δz
-        out["pde_state"] = _mv(vmap(jacrev(tau))(z), out["pde"])
+        # the latent residual as the estimate sees it: x̂ = τ̂(z) moves by ∂τ̂/∂z δz (one
+        # forward-mode product, no Jacobian)
+        tz, out_state = jvp(tau, (z,), (pde,))
+        out = {"pde": pde, "inv": tz - x, "pde_state": out_state}
+    else:
+        out = {"pde": pde, "inv": tau(z) - x}
     if l_opt is None and not with_diagnostics:
         return out
     xhat = tau(z + e)

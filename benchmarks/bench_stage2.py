@@ -34,7 +34,8 @@ one stage-1 P̂⁻¹, Test-M RMSE against the EKF and a noise-free run.
 ``polish``: ``kkl_opt_latent`` trained with each ``--polish`` setting of the Levenberg–Marquardt
 polish (JSON overrides of the preset) and stage-2 ``--seeds`` on one stage-1 P̂⁻¹, scored
 against the EKF on **validation** trajectories: 50 per test, seed ``--val-seed`` (default 9001),
-never a run seed, so the test trajectories of the runs stay untouched by the choice.
+never a run seed, so the test trajectories of the runs stay untouched by the choice; ``N|x0``
+is the noise-free test with both observers started at the true state (the maps' bias alone).
 ``where``: for the observers of a pipeline run (``--run DIR``), the fit and the conditioning
 of the maps on two sets of states: along noise-free trajectories from the init box (after
 5 s) and uniform in the domain (the training distribution unless ``traj_fraction`` > 0).
@@ -44,7 +45,8 @@ medians of σ_min(∂T̂/∂x) and ‖∂τ̂/∂z‖₂ (how much τ̂ amplifie
 of every variant on the validation trajectories above (seed ``--val-seed``), beside the score
 that chose among them (docs/design.md §8) and which was kept.
 ``step`` also times one full training step (ℓ_pde + ℓ_inv + ℓ_opt, backward, Adam) at batch
-1 000. Numbers are printed; nothing is timed in tests.
+1 000, and the same step with ``l_pde_state`` (the option ``w_pde_state``) added. Numbers
+are printed; nothing is timed in tests.
 """
 
 from __future__ import annotations
@@ -143,9 +145,13 @@ def bench_step(args):
                 return m.phi.apply(mats, zz, y_in)
             return kkl_losses(m.T, m.tau, phi, ts.f, ts.h, ts.A, ts.C, ctx.info, ctx.R_inv,
                               x, e, l_opt=l_opt)
+        # the same step with ℓ_pde in the state's units added (w_pde_state > 0)
+        ctx_state = _Ctx(model, ts, _Cast(InfoInvNet(2, sysm.domain)), torch.eye(1), "paper",
+                         pde_state=True)
         times = {}
         for key, fn, lo in (("opt", ctx.losses, "paper"), ("plain", ctx.losses, None),
-                            ("ref", reference_losses, "paper")):
+                            ("ref", reference_losses, "paper"),
+                            ("state", ctx_state.losses, "paper")):
             for k in range(13):
                 if k == 3:
                     t = time.perf_counter()
@@ -161,7 +167,8 @@ def bench_step(args):
               f"authors' ~50 ms), psi_kkl(1000) {tpsi * 1e3:.1f} ms; training step "
               f"with l_opt {times['opt'] * 1e3:.1f} ms (plain-autograd reference "
               f"{times['ref'] * 1e3:.1f} ms, ratio {times['opt'] / times['ref']:.2f}), without "
-              f"l_opt {times['plain'] * 1e3:.1f} ms")
+              f"l_opt {times['plain'] * 1e3:.1f} ms, with l_opt and l_pde_state "
+              f"{times['state'] * 1e3:.1f} ms (ratio {times['state'] / times['opt']:.2f})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -319,14 +326,23 @@ def bench_losses(args):
                       f"({time.perf_counter() - t:.0f} s)")
 
 
-def _score_opt_latent(tag, sysm, info, R, settings, args, tests, names, **val):
+def _score_opt_latent(tag, sysm, info, R, settings, args, tests, names, truth=False, **val):
     """Train ``kkl_opt_latent`` with each override dict of ``settings`` and each stage-2 seed of
     ``args.seeds`` on the fixed stage-1 ``info``; print its RMSE on ``tests`` (whose blocks
-    are named ``names``) over the EKF's with the same Q, R, and the losses reached."""
+    are named ``names``) over the EKF's with the same Q, R, and the losses reached.  With
+    ``truth``, also the noise-free RMSE of both started at the true state (``N|x0``: the bias
+    of the maps alone, no initial error to forget)."""
     from kkl_casadi.evaluation.metrics import evaluate_observers
     from kkl_casadi.evaluation.baselines import EKF
-    ref = evaluate_observers(sysm, {"ekf": EKF(sysm, 1.0, R)}, test=tests, progress=False,
-                             **val).block
+    from kkl_casadi.evaluation.plant import draw_initial_states
+    ekf = EKF(sysm, 1.0, R)
+    ref = evaluate_observers(sysm, {"ekf": ekf}, test=tests, progress=False, **val).block
+    at_x0 = {}
+    if truth:
+        x0, _ = draw_initial_states(sysm, val["n_traj"], val["seed"])
+        at_x0 = dict(val, test=("N",), x0=x0, xhat0=x0.clone(), progress=False)
+        names = tuple(names) + ("N|x0",)
+        ref["N|x0"] = evaluate_observers(sysm, {"ekf": ekf}, **at_x0).block["N"]
     print(f"[{tag}] {sysm.name} R={R:g} stage1={args.stage1}"
           + (f", validation seed {val['seed']}" if "seed" in val else "") + ": ekf "
           + ", ".join(f"{n} {ref[n]['ekf']['rmse']:.4f}" for n in names))
@@ -337,6 +353,8 @@ def _score_opt_latent(tag, sysm, info, R, settings, args, tests, names, **val):
                                     preset=args.preset, seed=seed, progress=False,
                                     config=dict(args.overrides, **over))
             e = evaluate_observers(sysm, {"k": obs}, test=tests, progress=False, **val).block
+            if truth:
+                e["N|x0"] = evaluate_observers(sysm, {"k": obs}, **at_x0).block["N"]
             ratios = ", ".join(f"{n} {e[n]['k']['rmse']:.4f} (/ ekf "
                                f"{e[n]['k']['rmse'] / ref[n]['ekf']['rmse']:.3f})"
                                for n in names)
@@ -368,7 +386,7 @@ def bench_polish(args):
         R = args.R[0]
         info = stage1(sysm, R, args.stage1)
         _score_opt_latent("polish", sysm, info, R, settings, args, ("M", "N"), ("M", "N"),
-                          n_traj=50, seed=args.val_seed)
+                          truth=True, n_traj=50, seed=args.val_seed)
 
 
 def bench_where(args):

@@ -225,7 +225,10 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     samples are drawn uniformly in arc length (``traj_speed``): the spikes are a small share
     of the time and most of an observer's squared error, and sampled in time they held few
     of the samples (the learned observer went from 3.9× to 1.9× the EKF on validation
-    trajectories, median over three stage-2 seeds).
+    trajectories, median over three stage-2 seeds).  Unlike ``lorenz`` it keeps
+    ``w_pde_state`` = 0: its remaining error is a bias of the maps on the attractor (as large
+    started at the true state), and no weight from 0.01 to 10 helped on two stage-2 seeds
+    (docs/results.md, "Rössler with w_pde_state").
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))

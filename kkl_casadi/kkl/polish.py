@@ -47,7 +47,7 @@ class _PointRows(nn.Module):
                   "opt": math.sqrt(cfg["w_opt"]),
                   "gain": math.sqrt(cfg["w_opt"] * cfg["w_gain"]
                                     * gain_scale(ny, cfg["radius"])),
-                  "pde_state": math.sqrt(cfg.get("w_pde_state", 0.0))}
+                  "pde_state": math.sqrt(cfg["w_pde_state"])}
 
     def forward(self, x: Tensor, e: Tensor) -> Tensor:
         m = self.model

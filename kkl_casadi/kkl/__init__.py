@@ -10,6 +10,7 @@ module          what it computes
 ``presets``     the documented tables :data:`VARIANTS`, :data:`PRESETS`
 ``train``       :func:`train_observer`, :func:`evaluate_losses`
 ``checkpoint``  :func:`load_observer`
+``regress``     :class:`RegressionKKL`: fixed filters ``ż = Fz + Gy``, maps fitted by regression
 ==============  =============================================================================
 """
 
@@ -19,9 +20,11 @@ from .maps import ScaledMLP
 from .model import KKLModel, KKLObserver, build_model
 from .noderen import LinearLatent, NodeREN, contraction_margin, ren_apply, ren_matrices
 from .presets import PRESETS, VARIANTS
+from .regress import RegressionKKL, fit_regression_kkl, load_regression_kkl
 from .train import evaluate_losses, train_observer
 
-__all__ = ["KKLModel", "KKLObserver", "LinearLatent", "NodeREN", "PRESETS", "ScaledMLP",
-           "VARIANTS", "build_model", "contraction_margin", "evaluate_losses", "kkl_losses",
-           "load_observer", "psi_kkl", "psi_latent", "psi_opt", "ren_apply", "ren_matrices",
-           "sample_ball", "train_observer"]
+__all__ = ["KKLModel", "KKLObserver", "LinearLatent", "NodeREN", "PRESETS", "RegressionKKL",
+           "ScaledMLP", "VARIANTS", "build_model", "contraction_margin", "evaluate_losses",
+           "fit_regression_kkl", "kkl_losses", "load_observer", "load_regression_kkl",
+           "psi_kkl", "psi_latent", "psi_opt", "ren_apply", "ren_matrices", "sample_ball",
+           "train_observer"]

@@ -1,0 +1,172 @@
+"""The KKL observer with fixed filters fitted by regression (``kkl_regress``) against the EKF.
+
+``kkl_casadi.kkl.regress``: ``ż = F z + G y`` with ``F = −diag(λ)`` fixed, ``T̂`` and ``τ̂``
+fitted by least squares on simulated noise-free pairs ``(x(t), z(t))``.  Per system:
+
+1. **Selection** of the filter rates on validation trajectories (50 per test, seed
+   ``--val-seed``, default 9001): one fit per range ``λ ∈ [a, b]`` of ``--ranges`` (``2 nx + 1``
+   rates spaced geometrically), with the selection's own training seed ``--select-seed``;
+   the range with the lowest Test-M RMSE is kept.  Printed: Test M, N, W over the EKF's.
+2. **Report** on the standard test trajectories (the protocol of ``kkl-casadi run``: 100 per
+   test, test seed = run seed) for each training seed of ``--seeds``: RMSE on Test M, W, N,
+   over the EKF's (same plant weights Q, R as the job), trajectories settled and diverged,
+   median convergence time, the fit's held-out RMS and its time.  Where the EKF diverges on
+   some trajectories (``|x̂| > 100``), the ratios are to its RMSE over the others, printed
+   ``0.0310f1`` (1 diverged).  With ``--runs ROOT`` the
+   best learned observer of the paper's method from ``ROOT/<system>/seed_<s>/metrics.json``
+   (or ``ROOT/<system>/metrics.json`` of that seed; ``kkl-casadi run`` on the same test
+   trajectories) is printed beside it.
+3. Statistics over the training seeds: median, worst and spread of ``kkl_regress`` / EKF.
+
+Run:  python benchmarks/bench_regress.py [--systems rossler lorenz] [--seeds 0 1 2]
+      [--ranges 0.1:1 0.2:2 0.5:5 1:10] [--iters 12000] [--horizon 80] [--burn B]
+      [--runs ROOT]
+
+Each fit runs on the torch threads of the process (``OMP_NUM_THREADS``); the fit times are
+those of this machine alone when nothing else runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kkl_casadi.evaluation.baselines import EKF
+from kkl_casadi.evaluation.metrics import evaluate_observers
+from kkl_casadi.kkl.regress import default_eigenvalues, fit_regression_kkl
+from kkl_casadi.systems.catalogue import get_system
+from kkl_casadi.weights import plant_weights
+
+TESTS = ("M", "W", "N")
+LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
+
+
+def _range(spec: str) -> tuple[float, float]:
+    a, _, b = spec.partition(":")
+    lo, hi = float(a), float(b)
+    if not (0 < lo < hi):
+        raise SystemExit(f"--ranges: {spec!r} is not 'a:b' with 0 < a < b")
+    return lo, hi
+
+
+def _fit(system, lam, seed, args):
+    kw = {} if args.burn is None else {"burn": args.burn}
+    return fit_regression_kkl(system, eigenvalues=lam, seed=seed, iters=args.iters,
+                              n_traj=args.n_traj, horizon=args.horizon, progress=False, **kw)
+
+
+def _run_best(root: Path | None, system: str, seed: int) -> dict | None:
+    """The run's best learned observer per test (by Test M) and its EKF, or None."""
+    if root is None:
+        return None
+    path = root / system / f"seed_{seed}" / "metrics.json"
+    if not path.is_file():   # a single run, ROOT/<system>/metrics.json, of this seed
+        path = root / system / "metrics.json"
+        if not path.is_file() or json.loads(path.read_text()).get("seed") != seed:
+            return None
+    m = json.loads(path.read_text())
+    ev = m["evaluation"]
+    learned = [n for n in LEARNED if n in ev["M"]]
+    best = min(learned, key=lambda n: ev["M"][n]["rmse"])
+    return {"name": best, **{t: ev[t][best]["rmse"] / ev[t]["ekf"]["rmse"] for t in TESTS},
+            "ekf_M": ev["M"]["ekf"]["rmse"], "preset": m.get("preset")}
+
+
+def _ekf_rmse(block: dict) -> tuple[float, str]:
+    """The EKF's RMSE, over its non-diverged trajectories where some diverged; and its text."""
+    if block["diverged"]:
+        v = block["rmse_finite"]
+        return v, f"{v:.4f}f{block['diverged']}"
+    return block["rmse"], f"{block['rmse']:.4f}"
+
+
+def _stats(v: list[float]) -> str:
+    return (f"median {statistics.median(v):.3f}  worst {max(v):.3f}  "
+            f"spread {max(v) - min(v):.3f}")
+
+
+def bench(name: str, args) -> None:
+    system = get_system(name)
+    Q, R = plant_weights(system)
+    ekf = EKF(system, Q, R)
+    val = dict(n_traj=50, seed=args.val_seed, test=TESTS, progress=False)
+    ref = evaluate_observers(system, {"ekf": ekf}, **val).block
+    for t in TESTS:   # the ratios below are to the EKF's RMSE over its non-diverged runs
+        ref[t]["ekf"]["rmse"] = _ekf_rmse(ref[t]["ekf"])[0]
+    print(f"\n=== {name} (nx={system.nx}, ny={system.ny}; Q = {np.diag(Q).tolist()}, "
+          f"R = {np.diag(R).tolist()}); selection on validation seed {args.val_seed}, "
+          f"training seed {args.select_seed}: ekf "
+          + ", ".join(f"{t} {ref[t]['ekf']['rmse']:.4f}" for t in TESTS), flush=True)
+    scores = {}
+    for spec in args.ranges:
+        lo, hi = _range(spec)
+        lam = default_eigenvalues(system.nx, lo, hi)
+        obs = _fit(system, lam, args.select_seed, args)
+        e = evaluate_observers(system, {"k": obs}, **val).block
+        scores[spec] = e["M"]["k"]["rmse"] / ref["M"]["ekf"]["rmse"]
+        print(f"  λ in [{lo:g}, {hi:g}]: "
+              + ", ".join(f"{t} {e[t]['k']['rmse'] / ref[t]['ekf']['rmse']:.3f}" for t in TESTS)
+              + f" (/ ekf); held-out τ̂ RMS {obs.fit['tau_rms']:.3g}, burn "
+              f"{obs.fit['burn']:.3g} s, fit "
+              f"{obs.fit['train_seconds']:.0f} s", flush=True)
+    chosen = min(scores, key=scores.get)
+    lam = default_eigenvalues(system.nx, *_range(chosen))
+    print(f"  chosen: λ in [{chosen.replace(':', ', ')}] ({2 * system.nx + 1} rates per output)")
+    print(f"  {'seed':>4s} {'M':>7s} {'W':>7s} {'N':>7s} {'ekf M':>7s} {'M/ekf':>7s} "
+          f"{'W/ekf':>7s} {'N/ekf':>7s} {'settled':>7s} {'div':>5s} {'t_conv':>6s} "
+          f"{'τ̂ rms':>7s} {'fit s':>6s} | run's best learned: M/ekf W/ekf N/ekf")
+    ratios = {t: [] for t in TESTS}
+    for seed in args.seeds:
+        t0 = time.perf_counter()
+        obs = _fit(system, lam, seed, args)
+        ev = evaluate_observers(system, {"kkl_regress": obs, "ekf": ekf}, seed=seed,
+                                n_traj=100, test=TESTS, progress=False).block
+        k = {t: ev[t]["kkl_regress"] for t in TESTS}
+        # where the EKF diverges on some trajectories its protocol RMSE is inf: compare with
+        # its RMSE over the others (marked f, with the count of its divergences)
+        e = {t: _ekf_rmse(ev[t]["ekf"]) for t in TESTS}
+        r = {t: k[t]["rmse"] / e[t][0] for t in TESTS}
+        for t in TESTS:
+            ratios[t].append(r[t])
+        div = sum(k[t]["diverged"] for t in ("M", "W"))
+        run = _run_best(args.runs, name, seed)
+        side = "—" if run is None else (f"{run['name']} {run['M']:.3f} {run['W']:.3f} "
+                                        f"{run['N']:.3f} (ekf M {run['ekf_M']:.4f}, "
+                                        f"{run['preset']} preset)")
+        print(f"  {seed:4d} {k['M']['rmse']:7.4f} {k['W']['rmse']:7.4f} {k['N']['rmse']:7.4f} "
+              f"{e['M'][1]:>7s} {r['M']:7.3f} {r['W']:7.3f} {r['N']:7.3f} "
+              f"{k['M']['converged']:7d} {div:5d} {k['M']['conv_time_median']:6.2f} "
+              f"{obs.fit['tau_rms']:7.3g} {time.perf_counter() - t0:6.0f} | {side}",
+              flush=True)
+    for t in TESTS:
+        print(f"  over seeds {list(args.seeds)}, kkl_regress / ekf, Test {t}: "
+              f"{_stats(ratios[t])}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--systems", nargs="+", default=["rossler", "lorenz"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--ranges", nargs="+", default=["0.1:1", "0.2:2", "0.5:5", "1:10"])
+    ap.add_argument("--iters", type=int, default=12000)
+    ap.add_argument("--n-traj", type=int, default=200)
+    ap.add_argument("--horizon", type=float, default=80.0,
+                    help="length of each training trajectory (s)")
+    ap.add_argument("--burn", type=float, default=None,
+                    help="training pairs from t >= burn (default 6 / λ_min)")
+    ap.add_argument("--val-seed", type=int, default=9001)
+    ap.add_argument("--select-seed", type=int, default=100)
+    ap.add_argument("--runs", type=Path, default=None,
+                    help="ROOT with ROOT/<system>/seed_<s>/metrics.json of kkl-casadi runs")
+    args = ap.parse_args()
+    for name in args.systems:
+        bench(name, args)
+
+
+if __name__ == "__main__":
+    main()

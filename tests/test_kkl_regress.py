@@ -91,9 +91,9 @@ def fitted():
 
 
 def test_fit_estimates_the_oscillator(fitted):
-    """The fitted observer on fresh trajectories (not the training ones) without noise:
-    far below open loop (which keeps its initial error) and below its own held-out fit
-    error bound of a tenth of the state's amplitude."""
+    """The fitted observer on fresh trajectories (not the training ones) without noise: its
+    held-out fit and its RMSE on [10, 20] s below 0.05, for states of amplitude up to 1.4
+    (an open loop keeps its initial error, of that order)."""
     assert isinstance(fitted, RegressionKKL) and fitted.nz == 3
     assert fitted.fit["tau_rms"] < 0.05 and fitted.fit["heldout_traj"] == 4
     ev = evaluate_observers(_oscillator(), {"k": fitted}, test=("N",), n_traj=20, seed=7,

@@ -55,9 +55,9 @@ def _range(spec: str) -> tuple[float, float]:
 
 
 def _fit(system, lam, seed, args):
-    kw = {} if args.burn is None else {"burn": args.burn}
     return fit_regression_kkl(system, eigenvalues=lam, seed=seed, iters=args.iters,
-                              n_traj=args.n_traj, horizon=args.horizon, progress=False, **kw)
+                              n_traj=args.n_traj, horizon=args.horizon, burn=args.burn,
+                              progress=False)
 
 
 def _run_best(root: Path | None, system: str, seed: int) -> dict | None:
@@ -67,9 +67,11 @@ def _run_best(root: Path | None, system: str, seed: int) -> dict | None:
     path = root / system / f"seed_{seed}" / "metrics.json"
     if not path.is_file():   # a single run, ROOT/<system>/metrics.json, of this seed
         path = root / system / "metrics.json"
-        if not path.is_file() or json.loads(path.read_text()).get("seed") != seed:
-            return None
+    if not path.is_file():
+        return None
     m = json.loads(path.read_text())
+    if m.get("seed") != seed:
+        return None
     ev = m["evaluation"]
     learned = [n for n in LEARNED if n in ev["M"]]
     best = min(learned, key=lambda n: ev["M"][n]["rmse"])

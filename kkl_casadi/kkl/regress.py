@@ -1,7 +1,7 @@
 """A KKL observer with fixed linear latent dynamics, its maps fitted by regression.
 
 The classical numerical KKL design (Ramos et al., CDC 2020; Buisson-Fenet et al., 2023), the
-baseline the paper's learned latent dynamics improve on: fix
+baseline the paper's learned latent dynamics are meant to improve on: fix
 
 .. math::
 

@@ -1,7 +1,7 @@
 """Benchmark of the deployed observer (issue 20): one observer update at batch 1.
 
 One update is ``z⁺ = step(z, y, dt)`` (RK4 of φ̂ with y held) and ``x̂⁺ = tau(z⁺)``, timed
-five ways on the same observer (float64, one CPU thread):
+five ways on the same observer (float64, one CPU thread unless ``--threads``):
 
 * ``C``: the code of CasADi's code generator, ``cc -O2``, called in a loop by a C main;
 * ``casadi.external``: the same compiled library loaded as a CasADi function, called from Python;
@@ -9,26 +9,24 @@ five ways on the same observer (float64, one CPU thread):
 * ``torch``: the model's own step — :func:`kkl_casadi.integrate.rk4_step` of
   ``NodeREN.apply`` with the derived matrices computed once (as
   ``KKLObserver.simulate_latent`` does) and ``tau``, under ``no_grad``, in the model's dtype;
-* the EKF step in CasADi (:func:`kkl_casadi.deploy.ekf_step_function`, Riccati update
+* the EKF step in CasADi (:func:`kkl_casadi.torch_to_casadi.ekf_step_function`, Riccati update
   included), in C and as SX from Python.
 
 FLOPs per update: the arithmetic instructions of the SX functions (``n_instructions`` minus
 inputs, outputs, constants and copies), tanh / exp / log1p counted as one each.  The observer is
 the stage-2 architecture of a preset with untrained weights (CasADi folds away the products
 with the exactly zero initial skip weights and biases, so a trained observer of the same
-architecture counts a few percent more), or a trained one with ``--run DIR``.  Times are
+architecture counts more instructions), or a trained one with ``--run DIR``.  Times are
 medians over ``--repeat`` blocks of ``--calls`` calls after a warm-up.  l4casadi is not timed:
 the script reports whether it can be imported (it is built from source against libtorch).
 
-Run:  python benchmarks/bench_deploy.py [--preset quick] [--run DIR --variant V]
+Run:  python benchmarks/bench_deploy.py [--preset quick] [--run DIR --variant V] [--threads 1]
 """
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import tempfile
-import time
 from pathlib import Path
 
 import casadi as ca
@@ -36,12 +34,14 @@ import numpy as np
 import torch
 
 from kkl_casadi import to_casadi
-from kkl_casadi.deploy import ekf_step_function, find_c_compiler
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import KKLObserver, build_model, load_observer
-from kkl_casadi.kkl.presets import PRESETS
+from kkl_casadi.options import STAGE2_PRESETS, resolve_stage2_options
 from kkl_casadi.seeding import generator
 from kkl_casadi.systems import get_system
+from kkl_casadi.torch_to_casadi import ekf_step_function, find_c_compiler
+
+from common import add_run_argument, arguments, median_per_call, pin_threads, variant_file
 
 DT = 0.01
 _NOT_OPS = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_ASSIGN}
@@ -110,20 +110,8 @@ def n_ops(f: ca.Function) -> tuple[int, int]:
     return len(ops), sum(1 for i in ops if i in _TRANSCENDENTAL)
 
 
-def median_per_call(fn, calls: int, repeat: int) -> float:
-    for _ in range(max(1, calls // 10)):
-        fn()
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        ts.append((time.perf_counter() - t0) / calls)
-    return float(np.median(ts))
-
-
 def make_observer(preset: str, system) -> KKLObserver:
-    cfg = dict(PRESETS[preset], dtype="float64")
+    cfg = resolve_stage2_options(preset, {"dtype": "float64"})
     model = build_model(system.nx, system.ny, system.domain, cfg, "noderen", generator(0))
     return KKLObserver(model.eval(), f"kkl_opt_latent[{preset}]")
 
@@ -153,7 +141,6 @@ def time_c(fns: dict, ekf: ca.Function, nx: int, nz: int, calls: int, repeat: in
 def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
     if obs.ny != 1:
         raise SystemExit("the C loop feeds one measurement per step: a system with ny = 1")
-    torch.set_num_threads(1)
     fns = to_casadi(obs)
     ekf = ekf_step_function(system, 1.0, 1.0)
     nx, nz = obs.nx, obs.nz
@@ -196,7 +183,8 @@ def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
     rows = [("C (CasADi codegen, cc -O2, C loop)", c_obs),
             ("casadi.external (same .so, from Python)", t_ext),
             ("CasADi SX Function (from Python)", t_sx),
-            ("torch (rk4_step + tau, no_grad, 1 thread)", t_torch)]
+            (f"torch (rk4_step + tau, no_grad, {torch.get_num_threads()} thread"
+             f"{'s' if torch.get_num_threads() > 1 else ''})", t_torch)]
     print(f"{'observer update, batch 1':<44} {'time/call':>12} {'/ C obs':>9} {'torch /':>9}")
     for name, t in rows:
         print(f"{name:<44} {t * 1e6:10.3f} us {t / c_obs:9.1f} {t_torch / t:9.1f}")
@@ -210,17 +198,18 @@ def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", nargs="*", default=["quick"],
+    p = arguments(__doc__, threads=1)
+    p.add_argument("--preset", nargs="*", default=["quick"], choices=sorted(STAGE2_PRESETS),
                    help="stage-2 architectures to build (untrained)")
-    p.add_argument("--run", type=Path, help="a run folder: time its trained observer instead")
-    p.add_argument("--variant", default="opt_latent")
+    add_run_argument(p, help="a run folder: time its trained observer instead")
+    p.add_argument("--variant", default="kkl_opt_latent", help="with --run: which observer")
     p.add_argument("--calls", type=int, default=2000)
     p.add_argument("--repeat", type=int, default=7)
     args = p.parse_args(argv)
+    pin_threads(args.threads)
     system = get_system("vdp")
     if args.run is not None:
-        obs = load_observer(args.run / "stage2" / f"observer_{args.variant}.pt")
+        obs = load_observer(variant_file(args.run / "stage2", args.variant))
         bench(obs, get_system(obs.meta["system"]), args.calls, args.repeat)
         return
     for preset in args.preset:

@@ -25,43 +25,35 @@ Run:  kkl-casadi run vdp_cubic --preset quick --out runs/vdp_cubic
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from kkl_casadi.systems import get_system
 from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop, PGain
 from kkl_casadi.evaluation.metrics import convergence_times, diverged_mask, per_trajectory_mse
 from kkl_casadi.evaluation.mhe import MHE
 from kkl_casadi.evaluation.plant import draw_initial_states, noise_seed, simulate_plant
-from kkl_casadi.job.pipeline import COMPARE, VARIANTS, _other_R, compare_name
-from kkl_casadi.kkl import load_observer
-from kkl_casadi.riccati import load_info_inv
+from kkl_casadi.job.pipeline import COMPARE, compare_name, comparison_weight
+
+from common import (LEARNED, add_run_argument, arguments, baselines, load_learned, load_run,
+                    load_stage1, timed, write_json)
 
 DT, HORIZON, T_CONV, THRESHOLD, BOUND = 0.01, 30.0, 15.0, 0.5, 100.0
 
 
 def _observers(system, run: Path, Q, R, preset: str):
-    obs = {}
-    for name, v in VARIANTS.items():
-        obs[name] = load_observer(run / "stage2" / f"observer_{v}.pt", system)
-    info = load_info_inv(run / "stage1")
-    R2 = _other_R(R)
+    obs = load_learned(run, system, LEARNED)
+    info = load_stage1(run)
+    R2 = comparison_weight(R)
     cmp = run / "compare_R"
     if (cmp / "stage1").is_dir():
-        info2 = load_info_inv(cmp / "stage1")
-        for name in COMPARE[preset]:
-            p = cmp / "stage2" / f"observer_{VARIANTS[name]}.pt"
-            if p.is_file():
-                obs[compare_name(R2, name)] = load_observer(p, system)
+        info2 = load_stage1(cmp)
+        for name, o in load_learned(cmp, system, COMPARE[preset], missing_ok=True).items():
+            obs[compare_name(R2, name)] = o
         obs[compare_name(R2, "pgain")] = PGain(system, info2, R2)
-    obs["pgain"] = PGain(system, info, R)
-    obs["ekf"] = EKF(system, Q, R)
+    obs.update(baselines(system, info, Q, R))
     obs[compare_name(R2, "ekf")] = EKF(system, Q, R2)
     obs["ukf"] = UKF(system, Q, R)
     obs[compare_name(R2, "ukf")] = UKF(system, Q, R2)
@@ -81,32 +73,27 @@ def _counts(x, xhat, t) -> dict:
 
 
 def _step_cost(obs, y1, x1) -> float:
-    t0 = time.perf_counter()
-    with torch.no_grad():
+    with torch.no_grad(), timed() as t:
         obs.simulate(y1, x1, DT)
-    return 1e6 * (time.perf_counter() - t0) / y1.shape[1]
+    return 1e6 * t.seconds / y1.shape[1]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--run", type=Path, default=Path("runs/vdp_cubic_quick"),
-                    help="run directory of `kkl-casadi run`")
+    ap = arguments(__doc__, json_out=True)
+    add_run_argument(ap, default=Path("runs/vdp_cubic_quick"))
     ap.add_argument("--n-traj", type=int, default=100)
     ap.add_argument("--mhe-traj", type=int, default=20)
     ap.add_argument("--mhe-horizon", type=int, default=10)
     ap.add_argument("--tests", nargs="+", default=["N", "M"])
-    ap.add_argument("--json", type=Path, default=None, help="also write the table as JSON")
     a = ap.parse_args(argv)
-    cfg = json.loads((a.run / "run.json").read_text())
-    system = get_system(cfg["system"])
-    Q, R = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
-    obs = _observers(system, a.run, Q, R, cfg["preset"])
-    x0, xh0 = draw_initial_states(system, a.n_traj, cfg["seed"])
+    run = load_run(a.run)
+    system, Q, R, seed = run.system, run.Q, run.R, run.seed
+    obs = _observers(system, a.run, Q, R, run.preset)
+    x0, xh0 = draw_initial_states(system, a.n_traj, seed)
     table: dict = {}
     for test in a.tests:
         plant = simulate_plant(system, x0, test, dt=DT, horizon=HORIZON,
-                               seed=noise_seed(cfg["seed"], test))
+                               seed=noise_seed(seed, test))
         x, y, t = plant.x, plant.y, plant.t
         rows = {}
         for name, o in obs.items():
@@ -126,15 +113,14 @@ def main(argv=None) -> int:
                                             us_per_step=rows["ekf"]["us_per_step"])
         table[test] = rows
         print(f"\n{system.name}, Test {test}: {a.n_traj} trajectories from the initial box "
-              f"(seed {cfg['seed']}), converged = |x̂ − x| < {THRESHOLD} from t = {T_CONV} s")
+              f"(seed {seed}), converged = |x̂ − x| < {THRESHOLD} from t = {T_CONV} s")
         print(f"{'observer':24s} {'conv':>5s} {'div':>5s} {'wrong':>5s} {'t_conv':>7s} "
               f"{'RMSE conv':>10s} {'µs/step':>9s}")
         for name, r in rows.items():
             print(f"{name:24s} {r['converged']:5d} {r['diverged']:5d} {r['wrong']:5d} "
                   f"{r['conv_time_median']:7.2f} {r['rmse_converged']:10.4f} "
                   f"{r['us_per_step']:9.1f}")
-    if a.json:
-        a.json.write_text(json.dumps(table, indent=1))
+    write_json(a.json, table)
     return 0
 
 

@@ -22,9 +22,7 @@ wait on each other are slow exactly when other processes share the cores.
 
 from __future__ import annotations
 
-import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -32,45 +30,45 @@ import torch
 from kkl_casadi.device import torch_threads
 from kkl_casadi.evaluation.baselines import EKF, PGain
 from kkl_casadi.evaluation.metrics import evaluate_observers
-from kkl_casadi.kkl import load_observer, train_observer
-from kkl_casadi.riccati import load_info_inv, train_info
+from kkl_casadi.kkl import train_observer
+from kkl_casadi.riccati import train_info_inv
 from kkl_casadi.systems import get_system
 
-TESTS = ("M", "W", "N")
+from common import TESTS, add_run_argument, arguments, load_learned, load_stage1, timed
+
+VARIANTS = ("kkl_opt_latent", "kkl_contract")
 
 
 def observers_of(system, run: Path | None):
     if run is None:
         tmp = Path(tempfile.mkdtemp(prefix="bench_eval_"))
         with torch_threads(1):
-            info, _ = train_info(system, preset="smoke", out=tmp / "stage1", progress=False)
-            kkl = {f"kkl_{v}": train_observer(system, info, 1.0, 1.0, variant=v, preset="smoke",
-                                              out=tmp / "stage2", progress=False)[0]
-                   for v in ("opt_latent", "contract")}
+            info, _ = train_info_inv(system, preset="smoke", out=tmp / "stage1",
+                                     progress=False)
+            kkl = {v: train_observer(system, info, 1.0, 1.0, variant=v, preset="smoke",
+                                     out=tmp / "stage2", progress=False)[0]
+                   for v in VARIANTS}
     else:
-        info = load_info_inv(run / "stage1")
-        kkl = {f"kkl_{v}": load_observer(run / "stage2" / f"observer_{v}.pt", system)
-               for v in ("opt_latent", "contract")}
+        info = load_stage1(run)
+        kkl = load_learned(run, system, VARIANTS)
     return {**kkl, "ekf": EKF(system), "pgain": PGain(system, info)}
 
 
-def timed(threads, system, obs, kw, stacked):
+def time_evaluation(threads, system, obs, kw, stacked):
     """Seconds and results of one call with every test (``stacked``) or one call per test."""
-    with torch_threads(threads):
-        t0 = time.perf_counter()
+    with torch_threads(threads), timed() as t:
         if stacked:
             out = evaluate_observers(system, obs, TESTS, **kw)
         else:
-            out = [evaluate_observers(system, obs, t, **kw) for t in TESTS]
-        return time.perf_counter() - t0, out
+            out = [evaluate_observers(system, obs, test, **kw) for test in TESTS]
+    return t.seconds, out
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = arguments(__doc__, seed=0)
     ap.add_argument("--system", default="vdp")
     ap.add_argument("--n-traj", type=int, nargs="+", default=[6, 100])
-    ap.add_argument("--run", type=Path, default=None)
-    ap.add_argument("--seed", type=int, default=0)
+    add_run_argument(ap, help="a run directory: its kkl_opt_latent, kkl_contract and P̂⁻¹")
     a = ap.parse_args(argv)
     system = get_system(a.system)
     obs = observers_of(system, a.run)
@@ -82,8 +80,8 @@ def main(argv=None) -> None:
     for n in a.n_traj:
         kw = dict(n_traj=n, seed=a.seed, n_boot=200, progress=False)
         for threads in sorted({1, default}):
-            t_st, st = timed(threads, system, obs, kw, stacked=True)
-            t_pt, pt = timed(threads, system, obs, kw, stacked=False)
+            t_st, st = time_evaluation(threads, system, obs, kw, stacked=True)
+            t_pt, pt = time_evaluation(threads, system, obs, kw, stacked=False)
             diff = max(abs(st.block[t][o]["rmse"] - r.block[t][o]["rmse"])
                        / abs(r.block[t][o]["rmse"])
                        for t, r in zip(TESTS, pt) for o in obs)

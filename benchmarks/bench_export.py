@@ -17,7 +17,6 @@ Run:  python benchmarks/bench_export.py  [--n 50000] [--repeat 100]
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import casadi as ca
@@ -25,6 +24,8 @@ import numpy as np
 import torch
 
 from kkl_casadi import systems, to_torch
+
+from common import arguments
 
 
 def median_times(fns: dict, repeat, warmup=20):
@@ -142,7 +143,7 @@ def _silent(fn):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__)
     ap.add_argument("--n", type=int, default=50_000)
     ap.add_argument("--repeat", type=int, default=100)
     args = ap.parse_args()

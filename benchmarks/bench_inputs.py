@@ -30,8 +30,6 @@ Run:  python benchmarks/bench_inputs.py --run runs/forced_vdp [--run runs/quadta
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 from pathlib import Path
 
@@ -42,44 +40,42 @@ from kkl_casadi.evaluation.inputs import Constant, Multisine
 from kkl_casadi.evaluation.metrics import evaluate_observers, observer_metrics
 from kkl_casadi.evaluation.plant import (draw_initial_states, input_seed, n_steps_for,
                                          noise_seed, simulate_plant)
-from kkl_casadi.job.pipeline import EVAL, VARIANTS, _baselines, _load_all
-from kkl_casadi.kkl.train import _uniform, evaluate_losses
+from kkl_casadi.job.pipeline import EVAL
+from kkl_casadi.kkl import evaluate_losses
+from kkl_casadi.riccati.view import joint_domain
+from kkl_casadi.sampling import uniform_points
 from kkl_casadi.seeding import generator
-from kkl_casadi.systems import get_system
-from kkl_casadi.systems.frozen import joint_domain
 
-from bench_plants import _rmse, observer_rows  # table cells (run from benchmarks/)
+from common import (LEARNED, add_run_argument, arguments, baselines, best_over_yardstick,
+                    format_ratio, load_learned, load_run, load_stage1, observer_rows,
+                    rmse_cell)
 
-LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
 DT, HORIZON = 0.01, 30.0
 
 
 def _load(out: Path):
-    m = json.loads((out / "metrics.json").read_text())
-    system = get_system(m["system_spec"] or m["system"])
-    Q, R = np.asarray(m["Q"]), np.asarray(m["R"])
-    info, kkl = _load_all(system, out, list(VARIANTS))
-    observers = dict(kkl)
-    observers.update({k: v for k, v in _baselines(system, info, Q, R).items()
-                      if k != "open_loop"})
-    return m, system, info, observers, R
+    run = load_run(out, need_metrics=True)
+    info = load_stage1(out)
+    observers = load_learned(out, run.system, LEARNED)
+    observers.update(baselines(run.system, info, run.Q, run.R))
+    return run.metrics, run.system, info, observers, run.R
+
+
+def _over_ekf(block: dict, test: str, names) -> str:
+    """Test ``test`` RMSE of the best of ``names`` (picked on Test M) over the EKF's, by the
+    one divergence rule of benchmarks/common.py."""
+    return format_ratio(best_over_yardstick(block, test, learned=names, pick="M"))
 
 
 def _table(title: str, block: dict, names) -> None:
     print(f"\n{title}")
     observer_rows(block, names, 16)
-    ekf = block["M"]["ekf"]["rmse"]
-    fin = [k for k in LEARNED if k in block["M"] and _finite(block["M"][k].get("rmse"))]
-    if not fin:
+    r = best_over_yardstick(block, "M", LEARNED)
+    if r["best"] is None:
         print("best learned: none has a finite Test-M RMSE")
         return
-    best = min(fin, key=lambda k: block["M"][k]["rmse"])
-    print(f"best learned: {best}, Test M / EKF = {block['M'][best]['rmse'] / ekf:.3f}; "
-          f"Test W / EKF = {block['W'][best]['rmse'] / block['W']['ekf']['rmse']:.3f}")
-
-
-def _finite(v) -> bool:
-    return v is not None and math.isfinite(v)
+    print(f"best learned: {r['best']}, Test M / EKF = {format_ratio(r)}; "
+          f"Test W / EKF = {_over_ekf(block, 'W', LEARNED)}")
 
 
 def _forced(out: Path) -> tuple:
@@ -106,13 +102,12 @@ def _forced(out: Path) -> tuple:
             system, {n: observers[n] for n in names}, test="M", seed=seed, n_traj=n_traj,
             progress=False, keep_trajectories=False,
             u=Multisine(freqs=tuple(s * f for f in base.freqs))).block
-        ekf = blk["M"]["ekf"]["rmse"]
-        print(f"{s:5g} {ekf:9.4f}" + "".join(f" {blk['M'][n]['rmse'] / ekf:15.3f}"
-                                            for n in names if n != "ekf"))
+        print(f"{s:5g} {rmse_cell(blk['M']['ekf']):>9s}"
+              + "".join(f" {_over_ekf(blk, 'M', [n]):>15s}" for n in names if n != "ekf"))
     # ℓ_pde of a static T̂(x): at the centre input only, and over the whole input box
     g = generator(seed, offset=424242)
     box = joint_domain(system)
-    xi = _uniform(4096, box, g, torch.float64)
+    xi = uniform_points(4096, box, g, torch.float64)
     xi_c = xi.clone()
     xi_c[:, system.nx:] = torch.as_tensor(uc)
     print("\nℓ_pde (mean |∂T̂/∂x f(x, u) − φ̂(T̂(x), h(x, u), u)|², 4096 held-out samples): "
@@ -129,14 +124,14 @@ def _injection(out: Path, observers: dict, system, info, R, seed: int, n_traj: i
     """``kkl_opt_latent`` with (y, u) through the NodeREN's tanh layer (D₁₂ free) against
     the run's affine injection: ℓ_pde at u_c / over U, Test M / Test W over the EKF's."""
     from kkl_casadi.kkl import train_observer
-    m = json.loads((out / "metrics.json").read_text())
-    tanh, _ = train_observer(system, info, m["Q"], m["R"], variant="opt_latent",
-                             preset=m["preset"], seed=seed, out=out / "injection_tanh",
-                             progress=False, config={"affine_injection": False})
+    run = load_run(out, need_metrics=True)
+    tanh, _ = train_observer(system, info, run.Q, run.R, variant="kkl_opt_latent",
+                             preset=run.preset, seed=seed, out=out / "injection_tanh",
+                             progress=False, options={"affine_injection": False})
     obs = {"affine (y, u)": observers["kkl_opt_latent"], "tanh (y, u)": tanh,
            "ekf": observers["ekf"]}
     g = generator(seed, offset=424242)
-    xi = _uniform(4096, joint_domain(system), g, torch.float64)
+    xi = uniform_points(4096, joint_domain(system), g, torch.float64)
     xc = xi.clone()
     lo, hi = (np.asarray(b, float) for b in system.input_domain)
     xc[:, system.nx:] = torch.as_tensor(0.5 * (lo + hi))
@@ -147,8 +142,8 @@ def _injection(out: Path, observers: dict, system, info, R, seed: int, n_traj: i
     for name in ("affine (y, u)", "tanh (y, u)"):
         a = evaluate_losses(obs[name], info, R, xc)["l_pde"]
         b = evaluate_losses(obs[name], info, R, xi)["l_pde"]
-        rm = [ev.block[t][name]["rmse"] / ev.block[t]["ekf"]["rmse"] for t in ("M", "W")]
-        print(f"{name:14s} {a:10.3g} | {b:10.3g}   M {rm[0]:.3f}   W {rm[1]:.3f}")
+        rm = [format_ratio(best_over_yardstick(ev.block, t, learned=[name])) for t in ("M", "W")]
+        print(f"{name:14s} {a:10.3g} | {b:10.3g}   M {rm[0]}   W {rm[1]}")
 
 
 def _exo(direct: dict, forced_system, out: Path, seed: int, n_traj: int) -> None:
@@ -182,15 +177,14 @@ def _exo(direct: dict, forced_system, out: Path, seed: int, n_traj: int) -> None
                 rows.setdefault(label, {})[test] = observer_metrics(
                     plant.x, xh, plant.t, t_window=(15.0, 30.0), n_boot=10, seed=seed)
     for label, r in rows.items():
-        print(f"{label:28s} {_rmse(r['M']):>9s} {_rmse(r['W']):>9s} {r['M']['diverged']:6d} "
-              f"{r['W']['diverged']:6d}")
+        print(f"{label:28s} {rmse_cell(r['M']):>9s} {rmse_cell(r['W']):>9s} "
+              f"{r['M']['diverged']:6d} {r['W']['diverged']:6d}")
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--run", type=Path, action="append", required=True,
-                    help="run directory of a system with inputs (repeatable)")
+    ap = arguments(__doc__)
+    add_run_argument(ap, action="append", required=True,
+                     help="run directory of a system with inputs (repeatable)")
     ap.add_argument("--exo", type=Path, default=None,
                     help="run directory of forced_vdp_exo (compared with the first --run)")
     ap.add_argument("--injection", action="store_true",

@@ -4,17 +4,17 @@ Runs ``kkl_casadi.job.pipeline.run`` (resuming from ``runs/bench_<system>_<prese
 and prints, side by side, Test-M / Test-W RMSE with bootstrap intervals, convergence time,
 divergences, and the ratios the paper's claims are about:
 ``kkl_opt / kkl_contract``, ``kkl_opt / kkl_heuristic`` (effect of ℓ_opt), and
-``min(kkl_opt, kkl_opt_latent) / ekf`` (our target: ≤ 1.15).
+``min(kkl_opt, kkl_opt_latent) / ekf`` (our target: ≤ 1.15); a ratio to an observer that
+diverged on a trajectory follows the rule of ``benchmarks/common.py`` (``f<k>`` or ``—``).
 
 Run:  python benchmarks/bench_pipeline.py [--preset quick] [--systems vdp duffing] [--seed 0]
 """
 
 from __future__ import annotations
 
-import argparse
-import time
-
 from kkl_casadi.job import pipeline
+
+from common import arguments, best_over_yardstick, format_ratio, timed
 
 
 def _f(v, nd=4):
@@ -33,18 +33,18 @@ def table(m: dict) -> None:
         print(f"  {name:15s} {_f(r['rmse']):>8s} [{_f(ci[0])}, {_f(ci[1])}] "
               f"{_f(r['conv_time_median'], 2):>7s} {r['diverged']:5d} {_f(w['rmse']):>8s} "
               f"{w['diverged']:5d}")
-    M = {k: v["rmse"] for k, v in ev["M"].items()}
-    best = min(M["kkl_opt"], M["kkl_opt_latent"])
-    print(f"  ratios (Test M RMSE): kkl_opt/kkl_contract = {M['kkl_opt'] / M['kkl_contract']:.3f}"
-          f", kkl_opt/kkl_heuristic = {M['kkl_opt'] / M['kkl_heuristic']:.3f}, "
-          f"best(kkl_opt, kkl_opt_latent)/ekf = {best / M['ekf']:.3f} (target <= 1.15), "
-          f"pgain/ekf = {M['pgain'] / M['ekf']:.3f}")
+    def ratio(num, den, test="M"):  # the one divergence rule (benchmarks/common.py)
+        return format_ratio(best_over_yardstick(ev, test, learned=num, yardstick=den))
+    print(f"  ratios (Test M RMSE): kkl_opt/kkl_contract = {ratio(['kkl_opt'], 'kkl_contract')}"
+          f", kkl_opt/kkl_heuristic = {ratio(['kkl_opt'], 'kkl_heuristic')}, "
+          f"best(kkl_opt, kkl_opt_latent)/ekf = {ratio(['kkl_opt', 'kkl_opt_latent'], 'ekf')} "
+          f"(target <= 1.15), pgain/ekf = {ratio(['pgain'], 'ekf')}")
     W = {k: v["rmse"] for k, v in ev["W"].items()}
     for base in ("kkl_opt", "pgain", "ekf"):
         Rc = [k for k in W if k.startswith(base + "_R")]
         if Rc:
             print(f"  §6.3 (Test W RMSE): {base} with R = {m['R']} -> {W[base]:.4f}, "
-                  f"{Rc[0]} -> {W[Rc[0]]:.4f} (ratio {W[Rc[0]] / W[base]:.3f})")
+                  f"{Rc[0]} -> {W[Rc[0]]:.4f} (ratio {ratio([Rc[0]], base, 'W')})")
     s1 = m["stage1"]
     print(f"  stage 1: residual MSE {s1['pdre_residual_mse']:.3g}, lambda_min "
           f"{s1['lambda_min_pinv']:.3g}, equilibrium ARE rel. err "
@@ -59,16 +59,15 @@ def table(m: dict) -> None:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__, seed=0)
     ap.add_argument("--preset", default="quick", choices=["smoke", "quick", "paper"])
     ap.add_argument("--systems", nargs="+", default=["vdp", "duffing"])
-    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     for name in args.systems:
-        t0 = time.perf_counter()
-        m = pipeline.run(name, preset=args.preset, seed=args.seed,
-                         out=f"runs/bench_{name}_{args.preset}", progress=False)
-        m.setdefault("total_seconds", time.perf_counter() - t0)
+        with timed() as t:
+            m = pipeline.run(name, preset=args.preset, seed=args.seed,
+                             out=f"runs/bench_{name}_{args.preset}", progress=False)
+        m.setdefault("total_seconds", t.seconds)
         table(m)
 
 

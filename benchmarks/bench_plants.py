@@ -9,9 +9,11 @@ run here when absent, with ``--preset``), prints
   Riccati flow from two starts until both forget them, started ``--transient`` s after
   ``--oracle-points`` initial states of the init box, so on the attractor for a chaotic
   plant), median and worst relative Frobenius error;
-* every observer's Test-M / Test-W RMSE (``(finite)`` = over the non-diverged trajectories
-  when one diverged), trajectories settled (|x̂ − x| < 0.5 until the end) and diverged;
-* best learned KKL / EKF on Test M, ``kkl_opt*`` below ``kkl_contract``, the run's wall time;
+* every observer's Test-M / Test-W RMSE (``f<k>``: over the non-diverged trajectories when
+  k diverged), trajectories settled (|x̂ − x| < 0.5 until the end) and diverged;
+* best learned KKL / EKF on Test M (``f<k>``: to the EKF over its non-diverged trajectories
+  when it diverged on k, the rule of ``benchmarks/common.py``), ``kkl_opt*`` below
+  ``kkl_contract``, the run's wall time;
 * the conditioning of ``kkl_contract`` and ``kkl_opt_latent``: started on the manifold
   z₀ = T̂(x₀), the latent error and the state error at t = 15 s, and the median ‖∂τ̂/∂z‖
   along the true trajectories.
@@ -22,39 +24,14 @@ Run:  python benchmarks/bench_plants.py --root runs/plants [--systems quadtank r
 
 from __future__ import annotations
 
-import argparse
-import json
-import math
 from pathlib import Path
-
-import numpy as np
 
 from kkl_casadi.evaluation.plant import draw_initial_states
 from kkl_casadi.job.pipeline import run
-from kkl_casadi.riccati import load_info_inv
 from kkl_casadi.riccati.oracle import compare_by_forgetting
-from kkl_casadi.systems import get_system
 
-LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
-TRANSIENT = {"lorenz": 5.0, "rossler": 20.0}
-
-
-def _rmse(block: dict) -> str:
-    r = block.get("rmse")
-    if r is not None and math.isfinite(r):
-        return f"{r:8.4f}"
-    fin = block.get("rmse_finite")
-    return f"{fin:8.4f}f" if fin is not None else "     inf"
-
-
-def observer_rows(ev: dict, names, width: int = 22) -> None:
-    """Print Test-M / Test-W RMSE, settled and diverged counts of ``names`` in ``ev``."""
-    print(f"{'observer':{width}s} {'Test M':>9s} {'Test W':>9s} {'settled M':>9s} "
-          f"{'div M':>6s} {'div W':>6s}")
-    for n in names:
-        bm, bw = ev["M"][n], ev["W"].get(n, {})
-        print(f"{n:{width}s} {_rmse(bm):>9s} {_rmse(bw):>9s} {bm.get('converged', 0):9d} "
-              f"{bm['diverged']:6d} {bw.get('diverged', 0):6d}")
+from common import (LEARNED, TRANSIENT, arguments, best_over_yardstick, format_ratio,
+                    load_learned, load_run, load_stage1, observer_rows)
 
 
 def _g(v) -> str:
@@ -62,11 +39,10 @@ def _g(v) -> str:
 
 
 def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None:
-    m = json.loads((out / "metrics.json").read_text())
-    system = get_system(m["system_spec"] or name)
+    r = load_run(out, need_metrics=True)
+    m, system, Q, R = r.metrics, r.system, r.Q, r.R
     s1, ev = m["stage1"], m["evaluation"]
-    Q, R = np.asarray(m["Q"]), np.asarray(m["R"])
-    info = load_info_inv(out / "stage1")
+    info = load_stage1(out)
     x0, _ = draw_initial_states(system, n_oracle, 12345)
     tr = TRANSIENT.get(system.name, 0.0) if transient is None else transient
     orc = compare_by_forgetting(info, system, x0.numpy(), Q, R, T=30.0, transient=tr)
@@ -83,19 +59,15 @@ def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None
           f"{_g(orc['median_rel_err'])}, worst {_g(orc['max_rel_err'])} (largest gap between "
           f"the oracle's two flows {orc['max_spread']:.1e}; points above 1e-6 are not scored)")
     observer_rows(ev, list(ev["M"]))
-    ekf = ev["M"]["ekf"].get("rmse")
-    note = ""
-    if ekf is None or not math.isfinite(ekf):
-        ekf, note = ev["M"]["ekf"].get("rmse_finite"), " (EKF over its non-diverged runs)"
-    best = min(LEARNED, key=lambda k: ev["M"][k]["rmse"])
-    ratio = ev["M"][best]["rmse"] / ekf if ekf else float("nan")
+    res = best_over_yardstick(ev, "M", LEARNED)
+    note = " (EKF over its non-diverged runs)" if res["yardstick_diverged"] else ""
     below = all(ev["M"][k]["rmse"] < ev["M"]["kkl_contract"]["rmse"]
                 for k in ("kkl_opt", "kkl_opt_latent"))
-    print(f"best learned: {best}, Test M / EKF = {ratio:.3f}{note}; kkl_opt and "
+    print(f"best learned: {res['best']}, Test M / EKF = {format_ratio(res)}{note}; kkl_opt and "
           f"kkl_opt_latent below kkl_contract: {below}")
 
 
-def _conditioning(system, out: Path, variant: str = "contract") -> None:
+def _conditioning(system, out: Path, variant: str = "kkl_contract") -> None:
     """Why a KKL observer whose maps fit can still fail: start it on the manifold,
     z₀ = T̂(x₀), on 10 Test-N trajectories and compare the latent error |z − T̂(x)| with the
     state error |τ̂(z) − x| at t = 15 s, next to ‖∂τ̂/∂z‖ along the true trajectory."""
@@ -103,8 +75,7 @@ def _conditioning(system, out: Path, variant: str = "contract") -> None:
     from torch.func import jacrev, vmap
 
     from kkl_casadi.evaluation.plant import noise_seed, simulate_plant
-    from kkl_casadi.kkl import load_observer
-    obs = load_observer(out / "stage2" / f"observer_{variant}.pt", system)
+    obs = load_learned(out, system, [variant])[variant]
     x0, _ = draw_initial_states(system, 10, 0)
     run_ = simulate_plant(system, x0, "N", dt=0.01, horizon=30.0, seed=noise_seed(0, "N"))
     d = obs.dtype
@@ -117,13 +88,12 @@ def _conditioning(system, out: Path, variant: str = "contract") -> None:
     pts = run_.x[:, 1500::50].reshape(-1, system.nx).to(d)
     J = vmap(jacrev(obs.model.tau))(obs.model.T(pts).detach())
     gain = float(torch.linalg.matrix_norm(J.detach(), ord=2).median())
-    print(f"kkl_{variant} started on the manifold (10 Test-N trajectories, t = 15 s): median "
+    print(f"{variant} started on the manifold (10 Test-N trajectories, t = 15 s): median "
           f"|z − T̂(x)| {ez:.3g}, |x̂ − x| {ex:.3g}; median ‖∂τ̂/∂z‖ along x(t) {gain:.3g}")
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = arguments(__doc__)
     ap.add_argument("--root", type=Path, default=Path("runs/plants"))
     ap.add_argument("--systems", nargs="+", default=["quadtank", "vdp_cubic", "rossler",
                                                         "lorenz"])
@@ -140,8 +110,9 @@ def main(argv=None) -> int:
         if not (out / "metrics.json").is_file():
             run(name, preset=a.preset, R=a.R, out=out)
         _table(name, out, a.oracle_points, a.transient)
-        for variant in ("contract", "opt_latent"):
-            _conditioning(get_system(name), out, variant)
+        system = load_run(out).system
+        for variant in ("kkl_contract", "kkl_opt_latent"):
+            _conditioning(system, out, variant)
     return 0
 
 

@@ -12,7 +12,7 @@ fitted by least squares on simulated noise-free pairs ``(x(t), z(t))``.  Per sys
    over the EKF's (same plant weights Q, R as the job), trajectories settled and diverged,
    median convergence time, the fit's held-out RMS and its time.  Where the EKF diverges on
    some trajectories (``|x̂| > 100``), the ratios are to its RMSE over the others, printed
-   ``0.0310f1`` (1 diverged).  With ``--runs ROOT`` the
+   e.g. ``1.234f1`` (1 diverged; the rule of ``benchmarks/common.py``).  With ``--runs ROOT`` the
    best learned observer of the paper's method from ``ROOT/<system>/seed_<s>/metrics.json``
    (or ``ROOT/<system>/metrics.json`` of that seed; ``kkl-casadi run`` on the same test
    trajectories) is printed beside it.
@@ -28,10 +28,6 @@ those of this machine alone when nothing else runs.
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +35,11 @@ import numpy as np
 from kkl_casadi.evaluation.baselines import EKF
 from kkl_casadi.evaluation.metrics import evaluate_observers
 from kkl_casadi.kkl.regress import default_eigenvalues, fit_regression_kkl
-from kkl_casadi.systems.catalogue import get_system
+from kkl_casadi.systems import get_system
 from kkl_casadi.weights import plant_weights
 
-TESTS = ("M", "W", "N")
-LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
+from common import (LEARNED, TESTS, arguments, best_over_yardstick, format_ratio, merged,
+                    ratio_value, read_metrics, rmse_cell, seed_stats, timed)
 
 
 def _range(spec: str) -> tuple[float, float]:
@@ -61,35 +57,28 @@ def _fit(system, lam, seed, args):
 
 
 def _run_best(root: Path | None, system: str, seed: int) -> dict | None:
-    """The run's best learned observer per test (by Test M) and its EKF, or None."""
+    """The run's best learned observer (by Test M) over its EKF per test, or None."""
     if root is None:
         return None
-    path = root / system / f"seed_{seed}" / "metrics.json"
-    if not path.is_file():   # a single run, ROOT/<system>/metrics.json, of this seed
-        path = root / system / "metrics.json"
-    if not path.is_file():
+    d = root / system / f"seed_{seed}"
+    if not (d / "metrics.json").is_file():   # a single run, ROOT/<system>/metrics.json
+        d = root / system
+    if not (d / "metrics.json").is_file():
         return None
-    m = json.loads(path.read_text())
+    m = read_metrics(d)
     if m.get("seed") != seed:
         return None
     ev = m["evaluation"]
-    learned = [n for n in LEARNED if n in ev["M"]]
-    best = min(learned, key=lambda n: ev["M"][n]["rmse"])
-    return {"name": best, **{t: ev[t][best]["rmse"] / ev[t]["ekf"]["rmse"] for t in TESTS},
-            "ekf_M": ev["M"]["ekf"]["rmse"], "preset": m.get("preset")}
+    r = {t: best_over_yardstick(ev, t, LEARNED, pick="M") for t in TESTS}
+    return {"name": r["M"]["best"], **{t: format_ratio(r[t]) for t in TESTS},
+            "ekf_M": rmse_cell(ev["M"]["ekf"]), "preset": m.get("preset")}
 
 
-def _ekf_rmse(block: dict) -> tuple[float, str]:
-    """The EKF's RMSE, over its non-diverged trajectories where some diverged; and its text."""
-    if block["diverged"]:
-        v = block["rmse_finite"]
-        return v, f"{v:.4f}f{block['diverged']}"
-    return block["rmse"], f"{block['rmse']:.4f}"
-
-
-def _stats(v: list[float]) -> str:
-    return (f"median {statistics.median(v):.3f}  worst {max(v):.3f}  "
-            f"spread {max(v) - min(v):.3f}")
+def _stats(v: list[float | None]) -> str:
+    s = seed_stats(v)
+    if not s["n"]:
+        return "no ratio"
+    return f"median {s['median']:.3f}  worst {s['worst']:.3f}  spread {s['spread']:.3f}"
 
 
 def bench(name: str, args) -> None:
@@ -98,21 +87,21 @@ def bench(name: str, args) -> None:
     ekf = EKF(system, Q, R)
     val = dict(n_traj=50, seed=args.val_seed, test=TESTS, progress=False)
     ref = evaluate_observers(system, {"ekf": ekf}, **val).block
-    for t in TESTS:   # the ratios below are to the EKF's RMSE over its non-diverged runs
-        ref[t]["ekf"]["rmse"] = _ekf_rmse(ref[t]["ekf"])[0]
     print(f"\n=== {name} (nx={system.nx}, ny={system.ny}; Q = {np.diag(Q).tolist()}, "
           f"R = {np.diag(R).tolist()}); selection on validation seed {args.val_seed}, "
           f"training seed {args.select_seed}: ekf "
-          + ", ".join(f"{t} {ref[t]['ekf']['rmse']:.4f}" for t in TESTS), flush=True)
+          + ", ".join(f"{t} {rmse_cell(ref[t]['ekf'])}" for t in TESTS), flush=True)
     scores = {}
     for spec in args.ranges:
         lo, hi = _range(spec)
         lam = default_eigenvalues(system.nx, lo, hi)
         obs = _fit(system, lam, args.select_seed, args)
-        e = evaluate_observers(system, {"k": obs}, **val).block
-        scores[spec] = e["M"]["k"]["rmse"] / ref["M"]["ekf"]["rmse"]
+        e = merged(ref, evaluate_observers(system, {"k": obs}, **val).block)
+        r = {t: best_over_yardstick(e, t, learned=["k"]) for t in TESTS}
+        score = ratio_value(r["M"])
+        scores[spec] = float("inf") if score is None else score
         print(f"  λ in [{lo:g}, {hi:g}]: "
-              + ", ".join(f"{t} {e[t]['k']['rmse'] / ref[t]['ekf']['rmse']:.3f}" for t in TESTS)
+              + ", ".join(f"{t} {format_ratio(r[t])}" for t in TESTS)
               + f" (/ ekf); held-out τ̂ RMS {obs.fit['tau_rms']:.3g}, burn "
               f"{obs.fit['burn']:.3g} s, fit "
               f"{obs.fit['train_seconds']:.0f} s", flush=True)
@@ -123,35 +112,39 @@ def bench(name: str, args) -> None:
           f"{'W/ekf':>7s} {'N/ekf':>7s} {'settled':>7s} {'div':>5s} {'t_conv':>6s} "
           f"{'τ̂ rms':>7s} {'fit s':>6s} | run's best learned: M/ekf W/ekf N/ekf")
     ratios = {t: [] for t in TESTS}
+    marked = {t: 0 for t in TESTS}
     for seed in args.seeds:
-        t0 = time.perf_counter()
-        obs = _fit(system, lam, seed, args)
-        ev = evaluate_observers(system, {"kkl_regress": obs, "ekf": ekf}, seed=seed,
-                                n_traj=100, test=TESTS, progress=False).block
+        with timed() as clock:
+            obs = _fit(system, lam, seed, args)
+            ev = evaluate_observers(system, {"kkl_regress": obs, "ekf": ekf}, seed=seed,
+                                    n_traj=100, test=TESTS, progress=False).block
         k = {t: ev[t]["kkl_regress"] for t in TESTS}
-        # where the EKF diverges on some trajectories its protocol RMSE is inf: compare with
-        # its RMSE over the others (marked f, with the count of its divergences)
-        e = {t: _ekf_rmse(ev[t]["ekf"]) for t in TESTS}
-        r = {t: k[t]["rmse"] / e[t][0] for t in TESTS}
+        # where the EKF diverges on some trajectories its protocol RMSE is inf: the ratio is
+        # to its RMSE over the others, marked f<k> (benchmarks/common.py)
+        r = {t: best_over_yardstick(ev, t, learned=["kkl_regress"]) for t in TESTS}
         for t in TESTS:
-            ratios[t].append(r[t])
+            ratios[t].append(ratio_value(r[t]))
+            marked[t] += r[t]["ratio"] is None and r[t]["ratio_finite"] is not None
         div = sum(k[t]["diverged"] for t in ("M", "W"))
         run = _run_best(args.runs, name, seed)
-        side = "—" if run is None else (f"{run['name']} {run['M']:.3f} {run['W']:.3f} "
-                                        f"{run['N']:.3f} (ekf M {run['ekf_M']:.4f}, "
+        side = "—" if run is None else (f"{run['name']} {run['M']} {run['W']} "
+                                        f"{run['N']} (ekf M {run['ekf_M']}, "
                                         f"{run['preset']} preset)")
         print(f"  {seed:4d} {k['M']['rmse']:7.4f} {k['W']['rmse']:7.4f} {k['N']['rmse']:7.4f} "
-              f"{e['M'][1]:>7s} {r['M']:7.3f} {r['W']:7.3f} {r['N']:7.3f} "
+              f"{rmse_cell(ev['M']['ekf']):>7s} {format_ratio(r['M']):>7s} "
+              f"{format_ratio(r['W']):>7s} {format_ratio(r['N']):>7s} "
               f"{k['M']['converged']:7d} {div:5d} {k['M']['conv_time_median']:6.2f} "
-              f"{obs.fit['tau_rms']:7.3g} {time.perf_counter() - t0:6.0f} | {side}",
+              f"{obs.fit['tau_rms']:7.3g} {clock.seconds:6.0f} | {side}",
               flush=True)
     for t in TESTS:
+        note = (f" ({marked[t]} of {len(args.seeds)} to the EKF over its non-diverged "
+                "trajectories)") if marked[t] else ""
         print(f"  over seeds {list(args.seeds)}, kkl_regress / ekf, Test {t}: "
-              f"{_stats(ratios[t])}")
+              f"{_stats(ratios[t])}{note}")
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__)
     ap.add_argument("--systems", nargs="+", default=["rossler", "lorenz"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--ranges", nargs="+", default=["0.1:1", "0.2:2", "0.5:5", "1:10"])

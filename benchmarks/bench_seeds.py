@@ -10,6 +10,10 @@ prints, per system, one row per seed:
 * where the time went: stage 1 (both R), each stage-2 variant (training incl. the LM polish),
   the evaluation's simulations and the run's wall time.
 
+The ratios follow the one divergence rule of ``benchmarks/common.py`` (recomputed here from each
+seed's ``metrics.json``): where the EKF diverged on k trajectories of a test the ratio is to its
+RMSE over the others, printed ``f<k>``.
+
 Then the statistics over seeds (median, worst, spread) against the issue's targets: quick
 median ≤ 1.15 and worst ≤ 1.25, paper median ≤ 1.08 and worst ≤ 1.15 (best / EKF, Test M),
 Test N ≤ 1.5, no divergence, ``kkl_opt_latent`` below ``kkl_contract`` on every seed.
@@ -28,13 +32,14 @@ Every training runs on one torch thread either way, so the numbers do not depend
 
 from __future__ import annotations
 
-import argparse
 import json
-import time
 from pathlib import Path
 
 from kkl_casadi.job.parallel import default_jobs
 from kkl_casadi.job.sweep import summarize, sweep
+
+from common import (LEARNED, arguments, best_over_yardstick, format_ratio, ratio_value,
+                    read_metrics, seed_stats, timed)
 
 TARGETS = {"quick": (1.15, 1.25), "paper": (1.08, 1.15), "smoke": (float("inf"),) * 2}
 
@@ -43,8 +48,18 @@ def _f(v, nd=3):
     return "  —  " if v is None else f"{v:.{nd}f}"
 
 
+def _ratios(run_dir: Path) -> dict:
+    """The per-seed ratios of the table, by the rule of benchmarks/common.py."""
+    ev = read_metrics(run_dir)["evaluation"]
+    out = {t: best_over_yardstick(ev, t, LEARNED) for t in ("M", "W") if t in ev}
+    if "N" in ev:   # the noise-free error of the observer one would publish: the Test-M best
+        out["N"] = best_over_yardstick(ev, "N", LEARNED, pick="M")
+    out["lat"] = best_over_yardstick(ev, "M", ["kkl_opt_latent"])
+    return out
+
+
 def _times(run_dir: Path) -> dict:
-    m = json.loads((run_dir / "metrics.json").read_text())
+    m = read_metrics(run_dir)
     out = {"stage1": m["stage1"]["train_seconds"]}
     for name, block in m["stage2"]["variants"].items():
         out[name] = block["train_seconds"]
@@ -68,30 +83,37 @@ def report(system: str, s: dict, preset: str) -> None:
     print(f"\n== {system}  preset={preset}  seeds={s['seeds']}")
     print(f"  {'seed':>4s} {'best (M)':15s} {'M':>6s} {'W':>6s} {'N':>6s} {'lat/EKF':>7s} "
           f"{'div':>4s} {'lat<con':>7s} {'§6.3 W':>7s}")
+    per = {r["seed"]: _ratios(Path(r["dir"])) for r in s["per_seed"]}
+
+    def cell(seed, key):
+        r = per[seed].get(key)
+        return "  —  " if r is None else format_ratio(r)
     for r in s["per_seed"]:
         claim = r.get("weight_claim") or {}
-        print(f"  {r['seed']:>4d} {str(r['M']['best_kkl']):15s} {_f(r['M']['best_over_ekf']):>6s} "
-              f"{_f(r['W']['best_over_ekf']):>6s} "
-              f"{_f(r.get('N', {}).get('m_best_over_ekf')):>6s} "
-              f"{_f(r['M']['opt_latent_over_ekf']):>7s} {r['learned_diverged']:>4d} "
-              f"{str(r['opt_latent_below_contract']):>7s} "
+        q = r["seed"]
+        print(f"  {q:>4d} {str(per[q]['M']['best']):15s} {cell(q, 'M'):>6s} "
+              f"{cell(q, 'W'):>6s} {cell(q, 'N'):>6s} {cell(q, 'lat'):>7s} "
+              f"{r['learned_diverged']:>4d} {str(r['opt_latent_below_contract']):>7s} "
               f"{_f(claim.get('W_low_over_high')):>7s}")
     o = s["over_seeds"]
-    for key, label in (("M_best_over_ekf", "best/EKF Test M"),
-                       ("W_best_over_ekf", "best/EKF Test W"),
-                       ("N_m_best_over_ekf", "M-best/EKF Test N")):
-        st = o.get(key) or {}
-        if st.get("n"):
-            print(f"  {label}: median {_f(st['median'])}  worst {_f(st['worst'])}  "
-                  f"spread {_f(st['spread'])}")
-    m = o["M_best_over_ekf"]
-    nw = (o.get("N_m_best_over_ekf") or {}).get("worst")
+    st = {key: seed_stats(ratio_value(p[key]) if key in p else None for p in per.values())
+          for key in ("M", "W", "N")}
+    for key, label in (("M", "best/EKF Test M"), ("W", "best/EKF Test W"),
+                       ("N", "M-best/EKF Test N")):
+        if st[key]["n"]:
+            print(f"  {label}: median {_f(st[key]['median'])}  worst {_f(st[key]['worst'])}  "
+                  f"spread {_f(st[key]['spread'])}")
+    m = st["M"]
+    nw = st["N"]["worst"]
     n = len(s["seeds"])
     n_claim = sum(1 for r in s["per_seed"] if r.get("weight_claim"))
+
+    def met(v, target):
+        return "MET" if v is not None and v <= target else "NOT met"
     print(f"  targets: median {_f(m['median'])} <= {med_t} "
-          f"{'MET' if m['median'] <= med_t else 'NOT met'}; worst {_f(m['worst'])} <= {worst_t} "
-          f"{'MET' if m['worst'] <= worst_t else 'NOT met'}; Test N worst "
-          f"{_f(nw)} <= 1.5 {'MET' if nw is not None and nw <= 1.5 else 'NOT met'}; "
+          f"{met(m['median'], med_t)}; worst {_f(m['worst'])} <= {worst_t} "
+          f"{met(m['worst'], worst_t)}; Test N worst "
+          f"{_f(nw)} <= 1.5 {met(nw, 1.5)}; "
           f"learned diverged "
           f"{o['learned_diverged']}; opt_latent < contract on {o['opt_latent_below_contract']}"
           f"/{n}; " + (f"§6.3 holds on {o.get('weight_claim_holds', 0)}/{n_claim}" if n_claim
@@ -106,7 +128,7 @@ def report(system: str, s: dict, preset: str) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = arguments(__doc__)
     ap.add_argument("--preset", default="quick", choices=sorted(TARGETS))
     ap.add_argument("--systems", nargs="+", default=["vdp", "duffing"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -116,17 +138,16 @@ def main() -> None:
                     help="summarize the runs already under ROOT; train and evaluate nothing")
     args = ap.parse_args()
     for system in args.systems:
-        t0 = time.perf_counter()
-        root = Path(args.root) / system
-        if args.from_runs:
-            dirs = {s: root / f"seed_{s}" for s in args.seeds}
-            s = summarize({k: json.loads((d / "metrics.json").read_text())
-                           for k, d in dirs.items()}, dirs)
-        else:
-            s = sweep(system, args.seeds, jobs=args.jobs, out=root, preset=args.preset,
-                      progress=False, run_jobs=default_jobs())
-        report(system, s, args.preset)
-        print(f"  sweep wall time {time.perf_counter() - t0:.0f} s (jobs={args.jobs})")
+        with timed() as t:
+            root = Path(args.root) / system
+            if args.from_runs:
+                dirs = {s: root / f"seed_{s}" for s in args.seeds}
+                s = summarize({k: read_metrics(d) for k, d in dirs.items()}, dirs)
+            else:
+                s = sweep(system, args.seeds, jobs=args.jobs, out=root, preset=args.preset,
+                          progress=False, run_jobs=default_jobs())
+            report(system, s, args.preset)
+        print(f"  sweep wall time {t.seconds:.0f} s (jobs={args.jobs})")
 
 
 if __name__ == "__main__":

@@ -24,10 +24,8 @@ For VdP and reverse Duffing at R = 1 and R = 1e-2 (Q = I), plus 2- and 3-state l
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +33,9 @@ import scipy.linalg
 import torch
 
 from kkl_casadi import systems
-from kkl_casadi.riccati import compare_to_characteristics
-from kkl_casadi.riccati import pdre_residual, train_info
-from kkl_casadi.riccati.metrics import _grid
+from kkl_casadi.riccati import compare_to_characteristics, pdre_residual, train_info_inv
+
+from common import arguments, grid_points, timed, write_json
 
 VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
                        [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])
@@ -68,7 +66,7 @@ def _residual_where(model, sys_, Q, R, n=201, strip=0.02, top=0.01):
     boundary strip of relative width ``strip`` (and that strip's share of the area), the share
     held by the ``top`` fraction of points with the largest residual, and the worst point."""
     lo, hi = (np.asarray(b, float) for b in sys_.domain)
-    x = _grid(lo, hi, n)
+    x = grid_points(lo, hi, n)
     with torch.no_grad():
         r = pdre_residual(model, sys_.to_torch(), torch.as_tensor(x), Q, R)
     r = r.square().sum((-1, -2)).numpy()
@@ -83,20 +81,20 @@ def _residual_where(model, sys_, Q, R, n=201, strip=0.02, top=0.01):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__, json_out=True)
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--only", nargs="*", default=None,
                     help="subset of: vdp duffing lin2 lin3")
     ap.add_argument("--R", type=float, nargs="+", default=[1.0, 1e-2])
-    ap.add_argument("--json", default=None, help="also write all rows to this JSON file")
     ap.add_argument("--from-pipeline", action="store_true",
                     help="train into (or resume from) the stage-1 directories of "
                          "bench_pipeline.py's runs/bench_<system>_<preset> (R = 1: stage1/, "
                          "R = 1e-2: compare_R/stage1/), so that one training serves both "
                          "benchmarks (same preset and seed: the same numbers)")
     ap.add_argument("--set", default=None, metavar="JSON",
-                    help='preset overrides, e.g. \'{"sup_weight": 0, "res_norm": 0}\'')
+                    help='stage-1 options over the preset, e.g. '
+                         '\'{"sup_weight": 0, "res_norm": 0}\'')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     overrides = json.loads(args.set) if args.set else None
@@ -119,15 +117,15 @@ def main(argv=None):
         for R in Rs:
             Q = np.eye(sys_.nx)
             for seed in args.seeds:
-                t0 = time.perf_counter()
                 out = None
                 if args.from_pipeline and name in ("vdp", "duffing") and seed == 0 \
                         and overrides is None and R in (1.0, 1e-2):
                     run = Path("runs") / f"bench_{name}_{args.preset}"
                     out = run / ("stage1" if R == 1.0 else "compare_R/stage1")
-                model, met = train_info(sys_, Q, R, preset=args.preset, seed=seed,
-                                        progress=False, overrides=overrides, out=out)
-                wall = time.perf_counter() - t0
+                with timed() as clock:
+                    model, met = train_info_inv(sys_, Q, R, preset=args.preset, seed=seed,
+                                                progress=False, options=overrides, out=out)
+                wall = clock.seconds
                 if name == "vdp":
                     cmp = compare_to_characteristics(model, sys_, VDP_POINTS, Q, R)
                     interior = cmp["max_rel_err"]
@@ -172,9 +170,7 @@ def main(argv=None):
                           f"({w['strip_area']:.0%} of the area), "
                           f"{w['top_share']:.0%} in the worst {w['top']:.0%} of points; max "
                           f"{w['max_rel']:.3g} at {np.round(w['argmax'], 3)}", flush=True)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=2)
+    write_json(args.json, rows)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ built with ``casadi.Opti`` (multiple shooting, RK4, horizon N control intervals 
 * ``kkl (input)``: x̂ of the input-aware KKL observer ``ż = φ̂(z, y, u)`` learned on
   ``forced_vdp`` (the same plant, |u| ≤ 1 as input), exported the same way and stepped with
   the MPC's input, ``z = step(z, y_k, u_k, dt)``;
-* ``ekf``: x̂ of the EKF (:func:`kkl_casadi.deploy.ekf_step_function`), which uses the model
+* ``ekf``: x̂ of the EKF (:func:`kkl_casadi.torch_to_casadi.ekf_step_function`), which uses the model
   *with* the input.
 
 Phase 1 (``--t-warm`` seconds, u = 0): the plant is the autonomous system the observer was
@@ -33,7 +33,7 @@ Run:  python examples/mpc_vdp.py [--export DIR --export-u DIR | --preset quick -
 
 Without ``--export`` / ``--export-u`` the observers are trained (stage 1 and the
 ``kkl_opt_latent`` variant, the given preset, in ``WORK/vdp`` and ``WORK/forced_vdp``; loaded
-from there when already trained) and exported with :func:`kkl_casadi.deploy.export_run`.
+from there when already trained) and exported with :func:`kkl_casadi.job.export_run`.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from kkl_casadi.deploy import ekf_step_function, export_run
+from kkl_casadi.job import export_run
+from kkl_casadi.torch_to_casadi import ekf_step_function
 from kkl_casadi.storage import atomic_write_json
 from kkl_casadi.systems import get_system
 
@@ -61,16 +62,16 @@ def train_and_export(preset: str, work: Path, seed: int = 0, system_name: str = 
     not resumed: resuming a finished stage 1 recomputes its metrics.
     """
     from kkl_casadi.kkl import train_observer
-    from kkl_casadi.riccati import load_info_inv, train_info
+    from kkl_casadi.riccati import load_info_inv, train_info_inv
 
     system = get_system(system_name)
     if (work / "stage1" / "stage1.json").is_file():
         info = load_info_inv(work / "stage1", expect={"fingerprint": system.fingerprint})
     else:
-        info, _ = train_info(system, 1.0, 1.0, preset=preset, seed=seed, out=work / "stage1",
+        info, _ = train_info_inv(system, 1.0, 1.0, preset=preset, seed=seed, out=work / "stage1",
                              progress=False)
-    if not (work / "stage2" / "stage2_opt_latent.json").is_file():
-        train_observer(system, info, 1.0, 1.0, variant="opt_latent", preset=preset,
+    if not (work / "stage2" / "stage2_kkl_opt_latent.json").is_file():
+        train_observer(system, info, 1.0, 1.0, variant="kkl_opt_latent", preset=preset,
                        seed=seed, out=work / "stage2", progress=False)
     atomic_write_json(work / "run.json", {
         "system": system_name, "system_name": system.name, "fingerprint": system.fingerprint,

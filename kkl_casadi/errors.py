@@ -5,8 +5,11 @@ checkpoints) derives from :class:`KKLError`, which derives from ``ValueError`` s
 ``except ValueError`` handlers keep working.  Errors about the *type* of an argument are
 :class:`InputTypeError`, which also derives from ``TypeError``.  Each message is one line that
 names what is wrong and what to change; the ``kkl-casadi`` command prints it and exits with
-status 2.
+status 2. :data:`USER_ERRORS` adds the errors of the stand-alone :mod:`linear_check`, which
+the command treats the same way.
 """
+
+from linear_check.errors import LinearCheckError
 
 
 class KKLError(ValueError):
@@ -39,3 +42,7 @@ class CheckpointError(KKLError):
 
 class ConfigError(KKLError):
     """An option, preset or weight matrix is invalid (e.g. R not positive definite)."""
+
+
+#: Every exception class that means "the user's input is wrong" (one line, exit status 2).
+USER_ERRORS = (KKLError, LinearCheckError)

@@ -134,7 +134,7 @@ def lm_step(model: nn.Module, rows, mu: float, *, max_tries: int = 8,
         Damping increases tried before the step is given up.
     mu_bounds : (float, float)
     gram_dtype : torch dtype, optional
-        Form ``K`` in this dtype (``torch.float32``: ~1.5× faster on CPU, the step is then
+        Form ``K`` in this dtype (``torch.float32`` is faster on CPU but makes the step
         inexact; the gain ratio, in the residual's dtype, still decides).
 
     Returns

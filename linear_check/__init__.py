@@ -5,7 +5,7 @@ For ``x' = A x + w, y = C x + v`` with weights ``Q``, ``R`` (paper, Appendix A):
 * :func:`solve_filter_are` -> ``(S, P, K_opt, poles)``: filter ARE (python-control), ``P = S^-1``;
 * :func:`check` -> :class:`LinearCheckResult`: every identity as ``{value, tol, passed}``;
 * :func:`linearize_and_check`: the same at an equilibrium of a ``kkl_casadi.SymbolicSystem``
-  (the oracle of stage 1: ``P_inv_hat(x_eq) == S``);
+  (the oracle of stage 1: ``P̂⁻¹(x_eq) == S``);
 * :func:`lifted_observer`, :func:`transversal_injection`, :func:`transversal_leak`,
   :func:`kkl_error_covariance`: matched observers with nz > nx (oracle of stage 2);
 * :func:`simulate_error_covariances`: Monte-Carlo confirmation.

@@ -267,6 +267,190 @@ def require_unique_sylvester(F: np.ndarray, A: np.ndarray, C: np.ndarray, *,
         f'sigma(A) = {{{spec_a}}}) and "G"')
 
 
+@dataclass(frozen=True)
+class _Filter:
+    """The filter ARE of ``(A, C, Q, R)`` solved three ways, and the optimal closed loop."""
+
+    S: np.ndarray
+    P: np.ndarray
+    K: np.ndarray
+    poles: np.ndarray
+    S_scipy: np.ndarray
+    K_scipy: np.ndarray
+    S_hamiltonian: np.ndarray
+    cond_S: float
+    Acl: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Observer:
+    """A linear KKL observer ``z' = F z + G y, xhat = tau z`` with its immersion T."""
+
+    F: np.ndarray
+    G: np.ndarray
+    T: np.ndarray
+    tau: np.ndarray
+    mode: str
+
+    @property
+    def Psi(self) -> np.ndarray:
+        r"""The observer's output injection :math:`\Psi = \tau G`."""
+        return self.tau @ self.G
+
+
+@dataclass(frozen=True)
+class _Conditioning:
+    """The condition numbers that scale the tolerances of the observer's checks."""
+
+    cond_T: float
+    sep: float
+    sep_op: float
+    kappa_eig: float
+    kappa_F: float
+
+
+def _solve_filter(A, C, Q, R) -> _Filter:
+    """Solve the filter ARE with python-control, scipy and the Hamiltonian, and form
+    :math:`A - K_{opt}C`."""
+    are = solve_filter_are(A, C, Q, R)
+    S_sc, K_sc = solve_filter_are_scipy(A, C, Q, R)
+    S_h, _ = solve_filter_are_hamiltonian(A, C, Q, R)
+    return _Filter(S=are.S, P=are.P, K=are.K_opt, poles=are.poles, S_scipy=S_sc, K_scipy=K_sc,
+                   S_hamiltonian=S_h, cond_S=float(np.linalg.cond(are.S)),
+                   Acl=A - are.K_opt @ C)
+
+
+def _filter_checks(A, C, Q, R, fl: _Filter, rtol: float) -> dict[str, Check]:
+    """The identities of the ARE and of the optimal gain (tolerances through P scaled by
+    cond S)."""
+    S, P, K, cond_S = fl.S, fl.P, fl.K, fl.cond_S
+    return {
+        "filter_are_residual": _le(filter_are_residual(A, C, Q, R, S), rtol),
+        "info_are_residual": _le(info_are_residual(A, C, Q, R, P), rtol * cond_S),
+        "S_control_vs_scipy": _le(_rel_diff(S, fl.S_scipy), 10 * rtol),
+        "S_control_vs_hamiltonian": _le(_rel_diff(S, fl.S_hamiltonian), 10 * rtol * cond_S),
+        "K_control_vs_scipy": _le(_rel_diff(K, fl.K_scipy), 10 * rtol),
+        "K_equals_Pinv_Ct_Rinv": _le(_rel_diff(np.linalg.solve(P, C.T @ np.linalg.inv(R)), K),
+                                     rtol * cond_S),
+        "closed_loop_hurwitz": _lt(float(np.max(np.linalg.eigvals(fl.Acl).real)), 0.0),
+        "lyapunov_identity": _le(lyapunov_identity_residual(A, C, Q, R, P, K), rtol * cond_S),
+    }
+
+
+def _build_observer(A, C, fl: _Filter, T, F, G, tau, nz, seed: int) -> _Observer:
+    """The observer to check: constructed from T when F is not given, else the user's F."""
+    if F is not None:
+        return _observer_of_F(A, C, fl, F, T, G, tau, seed)
+    if G is not None:
+        raise ShapeError("G was given without F; give both (a heuristic observer to "
+                         "evaluate) or neither (a matched observer is constructed)")
+    nx = A.shape[0]
+    if T is None:
+        T = random_well_conditioned(nx if nz is None else int(nz), nx, seed=seed)
+    obs = lifted_observer(A, C, fl.K, T, tau)
+    require_unique_sylvester(obs.F, A, C, built=True)
+    return _Observer(F=obs.F, G=obs.G, T=obs.T, tau=obs.tau, mode="matched")
+
+
+def _observer_of_F(A, C, fl: _Filter, F, T, G, tau, seed: int) -> _Observer:
+    r"""The observer of a given F: matched (T intertwines F and :math:`A - K_{opt}C`, G = T
+    K_opt) when G is not given and :math:`\sigma(A - K_{opt}C)\subseteq\sigma(F)`, else
+    heuristic (T solved from (F, G), G seeded when not given)."""
+    nx, ny = A.shape[0], C.shape[0]
+    F = V.square(F, "F")
+    nzF = F.shape[0]
+    if nzF < nx:
+        raise ShapeError(f"F must be nz x nz with nz >= nx = {nx}, got {F.shape}")
+    if T is not None:
+        raise ShapeError("give T or F, not both: T is solved from (F, G)")
+    require_unique_sylvester(F, A, C, built=False)
+    if G is None and spectrum_inclusion_error(fl.Acl, F) <= 1e-8:
+        T = intertwiner(F, fl.Acl, seed=seed)
+        G = T @ fl.K
+        mode = "matched"
+    else:
+        G = controllable_injection(F, G, ny, seed=seed)
+        T = solve_kkl_sylvester(F, G, A, C)
+        check_conditioning(T, advice=_singular_T_advice(A, C))
+        mode = "heuristic"
+    T = np.asarray(T, float)
+    tau = left_inverse(T) if tau is None else V.as_matrix(tau, "tau", shape=(nx, nzF))
+    return _Observer(F=F, G=G, T=T, tau=tau, mode=mode)
+
+
+def _conditioning(A, fl: _Filter, ob: _Observer) -> _Conditioning:
+    """cond T (raising when T is unusable), the Sylvester separations and the eigenvalue
+    conditions of :math:`A - K_{opt}C` and F."""
+    F = ob.F
+    return _Conditioning(
+        cond_T=check_conditioning(ob.T),
+        sep=spectral_separation(F, A),
+        sep_op=sylvester_operator_separation(F, A),
+        kappa_eig=eigenvalue_condition(fl.Acl),
+        kappa_F=float(np.linalg.norm(F, 2)
+                      / max(abs(np.max(np.linalg.eigvals(F).real)), 1e-300)))
+
+
+def _observer_checks(A, C, fl: _Filter, ob: _Observer, cn: _Conditioning,
+                     rtol: float) -> dict[str, Check]:
+    """The Sylvester, left-inverse, gain and spectral identities of the observer (tolerances
+    scaled by cond T and the Sylvester separation)."""
+    F, G, T, tau, K, Acl = ob.F, ob.G, ob.T, ob.tau, fl.K, fl.Acl
+    T_rec = solve_kkl_sylvester(F, G, A, C, method="control")
+    T_sc = solve_kkl_sylvester(F, G, A, C, method="scipy")
+    tol_T = rtol * cn.cond_T
+    inter = [F @ T, -T @ Acl]
+    return {
+        "sylvester_residual": _le(sylvester_residual(T, F, G, A, C), tol_T),
+        "T_recovered": _le(_rel_diff(T_rec, T), 10 * tol_T / cn.sep_op),
+        "T_control_vs_scipy": _le(_rel_diff(T_rec, T_sc), 10 * tol_T / cn.sep_op),
+        "left_inverse": _le(float(np.linalg.norm(tau @ T - np.eye(A.shape[0]))), tol_T),
+        "psi_equals_K_opt": _le(_rel_diff(ob.Psi, K), 10 * tol_T),
+        "F_T_equals_T_A_KC": _le(V.rel(np.linalg.norm(sum(inter)),
+                                       sum(np.linalg.norm(x) for x in inter)), tol_T),
+        "spectrum_F_contains_A_KC": _le(spectrum_inclusion_error(Acl, F),
+                                        10 * tol_T * cn.kappa_eig),
+        "F_hurwitz": _lt(float(np.max(np.linalg.eigvals(F).real)), 0.0),
+    }
+
+
+def _covariance_checks(A, C, Q, R, fl: _Filter, ob: _Observer, cn: _Conditioning,
+                       rtol: float, hurwitz: bool) -> tuple[dict[str, Check], np.ndarray]:
+    r"""The observer's error covariance :math:`\tau\Sigma_e\tau^\top` against S (equal, and
+    not below it: Kalman optimality); NaN and a failed check when F is not Hurwitz."""
+    nx, S = A.shape[0], fl.S
+    tol_cov = 10 * (rtol * cn.cond_T) ** 2 / rtol * cn.kappa_F
+    if not hurwitz:
+        return ({"covariance_equals_S": Check(float("nan"), tol_cov, False)},
+                np.full((nx, nx), np.nan))
+    Sigma = kkl_error_covariance(ob.F, ob.G, ob.T, ob.tau, A, C, Q, R)
+    gap = np.linalg.eigvalsh(Sigma - S)[0] / np.linalg.norm(S, 2)
+    return ({"covariance_equals_S": _le(_rel_diff(Sigma, S), tol_cov),
+             "kalman_optimality": _le(-gap, tol_cov)}, Sigma)
+
+
+def _diagnostics(A, C, Q, R, fl: _Filter, ob: _Observer, cn: _Conditioning, Sigma,
+                 hurwitz: bool) -> dict[str, Any]:
+    """The condition numbers, the gain error, the transversal terms and the trace ratios of
+    the report."""
+    S, K, Psi = fl.S, fl.K, ob.Psi
+    diag: dict[str, Any] = {"cond_S": fl.cond_S}
+    if hurwitz:
+        diag["trace_ratio_Sigma_over_S"] = float(np.trace(Sigma) / np.trace(S))
+    diag.update({"sylvester_operator_separation": cn.sep_op,
+                 "eigenvalue_condition_A_KC": cn.kappa_eig, "kappa_F": cn.kappa_F,
+                 "cond_T": cn.cond_T, "sylvester_separation": cn.sep,
+                 "psi_error_norm": float(np.linalg.norm(Psi - K, 2)),
+                 "transversal_injection": transversal_injection(ob.G, ob.T, ob.tau),
+                 "transversal_leak": transversal_leak(ob.F, ob.T, ob.tau)})
+    try:
+        Sig_psi = observer_error_covariance(A, C, Q, R, Psi)
+        diag["trace_ratio_SigmaPsi_over_S"] = float(np.trace(Sig_psi) / np.trace(S))
+    except LinearCheckError as exc:
+        diag["trace_ratio_SigmaPsi_over_S"] = f"n/a ({exc.__class__.__name__})"
+    return diag
+
+
 def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None,
           seed: int = 0, rtol: float = RTOL) -> LinearCheckResult:
     r"""Solve the linear problem of Appendix A and verify every identity.
@@ -310,98 +494,17 @@ def check(A, C, Q, R, T=None, F=None, G=None, *, tau=None, nz: int | None = None
         :mod:`linear_check.errors`).
     """
     A, C, Q, R = V.plant(A, C, Q, R)
-    nx, ny = A.shape[0], C.shape[0]
-    are = solve_filter_are(A, C, Q, R)
-    S, P, K = are.S, are.P, are.K_opt
-    S_sc, K_sc = solve_filter_are_scipy(A, C, Q, R)
-    S_h, _ = solve_filter_are_hamiltonian(A, C, Q, R)
-    cond_S = float(np.linalg.cond(S))
-    Acl = A - K @ C
-    ck: dict[str, Check] = {}
-    ck["filter_are_residual"] = _le(filter_are_residual(A, C, Q, R, S), rtol)
-    ck["info_are_residual"] = _le(info_are_residual(A, C, Q, R, P), rtol * cond_S)
-    ck["S_control_vs_scipy"] = _le(_rel_diff(S, S_sc), 10 * rtol)
-    ck["S_control_vs_hamiltonian"] = _le(_rel_diff(S, S_h), 10 * rtol * cond_S)
-    ck["K_control_vs_scipy"] = _le(_rel_diff(K, K_sc), 10 * rtol)
-    ck["K_equals_Pinv_Ct_Rinv"] = _le(_rel_diff(np.linalg.solve(P, C.T @ np.linalg.inv(R)), K),
-                                      rtol * cond_S)
-    ck["closed_loop_hurwitz"] = _lt(float(np.max(np.linalg.eigvals(Acl).real)), 0.0)
-    ck["lyapunov_identity"] = _le(lyapunov_identity_residual(A, C, Q, R, P, K), rtol * cond_S)
-
-    # ---- the observer -------------------------------------------------------------------
-    diag: dict[str, Any] = {"cond_S": cond_S}
-    if F is None:
-        if G is not None:
-            raise ShapeError("G was given without F; give both (a heuristic observer to "
-                             "evaluate) or neither (a matched observer is constructed)")
-        if T is None:
-            T = random_well_conditioned(nx if nz is None else int(nz), nx, seed=seed)
-        obs = lifted_observer(A, C, K, T, tau)
-        F, G, T, tau = obs.F, obs.G, obs.T, obs.tau
-        mode = "matched"
-        require_unique_sylvester(F, A, C, built=True)
-    else:
-        F = V.square(F, "F")
-        nzF = F.shape[0]
-        if nzF < nx:
-            raise ShapeError(f"F must be nz x nz with nz >= nx = {nx}, got {F.shape}")
-        if T is not None:
-            raise ShapeError("give T or F, not both: T is solved from (F, G)")
-        require_unique_sylvester(F, A, C, built=False)
-        if G is None and spectrum_inclusion_error(Acl, F) <= 1e-8:
-            T = intertwiner(F, Acl, seed=seed)
-            G = T @ K
-            mode = "matched"
-        else:
-            G = controllable_injection(F, G, ny, seed=seed)
-            T = solve_kkl_sylvester(F, G, A, C)
-            check_conditioning(T, advice=_singular_T_advice(A, C))
-            mode = "heuristic"
-        T = np.asarray(T, float)
-        tau = left_inverse(T) if tau is None else V.as_matrix(tau, "tau", shape=(nx, nzF))
-    cond_T = check_conditioning(T)
-    sep = spectral_separation(F, A)
-    sep_op = sylvester_operator_separation(F, A)
-    kappa_eig = eigenvalue_condition(Acl)
-    kappa_F = float(np.linalg.norm(F, 2) / max(abs(np.max(np.linalg.eigvals(F).real)), 1e-300))
-    T_rec = solve_kkl_sylvester(F, G, A, C, method="control")
-    T_sc = solve_kkl_sylvester(F, G, A, C, method="scipy")
-    tol_T = rtol * cond_T
-    ck["sylvester_residual"] = _le(sylvester_residual(T, F, G, A, C), tol_T)
-    ck["T_recovered"] = _le(_rel_diff(T_rec, T), 10 * tol_T / sep_op)
-    ck["T_control_vs_scipy"] = _le(_rel_diff(T_rec, T_sc), 10 * tol_T / sep_op)
-    ck["left_inverse"] = _le(float(np.linalg.norm(tau @ T - np.eye(nx))), tol_T)
-    Psi = tau @ G
-    ck["psi_equals_K_opt"] = _le(_rel_diff(Psi, K), 10 * tol_T)
-    inter = [F @ T, -T @ Acl]
-    ck["F_T_equals_T_A_KC"] = _le(V.rel(np.linalg.norm(sum(inter)),
-                                        sum(np.linalg.norm(x) for x in inter)), tol_T)
-    ck["spectrum_F_contains_A_KC"] = _le(spectrum_inclusion_error(Acl, F),
-                                         10 * tol_T * kappa_eig)
-    ck["F_hurwitz"] = _lt(float(np.max(np.linalg.eigvals(F).real)), 0.0)
-    Sigma = np.full((nx, nx), np.nan)
-    tol_cov = 10 * tol_T ** 2 / rtol * kappa_F
-    if ck["F_hurwitz"].passed:
-        Sigma = kkl_error_covariance(F, G, T, tau, A, C, Q, R)
-        gap = np.linalg.eigvalsh(Sigma - S)[0] / np.linalg.norm(S, 2)
-        ck["covariance_equals_S"] = _le(_rel_diff(Sigma, S), tol_cov)
-        ck["kalman_optimality"] = _le(-gap, tol_cov)
-        diag["trace_ratio_Sigma_over_S"] = float(np.trace(Sigma) / np.trace(S))
-    else:
-        ck["covariance_equals_S"] = Check(float("nan"), tol_cov, False)
-    diag.update({"sylvester_operator_separation": sep_op, "eigenvalue_condition_A_KC": kappa_eig,
-                 "kappa_F": kappa_F})
-    diag.update({"cond_T": cond_T, "sylvester_separation": sep,
-                 "psi_error_norm": float(np.linalg.norm(Psi - K, 2)),
-                 "transversal_injection": transversal_injection(G, T, tau),
-                 "transversal_leak": transversal_leak(F, T, tau)})
-    try:
-        Sig_psi = observer_error_covariance(A, C, Q, R, Psi)
-        diag["trace_ratio_SigmaPsi_over_S"] = float(np.trace(Sig_psi) / np.trace(S))
-    except LinearCheckError as exc:
-        diag["trace_ratio_SigmaPsi_over_S"] = f"n/a ({exc.__class__.__name__})"
-    return LinearCheckResult(A, C, Q, R, S, P, K, are.poles, T, tau, F, G, Psi, Sigma, mode,
-                             ck, diag)
+    fl = _solve_filter(A, C, Q, R)
+    checks = _filter_checks(A, C, Q, R, fl, rtol)
+    ob = _build_observer(A, C, fl, T, F, G, tau, nz, seed)
+    cn = _conditioning(A, fl, ob)
+    checks.update(_observer_checks(A, C, fl, ob, cn, rtol))
+    hurwitz = checks["F_hurwitz"].passed
+    cov, Sigma = _covariance_checks(A, C, Q, R, fl, ob, cn, rtol, hurwitz)
+    checks.update(cov)
+    diag = _diagnostics(A, C, Q, R, fl, ob, cn, Sigma, hurwitz)
+    return LinearCheckResult(A, C, Q, R, fl.S, fl.P, fl.K, fl.poles, ob.T, ob.tau, ob.F, ob.G,
+                             ob.Psi, Sigma, ob.mode, checks, diag)
 
 
 def linearize_and_check(system, x_eq, Q, R, *, f_tol: float = 1e-8, **kwargs

@@ -1,14 +1,13 @@
 """Typed exceptions of :mod:`linear_check`.
 
-All derive from :class:`LinearCheckError`, itself a :class:`kkl_casadi.errors.KKLError` and
-therefore a ``ValueError``: callers may catch the precise class, the package's base class, or
-plain ``ValueError``.
+All derive from :class:`LinearCheckError`, a ``ValueError``: callers may catch the precise
+class, the package's base class, or plain ``ValueError``. The package stands alone (numpy,
+scipy, control); the ``kkl-casadi`` command treats these errors like its own
+(``kkl_casadi.errors.USER_ERRORS``).
 """
 
-from kkl_casadi.errors import KKLError
 
-
-class LinearCheckError(KKLError):
+class LinearCheckError(ValueError):
     """Base class of every input / solvability error raised by :mod:`linear_check`."""
 
 

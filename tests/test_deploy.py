@@ -1,4 +1,4 @@
-"""kkl_casadi.deploy: torch → CasADi SX → C, exact against the trained torch models.
+"""kkl_casadi.torch_to_casadi: torch → CasADi SX → C, exact against the trained torch models.
 
 References: the torch models themselves (``KKLObserver.simulate`` / ``simulate_latent``, the
 modules' ``forward``), ``torch.func.jacrev`` for first derivatives, the torch EKF, and a C
@@ -22,23 +22,24 @@ from torch import nn
 from torch.func import jacrev, vmap
 
 from kkl_casadi import to_casadi
-from kkl_casadi.deploy import (CompilerNotFoundError, DeployError, ekf_step_function,
-                               export_run, find_c_compiler)
+from kkl_casadi.job import export_run
+from kkl_casadi.torch_to_casadi import (CompilerNotFoundError, DeployError, ekf_step_function,
+                                        find_c_compiler)
 from kkl_casadi.errors import CheckpointError, KKLError
 from kkl_casadi.evaluation import EKF
 from kkl_casadi.evaluation.plant import draw_initial_states, simulate_plant
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import KKLObserver, NodeREN, load_observer, train_observer
-from kkl_casadi.riccati import ConstantInfoInv, train_info
+from kkl_casadi.riccati import ConstantInfoInv, train_info_inv
 from kkl_casadi.storage import atomic_write_json
 from kkl_casadi.systems import get_system
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.01
 #: key -> (variant, config overrides); "opt_tanh": y through the nonlinearity (D12 free)
-CASES = {"opt": ("opt", {}), "opt_tanh": ("opt", {"affine_injection": False}),
-         "opt_latent": ("opt_latent", {}), "contract": ("contract", {}),
-         "heuristic": ("heuristic", {})}
+CASES = {"opt": ("kkl_opt", {}), "opt_tanh": ("kkl_opt", {"affine_injection": False}),
+         "opt_latent": ("kkl_opt_latent", {}), "contract": ("kkl_contract", {}),
+         "heuristic": ("kkl_heuristic", {})}
 VALUE_TOL, JAC_TOL, TRAJ_TOL = 1e-12, 1e-10, 1e-10
 
 
@@ -55,13 +56,13 @@ def trained(tmp_path_factory):
     system = get_system("vdp")
     base = tmp_path_factory.mktemp("deploy")
     runs = {"main": base / "run", "tanh": base / "run_tanh"}
-    info, _ = train_info(system, preset="smoke", out=runs["main"] / "stage1", progress=False)
+    info, _ = train_info_inv(system, preset="smoke", out=runs["main"] / "stage1", progress=False)
     observers = {}
     for key, (variant, extra) in CASES.items():
         run = runs["tanh"] if key == "opt_tanh" else runs["main"]
         observers[key], _ = train_observer(
             system, info, 1.0, 1.0, variant=variant, preset="smoke", progress=False,
-            out=run / "stage2", config={"dtype": "float64", **extra})
+            out=run / "stage2", options={"dtype": "float64", **extra})
     for run in runs.values():
         _write_run(run, system)
     (runs["tanh"] / "stage1").mkdir()
@@ -211,7 +212,7 @@ def test_info_inv_values_and_jacobian(trained):
         jref = vmap(jacrev(net))(X).permute(0, 2, 1, 3).reshape(-1, 4, 2).detach().numpy()
         jgot = np.stack([np.asarray(jf(p)) for p in x])
         ev, ej = _rel(got, ref), _rel(jgot, jref)
-        print(f"\n[P_inv] {label}: values {ev:.2e}, jacobian {ej:.2e}")
+        print(f"\n[info_inv] {label}: values {ev:.2e}, jacobian {ej:.2e}")
         assert ev < VALUE_TOL and ej < JAC_TOL, (label, ev, ej)
     with torch.no_grad():
         s = (X - big._centre) / big._half
@@ -274,18 +275,18 @@ def test_export_run_writes_plain_casadi_files(trained, tmp_path):
     assert meta["nx"] == 2 and meta["ny"] == 1 and meta["nz"] == 4 and meta["dt"] == DT
     assert meta["fingerprint"] == system.fingerprint and meta["variant"] == "kkl_opt_latent"
     assert meta["Q"] == np.eye(2).tolist() and meta["R"] == [[1.0]]
-    for name in ("T", "tau", "phi", "step", "P_inv"):
+    for name in ("T", "tau", "phi", "step", "info_inv"):
         assert (out / f"{name}.casadi").is_file()
     assert not list(out.glob(".*"))  # no temporary files left behind
     # load with plain casadi in a fresh interpreter: neither torch nor kkl_casadi imported
-    obs = load_observer(run / "stage2" / "observer_opt_latent.pt", system)
+    obs = load_observer(run / "stage2" / "observer_kkl_opt_latent.pt", system)
     x0, xhat0 = draw_initial_states(system, 1, seed=7)
     plant = simulate_plant(system, x0, "M", n_steps=200, dt=DT, seed=7)
     code = (
         "import json, sys, casadi as ca\n"
         "d = sys.argv[1]; a = json.loads(sys.stdin.read())\n"
         "T, step, tau, P = (ca.Function.load(d + '/' + n + '.casadi')\n"
-        "                   for n in ('T', 'step', 'tau', 'P_inv'))\n"
+        "                   for n in ('T', 'step', 'tau', 'info_inv'))\n"
         "z = T(a['xhat0']); xs = [tau(z).full().ravel().tolist()]\n"
         "for yk in a['y']:\n"
         "    z = step(z, yk, a['dt']); xs.append(tau(z).full().ravel().tolist())\n"
@@ -315,7 +316,7 @@ def test_compiled_c_matches_torch(trained, tmp_path, run_key, variant):
     res = export_run(run, variant=variant, out=tmp_path / "c", c=True)
     binary = Path(res["binary"])
     assert binary.is_file() and (binary.parent / "kkl_observer.h").is_file()
-    obs = load_observer(run / "stage2" / f"observer_{variant[4:]}.pt", system)
+    obs = load_observer(run / "stage2" / f"observer_{variant}.pt", system)
     K = 3000
     x0, xhat0 = draw_initial_states(system, 1, seed=11)
     plant = simulate_plant(system, x0, "M", n_steps=K, dt=DT, seed=11)
@@ -344,7 +345,7 @@ def test_export_bad_inputs(trained, tmp_path, monkeypatch):
     fake = tmp_path / "fake"
     (fake / "stage2").mkdir(parents=True)
     (fake / "run.json").write_bytes((run / "run.json").read_bytes())
-    (fake / "stage2" / "observer_opt_latent.pt").write_bytes(
+    (fake / "stage2" / "observer_kkl_opt_latent.pt").write_bytes(
         (run / "stage1" / "info_inv.pt").read_bytes())
     with pytest.raises(CheckpointError, match="'info_inv' checkpoint, expected 'kkl_observer'"):
         export_run(fake, out=tmp_path / "c")
@@ -413,10 +414,10 @@ def test_observer_with_inputs_exports_to_casadi_and_c(tmp_path):
     from kkl_casadi.evaluation.inputs import Multisine
     system = get_system("forced_vdp")
     run = tmp_path / "run"
-    info, _ = train_info(system, preset="smoke", out=run / "stage1", progress=False,
-                         overrides={"epochs": 2})
-    obs, _ = train_observer(system, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
-                            progress=False, out=run / "stage2", config={"dtype": "float64"})
+    info, _ = train_info_inv(system, preset="smoke", out=run / "stage1", progress=False,
+                         options={"epochs": 2})
+    obs, _ = train_observer(system, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
+                            progress=False, out=run / "stage2", options={"dtype": "float64"})
     atomic_write_json(run / "run.json", {
         "system": "forced_vdp", "system_name": system.name, "fingerprint": system.fingerprint,
         "preset": "smoke", "seed": 0, "Q": np.eye(2), "R": np.eye(1), "compare_R": False})

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from kkl_casadi.errors import ConfigError, DataError
+from kkl_casadi.errors import ConfigError, DataError, InputTypeError
 from kkl_casadi.evaluation.metrics import (bootstrap_rmse_ci, convergence_time_median,
                                            convergence_times, diverged_count, evaluate_observers,
                                            observed_contraction, observer_metrics,
                                            per_trajectory_mse, rmse)
 from kkl_casadi.evaluation.baselines import EKF, Observer, OpenLoop
+from kkl_casadi.evaluation.protocol import DEFAULT_PROTOCOL, Protocol
 from kkl_casadi.systems import van_der_pol
 
 
@@ -142,6 +143,41 @@ def test_evaluate_observers_bad_input():
                            t_window=(15.0, 30.0), progress=False)
     with pytest.raises(DataError):
         rmse(np.zeros((2, 5, 2)), np.zeros((2, 4, 2)), np.arange(5.0))
+
+
+def test_evaluate_observers_protocol_equals_keywords():
+    vdp = van_der_pol()
+    opts = dict(n_traj=3, seed=2, dt=0.02, horizon=1.0, t_window=(0.5, 1.0), threshold=0.2,
+                div_bound=50.0, n_boot=20, ci_level=0.9)
+    by_kw = evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", progress=False, **opts)
+    by_protocol = evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", progress=False,
+                                     protocol=Protocol(**opts))
+    # a keyword overrides the protocol's field
+    mixed = evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", progress=False,
+                               protocol=Protocol(**dict(opts, seed=9, n_boot=5)), seed=2,
+                               n_boot=20)
+    for res in (by_protocol, mixed):
+        assert res.block["protocol"] == by_kw.block["protocol"]
+        assert torch.equal(res.runs["M"].estimates["ekf"], by_kw.runs["M"].estimates["ekf"])
+        m, ref = dict(res.block["M"]["ekf"]), dict(by_kw.block["M"]["ekf"])
+        m.pop("sim_seconds"), ref.pop("sim_seconds")
+        assert m == ref
+    # the defaults are the protocol's, under the block's key names
+    d = Protocol()
+    assert DEFAULT_PROTOCOL == {"dt": d.dt, "horizon": d.horizon, "n_traj": d.n_traj,
+                                "t_window": d.t_window, "conv_threshold": d.threshold,
+                                "div_bound": d.div_bound, "n_boot": d.n_boot,
+                                "ci_level": d.ci_level}
+    assert Protocol.from_dict({"n_traj": 3}) == Protocol().replace(n_traj=3)
+    # an unknown field is a ConfigError, not silently ignored
+    with pytest.raises(ConfigError, match="unknown protocol option.*'n_trajs'"):
+        evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", n_trajs=3, progress=False)
+    with pytest.raises(ConfigError, match="'t_windows'"):
+        Protocol().replace(t_windows=(0.0, 1.0))
+    with pytest.raises(ConfigError, match="'noise'"):
+        Protocol.from_dict({"noise": 0.1})
+    with pytest.raises(InputTypeError):
+        evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", protocol=opts, progress=False)
 
 
 class _LinearLatent:

@@ -1,4 +1,4 @@
-"""kkl_casadi.export: the CasADi → torch translator, checked against CasADi itself."""
+"""kkl_casadi.casadi_to_torch: the CasADi → torch translator, checked against CasADi itself."""
 
 import math
 
@@ -9,7 +9,7 @@ import torch
 
 from kkl_casadi import to_torch
 from kkl_casadi.errors import DataError, ExportError, InputTypeError, KKLError
-from kkl_casadi.export.ops import OPS
+from kkl_casadi.casadi_to_torch.ops import OPS
 
 torch.set_default_dtype(torch.float64)
 

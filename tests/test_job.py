@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from kkl_casadi import systems
-from kkl_casadi.job import cli, pipeline
+from kkl_casadi.job import cli, export_run, pipeline
 from kkl_casadi.errors import CheckpointError, ConfigError
 
 OBSERVERS = {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "pgain", "ekf",
@@ -98,6 +98,40 @@ def test_evaluate_reproduces_the_metrics_from_saved_models(vdp_run, tmp_path):
     assert _numbers(after["evaluation"]) == _numbers(before["evaluation"])
 
 
+def test_a_run_directory_of_version_0_1_still_evaluates_and_exports(vdp_run, tmp_path):
+    """A run written before 0.2.0 names its stage-2 files with the short variant spelling
+    (``observer_opt.pt``) and records it in the checkpoints: it evaluates to the same numbers
+    and exports the same functions."""
+    from kkl_casadi import storage
+    from kkl_casadi.options import LEGACY_VARIANTS
+    old = tmp_path / "old"
+    shutil.copytree(vdp_run, old)
+    short = {v: k for k, v in LEGACY_VARIANTS.items()}
+    renamed = 0
+    for stage2 in (old / "stage2", old / "compare_R" / "stage2"):
+        for variant, legacy in short.items():
+            ckpt = stage2 / f"observer_{variant}.pt"
+            if not ckpt.is_file():
+                continue
+            meta, state = storage.load_checkpoint(ckpt, "kkl_observer")
+            meta = dict(meta, variant=legacy)
+            storage.save_checkpoint(stage2 / f"observer_{legacy}.pt", "kkl_observer", meta, state)
+            ckpt.unlink()
+            (stage2 / f"stage2_{variant}.json").rename(stage2 / f"stage2_{legacy}.json")
+            renamed += 1
+    assert renamed == 5 and not list(old.glob("**/observer_kkl_*.pt"))
+    before = json.loads((old / "metrics.json").read_text())
+    assert cli.main(["evaluate", str(old), "--quiet"]) == 0
+    after = json.loads((old / "metrics.json").read_text())
+    assert _numbers(after["evaluation"]) == _numbers(before["evaluation"])
+    new, legacy = export_run(vdp_run, out=tmp_path / "new_export"), export_run(
+        old, out=tmp_path / "old_export")
+    for f in ("tau.casadi", "step.casadi", "info_inv.casadi"):
+        assert (tmp_path / "new_export" / f).read_bytes() == (tmp_path / "old_export" / f
+                                                              ).read_bytes()
+    assert legacy["variant"] == new["variant"] == "kkl_opt_latent"
+
+
 def test_run_resumes_from_checkpoints(vdp_run, tmp_path, monkeypatch):
     # a rerun into a finished run directory trains nothing: it reloads every checkpoint and
     # evaluates those models (that the evaluation of saved models gives the saved numbers is
@@ -122,10 +156,10 @@ def test_run_resumes_from_checkpoints(vdp_run, tmp_path, monkeypatch):
     vdp = systems.van_der_pol()
     pairs = [(seen["info"], load_info_inv(vdp_run / "stage1")),
              (seen["extra"]["info"], load_info_inv(vdp_run / "compare_R" / "stage1"))]
-    for name, variant in pipeline.VARIANTS.items():
-        ref = load_observer(vdp_run / "stage2" / f"observer_{variant}.pt", vdp)
+    for name in pipeline.VARIANTS:
+        ref = load_observer(vdp_run / "stage2" / f"observer_{name}.pt", vdp)
         pairs.append((seen["kkl"][name].model, ref.model))
-    ref = load_observer(vdp_run / "compare_R" / "stage2" / "observer_opt_latent.pt", vdp)
+    ref = load_observer(vdp_run / "compare_R" / "stage2" / "observer_kkl_opt_latent.pt", vdp)
     pairs.append((seen["extra"]["observers"]["kkl_opt_latent"].model, ref.model))
     for mine, ref in pairs:
         a, b = mine.state_dict(), ref.state_dict()
@@ -138,21 +172,21 @@ def test_parallel_trainings_give_the_serial_numbers(vdp_run, tmp_path):
     # threads, in the workers and here alike
     from kkl_casadi.device import torch_threads
     from kkl_casadi.kkl import load_observer, train_observer
-    from kkl_casadi.riccati import load_info_inv, train_info
+    from kkl_casadi.riccati import load_info_inv, train_info_inv
     vdp = systems.van_der_pol()
     with torch_threads(pipeline.TRAIN_THREADS):
-        info, _ = train_info(vdp, 1.0, 1.0, preset="smoke", seed=3, out=tmp_path / "s1",
+        info, _ = train_info_inv(vdp, 1.0, 1.0, preset="smoke", seed=3, out=tmp_path / "s1",
                              progress=False)
-        obs, _ = train_observer(vdp, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+        obs, _ = train_observer(vdp, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                                 seed=3, progress=False)
     ref_info = load_info_inv(vdp_run / "stage1")
-    ref_obs = load_observer(vdp_run / "stage2" / "observer_opt_latent.pt", vdp)
+    ref_obs = load_observer(vdp_run / "stage2" / "observer_kkl_opt_latent.pt", vdp)
     for mine, ref in ((info, ref_info), (obs.model, ref_obs.model)):
         a, b = mine.state_dict(), ref.state_dict()
         assert a.keys() == b.keys()
         assert all(torch.equal(a[k], b[k]) for k in a)
     # the comparison-weight branch was trained by the workers too
-    assert (vdp_run / "compare_R" / "stage2" / "observer_opt_latent.pt").is_file()
+    assert (vdp_run / "compare_R" / "stage2" / "observer_kkl_opt_latent.pt").is_file()
 
 
 def test_a_failing_worker_is_one_line_and_stops_the_run(tmp_path, monkeypatch, capfd, caplog):
@@ -370,7 +404,7 @@ def test_report_explains_protocol_values_and_observers():
     # the stage-1 note and every output file
     assert "not detectable at 0" in report
     for f in ("run.json", "metrics.json", "report.md", "stage1/info_inv.pt",
-              "stage2/observer_opt.pt", "stage2/observer_heuristic.pt", "compare_R/",
+              "stage2/observer_kkl_opt.pt", "stage2/observer_kkl_heuristic.pt", "compare_R/",
               *m["figures"]):
         assert f"`{f}`" in report, f
     files = report.split("## Files in this run directory")[1]
@@ -469,7 +503,7 @@ def test_export_subcommand_writes_loadable_functions(vdp_run, tmp_path, capsys):
                      "--quiet"]) == 0
     assert "wrote" in capsys.readouterr().out
     step = ca.Function.load(str(out / "step.casadi"))
-    obs = load_observer(vdp_run / "stage2" / "observer_opt.pt")
+    obs = load_observer(vdp_run / "stage2" / "observer_kkl_opt.pt")
     z0 = torch.tensor([[0.1, -0.2, 0.3, 0.05]], dtype=torch.float64)
     y = torch.tensor([[[0.7]]], dtype=torch.float64)
     ref = obs.simulate_latent(y, z0.to(obs.dtype), 0.01)[0, 1].double().numpy()

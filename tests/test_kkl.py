@@ -9,8 +9,14 @@ import torch
 from scipy import linalg
 from torch import nn
 
+import kkl_casadi.kkl.objective as objective
 import kkl_casadi.kkl.train as kkl
+from kkl_casadi.kkl import run as kkl_run
+from kkl_casadi.options.stage2 import ADDED_OPTIONS
+from kkl_casadi.sampling import uniform_points
+from kkl_casadi.seeding import generator
 from kkl_casadi import systems
+from kkl_casadi.options import resolve_stage2_options
 from kkl_casadi.riccati import ConstantInfoInv as ConstInfo
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.integrate import rk4_step
@@ -40,7 +46,7 @@ class Affine(nn.Module):
 def _smoke_model(sysm, latent="noderen", affine=False, seed=0):
     cfg = dict(PRESETS["smoke"], affine_injection=affine)
     g = torch.Generator().manual_seed(seed)
-    x = kkl._uniform(64, sysm.domain, g, D64)
+    x = uniform_points(64, sysm.domain, g, D64)
     model = build_model(sysm.nx, sysm.ny, sysm.domain, cfg, latent, g, x_ref=x)
     with torch.no_grad():  # move away from the initial values (non-trivial curvature)
         for p in model.phi.parameters():
@@ -74,7 +80,7 @@ def test_psi_kkl_matches_slow_autograd_reference(sysname):
     model = _smoke_model(sysm, affine=False)
     obs = KKLObserver(model, "kkl_opt", system=sysm)
     g = torch.Generator().manual_seed(5)
-    xhat = kkl._uniform(6, sysm.domain, g, D64)
+    xhat = uniform_points(6, sysm.domain, g, D64)
     got = obs.psi_kkl(xhat).detach()
     ref = _reference_psi(obs, sysm, xhat)
     assert got.shape == (6, 2, 2)
@@ -159,7 +165,7 @@ def test_linear_oracle_losses_vanish_for_the_optimal_observer():
     ts = sysm.to_torch()
     R_inv = torch.as_tensor(np.linalg.inv(R))
     g = torch.Generator().manual_seed(0)
-    x = kkl._uniform(50, sysm.domain, g, D64)
+    x = uniform_points(50, sysm.domain, g, D64)
     e = sample_ball(50, 2, 0.1, g)
 
     def losses(T, tau, lat):
@@ -208,7 +214,7 @@ def test_gain_term_against_central_differences(affine):
     ts = sysm.to_torch()
     model = _smoke_model(sysm, affine=affine, seed=3)
     g = torch.Generator().manual_seed(4)
-    x = kkl._uniform(12, sysm.domain, g, D64)
+    x = uniform_points(12, sysm.domain, g, D64)
     e = sample_ball(12, 4, 0.1, g)
     S = np.array([[2.0, 0.3], [0.3, 1.5]])
     R_inv = torch.tensor([[2.0]], dtype=D64)
@@ -249,7 +255,7 @@ def test_pde_state_against_central_differences_and_invariant_to_the_scale_of_z()
     ts = sysm.to_torch()
     model = _smoke_model(sysm, seed=5)
     g = torch.Generator().manual_seed(6)
-    x = kkl._uniform(15, sysm.domain, g, D64)
+    x = uniform_points(15, sysm.domain, g, D64)
     e = sample_ball(15, 4, 0.1, g)
     mats = model.phi.matrices()
     phi = lambda z, y: model.phi.apply(mats, z, y)  # noqa: E731
@@ -288,28 +294,28 @@ def test_w_pde_state_enters_the_training_objective(monkeypatch):
     (the rows of the LM polish: tests/test_kkl_polish.py); 0 leaves the loss as it was."""
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
-    real, seen = kkl.kkl_losses, []
+    real, seen = objective.kkl_losses, []
 
     def spy(*a, **k):
         out = real(*a, **k)
         seen.append((k.get("pde_state"), "l_pde_state" in out))
         return out
-    monkeypatch.setattr(kkl, "kkl_losses", spy)
+    monkeypatch.setattr(objective, "kkl_losses", spy)
     cfg = {"iters": 3, "lm_steps": 0, "val_every": 3, "ckpt_every": 3}
     for w in (0.0, 2.5):
         seen.clear()
-        _, m = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
-                              seed=1, progress=False, config=dict(cfg, w_pde_state=w))
+        _, m = train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
+                              seed=1, progress=False, options=dict(cfg, w_pde_state=w))
         steps = [s for s in seen if s[0] is not None]
         assert len(steps) >= 3 and all(s == (w > 0, w > 0) for s in steps[:3])
         assert m["l_pde_state"] > 0  # reported whatever the weight
     spec = dict(PRESETS["smoke"], w_pde_state=2.5)
     metrics = {"l_pde": 1.0, "l_inv": 2.0, "l_opt": 4.0, "l_pde_state": 8.0}
-    assert kkl.selection_loss(metrics, spec, "contract") == pytest.approx(1.0 + 2.0 + 2.5 * 8.0)
-    assert kkl.selection_loss(metrics, PRESETS["smoke"], "contract") == pytest.approx(3.0)
+    assert kkl.selection_loss(metrics, spec, "kkl_contract") == pytest.approx(1.0 + 2.0 + 2.5 * 8.0)
+    assert kkl.selection_loss(metrics, PRESETS["smoke"], "kkl_contract") == pytest.approx(3.0)
     with pytest.raises(ConfigError, match="w_pde_state"):
-        train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
-                       progress=False, config={"w_pde_state": -1.0})
+        train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
+                       progress=False, options={"w_pde_state": -1.0})
 
 
 def test_observer_simulate_is_rk4_zero_order_hold_and_causal():
@@ -318,7 +324,7 @@ def test_observer_simulate_is_rk4_zero_order_hold_and_causal():
     obs = KKLObserver(model, "kkl_opt", system=sysm)
     g = torch.Generator().manual_seed(1)
     y = torch.randn(3, 20, 1, generator=g, dtype=D64)
-    x0 = kkl._uniform(3, sysm.domain, g, D64)
+    x0 = uniform_points(3, sysm.domain, g, D64)
     xh = obs.simulate(y, x0, 0.01)
     assert xh.shape == (3, 21, 2)
     # manual RK4, z0 = T̂(x̂0)
@@ -366,7 +372,7 @@ def test_train_smoke_all_variants_metrics_and_certificate(tmp_path):
     for variant, spec in VARIANTS.items():
         obs, m = train_observer(sysm, info, 1.0, 1.0, variant=variant, preset="smoke",
                                 progress=False)
-        assert obs.name == spec["name"]
+        assert obs.name == variant
         for k in ("l_pde", "l_inv", "l_opt", "l_opt_rel", "contraction_rate", "train_seconds"):
             assert np.isfinite(m[k]), (variant, k)
         P, _ = obs.certificate()
@@ -407,26 +413,26 @@ def test_train_smoke_all_variants_metrics_and_certificate(tmp_path):
     with pytest.raises(ConfigError):
         train_observer(sysm, info, 1.0, 1.0, variant="nope", preset="smoke")
     with pytest.raises(ConfigError):
-        train_observer(sysm, info, 1.0, -1.0, variant="opt", preset="smoke")
+        train_observer(sysm, info, 1.0, -1.0, variant="kkl_opt", preset="smoke")
     with pytest.raises(ConfigError):
-        train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="huge")
+        train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt", preset="huge")
     with pytest.raises(ConfigError):
-        train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke",
-                       config={"no_such_option": 1})
+        train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt", preset="smoke",
+                       options={"no_such_option": 1})
 
 
 def test_training_reduces_losses_and_seed_reproducible():
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
     cfg = {"iters": 60, "val_every": 60}
-    _, m1 = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke", seed=3,
-                           progress=False, config=cfg)
-    _, m2 = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke", seed=3,
-                           progress=False, config=cfg)
+    _, m1 = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt", preset="smoke", seed=3,
+                           progress=False, options=cfg)
+    _, m2 = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt", preset="smoke", seed=3,
+                           progress=False, options=cfg)
     for k in ("l_pde", "l_inv", "l_opt", "l_opt_rel"):
         assert m1[k] == m2[k]
-    _, m0 = train_observer(sysm, info, 1.0, 1.0, variant="opt", preset="smoke", seed=3,
-                           progress=False, config={"iters": 1, "val_every": 1})
+    _, m0 = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt", preset="smoke", seed=3,
+                           progress=False, options={"iters": 1, "val_every": 1})
     total = lambda m: m["l_pde"] + m["l_inv"] + m["l_opt"]  # noqa: E731
     assert total(m1) < 0.7 * total(m0)
 
@@ -435,59 +441,60 @@ def test_checkpoint_roundtrip_resume_and_refusals(tmp_path, monkeypatch):
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
     a, b = tmp_path / "a", tmp_path / "b"
-    obs_a, m_a = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+    obs_a, m_a = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                                 out=a, progress=False)
-    assert (a / "observer_opt_latent.pt").is_file() and (a / "stage2_opt_latent.json").is_file()
+    assert (a / "observer_kkl_opt_latent.pt").is_file()
+    assert (a / "stage2_kkl_opt_latent.json").is_file()
     # interrupted run: the loss raises after 20 calls; the checkpoint of iteration 15 survives
     calls = {"n": 0}
-    real = kkl.kkl_losses
+    real = objective.kkl_losses
 
     def flaky(*args, **kw):
         calls["n"] += 1
         if calls["n"] > 20:
             raise KeyboardInterrupt
         return real(*args, **kw)
-    monkeypatch.setattr(kkl, "kkl_losses", flaky)
+    monkeypatch.setattr(objective, "kkl_losses", flaky)
     with pytest.raises(KeyboardInterrupt):
-        train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke", out=b,
+        train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke", out=b,
                        progress=False)
     from kkl_casadi import storage as _io
-    meta, st = _io.load_checkpoint(b / "observer_opt_latent.pt", "kkl_observer")
+    meta, st = _io.load_checkpoint(b / "observer_kkl_opt_latent.pt", "kkl_observer")
     assert st["iteration"] == 15 and meta["done"] is False
     calls["n"] = -10_000  # count the calls of the resumed run
 
     def counting(*args, **kw):
         calls["n"] += 1
         return real(*args, **kw)
-    monkeypatch.setattr(kkl, "kkl_losses", counting)
-    obs_b, m_b = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+    monkeypatch.setattr(objective, "kkl_losses", counting)
+    obs_b, m_b = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                                 out=b, progress=False)
     assert calls["n"] + 10_000 == 15 + 1 + 1  # 15 iterations, validation at 30, final
     # (the LM polish's rows do not call kkl_losses)
-    monkeypatch.setattr(kkl, "kkl_losses", real)
+    monkeypatch.setattr(objective, "kkl_losses", real)
     sa, sb = obs_a.model.state_dict(), obs_b.model.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert m_a["l_opt"] == m_b["l_opt"]
     # reload: same trajectories bit for bit
-    obs_l = load_observer(a / "observer_opt_latent.pt", sysm)
+    obs_l = load_observer(a / "observer_kkl_opt_latent.pt", sysm)
     y = torch.randn(2, 15, 1, dtype=D64)
     x0 = torch.randn(2, 2, dtype=D64)
     assert torch.equal(obs_l.simulate(y, x0, 0.01), obs_a.simulate(y, x0, 0.01))
     assert obs_l.name == "kkl_opt_latent"
     assert torch.allclose(obs_l.psi_kkl(x0), obs_a.psi_kkl(x0), atol=0, rtol=0)
-    assert load_observer(a, sysm, variant="opt_latent").name == "kkl_opt_latent"
+    assert load_observer(a, sysm, variant="kkl_opt_latent").name == "kkl_opt_latent"
     # completed checkpoint: returned without training again
-    _, m_again = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+    _, m_again = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                                 out=a, progress=False)
     assert m_again["train_seconds"] == pytest.approx(m_a["train_seconds"])
     # refusals: other system, other R, other P̂⁻¹, foreign kind, directory without variant
     with pytest.raises(CheckpointError):
-        load_observer(a / "observer_opt_latent.pt", systems.reverse_duffing())
+        load_observer(a / "observer_kkl_opt_latent.pt", systems.reverse_duffing())
     with pytest.raises(CheckpointError):
-        train_observer(sysm, info, 1.0, 0.01, variant="opt_latent", preset="smoke", out=a,
+        train_observer(sysm, info, 1.0, 0.01, variant="kkl_opt_latent", preset="smoke", out=a,
                        progress=False)
     with pytest.raises(CheckpointError):
-        train_observer(sysm, ConstInfo(2 * np.eye(2)), 1.0, 1.0, variant="opt_latent",
+        train_observer(sysm, ConstInfo(2 * np.eye(2)), 1.0, 1.0, variant="kkl_opt_latent",
                        preset="smoke", out=a, progress=False)
     _io.save_checkpoint(tmp_path / "other.pt", "info_inv", {"x": 1}, {})
     with pytest.raises(CheckpointError):
@@ -559,19 +566,19 @@ def test_trajectory_samples_in_arc_length_follow_the_closed_form():
     assert torch.equal(pts[:50], x0[0].expand(50, 1)) and torch.equal(pts[50:],
                                                                       x0[1].expand(50, 1))
     with pytest.raises(ConfigError, match="traj_speed"):
-        kkl._resolve_cfg("smoke", {"traj_speed": 1.5})
+        resolve_stage2_options("smoke", {"traj_speed": 1.5})
 
 
 def test_traj_fraction_sets_the_share_and_zero_keeps_uniform_draws():
     sysm = _oscillator()
-    cfg0 = kkl._resolve_cfg("smoke", None)
-    tr0, va0 = kkl._draw_samples(sysm, cfg0, torch.Generator().manual_seed(5), D64)
+    cfg0 = resolve_stage2_options("smoke", None)
+    tr0, va0 = kkl_run.draw_samples(sysm, cfg0, torch.Generator().manual_seed(5), D64)
     g = torch.Generator().manual_seed(5)                # the plain uniform draws, by hand
     lo, hi = (torch.as_tensor(b, dtype=D64) for b in sysm.domain)
     ref = lo + (hi - lo) * torch.rand(cfg0["n_train"], 2, generator=g, dtype=D64)
     assert torch.equal(tr0, ref)
-    cfg = kkl._resolve_cfg("smoke", {"traj_fraction": 0.25})
-    tr, va = kkl._draw_samples(sysm, cfg, torch.Generator().manual_seed(5), D64)
+    cfg = resolve_stage2_options("smoke", {"traj_fraction": 0.25})
+    tr, va = kkl_run.draw_samples(sysm, cfg, torch.Generator().manual_seed(5), D64)
     for xs, n in ((tr, cfg["n_train"]), (va, cfg["n_val"])):
         on = (xs.norm(dim=-1) - 1).abs() < 2e-3
         m = round(0.25 * n)
@@ -579,10 +586,10 @@ def test_traj_fraction_sets_the_share_and_zero_keeps_uniform_draws():
     assert torch.equal(tr[round(0.25 * cfg["n_train"]):], tr0[round(0.25 * cfg["n_train"]):])
     for bad in ({"traj_fraction": 1.5}, {"traj_fraction": -0.1}, {"traj_horizon": 0}):
         with pytest.raises(ConfigError, match="traj_"):
-            kkl._resolve_cfg("smoke", bad)
+            resolve_stage2_options("smoke", bad)
     forced = systems.get_system("forced_vdp")
     with pytest.raises(ConfigError, match="autonomous"):
-        kkl._draw_samples(forced, cfg, torch.Generator().manual_seed(0), D64)
+        kkl_run.draw_samples(forced, cfg, torch.Generator().manual_seed(0), D64)
 
 
 def test_checkpoint_from_before_an_added_option_resumes(tmp_path):
@@ -591,19 +598,19 @@ def test_checkpoint_from_before_an_added_option_resumes(tmp_path):
     from kkl_casadi import storage as _io
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
-    _, m = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+    _, m = train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
                           out=tmp_path, progress=False)
-    path = tmp_path / "observer_contract.pt"
+    path = tmp_path / "observer_kkl_contract.pt"
     meta, st = _io.load_checkpoint(path, "kkl_observer")
-    for k in kkl._ADDED_OPTIONS:
+    for k in ADDED_OPTIONS:
         del meta["config"][k]
     _io.save_checkpoint(path, "kkl_observer", meta, st)
-    _, m2 = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+    _, m2 = train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
                            out=tmp_path, progress=False)
     assert m2["train_seconds"] == pytest.approx(m["train_seconds"])
     with pytest.raises(CheckpointError, match="traj_fraction"):
-        train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
-                       out=tmp_path, progress=False, config={"traj_fraction": 0.5})
+        train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
+                       out=tmp_path, progress=False, options={"traj_fraction": 0.5})
 
 
 def test_plant_stage2_options_sit_between_preset_and_config(tmp_path):
@@ -615,13 +622,13 @@ def test_plant_stage2_options_sit_between_preset_and_config(tmp_path):
                                  stage2_options={"traj_fraction": 0.5, "iters": 4})
     assert own.fingerprint == base.fingerprint      # a training default, not the model
     info = ConstInfo(np.eye(2))
-    obs, _ = train_observer(own, info, 1.0, 1.0, variant="contract", preset="smoke",
+    obs, _ = train_observer(own, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
                             out=tmp_path / "a", progress=False)
     cfg = obs.meta["config"]
     assert (cfg["traj_fraction"], cfg["iters"], cfg["n_train"]) == \
         (0.5, 4, PRESETS["smoke"]["n_train"])
-    obs, _ = train_observer(own, info, 1.0, 1.0, variant="contract", preset="smoke",
-                            out=tmp_path / "b", progress=False, config={"traj_fraction": 0.0})
+    obs, _ = train_observer(own, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
+                            out=tmp_path / "b", progress=False, options={"traj_fraction": 0.0})
     assert (obs.meta["config"]["traj_fraction"], obs.meta["config"]["iters"]) == (0.0, 4)
     u = systems.get_system("forced_vdp")
     fz = systems.SymbolicSystem(u.x, u.f_expr, u.h_expr, u=u.u, input_domain=u.input_domain,
@@ -643,14 +650,14 @@ def test_restarts_keep_the_lowest_validation_objective(tmp_path):
     from kkl_casadi import storage as _io
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
-    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                             seed=5, out=tmp_path, progress=False,
-                            config={"restarts": 3, "restart_select": "loss"})
-    cfg = kkl._resolve_cfg("smoke", {})
-    x_val = kkl._draw_samples(sysm, cfg, kkl.generator(5), D64)[1]
+                            options={"restarts": 3, "restart_select": "loss"})
+    cfg = resolve_stage2_options("smoke", {})
+    x_val = kkl_run.draw_samples(sysm, cfg, generator(5), D64)[1]
     losses, singles = [], []
     for r in range(3):
-        o, _ = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+        o, _ = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                               seed=kkl.restart_seed(5, r), progress=False)
         v = kkl.evaluate_losses(o, info, 1.0, x_val, radius=cfg["radius"], seed=5)
         losses.append(v["l_pde"] + v["l_inv"] + v["l_opt"])
@@ -663,9 +670,9 @@ def test_restarts_keep_the_lowest_validation_objective(tmp_path):
     assert m["restart"]["select"] == "loss"
     assert _same_state(obs.model, singles[best].model)
     # restart 0 is the plain training with the run's seed; every restart stays on disk
-    _, st0 = _io.load_checkpoint(tmp_path / "restarts_opt_latent" / "r0" /
-                                 "observer_opt_latent.pt", "kkl_observer")
-    plain, _ = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+    _, st0 = _io.load_checkpoint(tmp_path / "restarts_kkl_opt_latent" / "r0" /
+                                 "observer_kkl_opt_latent.pt", "kkl_observer")
+    plain, _ = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                               seed=5, progress=False)
     assert all(torch.equal(st0["model"][k], v) for k, v in plain.model.state_dict().items())
     assert len(set(m["restart"]["seeds"])) == 3 and min(m["restart"]["seeds"]) >= 0
@@ -678,11 +685,11 @@ def test_restarts_by_trajectories_keep_the_lowest_validation_rmse():
     from kkl_casadi.evaluation.metrics import evaluate_observers
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
-    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke", seed=2,
-                            progress=False, config={"restarts": 2, "restart_traj": 8})
+    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke", seed=2,
+                            progress=False, options={"restarts": 2, "restart_traj": 8})
     vs = kkl.validation_seed(2)
     assert vs not in (0, 1, 2, 3) and vs == kkl.validation_seed(2) != kkl.validation_seed(3)
-    singles = [train_observer(sysm, info, 1.0, 1.0, variant="contract", preset="smoke",
+    singles = [train_observer(sysm, info, 1.0, 1.0, variant="kkl_contract", preset="smoke",
                               seed=kkl.restart_seed(2, r), progress=False)[0] for r in (0, 1)]
     e = evaluate_observers(sysm, {f"r{r}": o for r, o in enumerate(singles)}, test="M",
                            n_traj=8, seed=vs, progress=False).block["M"]
@@ -701,12 +708,12 @@ def test_restarts_resume_from_their_checkpoints(tmp_path):
     kept restarts are reloaded (nothing retrained) and give the same observer."""
     sysm = systems.van_der_pol()
     info = ConstInfo(np.eye(2))
-    kw = dict(variant="contract", preset="smoke", seed=1, out=tmp_path, progress=False,
-              config={"restarts": 2, "restart_traj": 8})
+    kw = dict(variant="kkl_contract", preset="smoke", seed=1, out=tmp_path, progress=False,
+              options={"restarts": 2, "restart_traj": 8})
     obs, m = train_observer(sysm, info, 1.0, 1.0, **kw)
     obs2, m2 = train_observer(sysm, info, 1.0, 1.0, **kw)
     assert m2 == m and _same_state(obs.model, obs2.model)
-    (tmp_path / "observer_contract.pt").unlink()
+    (tmp_path / "observer_kkl_contract.pt").unlink()
     obs3, m3 = train_observer(sysm, info, 1.0, 1.0, **kw)
     assert _same_state(obs.model, obs3.model)
     assert m3["restart"] == m["restart"] and m3["train_seconds"] == m["train_seconds"]
@@ -717,4 +724,4 @@ def test_restarts_resume_from_their_checkpoints(tmp_path):
                                       ("restart_select", "rmse"), ("restart_select", None)])
 def test_restart_options_are_checked(key, bad):
     with pytest.raises(ConfigError, match=key):
-        kkl._resolve_cfg("smoke", {key: bad})
+        resolve_stage2_options("smoke", {key: bad})

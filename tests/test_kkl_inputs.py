@@ -17,11 +17,11 @@ from kkl_casadi.evaluation.inputs import Multisine
 from kkl_casadi.kkl import PRESETS, build_model, load_observer, train_observer
 from kkl_casadi.kkl.losses import bind_input, kkl_residuals, sample_ball
 from kkl_casadi.kkl.noderen import LinearLatent
-from kkl_casadi.riccati import ConstantInfoInv, train_info
+from kkl_casadi.riccati import ConstantInfoInv, train_info_inv
 from kkl_casadi.riccati.network import InfoInvNet
 from kkl_casadi.riccati.pdre import pdre_residual
 from kkl_casadi.seeding import generator
-from kkl_casadi.systems.frozen import FrozenInputView, joint_domain
+from kkl_casadi.riccati.view import FrozenInputView, joint_domain
 
 D64 = torch.float64
 A = np.array([[0.0, 1.0], [-2.0, -0.3]])
@@ -90,8 +90,8 @@ def test_stage1_with_inputs_anchors_at_the_centre_inputs_equilibrium():
     import control
     sysm = _driven_linear(([0.5], [1.5]))
     Q, R = np.eye(2), np.array([[0.5]])
-    info, m = train_info(sysm, Q, R, preset="smoke", seed=0, progress=False,
-                         overrides={"epochs": 2})
+    info, m = train_info_inv(sysm, Q, R, preset="smoke", seed=0, progress=False,
+                         options={"epochs": 2})
     xe = -np.linalg.solve(A, B @ [1.0])
     np.testing.assert_allclose(m["equilibrium"], [*xe, 1.0], rtol=0, atol=1e-10)
     _, S, _ = control.lqe(A, np.eye(2), C, Q, R)
@@ -226,9 +226,9 @@ def test_stage2_residuals_with_inputs_are_the_frozen_systems():
 
 def test_observer_with_inputs_trains_round_trips_and_checks_u(tmp_path):
     sysm = _driven_nonlinear()
-    info, _ = train_info(sysm, 1.0, 1.0, preset="smoke", seed=0, progress=False,
-                         overrides={"epochs": 1})
-    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="opt_latent", preset="smoke",
+    info, _ = train_info_inv(sysm, 1.0, 1.0, preset="smoke", seed=0, progress=False,
+                         options={"epochs": 1})
+    obs, m = train_observer(sysm, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke",
                             seed=0, out=tmp_path, progress=False)
     assert (obs.nu, obs.ny, obs.model.phi.ny) == (1, 1, 2)
     assert all(math.isfinite(m[k]) for k in ("l_pde", "l_inv", "l_opt"))
@@ -238,7 +238,7 @@ def test_observer_with_inputs_trains_round_trips_and_checks_u(tmp_path):
     x0 = torch.zeros(3, 2, dtype=D64)
     u = Multisine().sample(sysm, 3, 50, dt, seed=1)
     xh = obs.simulate(y, x0, dt, u=u)
-    back = load_observer(tmp_path / "observer_opt_latent.pt", sysm)
+    back = load_observer(tmp_path / "observer_kkl_opt_latent.pt", sysm)
     assert back.meta["input_domain"] == [[-1.0], [2.0]]
     torch.testing.assert_close(back.simulate(y, x0, dt, u=u), xh, rtol=0, atol=0)
     # ż = φ̂(z, y, u): a constant input is the frozen latent dynamics, RK4 with y held

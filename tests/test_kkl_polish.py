@@ -16,7 +16,7 @@ from torch.func import functional_call, vmap
 
 from kkl_casadi.kkl import build_model, kkl_losses, sample_ball, train_observer
 from kkl_casadi.kkl.polish import _PointRows, lm_polish
-from kkl_casadi.kkl.presets import PRESETS
+from kkl_casadi.options import STAGE2_PRESETS as PRESETS
 from kkl_casadi.riccati import ConstantInfoInv
 from kkl_casadi.seeding import generator
 from kkl_casadi.systems import get_system
@@ -97,8 +97,8 @@ def test_train_observer_resumes_inside_the_polish(tmp_path, monkeypatch):
     info = ConstantInfoInv(np.eye(2))
     cfg = {"iters": 20, "lm_steps": 4, "lm_points": 16, "lm_chunk": 2, "val_every": 20,
            "ckpt_every": 20}
-    ref, _ = train_observer(plant, info, 1.0, 1.0, variant="opt_latent", preset="smoke", seed=4,
-                            progress=False, config=cfg)
+    ref, _ = train_observer(plant, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke", seed=4,
+                            progress=False, options=cfg)
     real = polish.lm_polish
 
     def interrupted(*args, start=0, **kwargs):
@@ -109,11 +109,11 @@ def test_train_observer_resumes_inside_the_polish(tmp_path, monkeypatch):
     out = tmp_path / "s2"
     monkeypatch.setattr(polish, "lm_polish", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train_observer(plant, info, 1.0, 1.0, variant="opt_latent", preset="smoke", seed=4,
-                       out=out, progress=False, config=cfg)
+        train_observer(plant, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke", seed=4,
+                       out=out, progress=False, options=cfg)
     monkeypatch.setattr(polish, "lm_polish", real)
-    res, m = train_observer(plant, info, 1.0, 1.0, variant="opt_latent", preset="smoke", seed=4,
-                            out=out, progress=False, config=cfg)
+    res, m = train_observer(plant, info, 1.0, 1.0, variant="kkl_opt_latent", preset="smoke", seed=4,
+                            out=out, progress=False, options=cfg)
     assert m["lm_steps"] == 4 and math.isfinite(m["l_pde"])
     for a, b in zip(ref.model.state_dict().values(), res.model.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -56,8 +56,8 @@ def _oscillator() -> SymbolicSystem:
 def test_trained_kkl_beats_open_loop_and_stays_near_the_kalman_filter(one_thread):
     plant = _oscillator()
     S = linalg.solve_continuous_are(A.T, C.T, Q * np.eye(2), R * np.eye(1))
-    obs, met = train_observer(plant, ConstantInfoInv(S), Q, R, variant="opt_latent",
-                              preset="smoke", seed=0, progress=False, config=STAGE2)
+    obs, met = train_observer(plant, ConstantInfoInv(S), Q, R, variant="kkl_opt_latent",
+                              preset="smoke", seed=0, progress=False, options=STAGE2)
     res = evaluate_observers(plant, {"kkl": obs, "open_loop": OpenLoop(plant),
                                      "ekf": EKF(plant, Q, R)},
                              test="M", n_traj=32, seed=0, progress=False, n_boot=200)
@@ -80,9 +80,9 @@ def test_polished_kkl_is_the_kalman_filter_of_a_linear_plant(one_thread):
     """
     plant = _oscillator()
     S = linalg.solve_continuous_are(A.T, C.T, Q * np.eye(2), R * np.eye(1))
-    obs, met = train_observer(plant, ConstantInfoInv(S), Q, R, variant="opt_latent",
+    obs, met = train_observer(plant, ConstantInfoInv(S), Q, R, variant="kkl_opt_latent",
                               preset="smoke", seed=0, progress=False,
-                              config=dict(STAGE2, lm_steps=30, lm_points=100))
+                              options=dict(STAGE2, lm_steps=30, lm_points=100))
     assert met["lm_accepted"] >= 20 and met["l_pde"] < 1e-5 and met["l_inv"] < 1e-5
     res = evaluate_observers(plant, {"kkl": obs, "ekf": EKF(plant, Q, R)}, test="M",
                              n_traj=32, seed=0, progress=False, n_boot=200)

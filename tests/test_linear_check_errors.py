@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import linear_check as lc
-from kkl_casadi.errors import KKLError
+from kkl_casadi.errors import USER_ERRORS, KKLError
 
 A2 = np.array([[0.0, 1.0], [-1.0, 1.0]])
 C2 = np.array([[1.0, 0.0]])
@@ -14,8 +14,10 @@ I2 = np.eye(2)
 def test_hierarchy():
     for name in lc.errors.__all__:
         cls = getattr(lc, name)
-        assert issubclass(cls, lc.LinearCheckError) and issubclass(cls, KKLError)
-        assert issubclass(cls, ValueError)
+        assert issubclass(cls, lc.LinearCheckError) and issubclass(cls, ValueError)
+        # linear_check stands alone (no kkl_casadi base class), yet the kkl-casadi command
+        # catches its errors like its own
+        assert not issubclass(cls, KKLError) and issubclass(cls, USER_ERRORS)
 
 
 @pytest.mark.parametrize("args, match", [

@@ -16,7 +16,7 @@ from kkl_casadi.storage import save_checkpoint
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.riccati import equilibrium_info, exact_info_inv
 from kkl_casadi.riccati import (PRESETS, InfoInvNet, load_info_inv, pdre_residual, riccati_targets,
-                             train_info)
+                             train_info_inv)
 
 VDP_DOMAIN = ([-2.5, -3.5], [2.5, 3.5])
 
@@ -163,7 +163,7 @@ def test_residual_bad_inputs():
 
 def test_train_smoke_vdp_metrics_and_roundtrip(tmp_path):
     vdp = systems.van_der_pol()
-    model, met = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+    model, met = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
                             progress=False)
     for key in ("pdre_residual_mse", "lambda_min_pinv", "equilibrium", "equilibrium_are_rel_err",
                 "train_seconds", "pdre_residual_rel", "equilibrium_note"):
@@ -204,13 +204,13 @@ def test_train_smoke_vdp_metrics_and_roundtrip(tmp_path):
 
 def test_checkpoint_refusals(tmp_path):
     vdp = systems.van_der_pol()
-    train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, progress=False)
+    train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, progress=False)
     with pytest.raises(CheckpointError):  # other Q
-        train_info(vdp, 2 * np.eye(2), 1.0, preset="smoke", out=tmp_path, progress=False)
+        train_info_inv(vdp, 2 * np.eye(2), 1.0, preset="smoke", out=tmp_path, progress=False)
     with pytest.raises(CheckpointError):  # other R
-        train_info(vdp, np.eye(2), 0.01, preset="smoke", out=tmp_path, progress=False)
+        train_info_inv(vdp, np.eye(2), 0.01, preset="smoke", out=tmp_path, progress=False)
     with pytest.raises(CheckpointError):  # other system
-        train_info(systems.van_der_pol(mu=2.0), np.eye(2), 1.0, preset="smoke", out=tmp_path,
+        train_info_inv(systems.van_der_pol(mu=2.0), np.eye(2), 1.0, preset="smoke", out=tmp_path,
                    progress=False)
     with pytest.raises(CheckpointError):
         load_info_inv(tmp_path / "nothing_here")
@@ -232,30 +232,30 @@ def test_checkpoint_refusals(tmp_path):
 
 def test_resume_equals_uninterrupted(tmp_path):
     vdp = systems.van_der_pol()
-    full, m_full = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
-    part, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+    full, m_full = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
+    part, m_part = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
                               progress=False, stop_after=2)
     assert not m_part["completed"] and m_part["epochs_run"] == 2
-    res, m_res = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+    res, m_res = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
                             progress=False)
     assert m_res["completed"] and m_res["epochs_run"] == PRESETS["smoke"]["epochs"]
     x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
     assert torch.equal(res(x), full(x))
     assert m_res["pdre_residual_mse"] == m_full["pdre_residual_mse"]
     # reloading the finished run adds no training time (it used to add the setup each time)
-    _, m_again = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+    _, m_again = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
                             progress=False)
     assert m_again["train_seconds"] == m_res["train_seconds"]
     # same seed -> same numbers; another seed -> other numbers
-    again, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
+    again, _ = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False)
     assert torch.equal(again(x), full(x))
-    other, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=6, progress=False)
+    other, _ = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=6, progress=False)
     assert not torch.equal(other(x), full(x))
 
 
 def test_duffing_equilibrium_reported_not_fitted():
     duff = systems.reverse_duffing()
-    _, met = train_info(duff, np.eye(2), 1.0, preset="smoke", progress=False)
+    _, met = train_info_inv(duff, np.eye(2), 1.0, preset="smoke", progress=False)
     assert met["equilibrium"] == [0.0, 0.0]
     assert met["equilibrium_are_rel_err"] is None
     assert "not detectable" in met["equilibrium_note"]
@@ -271,7 +271,7 @@ def test_three_state_linear_and_matrix_weights():
     C = np.array([[1.0, 0.0, 0.0]])
     lin = systems.linear(A, C)
     Q = np.diag([1.0, 0.5, 0.2])
-    model, met = train_info(lin, Q, [[0.5]], preset="smoke", progress=False)
+    model, met = train_info_inv(lin, Q, [[0.5]], preset="smoke", progress=False)
     S = scipy.linalg.solve_continuous_are(A.T, C.T, Q, np.array([[0.5]]))
     assert np.allclose(met["equilibria"][0]["S"], S, rtol=1e-10, atol=1e-12)
     with torch.no_grad():
@@ -284,25 +284,25 @@ def test_three_state_linear_and_matrix_weights():
 def test_bad_inputs():
     vdp = systems.van_der_pol()
     with pytest.raises(ConfigError):
-        train_info(vdp, np.eye(2), 0.0, preset="smoke", progress=False)      # R not PD
+        train_info_inv(vdp, np.eye(2), 0.0, preset="smoke", progress=False)      # R not PD
     with pytest.raises(ConfigError):
-        train_info(vdp, -np.eye(2), 1.0, preset="smoke", progress=False)     # Q not PSD
+        train_info_inv(vdp, -np.eye(2), 1.0, preset="smoke", progress=False)     # Q not PSD
     with pytest.raises(ConfigError):
-        train_info(vdp, np.eye(3), 1.0, preset="smoke", progress=False)      # Q shape
+        train_info_inv(vdp, np.eye(3), 1.0, preset="smoke", progress=False)      # Q shape
     with pytest.raises(ConfigError):
-        train_info(vdp, np.eye(2), 1.0, preset="nope", progress=False)
+        train_info_inv(vdp, np.eye(2), 1.0, preset="nope", progress=False)
     with pytest.raises(ConfigError):
-        train_info(vdp, np.eye(2), 1.0, preset="smoke", overrides={"epochs": 0},
+        train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", options={"epochs": 0},
                    progress=False)
     with pytest.raises(ConfigError):
-        train_info(vdp, np.eye(2), 1.0, preset="smoke", overrides={"lr_typo": 1},
+        train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", options={"lr_typo": 1},
                    progress=False)
     # a domain where f blows up: f = 1/x1 on a box containing x1 = 0
     x = ca.SX.sym("x", 2)
     blow = kkl_casadi.SymbolicSystem(x, ca.vertcat(1 / x[0], -x[1]), x[0],
                                      domain=([-1, -1], [1, 1]), name="blowup")
     with pytest.raises(DataError):
-        train_info(blow, np.eye(2), 1.0, preset="smoke", progress=False)
+        train_info_inv(blow, np.eye(2), 1.0, preset="smoke", progress=False)
     with pytest.raises(DataError):
         InfoInvNet(2, ([0, 0], [0, 1]))  # empty box
 
@@ -366,17 +366,17 @@ def test_riccati_targets_bad_input():
 
 def test_training_uses_riccati_targets_and_validates_options():
     vdp = systems.van_der_pol()
-    _, met = train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
-                        overrides={"epochs": 1})
+    _, met = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
+                        options={"epochs": 1})
     tg = met["riccati_targets"]
     assert tg["n"] == PRESETS["smoke"]["sup_n"] and 0 <= tg["from_eq"] <= tg["valid"] <= tg["n"]
     assert tg["valid"] > 0
-    _, off = train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
-                        overrides={"epochs": 1, "sup_weight": 0.0, "res_norm": 0.0})
+    _, off = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", progress=False,
+                        options={"epochs": 1, "sup_weight": 0.0, "res_norm": 0.0})
     assert off["riccati_targets"]["n"] == 0
     for bad in ({"sup_weight": -1.0}, {"res_norm": -0.5}, {"grow": 2.0}, {"sup_T": 0.0}):
         with pytest.raises(ConfigError):
-            train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)
+            train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", progress=False, options=bad)
 
 
 def test_precomputed_terms_give_the_same_residual():
@@ -402,22 +402,22 @@ def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype, m
     # float32: Adam in float32, the polish in float64 (also across the resume)
     vdp = systems.van_der_pol()
     ov = dict(_LM) if method == "lm" else {}
-    adam, m_adam = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
-                              overrides=dict(ov, polish_iters=0), dtype=dtype)
-    full, m_full = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
-                              dtype=dtype, overrides=ov)
+    adam, m_adam = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
+                              options=dict(ov, polish_iters=0), dtype=dtype)
+    full, m_full = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=3, progress=False,
+                              dtype=dtype, options=ov)
     n = ov.get("polish_iters", PRESETS["smoke"]["polish_iters"])
     assert m_adam["polish_evals"] == 0 and m_full["polish_evals"] == n
     # the polish on the plain mean square of eq:P_residual: a real decrease, not "no worse"
     assert m_full["pdre_residual_rel"] < (0.7 if method == "lbfgs" else 0.1) * \
         m_adam["pdre_residual_rel"]
     # stop inside the polish (4 Adam epochs + 1 chunk), then resume: bit-identical result
-    _, m_part = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+    _, m_part = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
                            progress=False, stop_after=PRESETS["smoke"]["epochs"] + 1,
-                           dtype=dtype, overrides=ov)
+                           dtype=dtype, options=ov)
     assert not m_part["completed"] and 0 < m_part["polish_evals"] < n
-    res, m_res = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
-                            progress=False, dtype=dtype, overrides=ov)
+    res, m_res = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=3, out=tmp_path,
+                            progress=False, dtype=dtype, options=ov)
     assert m_res["completed"] and m_res["polish_evals"] == n
     x = torch.as_tensor(np.random.default_rng(2).uniform(-2, 2, size=(20, 2)))
     assert torch.equal(res(x), full(x))
@@ -426,16 +426,16 @@ def test_polish_lowers_the_plain_residual_and_resumes_exactly(tmp_path, dtype, m
                 {"polish_sup": -1.0}, {"polish_iters": 2.5}, {"polish_method": "newton"},
                 {"lm_rows": 0}, {"lm_mu": -1.0}):
         with pytest.raises(ConfigError):
-            train_info(vdp, np.eye(2), 1.0, preset="smoke", progress=False, overrides=bad)
+            train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", progress=False, options=bad)
 
 
 def test_loaded_network_equals_the_returned_one_after_a_float32_adam(tmp_path):
     # best weights from a float32 Adam phase (no polish): the loaded network must rebuild its
-    # constant buffers in float64 exactly as train_info's returned network does, else
+    # constant buffers in float64 exactly as train_info_inv's returned network does, else
     # stage 2 trained on the loaded one (a --jobs worker, evaluate, export) sees another P̂⁻¹
     cfg = dict(PRESETS["smoke"], name="smoke", dtype="float32", polish_iters=0)
     vdp = systems.van_der_pol()
-    net, _ = train_info(vdp, np.eye(2), 1.0, preset=cfg, seed=1, out=tmp_path, progress=False)
+    net, _ = train_info_inv(vdp, np.eye(2), 1.0, preset=cfg, seed=1, out=tmp_path, progress=False)
     loaded = load_info_inv(tmp_path)
     a, b = net.state_dict(), loaded.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -446,7 +446,8 @@ def test_stage1_traj_fraction_samples_the_orbits_and_zero_keeps_uniform_draws():
     targets' starts lie on the oscillator's unit circle; 0 leaves the uniform draws bit for
     bit; bad values and systems with inputs are refused."""
     from helpers import oscillator
-    from kkl_casadi.riccati.train import _Problem, _resolve_preset
+    from kkl_casadi.options import resolve_stage1_options as _resolve_preset
+    from kkl_casadi.riccati.problem import Problem as _Problem
     from kkl_casadi.seeding import generator
     sysm = oscillator()
     Qn, Rn = np.eye(2), np.eye(1)
@@ -481,8 +482,8 @@ def test_stage1_traj_fraction_samples_the_orbits_and_zero_keeps_uniform_draws():
         with pytest.raises(ConfigError, match="traj_"):
             _resolve_preset("smoke", bad)
     with pytest.raises(ConfigError, match="autonomous"):
-        train_info(systems.get_system("forced_vdp"), preset="smoke", progress=False,
-                   overrides={"traj_fraction": 0.5})
+        train_info_inv(systems.get_system("forced_vdp"), preset="smoke", progress=False,
+                   options={"traj_fraction": 0.5})
 
 
 def test_val_metric_relative_weights_each_validation_sample_as_the_adam_loss():
@@ -490,7 +491,9 @@ def test_val_metric_relative_weights_each_validation_sample_as_the_adam_loss():
     ‖ϱ‖²/ω² (res_norm = 1), ω = 1 + (2‖P̂⁻¹Aᵀ‖ + ‖P̂⁻¹CᵀR⁻¹CP̂⁻¹‖ + ‖L_f P̂⁻¹‖)/‖Q‖, with
     L_f P̂⁻¹ by central differences and A, C from CasADi, plus the ARE term at the equilibrium;
     "plain" the unweighted mean; other values are refused."""
-    from kkl_casadi.riccati.train import _init_model, _Problem, _resolve_preset
+    from kkl_casadi.options import resolve_stage1_options as _resolve_preset
+    from kkl_casadi.riccati.problem import Problem as _Problem
+    from kkl_casadi.riccati.problem import init_model as _init_model
     vdp = systems.van_der_pol()
     Qn, Rn = np.diag([1.0, 2.0]), np.array([[0.5]])
     out = {}
@@ -541,10 +544,10 @@ def test_weights_kept_from_a_first_epoch_are_a_warning(monkeypatch, caplog):
     def rising(self, model):
         calls.append(1)
         return float(len(calls))
-    monkeypatch.setattr(tr._Problem, "val_loss", rising)
+    monkeypatch.setattr(tr.Problem, "val_loss", rising)
     with caplog.at_level(logging.WARNING, logger="kkl_casadi.riccati.train"):
-        _, m = train_info(systems.van_der_pol(), preset="smoke", progress=False,
-                          overrides={"epochs": 12, "patience": 5, "polish_iters": 0})
+        _, m = train_info_inv(systems.van_der_pol(), preset="smoke", progress=False,
+                          options={"epochs": 12, "patience": 5, "polish_iters": 0})
     assert (m["best_epoch"], m["epochs_run"]) == (0, 6)
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any("lowest at epoch 0" in w and "val_metric" in w for w in warned), warned
@@ -555,10 +558,10 @@ def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):
     and is refused, naming the option, under another value; a finished run's metrics are
     reused only for the same options."""
     from kkl_casadi.storage import load_checkpoint
-    from kkl_casadi.riccati.train import _ADDED_OPTIONS
+    from kkl_casadi.riccati.compat import ADDED_OPTIONS as _ADDED_OPTIONS
     from kkl_casadi.riccati.checkpoint import CHECKPOINT_NAME, KIND
     vdp = systems.van_der_pol()
-    train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path, progress=False,
+    train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path, progress=False,
                stop_after=2)
     path = tmp_path / CHECKPOINT_NAME
     meta, st = load_checkpoint(path, KIND)
@@ -566,21 +569,22 @@ def test_stage1_checkpoint_from_before_an_added_option_resumes(tmp_path):
         del meta["preset"][k]
     save_checkpoint(path, KIND, meta, st)
     with pytest.raises(kkl_casadi.errors.CheckpointError, match="traj_fraction"):
-        train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
-                   progress=False, overrides={"traj_fraction": 0.5})
-    _, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+        train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+                   progress=False, options={"traj_fraction": 0.5})
+    _, m = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
                       progress=False)
     assert m["completed"] and m["epochs_run"] == PRESETS["smoke"]["epochs"]
     assert (m["traj_fraction"], m["traj_horizon"], m["traj_speed"]) == (0.0, 30.0, 0.0)
     with pytest.raises(kkl_casadi.errors.CheckpointError, match="traj_fraction"):
-        train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
-                   progress=False, overrides={"traj_fraction": 0.5})
+        train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=2, out=tmp_path,
+                   progress=False, options={"traj_fraction": 0.5})
 
 
 def test_lm_max_rows_shrinks_both_lm_subsets_in_proportion():
     """(lm_rows + lm_sup_rows)·nx(nx+1)/2 Gram rows above lm_max_rows: both counts scale by
     cap / rows (floored, at least 1); the paper cap leaves nx <= 3 alone."""
-    from kkl_casadi.riccati.train import _resolve_preset, lm_sizes
+    from kkl_casadi.options.stage1 import lm_sizes
+    from kkl_casadi.options.stage1 import resolve_stage1_options as _resolve_preset
     cfg = dict(PRESETS["paper"])
     assert cfg["lm_max_rows"] == 10_500
     for nx, want in ((2, (1500, 250)), (3, (1500, 250)), (4, (900, 150)), (5, (600, 100))):
@@ -603,8 +607,8 @@ def test_lm_steps_under_a_cap_equal_lm_steps_on_the_smaller_subsets(tmp_path):
     x = torch.as_tensor(np.random.default_rng(4).uniform(-2, 2, size=(20, 2)))
 
     def run(**ov):
-        net, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False,
-                            overrides=dict(_LM, **ov))
+        net, m = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False,
+                            options=dict(_LM, **ov))
         return net(x), m
 
     # vdp: 3 rows a sample, 200 + 64 samples = 792 rows; a cap of 396 halves both
@@ -613,17 +617,17 @@ def test_lm_steps_under_a_cap_equal_lm_steps_on_the_smaller_subsets(tmp_path):
     full, m_full = run()
     assert m["lm_step_samples"] == [100, 32] and m_full["lm_step_samples"] == [200, 64]
     assert torch.equal(capped, small) and not torch.equal(capped, full)
-    train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path, progress=False,
-               overrides=_LM, stop_after=PRESETS["smoke"]["epochs"] + 1)
+    train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path, progress=False,
+               options=_LM, stop_after=PRESETS["smoke"]["epochs"] + 1)
     path = tmp_path / CHECKPOINT_NAME
     meta, st = load_checkpoint(path, KIND)
     del meta["preset"]["lm_max_rows"]
     save_checkpoint(path, KIND, meta, st)
     with pytest.raises(kkl_casadi.errors.CheckpointError, match="lm_max_rows"):
-        train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
-                   progress=False, overrides=dict(_LM, lm_max_rows=396))
-    net, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
-                        progress=False, overrides=dict(_LM, lm_max_rows=792))
+        train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                   progress=False, options=dict(_LM, lm_max_rows=396))
+    net, m = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                        progress=False, options=dict(_LM, lm_max_rows=792))
     assert m["completed"] and torch.equal(net(x), full)
 
 
@@ -634,8 +638,8 @@ def test_plant_stage1_options_sit_under_the_overrides():
                                  init_box=base.init_box, name="oscillator",
                                  stage1_options={"traj_fraction": 0.5, "epochs": 2})
     assert own.fingerprint == base.fingerprint
-    _, m = train_info(own, preset="smoke", progress=False)
+    _, m = train_info_inv(own, preset="smoke", progress=False)
     assert (m["traj_fraction"], m["epochs_run"]) == (0.5, 2)
-    _, m = train_info(own, preset="smoke", progress=False, overrides={"traj_fraction": 0.0})
+    _, m = train_info_inv(own, preset="smoke", progress=False, options={"traj_fraction": 0.0})
     assert (m["traj_fraction"], m["epochs_run"]) == (0.0, 2)
     assert systems.get_system("rossler").stage1_options["traj_fraction"] > 0

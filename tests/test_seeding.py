@@ -8,7 +8,7 @@ import torch
 from kkl_casadi import systems
 from kkl_casadi.errors import CheckpointError, ConfigError
 from kkl_casadi.kkl import LinearLatent, NodeREN, ScaledMLP, load_observer, train_observer
-from kkl_casadi.riccati import ConstantInfoInv, load_info_inv, train_info
+from kkl_casadi.riccati import ConstantInfoInv, load_info_inv, train_info_inv
 from kkl_casadi.seeding import check_seed, generator
 
 TINY1 = dict(n_train=256, n_val=64, epochs=1, batch=128, polish_iters=0, polish_n=128, sup_n=16,
@@ -37,15 +37,15 @@ def test_training_and_loading_leave_the_global_rng_alone(tmp_path):
     vdp = systems.van_der_pol()
     torch.manual_seed(1234)
     before = _global_state()
-    info, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2 ** 50, out=tmp_path,
-                         overrides=TINY1, progress=False)
-    obs, _ = train_observer(vdp, info, np.eye(2), 1.0, variant="opt", preset="smoke",
-                            seed=2 ** 60 + 1, out=tmp_path, config=TINY2, progress=False)
+    info, _ = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=2 ** 50, out=tmp_path,
+                         options=TINY1, progress=False)
+    obs, _ = train_observer(vdp, info, np.eye(2), 1.0, variant="kkl_opt", preset="smoke",
+                            seed=2 ** 60 + 1, out=tmp_path, options=TINY2, progress=False)
     load_info_inv(tmp_path)
-    load_observer(tmp_path, vdp, variant="opt")
+    load_observer(tmp_path, vdp, variant="kkl_opt")
     assert torch.equal(_global_state(), before)
     # the same huge seeds give the same numbers again
-    info2, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", seed=2 ** 50, overrides=TINY1,
+    info2, _ = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=2 ** 50, options=TINY1,
                           progress=False)
     x = torch.rand(7, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     assert torch.equal(info(x), info2(x))
@@ -66,39 +66,40 @@ def test_modules_follow_the_default_dtype():
 
 def test_train_observer_refuses_a_foreign_info_inv(tmp_path):
     vdp, duff = systems.van_der_pol(), systems.reverse_duffing()
-    info, _ = train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, overrides=TINY1,
+    info, _ = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, options=TINY1,
                          progress=False)
     loaded = load_info_inv(tmp_path)
     with pytest.raises(CheckpointError, match="van_der_pol|vdp"):
-        train_observer(duff, loaded, np.eye(2), 1.0, variant="opt", preset="smoke",
-                       config=TINY2, progress=False)
+        train_observer(duff, loaded, np.eye(2), 1.0, variant="kkl_opt", preset="smoke",
+                       options=TINY2, progress=False)
     with pytest.raises(CheckpointError, match="R"):
-        train_observer(vdp, loaded, np.eye(2), 0.01, variant="opt", preset="smoke",
-                       config=TINY2, progress=False)
+        train_observer(vdp, loaded, np.eye(2), 0.01, variant="kkl_opt", preset="smoke",
+                       options=TINY2, progress=False)
     with pytest.raises(CheckpointError, match="Q"):
-        train_observer(vdp, loaded, 2 * np.eye(2), 1.0, variant="opt", preset="smoke",
-                       config=TINY2, progress=False)
+        train_observer(vdp, loaded, 2 * np.eye(2), 1.0, variant="kkl_opt", preset="smoke",
+                       options=TINY2, progress=False)
     # a module without recorded provenance (the exact linear P⁻¹) is the user's choice
-    train_observer(vdp, ConstantInfoInv(np.eye(2)), np.eye(2), 1.0, variant="contract",
-                   preset="smoke", config=TINY2, progress=False)
+    train_observer(vdp, ConstantInfoInv(np.eye(2)), np.eye(2), 1.0, variant="kkl_contract",
+                   preset="smoke", options=TINY2, progress=False)
 
 
 def test_finished_stage1_is_returned_without_new_work(tmp_path, monkeypatch):
+    import kkl_casadi.riccati.problem as problem
     import kkl_casadi.riccati.train as tr
     vdp = systems.van_der_pol()
-    info, m = train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, overrides=TINY1,
-                         progress=False)
+    info, m = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path,
+                             options=TINY1, progress=False)
 
     def no_work(*a, **k):
         raise AssertionError("a finished run integrated Riccati targets again")
-    monkeypatch.setattr(tr, "riccati_targets", no_work)
+    monkeypatch.setattr(problem, "riccati_targets", no_work)
     monkeypatch.setattr(tr, "stage1_metrics", no_work)
-    info2, m2 = train_info(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path, overrides=TINY1,
-                           progress=False)
+    info2, m2 = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", out=tmp_path,
+                               options=TINY1, progress=False)
     x = torch.rand(9, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     assert torch.equal(info(x), info2(x))
     assert m2["pdre_residual_mse"] == m["pdre_residual_mse"]
     # other options are not "finished": the checkpoint refuses them instead
     with pytest.raises(CheckpointError):
-        train_info(vdp, np.eye(2), 0.5, preset="smoke", out=tmp_path, overrides=TINY1,
+        train_info_inv(vdp, np.eye(2), 0.5, preset="smoke", out=tmp_path, options=TINY1,
                    progress=False)

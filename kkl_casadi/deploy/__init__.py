@@ -1,22 +1,10 @@
-"""Deployment — the trained observer back in CasADi, and in plain C.
+"""Deprecated: ``kkl_casadi.deploy`` is :mod:`kkl_casadi.torch_to_casadi` since 0.2.0."""
 
-==============  =============================================================================
-module          what it provides
-==============  =============================================================================
-``translate``   :func:`to_casadi`: observer (``phi``, ``tau``, ``T``, ``step``) and ``P̂⁻¹`` as
-                pure SX functions with every parameter baked in as a float64 constant
-``export``      :func:`export_run` (``kkl-casadi export``): saved functions, metadata, C sources
-                and an example ``main``; :func:`build_c`, :func:`find_c_compiler`
-``ekf``         :func:`ekf_step_function`: the EKF baseline's step (Riccati update included)
-``errors``      :class:`DeployError`, :class:`CompilerNotFoundError`
-==============  =============================================================================
-"""
+from .._deprecation import warn_moved_module
+from ..torch_to_casadi import *  # noqa: F401,F403
+from ..torch_to_casadi import __all__ as _all
+from ..job.export import export_run  # noqa: F401
 
-from .ekf import ekf_step_function
-from .errors import CompilerNotFoundError, DeployError
-from .export import build_c, export_run, find_c_compiler, save_function, write_c_sources
-from .translate import info_inv_function, observer_functions, to_casadi
+__all__ = [*_all, "export_run"]
 
-__all__ = ["CompilerNotFoundError", "DeployError", "build_c", "ekf_step_function",
-           "export_run", "find_c_compiler", "info_inv_function", "observer_functions",
-           "save_function", "to_casadi", "write_c_sources"]
+warn_moved_module("kkl_casadi.deploy", "kkl_casadi.torch_to_casadi")

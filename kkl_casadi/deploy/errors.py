@@ -1,11 +1,7 @@
-"""Errors of the deployment path (torch → CasADi → C)."""
+"""Deprecated since 0.2.0: ``kkl_casadi.deploy.errors``, now
+:mod:`kkl_casadi.torch_to_casadi.errors`."""
 
-from ..errors import KKLError
+from .._deprecation import warn_moved_module
+from ..torch_to_casadi.errors import CompilerNotFoundError, DeployError  # noqa: F401
 
-
-class DeployError(KKLError):
-    """A model cannot be translated to CasADi, or an export cannot be written."""
-
-
-class CompilerNotFoundError(DeployError):
-    """The C sources were asked for a build but no C compiler was found."""
+warn_moved_module("kkl_casadi.deploy.errors", "kkl_casadi.torch_to_casadi.errors")

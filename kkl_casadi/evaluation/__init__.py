@@ -18,7 +18,9 @@ module         what it computes
 from .baselines import EKF, UKF, OpenLoop, PGain
 from .mhe import MHE
 from .metrics import evaluate_observers, observer_metrics
+from .protocol import DEFAULT_PROTOCOL, Protocol
 from .plant import TEST_M, TEST_N, TEST_W, NoiseSpec, draw_initial_states, simulate_plant
 
-__all__ = ["EKF", "MHE", "NoiseSpec", "OpenLoop", "PGain", "UKF", "TEST_M", "TEST_N", "TEST_W",
-           "draw_initial_states", "evaluate_observers", "observer_metrics", "simulate_plant"]
+__all__ = ["DEFAULT_PROTOCOL", "EKF", "MHE", "NoiseSpec", "OpenLoop", "PGain", "Protocol", "UKF",
+           "TEST_M", "TEST_N", "TEST_W", "draw_initial_states", "evaluate_observers",
+           "observer_metrics", "simulate_plant"]

@@ -9,7 +9,8 @@
 * **Diverged**: number of trajectories with a non-finite ``x̂`` or ``|x̂| > 100`` at some sample.
 
 :func:`evaluate_observers` simulates the plant once per test and runs every observer on the same
-measurements; :func:`observed_contraction` measures how fast two latent trajectories of a KKL
+measurements, with the options of a :class:`~kkl_casadi.evaluation.protocol.Protocol`;
+:func:`observed_contraction` measures how fast two latent trajectories of a KKL
 observer driven by the same ``y`` approach each other, against the certified rate.
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 
 from ..device import resolve_device
-from ..errors import ConfigError, DataError
+from ..errors import ConfigError, DataError, InputTypeError
 from ..observer import torch_model
 from .inputs import check_input, default_signal
 from .plant import (
@@ -38,6 +39,7 @@ from .plant import (
     simulate_plant,
     stack_tests,
 )
+from .protocol import DEFAULT_PROTOCOL, Protocol
 
 Tensor = torch.Tensor
 log = logging.getLogger(__name__)
@@ -45,6 +47,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "DEFAULT_PROTOCOL",
     "EvaluationResult",
+    "Protocol",
     "TestRun",
     "as_numpy",
     "bootstrap_rmse_ci",
@@ -60,11 +63,6 @@ __all__ = [
     "rmse",
     "window_mask",
 ]
-
-#: Defaults of the standard protocol.
-DEFAULT_PROTOCOL = {"dt": 0.01, "horizon": 30.0, "n_traj": 100, "t_window": (15.0, 30.0),
-                    "conv_threshold": 0.5, "div_bound": 100.0, "n_boot": 1000, "ci_level": 0.95}
-
 
 def as_numpy(a: Any) -> np.ndarray:
     """``a`` as a float64 NumPy array.
@@ -276,14 +274,12 @@ class EvaluationResult(NamedTuple):
 
 
 def evaluate_observers(system: Any, observers: Mapping[str, Any],
-                       test: NoiseSpec | str | Sequence[NoiseSpec | str] = ("M", "W"),
-                       n_traj: int = 100, seed: int = 0, dt: float = 0.01,
-                       horizon: float = 30.0, *, t_window: Sequence[float] = (15.0, 30.0),
-                       threshold: float = 0.5, div_bound: float = 100.0, n_boot: int = 1000,
-                       ci_level: float = 0.95, dtype: torch.dtype = torch.float64,
+                       test: NoiseSpec | str | Sequence[NoiseSpec | str] = ("M", "W"), *,
+                       protocol: Protocol | None = None, dtype: torch.dtype = torch.float64,
                        device: str | torch.device | None = None, x0: Tensor | None = None,
-                       xhat0: Tensor | None = None, progress: bool = True,
-                       keep_trajectories: bool = True, u: Any = None) -> EvaluationResult:
+                       xhat0: Tensor | None = None, u: Any = None, progress: bool = True,
+                       keep_trajectories: bool = True, **protocol_fields: Any
+                       ) -> EvaluationResult:
     """Monte-Carlo evaluation of several observers on the same noisy plant data.
 
     For each test (Test M / Test W, :mod:`kkl_casadi.evaluation.plant`): draw ``x0`` and ``x̂0``
@@ -299,9 +295,13 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     observers : mapping name -> :class:`~kkl_casadi.observer.Observer` (anything with
         ``simulate(y, xhat0, dt)``)
     test : a test, its name, or a sequence of them (default both ``"M"`` and ``"W"``)
-    n_traj, seed, dt, horizon : protocol parameters (defaults of docs/design.md)
-    t_window, threshold, div_bound : RMSE window, convergence threshold, divergence bound
-    n_boot, ci_level : bootstrap of the RMSE interval
+    protocol : :class:`~kkl_casadi.evaluation.protocol.Protocol`, optional
+        The Monte-Carlo and metric options (default ``Protocol()``, the defaults of
+        docs/design.md).
+    **protocol_fields
+        Fields of the protocol given one by one (``n_traj``, ``seed``, ``dt``, ``horizon``,
+        ``t_window``, ``threshold``, ``div_bound``, ``n_boot``, ``ci_level``); each overrides
+        the field of ``protocol``.
     u : input signal of a system with inputs: a :class:`~kkl_casadi.evaluation.inputs.
         Multisine` (or anything with its ``sample``), or a tensor ``(n_traj, K, nu)``;
         default the system's ``test_input`` or ``Multisine()``, sampled with the seed.  The
@@ -316,57 +316,116 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     -------
     EvaluationResult ``(block, runs)``: ``block = {"protocol": {...}, "M": {name: metrics},
     "W": {...}}``; ``runs = {"M": TestRun(plant, estimates, xhat0), ...}``.
-    """
-    from tqdm.auto import tqdm
 
+    Raises
+    ------
+    ConfigError
+        A keyword that is neither an argument nor a protocol field, an empty or malformed
+        ``observers``, an unknown test, and the protocol values refused where they are used.
+    """
+    p = _resolve_protocol(protocol, protocol_fields)
     tests = stack_tests(test)
     device = None if device is None else resolve_device(device)
+    _check_observers(observers)
+    x0, xhat0, n_traj = _initial_states(system, p, x0, xhat0, dtype, device)
+    u_sig, u_desc = _input_signal(system, u, n_traj, n_steps_for(p.dt, p.horizon), p.dt,
+                                  p.seed, x0)
+    block: dict = {"protocol": _protocol_block(p, n_traj, tests, u_desc)}
+    plants = _simulate_plants(system, x0, tests, p, u_sig)
+    res, estimates = _run_observers(observers, tests, plants, xhat0, p, progress=progress,
+                                    keep_trajectories=keep_trajectories)
+    runs: dict = {}
+    for spec, plant in zip(tests, plants):
+        block[spec.name] = res[spec.name]
+        block["protocol"].setdefault("left_domain", {})[spec.name] = \
+            plant.summary()["left_domain"]
+        runs[spec.name] = TestRun(plant=plant, estimates=estimates[spec.name], xhat0=xhat0)
+    return EvaluationResult(block=block, runs=runs)
+
+
+def _resolve_protocol(protocol: Protocol | None, fields: Mapping[str, Any]) -> Protocol:
+    """``protocol`` (default ``Protocol()``) with the fields given as keywords replaced."""
+    if protocol is None:
+        protocol = Protocol()
+    elif not isinstance(protocol, Protocol):
+        raise InputTypeError(f"protocol must be a Protocol, got {type(protocol).__name__}")
+    return protocol.replace(**fields) if fields else protocol
+
+
+def _check_observers(observers: Any) -> None:
+    """Refuse anything but a non-empty mapping of objects with a ``simulate`` method."""
     if not isinstance(observers, Mapping) or not observers:
         raise ConfigError("observers must be a non-empty mapping name -> Observer")
     for name, obs in observers.items():
         if not callable(getattr(obs, "simulate", None)):
             raise ConfigError(f"observer {name!r} has no simulate(y, xhat0, dt) method")
+
+
+def _initial_states(system: Any, p: Protocol, x0: Tensor | None, xhat0: Tensor | None,
+                    dtype: torch.dtype, device: torch.device | None
+                    ) -> tuple[Tensor, Tensor, int]:
+    """The initial states ``(x0, x̂0)``, drawn with the protocol's seed unless both are
+    given, and the number of trajectories."""
     if (x0 is None) != (xhat0 is None):
         raise ConfigError("give both x0 and xhat0, or neither")
     if x0 is None:
-        x0, xhat0 = draw_initial_states(system, n_traj, seed, dtype=dtype, device=device)
-    else:
-        for key, val in (("x0", x0), ("xhat0", xhat0)):
-            if not isinstance(val, torch.Tensor) or val.ndim != 2 or val.shape[1] != system.nx:
-                raise DataError(f"{key} must be a tensor (B, nx={system.nx})")
-        if x0.shape != xhat0.shape:
-            raise DataError(f"x0 {tuple(x0.shape)} and xhat0 {tuple(xhat0.shape)} differ")
-        x0 = x0.to(dtype=dtype, device=device)
-        xhat0 = xhat0.to(dtype=dtype, device=device)
-        n_traj = x0.shape[0]
-    model = torch_model(system)
-    u_sig, u_desc = _input_signal(system, u, n_traj, n_steps_for(dt, horizon), dt, seed,
-                                  x0)
-    block: dict = {"protocol": {
-        "dt": dt, "horizon": horizon, "n_traj": int(n_traj), "seed": seed,
-        "t_window": list(t_window), "conv_threshold": threshold, "div_bound": div_bound,
-        "bootstrap": {"n_boot": n_boot, "level": ci_level},
+        x0, xhat0 = draw_initial_states(system, p.n_traj, p.seed, dtype=dtype, device=device)
+        return x0, xhat0, p.n_traj
+    for key, val in (("x0", x0), ("xhat0", xhat0)):
+        if not isinstance(val, torch.Tensor) or val.ndim != 2 or val.shape[1] != system.nx:
+            raise DataError(f"{key} must be a tensor (B, nx={system.nx})")
+    if x0.shape != xhat0.shape:
+        raise DataError(f"x0 {tuple(x0.shape)} and xhat0 {tuple(xhat0.shape)} differ")
+    x0 = x0.to(dtype=dtype, device=device)
+    xhat0 = xhat0.to(dtype=dtype, device=device)
+    return x0, xhat0, x0.shape[0]
+
+
+def _protocol_block(p: Protocol, n_traj: int, tests: Sequence[NoiseSpec],
+                    u_desc: dict | None) -> dict:
+    """The ``protocol`` block of metrics.json (``left_domain`` is added per test later)."""
+    out = {
+        "dt": p.dt, "horizon": p.horizon, "n_traj": int(n_traj), "seed": p.seed,
+        "t_window": list(p.t_window), "conv_threshold": p.threshold, "div_bound": p.div_bound,
+        "bootstrap": {"n_boot": p.n_boot, "level": p.ci_level},
         "integrator": "RK4, measurement held over each step (y_k on [t_k, t_{k+1}])",
         "x0": "uniform in init_box, x̂0 independent uniform in init_box",
-        "tests": {s.name: s.to_dict() for s in tests}}}
+        "tests": {s.name: s.to_dict() for s in tests}}
     if u_desc is not None:
-        block["protocol"]["input"] = u_desc
-    runs: dict = {}
+        out["input"] = u_desc
+    return out
+
+
+def _simulate_plants(system: Any, x0: Tensor, tests: Sequence[NoiseSpec], p: Protocol,
+                     u_sig: Tensor | None) -> list[PlantTrajectory]:
+    """One plant simulation per test from the same ``x0`` and input, with the test's noise
+    seed."""
+    model = torch_model(system)
     plants = []
     for spec in tests:
         t0 = time.perf_counter()
-        plant = simulate_plant(system, x0, spec, dt=dt, horizon=horizon,
-                               seed=noise_seed(seed, spec), model=model, u=u_sig)
+        plant = simulate_plant(system, x0, spec, dt=p.dt, horizon=p.horizon,
+                               seed=noise_seed(p.seed, spec), model=model, u=u_sig)
         log.info("test %s: plant simulated (%d traj x %d steps) in %.2f s, %d left domain",
                  spec.name, plant.n_traj, plant.n_steps, time.perf_counter() - t0,
                  int(plant.left_domain.sum()))
         plants.append(plant)
+    return plants
+
+
+def _run_observers(observers: Mapping[str, Any], tests: Sequence[NoiseSpec],
+                   plants: Sequence[PlantTrajectory], xhat0: Tensor, p: Protocol, *,
+                   progress: bool, keep_trajectories: bool) -> tuple[dict, dict]:
+    """Run every observer and score it on every test: ``({test: {name: metrics}},
+    {test: {name: x̂}})`` (no estimates unless ``keep_trajectories``)."""
+    from tqdm.auto import tqdm
+
     # every observer runs once on the measurements of all tests stacked along the batch: the
     # trajectories are independent, and one rollout of len(tests) * B pays the per-step cost
     # of the small tensors once instead of once per test
-    n_b = x0.shape[0]
-    y_all = torch.cat([p.y for p in plants])
-    u_all = None if plants[0].u is None else torch.cat([p.u for p in plants])
+    n_b = xhat0.shape[0]
+    y_all = torch.cat([pl.y for pl in plants])
+    u_all = None if plants[0].u is None else torch.cat([pl.u for pl in plants])
     xhat0_all = xhat0.repeat(len(plants), 1)
     res: dict = {spec.name: {} for spec in tests}
     estimates: dict = {spec.name: {} for spec in tests}
@@ -374,19 +433,10 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     try:
         for name, obs in observers.items():
             bar.set_postfix_str(name)
-            t1 = time.perf_counter()
-            xh_all = (obs.simulate(y_all, xhat0_all, dt) if u_all is None
-                      else obs.simulate(y_all, xhat0_all, dt, u=u_all))
-            secs = (time.perf_counter() - t1) / len(plants)
-            want = (len(plants) * n_b, *plants[0].x.shape[1:])
-            if not isinstance(xh_all, torch.Tensor) or tuple(xh_all.shape) != want:
-                raise DataError(f"observer {name!r} returned shape "
-                                f"{tuple(getattr(xh_all, 'shape', ()))}, expected {want}")
+            xh_all, secs = _rollout(name, obs, plants, y_all, u_all, xhat0_all, p.dt)
             for k, (spec, plant) in enumerate(zip(tests, plants)):
                 xh = xh_all[k * n_b:(k + 1) * n_b]
-                m = observer_metrics(plant.x, xh, plant.t, t_window=t_window,
-                                     threshold=threshold, div_bound=div_bound, n_boot=n_boot,
-                                     ci_level=ci_level, seed=seed)
+                m = _score(plant, xh, p)
                 m["sim_seconds"] = secs
                 res[spec.name][name] = m
                 if keep_trajectories:
@@ -397,12 +447,29 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
             bar.update(1)
     finally:
         bar.close()
-    for spec, plant in zip(tests, plants):
-        block[spec.name] = res[spec.name]
-        block["protocol"].setdefault("left_domain", {})[spec.name] = \
-            plant.summary()["left_domain"]
-        runs[spec.name] = TestRun(plant=plant, estimates=estimates[spec.name], xhat0=xhat0)
-    return EvaluationResult(block=block, runs=runs)
+    return res, estimates
+
+
+def _rollout(name: str, obs: Any, plants: Sequence[PlantTrajectory], y_all: Tensor,
+             u_all: Tensor | None, xhat0_all: Tensor, dt: float) -> tuple[Tensor, float]:
+    """One observer on the stacked measurements: its estimates (shape checked) and its time
+    per test."""
+    t1 = time.perf_counter()
+    xh_all = (obs.simulate(y_all, xhat0_all, dt) if u_all is None
+              else obs.simulate(y_all, xhat0_all, dt, u=u_all))
+    secs = (time.perf_counter() - t1) / len(plants)
+    want = (y_all.shape[0], *plants[0].x.shape[1:])
+    if not isinstance(xh_all, torch.Tensor) or tuple(xh_all.shape) != want:
+        raise DataError(f"observer {name!r} returned shape "
+                        f"{tuple(getattr(xh_all, 'shape', ()))}, expected {want}")
+    return xh_all, secs
+
+
+def _score(plant: PlantTrajectory, xh: Tensor, p: Protocol) -> dict:
+    """:func:`observer_metrics` of one estimate with the protocol's options."""
+    return observer_metrics(plant.x, xh, plant.t, t_window=p.t_window, threshold=p.threshold,
+                            div_bound=p.div_bound, n_boot=p.n_boot, ci_level=p.ci_level,
+                            seed=p.seed)
 
 
 def _input_signal(system, u, n_traj, n_steps, dt, seed, like):

@@ -281,7 +281,7 @@ def _stages(m: Mapping) -> list[str]:
 
 
 def _files(m: Mapping, names: list[str]) -> list[str]:
-    variants = [n[len("kkl_"):] for n in m.get("stage2", {}).get("variants", {})]
+    variants = list(m.get("stage2", {}).get("variants", {}))
     lines = ["## Files in this run directory", "",
              "- `run.json`: what was asked (system, preset, seed, Q, R); `kkl-casadi evaluate` "
              "reads it",
@@ -291,7 +291,7 @@ def _files(m: Mapping, names: list[str]) -> list[str]:
              "metrics"]
     for v in variants:
         lines.append(f"- `stage2/observer_{v}.pt`, `stage2/stage2_{v}.json`: the observer "
-                     f"`kkl_{v}` and its training metrics")
+                     f"`{v}` and its training metrics")
     compared = sorted({_COMPARE.match(n).group(1) for n in names if _COMPARE.match(n)}
                       - {"pgain", "ekf"})
     if compared:

@@ -1,10 +1,7 @@
-"""Stage 1 of the toolchain — CasADi → torch.
+"""Deprecated: ``kkl_casadi.export`` is :mod:`kkl_casadi.casadi_to_torch` since 0.2.0."""
 
-:func:`to_torch` translates the SX algorithm of a ``casadi.Function`` into straight-line torch
-code (batched, float32/float64, CPU/GPU, differentiable to any order); :mod:`.ops` is the table
-of CasADi operations it knows.
-"""
+from .._deprecation import warn_moved_module
+from ..casadi_to_torch import *  # noqa: F401,F403
+from ..casadi_to_torch import __all__  # noqa: F401
 
-from .translate import TorchFunction, to_torch
-
-__all__ = ["TorchFunction", "to_torch"]
+warn_moved_module("kkl_casadi.export", "kkl_casadi.casadi_to_torch")

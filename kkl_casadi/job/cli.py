@@ -6,7 +6,7 @@
                           [--device cpu|cuda]
     kkl-casadi evaluate DIR [--device cpu|cuda]
     kkl-casadi train-info SYSTEM [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR]
-    kkl-casadi train-observer SYSTEM --info DIR [--variant opt|opt_latent|contract|heuristic]
+    kkl-casadi train-observer SYSTEM --info DIR [--variant kkl_opt|kkl_opt_latent|...]
                           [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR]
 
 SYSTEM is a catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, rossler, forced_vdp,
@@ -33,9 +33,24 @@ import sys
 import sysconfig
 import traceback
 
-from ..errors import ConfigError, KKLError, UserCodeError
+from ..errors import USER_ERRORS, ConfigError, KKLError, UserCodeError
+from ..options.variants import LEGACY_VARIANTS, VARIANTS
 
 PRESETS = ("smoke", "quick", "paper")
+
+
+def _variant_arg(name: str) -> str:
+    """``--variant``: a name of :data:`kkl_casadi.options.VARIANTS`; a 0.1 spelling is taken
+    with a one-line warning."""
+    if name in LEGACY_VARIANTS:
+        new = LEGACY_VARIANTS[name]
+        print(f"kkl-casadi: warning: --variant {name} is spelled {new} since kkl-casadi 0.2.0 "
+              "(the old spelling stops working in 0.3.0)", file=sys.stderr)
+        return new
+    if name not in VARIANTS:
+        raise argparse.ArgumentTypeError(f"unknown variant {name!r}; choose one of "
+                                         f"{', '.join(VARIANTS)}")
+    return name
 #: exit status for errors the user can fix, on Ctrl-C (128 + SIGINT) and SIGTERM (128 + 15)
 EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 2, 130, 143
 
@@ -146,9 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, system=False)
     p = add("export", "deploy a trained observer: CasADi functions, and C sources with --c")
     p.add_argument("run_dir", metavar="RUN_DIR", help="directory written by `kkl-casadi run`")
-    p.add_argument("--variant", default="kkl_opt_latent",
-                   choices=("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic"),
-                   help="which observer to export")
+    p.add_argument("--variant", default="kkl_opt_latent", type=_variant_arg,
+                   metavar="{" + ",".join(VARIANTS) + "}", help="which observer to export")
     p.add_argument("--out", default=None,
                    help="output directory (default: RUN_DIR/export/VARIANT)")
     p.add_argument("--c", action="store_true",
@@ -164,9 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("--info", required=True,
                    help="stage-1 directory (written by train-info) or its checkpoint file")
-    p.add_argument("--variant", choices=("opt", "opt_latent", "contract", "heuristic"),
-                   default="opt", help="which observer: kkl_opt, kkl_opt_latent, kkl_contract "
-                                       "or kkl_heuristic")
+    p.add_argument("--variant", default="kkl_opt", type=_variant_arg,
+                   metavar="{" + ",".join(VARIANTS) + "}", help="which observer to train")
     p.add_argument("--out", default=None, help="output directory (default: runs/SYSTEM_obs)")
     return ap
 
@@ -183,7 +196,7 @@ def main(argv=None) -> int:
             # log records go through tqdm.write, so they never glue onto a progress bar
             with logging_redirect_tqdm():
                 return _dispatch(args, not args.quiet)
-        except KKLError as exc:
+        except USER_ERRORS as exc:
             return _error(_with_user_location(exc))
         except KeyboardInterrupt as exc:
             return _interrupted(args, exc)
@@ -396,17 +409,17 @@ def _dispatch(args, progress: bool) -> int:
         _summary(m)
         return 0
     if args.cmd == "export":
-        from ..deploy import export_run
+        from .export import export_run
         res = export_run(args.run_dir, variant=args.variant, out=args.out, c=args.c)
         print(f"wrote {res['out']}: {', '.join(res['files'])}")
         return 0
     system = get_system(args.system)
     Q, R = plant_weights(system, args.Q, args.R)
     if args.cmd == "train-info":
-        from ..riccati import train_info
+        from ..riccati import train_info_inv
         out = Path(args.out or f"runs/{system.name}_info")
         pipeline._out_dir(out, system.name, args.preset)
-        _, m = train_info(system, Q, R, preset=args.preset, seed=args.seed, out=out,
+        _, m = train_info_inv(system, Q, R, preset=args.preset, seed=args.seed, out=out,
                           device=args.device, progress=progress)
         print(json.dumps(m, indent=2, default=str))
         return 0

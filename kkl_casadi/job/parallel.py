@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 
 #: stage-2 variants in the order they are handed to free workers (longest first, measured on
 #: the quick preset: docs/results.md, wall time); both stage-1 trainings come before them
-_ORDER = ("opt_latent", "opt", "contract", "heuristic")
+_ORDER = ("kkl_opt_latent", "kkl_opt", "kkl_contract", "kkl_heuristic")
 
 
 def default_jobs(device: str = "cpu") -> int:
@@ -140,12 +140,12 @@ class _Relay:
 
 def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str,
                  label: str) -> float:
-    from ..riccati import train_info
+    from ..riccati import train_info_inv
     from ..systems import get_system
 
     _set_task(label)
     t0 = time.perf_counter()
-    train_info(get_system(spec), Q, R, preset=preset, seed=seed, out=Path(out),
+    train_info_inv(get_system(spec), Q, R, preset=preset, seed=seed, out=Path(out),
                device=device, progress=False)
     return time.perf_counter() - t0
 

@@ -27,10 +27,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from .. import __version__
+from .._version import __version__
 from ..storage import atomic_write_json, atomic_write_text
 from ..device import resolve_device, torch_threads
 from ..errors import CheckpointError, ConfigError
+from ..kkl.checkpoint import stage2_json_path
+from ..options import VARIANTS
 from ..evaluation.inputs import check_input, default_signal, parse_input, signal_from_dict
 from ..seeding import check_seed
 from ..systems import get_system
@@ -38,8 +40,6 @@ from ..weights import plant_weights, same_weight
 
 log = logging.getLogger(__name__)
 
-VARIANTS = {"kkl_opt": "opt", "kkl_opt_latent": "opt_latent", "kkl_contract": "contract",
-            "kkl_heuristic": "heuristic"}
 #: evaluation budget per preset (the protocol's dt and horizon are fixed; only the number of
 #: Monte-Carlo trajectories changes for the smoke test)
 EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
@@ -74,7 +74,7 @@ def _out_dir(out, system_name: str, preset: str) -> Path:
     return out
 
 
-def _other_R(R: np.ndarray) -> np.ndarray:
+def comparison_weight(R: np.ndarray) -> np.ndarray:
     """The weight the paper compares with (§6.3): R = 1 ↔ R = 10⁻²."""
     return R * 1e-2 if np.allclose(R, np.eye(len(R))) else np.eye(len(R))
 
@@ -93,14 +93,14 @@ def _r_label(R: np.ndarray) -> str:
 
 
 def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants):
-    from ..riccati import train_info
     from ..kkl import train_observer
+    from ..riccati import train_info_inv
     with torch_threads(TRAIN_THREADS):
-        info, s1 = train_info(system, Q, R, preset=preset, seed=seed, out=out / "stage1",
+        info, s1 = train_info_inv(system, Q, R, preset=preset, seed=seed, out=out / "stage1",
                               device=device, progress=progress)
         observers, s2 = {}, {}
         for name in variants:
-            obs, m = train_observer(system, info, Q, R, variant=VARIANTS[name],
+            obs, m = train_observer(system, info, Q, R, variant=name,
                                     preset=preset, seed=seed, out=out / "stage2",
                                     device=device, progress=progress)
             observers[name], s2[name] = obs, m
@@ -108,10 +108,11 @@ def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants
 
 
 def _load_all(system, out: Path, variants, device="cpu"):
-    from ..riccati import load_info_inv
     from ..kkl import load_observer
+    from ..kkl.checkpoint import observer_path
+    from ..riccati import load_info_inv
     info = load_info_inv(out / "stage1", map_location=device)
-    return info, {name: load_observer(out / "stage2" / f"observer_{VARIANTS[name]}.pt", system,
+    return info, {name: load_observer(observer_path(out / "stage2", name), system,
                                       map_location=device)
                   for name in variants}
 
@@ -175,13 +176,13 @@ def run(system, *, preset: str = "quick", R: Any = None, Q: Any = None, seed: in
     atomic_write_json(out / "run.json", record)
     t0 = time.perf_counter()
     log.info("run %s preset=%s seed=%d -> %s", system.name, preset, seed, out)
-    R2 = _other_R(Rm) if compare_R else None
+    R2 = comparison_weight(Rm) if compare_R else None
     if jobs > 1:  # the trainings in worker processes; the calls below then resume from them
         from .parallel import train_parallel
-        branches = {"R": {"Q": Qm, "R": Rm, "out": out, "variants": list(VARIANTS.values())}}
+        branches = {"R": {"Q": Qm, "R": Rm, "out": out, "variants": list(VARIANTS)}}
         if compare_R:
             branches["compare_R"] = {"Q": Qm, "R": R2, "out": out / "compare_R",
-                                     "variants": [VARIANTS[n] for n in COMPARE[preset]]}
+                                     "variants": list(COMPARE[preset])}
         train_parallel(spec, branches, preset=preset, seed=seed, device=device, jobs=jobs,
                        threads=TRAIN_THREADS, progress=progress)
     info, s1, kkl, s2 = _train_all(system, Qm, Rm, preset, seed, out, device, progress,
@@ -247,11 +248,10 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
     Qm, Rm = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
     info, kkl = _load_all(system, out, list(VARIANTS), device)
     s1 = json.loads((out / "stage1" / "stage1.json").read_text())
-    s2 = {n: json.loads((out / "stage2" / f"stage2_{v}.json").read_text())
-          for n, v in VARIANTS.items()}
+    s2 = {n: json.loads(stage2_json_path(out / "stage2", n).read_text()) for n in VARIANTS}
     extra = {}
     if cfg.get("compare_R") and (out / "compare_R").is_dir():
-        R2 = _other_R(Rm)
+        R2 = comparison_weight(Rm)
         info2, kkl2 = _load_all(system, out / "compare_R", list(COMPARE[cfg["preset"]]),
                                 device)
         extra = {"R": R2, "observers": kkl2, "info": info2}

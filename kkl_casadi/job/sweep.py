@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ..options import VARIANTS
 from ..errors import ConfigError
 from ..seeding import check_seed
 from ..storage import atomic_write_json, atomic_write_text
@@ -39,7 +40,7 @@ __all__ = ["BACKENDS", "summarize", "sweep"]
 #: how the per-seed runs are executed
 BACKENDS = ("process", "ray")
 #: observers whose Test-M RMSE competes for "best learned KKL"
-LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
+LEARNED = tuple(VARIANTS)
 
 
 def _run_one(spec: str, seed: int, kwargs: dict, threads: int,

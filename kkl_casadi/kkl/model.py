@@ -19,7 +19,7 @@ from ..observer import Observer
 from .losses import psi_kkl, psi_latent
 from .maps import ScaledMLP
 from .noderen import LinearLatent, NodeREN
-from .presets import _dtype, default_nz
+from ..options import default_nz, torch_dtype
 
 Tensor = torch.Tensor
 
@@ -63,7 +63,7 @@ def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
     the fixed linear ``Dz + Fy`` with zero columns for u.
     """
     nu = 0 if input_domain is None else int(np.asarray(input_domain[0]).size)
-    dt = _dtype(cfg["dtype"])
+    dt = torch_dtype(cfg["dtype"])
     nz = int(cfg["nz"] or default_nz(nx, ny))
     if nz < nx:
         raise ConfigError(f"nz must be >= nx = {nx}, got {nz}")
@@ -101,7 +101,7 @@ def _module_dtype(m: nn.Module) -> torch.dtype | None:
     return None
 
 
-class _Cast(nn.Module):
+class Cast(nn.Module):
     """Call a module in its own dtype and cast the result back (frozen P̂⁻¹ of any dtype)."""
 
     def __init__(self, mod: nn.Module):

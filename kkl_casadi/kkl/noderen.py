@@ -179,7 +179,7 @@ def ren_apply(mats: dict[str, Tensor], z: Tensor, y: Tensor | None = None,
     value). Values and **first** derivatives (in z, y and the parameters) are exact; second
     derivatives of ``w`` are not, so use it only where ``w`` is differentiated once — the
     stage-2 loss, where ∂φ̂/∂z comes from ``return_jac`` and is then differentiated in the
-    parameters (checked against the plain loop in tests/test_noderen.py).
+    parameters (checked against the plain loop in tests/test_kkl_noderen.py).
     """
     A, B1, C1, D11 = mats["A"], mats["B1"], mats["C1"], mats["D11"]
     v0 = _bmv(C1, z)

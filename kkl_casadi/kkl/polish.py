@@ -29,7 +29,7 @@ from torch.func import functional_call
 from ..least_squares import ResidualBlock, lm_step
 from ..seeding import generator
 from .losses import bind_input, gain_scale, kkl_residuals, sample_ball
-from .model import _Cast
+from .model import Cast
 
 Tensor = torch.Tensor
 
@@ -40,7 +40,7 @@ class _PointRows(nn.Module):
 
     def __init__(self, model: nn.Module, tsys, info: nn.Module, R_inv: Tensor, l_opt, cfg):
         super().__init__()
-        self.model, self.info = model, _Cast(info)
+        self.model, self.info = model, Cast(info)
         self.tsys, self.R_inv, self.l_opt = tsys, R_inv, l_opt
         ny = R_inv.shape[0]
         self.w = {"pde": math.sqrt(cfg["w_pde"]), "inv": math.sqrt(cfg["w_inv"]),

@@ -236,7 +236,7 @@ def fit_regression_kkl(system: Any, *, eigenvalues: Any = None, n_traj: int = 20
     n_traj, horizon, burn, dt : the training data: ``n_traj`` noise-free trajectories from
         the init box, ``horizon`` s long with step ``dt``; the pairs with ``t ≥ burn`` are
         kept (``e^{-λ_min · burn}`` is what is left of the filters' zero start; default
-        ``burn = 6 / λ_min``, 0.25 %).
+        ``burn = 6 / λ_min``, which leaves e⁻⁶ of it).
     hidden, layers : the tanh MLPs of ``T̂`` and ``τ̂``.
     iters, batch, lr : Adam with a cosine schedule on both least-squares losses.
     heldout : share of the trajectories held out to report the fit (``fit["tau_rms"]``).

@@ -24,7 +24,7 @@ def are_residual_floor(A0: np.ndarray, C0: np.ndarray, Q: np.ndarray, R: np.ndar
     At an equilibrium ``L_f Π = 0``, so this is a lower bound of ‖ϱ(x_eq)‖²/‖Q‖² for *every*
     P̂⁻¹ (eq:P_residual): 0 where the ARE has a solution, positive where the linearization is
     not detectable and Q excites the undetectable mode (reverse Duffing at 0: exactly 1/2 for
-    every R, ``Π₁₁ = 0`` — derivation in tests/test_characteristics.py).  Since ϱ is continuous,
+    every R, ``Π₁₁ = 0`` — derivation in tests/test_riccati_oracle.py).  Since ϱ is continuous,
     the mean residual over the domain then has a floor set by a neighbourhood of ``x_eq``.
     Computed by ``scipy.optimize.least_squares`` (Levenberg–Marquardt) on the entries of Π from
     ``n_starts`` starting points (0, multiples of I, random), the smallest value kept.
@@ -110,7 +110,7 @@ def equilibrium_info(system, x_eq: Sequence[float], Q: Any, R: Any) -> Equilibri
                                f"linearization at x_eq={x_eq.tolist()} is not detectable: {why}; "
                                "the filter ARE has no stabilizing solution and the exact P^-1 is "
                                "unbounded near this equilibrium, so no ARE value is fitted there; "
-                               f"no P_inv makes the residual there smaller than |rho|^2/|Q|^2 = "
+                               f"no P̂⁻¹ makes the residual there smaller than |rho|^2/|Q|^2 = "
                                f"{floor:.4g}", {"are_residual_floor": floor})
     from linear_check import LinearCheckError, solve_filter_are
 

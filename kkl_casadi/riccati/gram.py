@@ -22,7 +22,7 @@ a handful of ``rows × rows`` products over the layer widths instead of one over
 and ``Jᵀy`` is ``Σ_c U^{cT} diag(y) Ã^c`` per layer.  ``U, V, U_a`` come from one
 ``vmap(jacrev(·))`` with respect to zero "probes" added to ``z, ż, z_a`` of the hand-written
 forward and forward-mode tangent of the MLP (:meth:`InfoInvNet.mlp_with_tangent`).  Exact:
-``tests/test_info_gram.py`` checks ``K``, ``r`` and ``Jᵀy`` against the dense
+``tests/test_riccati_gram.py`` checks ``K``, ``r`` and ``Jᵀy`` against the dense
 :class:`~kkl_casadi.least_squares.DenseRows` at 1e-12.
 
 Public API: :class:`FactoredBlock`, :class:`FactoredRows`.

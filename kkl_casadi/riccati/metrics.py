@@ -15,7 +15,7 @@ from ..errors import DataError
 from ..sampling import trajectory_points
 from ..seeding import generator
 from ..weights import check_weights
-from ..systems.frozen import stage1_view
+from .view import stage1_view
 from .network import _as_domain
 from .pdre import pdre_residual
 
@@ -80,7 +80,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         non-detectable ones, ``P̂⁻¹(x_eq)``, its eigenvalues and the residual near it).
         With known inputs every point is a joint point ``(x, u)`` of ``domain ×
         input_domain`` and the equilibria are those at the centre input
-        (:mod:`kkl_casadi.systems.frozen`).
+        (:mod:`kkl_casadi.riccati.view`).
     """
     Qn, Rn = check_weights(Q, R, system.nx, system.ny)
     st = stage1_view(system)  # joint points (x, u) with the input frozen, for inputs
@@ -153,7 +153,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
         out["equilibrium"] = first["x"]
         out["equilibrium_are_rel_err"] = first.get("are_rel_err")
         out["equilibrium_note"] = first["note"] or (
-            "P_inv(x_eq) compared with the stabilizing ARE solution S of the linearization")
+            "P̂⁻¹(x_eq) compared with the stabilizing ARE solution S of the linearization")
     else:
         out["equilibrium"] = None
         out["equilibrium_are_rel_err"] = None

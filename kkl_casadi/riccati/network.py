@@ -64,7 +64,7 @@ class InfoInvNet(nn.Module):
         detectable equilibrium, where eq:PDRE reduces to the ARE).  Length ``n_in``.
     n_in : int, optional
         Input dimension (default ``nx``); ``nx + nu`` for ``P̂⁻¹(x, u)`` of a system with known
-        inputs, whose input is the joint point ``(x, u)`` (:mod:`kkl_casadi.systems.frozen`).
+        inputs, whose input is the joint point ``(x, u)`` (:mod:`kkl_casadi.riccati.view`).
     """
 
     def __init__(self, nx: int, domain, hidden: Sequence[int] = (64, 64, 64),
@@ -155,7 +155,7 @@ class InfoInvNet(nn.Module):
     def restore_buffers(self) -> "InfoInvNet":
         """Recompute the constant buffers (scaling, ``M``, anchor) from :meth:`config` in the
         module's dtype: after a float32 → float64 round trip they would otherwise stay rounded
-        to float32 (the VdP anchor was then off by 5.6e-8 relative, bench_stage1.py)."""
+        to float32 and the anchor would no longer be exact (tests/test_riccati.py checks both)."""
         with no_global_rng():
             fresh = InfoInvNet(**self._config)
         with torch.no_grad():
@@ -199,8 +199,8 @@ class InfoInvNet(nn.Module):
 
         Forward mode: the tangent of the MLP is propagated by hand next to its value
         (``ż = W ȧ``, ``ȧ' = (1 − tanh²z) ż``), the head by :func:`torch.func.jvp`; equal to
-        ``torch.func.jvp(self, (x,), (v,))`` (tests/test_info.py) and cheaper to train through
-        (benchmarks/bench_lm_gram.py prints the ratio).  Used by :func:`pdre_residual`.
+        ``torch.func.jvp(self, (x,), (v,))`` (tests/test_riccati.py) and cheaper to train through
+        (benchmarks/bench_lm_gram.py measures it).  Used by :func:`pdre_residual`.
         """
         dt = self._half.dtype
         raw, rawd, _ = self.mlp_with_tangent(None, (x.to(dt) - self._centre) / self._half,

@@ -35,7 +35,7 @@ def _as_matrix(M: Any, n: int, like: Tensor, name: str) -> Tensor:
 def pdre_terms(system_torch, x: Tensor, R: Any) -> tuple[Tensor, Tensor, Tensor]:
     """The state-only factors of eq:P_residual at ``x``: ``f(x)`` (the tangent ``L_f`` follows:
     ``(f(x, u), 0)`` for a joint point of a system with inputs,
-    :class:`~kkl_casadi.systems.frozen.FrozenInputView`), ``A(x)``,
+    :class:`~kkl_casadi.riccati.view.FrozenInputView`), ``A(x)``,
     ``C(x)ᵀR⁻¹C(x)``; pass them as ``terms=`` to :func:`pdre_residual` to evaluate the residual
     on a fixed sample many times (the L-BFGS polish) without re-evaluating the model."""
     if not isinstance(x, Tensor):

@@ -10,7 +10,7 @@ import time
 
 import torch
 
-from .presets import _DTYPES
+from ..options import torch_dtype
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +50,7 @@ def _lm_chunks(model, state, rows_at, gram):
         accepted, loss = 0, math.nan
         for i in range(n):
             res = lm_step(model, rows_at(state["polish_evals"] + i), state["lm_mu"],
-                          gram_dtype=_DTYPES[gram])
+                          gram_dtype=torch_dtype(gram))
             state["lm_mu"] = res["mu"]
             accepted += res["accepted"]
             loss = res["loss_after"]

@@ -1,17 +1,11 @@
-"""Stage 1 training: :func:`train_info` fits ``P̂⁻¹(x; θ_P)`` to the inverse PDRE.
+"""Stage 1 training: :func:`train_info_inv` fits ``P̂⁻¹(x; θ_P)`` to the inverse PDRE.
 
-The work is a few small steps, each a function of this module:
-
-1. :func:`_resolve_preset` — the options (:data:`~.presets.PRESETS`, checked);
-2. :class:`_Problem` — the least-squares problem bound once: samples of the domain
-   (eq:dataset), equilibria and their ARE solutions, Riccati targets along characteristics,
-   and every loss term (:meth:`_Problem.adam_loss`, :meth:`_Problem.polish_loss`,
-   :meth:`_Problem.lm_rows`, :meth:`_Problem.val_loss`);
-3. :func:`_init_model` — the SPD network around its reference matrix;
-4. :class:`_Run` — the resumable training state and its checkpoint;
-5. :func:`_adam_phase`, then :func:`~.polish._polish` (L-BFGS or Levenberg–Marquardt);
-6. :func:`_finish` — the best weights in float64 and :func:`~.metrics.stage1_metrics` on a
-   held-out sample, returned as a :class:`Stage1Result`.
+The steps: the options (:func:`kkl_casadi.options.resolve_stage1_options`); the least-squares
+problem bound once (:class:`.problem.Problem`) and the SPD network about its reference matrix
+(:func:`.problem.init_model`); the resumable training state (:class:`_Run`, older checkpoints
+through :mod:`.compat`); :func:`_adam_phase`, then the polish (:func:`_polish_phase`: L-BFGS or
+Levenberg–Marquardt, :mod:`.polish`); :func:`_finish`, the best weights in float64 and
+:func:`~.metrics.stage1_metrics` on a held-out sample, returned as a :class:`Stage1Result`.
 """
 
 from __future__ import annotations
@@ -28,67 +22,30 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from ..device import resolve_device
-from ..errors import CheckpointError, ConfigError, DataError
-from ..systems.frozen import stage1_view
-from ..sampling import replace_by_trajectories, uniform_points
+from ..errors import CheckpointError, DataError
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import atomic_write_json, load_checkpoint, save_checkpoint
-from ..weights import check_weights, same_weight
+from ..weights import check_weights
 from .checkpoint import CHECKPOINT_NAME, KIND, METRICS_NAME
-from .gram import FactoredBlock, FactoredRows
-from .metrics import _batched, _check_system_on, _grid, _grid_size, stage1_metrics
-from .network import InfoInvNet, _as_domain
-from .pdre import pdre_residual, pdre_rho, pdre_terms
+from .metrics import stage1_metrics
+from .network import InfoInvNet
+from .pdre import pdre_terms
 from .polish import _lbfgs_chunks, _lm_chunks, _polish
-from .presets import _DTYPES, PRESETS
-from .targets import riccati_targets
+
+from .._deprecation import warn_once, warn_renamed_keyword
+from ..options import torch_dtype
+from ..options.stage1 import lm_sizes, resolve_stage1_options
+from .compat import as_trained, saved_metrics
+from .problem import _EPOCH_PERM, _SUP_PERM, Problem, init_model
 
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
-__all__ = ["Stage1Result", "train_info"]
-
-# offsets of the derived random streams (seed · mult + offset), one per use
-_INIT, _TARGETS = 1, 31337
-_EPOCH_PERM, _SUP_PERM, _LM_ROWS = 100003, 7919, 1_000_033
-
-#: options added after checkpoints were first written, with the value an older checkpoint
-#: was trained under (it resumes when the run keeps that value)
-_ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
-                  "val_metric": "plain", "lm_max_rows": 0}
-
-
-def lm_sizes(cfg, nx: int) -> tuple[int, int]:
-    """Residual and Riccati-target samples of one LM step for a plant with ``nx`` states.
-
-    One sample gives nx(nx + 1)/2 rows of the Gram matrix J Jᵀ. When ``lm_max_rows`` > 0 and
-    (``lm_rows`` + ``lm_sup_rows``)·nx(nx + 1)/2 exceeds it, both counts shrink in proportion
-    (each at least 1): the Gram product grows with the square of the rows and its Cholesky
-    factor with the cube, so uncapped a step's cost grows with nx⁴ to nx⁶.
-    """
-    n_res, n_sup, cap = cfg["lm_rows"], cfg["lm_sup_rows"], cfg["lm_max_rows"]
-    m = nx * (nx + 1) // 2
-    if cap and (n_res + n_sup) * m > cap:
-        scale = cap / ((n_res + n_sup) * m)
-        n_res, n_sup = max(1, int(n_res * scale)), max(1, int(n_sup * scale))
-    return n_res, n_sup
-
-
-def _as_trained(old: dict, new: dict, nx: int) -> dict:
-    """The options a stage 1 recorded in ``old`` was trained under, keys added since filled in
-    (``_ADDED_OPTIONS``). A run from before ``lm_max_rows`` had no cap: it counts as trained
-    under the new cap when that cap leaves its LM sizes unchanged."""
-    full = dict(_ADDED_OPTIONS, **old)
-    if "lm_max_rows" not in old:
-        capped = dict(full, lm_max_rows=new["lm_max_rows"])
-        if lm_sizes(capped, nx) == lm_sizes(full, nx):
-            full["lm_max_rows"] = capped["lm_max_rows"]
-    return full
+__all__ = ["Stage1Result", "train_info", "train_info_inv"]
 
 
 class Stage1Result(NamedTuple):
-    """What :func:`train_info` returns (unpacks as ``info_inv, metrics``).
+    """What :func:`train_info_inv` returns (unpacks as ``info_inv, metrics``).
 
     Attributes
     ----------
@@ -109,102 +66,6 @@ class Stage1Result(NamedTuple):
     metrics: dict
 
 
-def _resolve_preset(preset: str | Mapping, overrides: Mapping | None, dtype=None) -> dict:
-    """The training options: a preset (name or dict updating \"quick\"), the overrides and
-    the dtype, each checked."""
-    if isinstance(preset, str):
-        if preset not in PRESETS:
-            raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-        cfg = dict(PRESETS[preset], name=preset)
-    elif isinstance(preset, Mapping):
-        cfg = dict(PRESETS["quick"], name="custom")
-        cfg.update(preset)
-    else:
-        raise ConfigError(f"preset must be a name or a dict, got {preset!r}")
-    for k, v in (overrides or {}).items():
-        if k not in PRESETS["quick"]:
-            raise ConfigError(f"unknown training option {k!r}; known: {sorted(PRESETS['quick'])}")
-        cfg[k] = v
-    for k in ("n_train", "n_val", "epochs", "batch", "grid", "ckpt_every"):
-        if int(cfg[k]) < 1:
-            raise ConfigError(f"{k} must be >= 1, got {cfg[k]}")
-        cfg[k] = int(cfg[k])
-    if cfg["dtype"] not in _DTYPES:
-        raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg['dtype']!r}")
-    if not (cfg["lr"] > 0 and cfg["lr_min"] >= 0 and cfg["eq_weight"] >= 0):
-        raise ConfigError("lr must be > 0, lr_min and eq_weight >= 0")
-    if not (cfg["res_norm"] >= 0 and cfg["sup_weight"] >= 0 and 0 <= cfg["grow"] <= 1):
-        raise ConfigError("res_norm and sup_weight must be >= 0 and grow in [0, 1]")
-    cfg["sup_n"] = int(cfg["sup_n"])
-    if cfg["sup_weight"] > 0 and (cfg["sup_n"] < 1 or not (cfg["sup_T"] > 0 and cfg["sup_dt"] > 0
-                                                           and cfg["sup_tol"] > 0)):
-        raise ConfigError("with sup_weight > 0, sup_n must be >= 1 and sup_T, sup_dt, sup_tol > 0")
-    for k in ("polish_iters", "polish_n", "polish_chunk", "polish_history"):
-        if int(cfg[k]) != cfg[k] or int(cfg[k]) < (0 if k == "polish_iters" else 1):
-            raise ConfigError(f"{k} must be an integer >= {0 if k == 'polish_iters' else 1}, "
-                              f"got {cfg[k]!r}")
-        cfg[k] = int(cfg[k])
-    if cfg["polish_n"] > cfg["n_train"]:
-        raise ConfigError(f"polish_n={cfg['polish_n']} exceeds n_train={cfg['n_train']}: the "
-                          "polish runs on a subset of the training samples")
-    if not cfg["polish_sup"] >= 0:
-        raise ConfigError(f"polish_sup must be >= 0, got {cfg['polish_sup']!r}")
-    if cfg["polish_method"] not in ("lbfgs", "lm"):
-        raise ConfigError(f"polish_method must be 'lbfgs' or 'lm', got {cfg['polish_method']!r}")
-    for k in ("lm_rows", "lm_sup_rows", "lm_max_rows"):
-        lo = 0 if k == "lm_max_rows" else 1
-        if isinstance(cfg[k], bool) or int(cfg[k]) != cfg[k] or int(cfg[k]) < lo:
-            raise ConfigError(f"{k} must be an integer >= {lo}, got {cfg[k]!r}"
-                              + (" (0: no cap)" if lo == 0 else ""))
-        cfg[k] = int(cfg[k])
-    if cfg["val_metric"] not in ("plain", "relative"):
-        raise ConfigError(f"val_metric must be 'plain' or 'relative', got "
-                          f"{cfg['val_metric']!r}")
-    if cfg["lm_gram"] not in _DTYPES:
-        raise ConfigError(f"lm_gram must be one of {sorted(_DTYPES)}, got {cfg['lm_gram']!r}")
-    if not (cfg["lm_mu"] > 0 and math.isfinite(cfg["lm_mu"])):
-        raise ConfigError(f"lm_mu must be a positive finite float, got {cfg['lm_mu']!r}")
-    cfg["hidden"] = [int(h) for h in cfg["hidden"]]
-    frac, hor = cfg["traj_fraction"], cfg["traj_horizon"]
-    for k in ("traj_fraction", "traj_speed"):
-        v = cfg[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
-            raise ConfigError(f"{k} must be a number in [0, 1], got {v!r}")
-    if isinstance(hor, bool) or not isinstance(hor, (int, float)) or not (
-            hor > 0 and math.isfinite(hor)):
-        raise ConfigError(f"traj_horizon must be a positive finite number of seconds, got "
-                          f"{hor!r}")
-    cfg["traj_fraction"], cfg["traj_horizon"] = float(frac), float(hor)
-    cfg["traj_speed"] = float(cfg["traj_speed"])
-    if dtype is not None:
-        if isinstance(dtype, str):
-            if dtype not in _DTYPES:
-                raise ConfigError(f"dtype must be float32 or float64, got {dtype!r}")
-            cfg["dtype"] = dtype
-        elif dtype in (torch.float32, torch.float64):
-            cfg["dtype"] = "float32" if dtype == torch.float32 else "float64"
-        else:
-            raise ConfigError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-    return cfg
-
-
-def _reference(eqs, system_torch, x: Tensor, Qn: np.ndarray, Rn: np.ndarray) -> np.ndarray:
-    """SPD reference for the network: S of the first detectable equilibrium, else a scalar
-    guess ``s·I`` from the scalar Riccati balance ``q = s² c²/r`` (``s = √(q/γ)``, γ the mean
-    of ``‖CᵀR⁻¹C‖``)."""
-    for e in eqs:
-        if e.S is not None:
-            return e.S
-    with torch.no_grad():
-        Cx = system_torch.C(x[:2048]).double()
-        G = Cx.transpose(-1, -2) @ torch.linalg.solve(torch.as_tensor(Rn), Cx)
-        gam = float(torch.linalg.matrix_norm(G, ord=2).mean())
-    q = float(np.linalg.norm(Qn, 2))
-    nx = Qn.shape[0]
-    s = math.sqrt(q / gam) if (q > 0 and gam > 0) else 1.0
-    return s * np.eye(nx)
-
-
 def _meta(system, Qn, Rn, cfg, seed, net_cfg) -> dict:
     meta = {"system": getattr(system, "name", "?"),
             "fingerprint": str(getattr(system, "fingerprint", "")),
@@ -215,214 +76,6 @@ def _meta(system, Qn, Rn, cfg, seed, net_cfg) -> dict:
         meta["nu"] = int(system.nu)
         meta["input_domain"] = [np.asarray(b, float).tolist() for b in system.input_domain]
     return meta
-
-
-class _Problem:
-    """The stage-1 least-squares problem, bound once.
-
-    Holds the float64 sources — training / validation samples of the domain (eq:dataset),
-    the equilibria with an ARE solution (``fit``), the Riccati targets Π along characteristics
-    (:func:`~.targets.riccati_targets`) — and, after :meth:`bind`, their copies in the
-    training dtype on the device.  The loss terms are methods of the model.
-    """
-
-    def __init__(self, system, Qn, Rn, cfg, seed, equilibria, device):
-        self.system, self.cfg, self.seed = system, cfg, int(seed)
-        self.Qn, self.Rn = Qn, Rn
-        self.nx = int(system.nx)
-        # the samples are states, or joint points (x, u) of domain × input_domain with u
-        # frozen for a system with known inputs (kkl_casadi.systems.frozen)
-        self.st = stage1_view(system)
-        self.n_in = self.st.n_in
-        self.lower, self.upper = _as_domain(self.st.domain, self.n_in)
-        self.dev = resolve_device(device)
-        self.qn = float(np.sum(Qn ** 2)) or 1.0
-        # data (eq:dataset), seeded; regenerated identically on resume
-        g = generator(seed)
-        lo, hi = torch.as_tensor(self.lower), torch.as_tensor(self.upper)
-        box = (self.lower, self.upper)
-        self.x_tr = uniform_points(cfg["n_train"], box, g)
-        self.x_va = uniform_points(cfg["n_val"], box, g)
-        if cfg["traj_fraction"] > 0:  # a share along the plant's trajectories (after the
-            # uniform draws: with 0 nothing else is drawn)
-            if self.n_in != self.nx:
-                raise ConfigError("traj_fraction > 0 needs an autonomous system (the "
-                                  "trajectories of a system with inputs depend on the "
-                                  "signal); set it to 0")
-            for xs in (self.x_tr, self.x_va):
-                replace_by_trajectories(system, xs, cfg["traj_fraction"], cfg["traj_horizon"],
-                                        g, speed_share=cfg["traj_speed"])
-        _check_system_on(self.st, self.x_tr, "the training samples")
-        _check_system_on(self.st, torch.as_tensor(_grid(self.lower, self.upper,
-                                                        _grid_size(self.n_in, 21))),
-                         "a grid of the domain")
-        self.eqs = self.st.equilibria(Qn, Rn, equilibria)
-        for e in self.eqs:
-            if e.S is None:
-                log.warning("%s: %s", getattr(system, "name", "system"), e.note)
-        self.fit = [e for e in self.eqs if e.S is not None]
-        self.ref = _reference(self.eqs if cfg["ref_are"] else [], self.st, self.x_tr, Qn, Rn)
-        self.targets, self._box = None, (lo, hi)
-        self.sup_info = {"n": 0, "valid": 0, "from_eq": 0}
-        # LM rows: upper triangles, off-diagonal entries × √2 (‖·‖² is the Frobenius norm²)
-        iu = torch.triu_indices(self.nx, self.nx)
-        self.iu = iu.to(self.dev)
-        self.iu_w = torch.where(iu[0] == iu[1], 1.0, math.sqrt(2.0)).to(torch.float64)
-
-    def prepare_targets(self) -> None:
-        """Integrate the Riccati targets (seconds to minutes): only when training runs."""
-        if self.targets is None and self.sup_info["n"] == 0:
-            self.targets = self._riccati_targets(*self._box)
-
-    def _riccati_targets(self, lo, hi):
-        cfg = self.cfg
-        self.sup_info = {"n": 0, "valid": 0, "from_eq": 0}
-        if cfg["sup_weight"] <= 0:
-            return None
-        gs = generator(self.seed, offset=_TARGETS)
-        xs0 = uniform_points(cfg["sup_n"], (lo, hi), gs)
-        if cfg["traj_fraction"] > 0:  # targets started on the trajectories too
-            replace_by_trajectories(self.system, xs0, cfg["traj_fraction"],
-                                    cfg["traj_horizon"], gs, speed_share=cfg["traj_speed"])
-        tg = riccati_targets(self.st, xs0, self.Qn, self.Rn, domain=(self.lower, self.upper),
-                             equilibria=[(e.x, e.S) for e in self.fit], pi0=self.ref,
-                             T=cfg["sup_T"], dt=cfg["sup_dt"], tol=cfg["sup_tol"])
-        keep = tg["valid"]
-        self.sup_info = {"n": cfg["sup_n"], "valid": int(keep.sum()),
-                         "from_eq": int((keep & tg["from_eq"]).sum())}
-        log.info("stage 1: %d of %d Riccati targets valid (%d from an equilibrium)",
-                 int(keep.sum()), cfg["sup_n"], int(tg["from_eq"].sum()))
-        return tg if bool(keep.any()) else None
-
-    def bind(self, dt: torch.dtype) -> None:
-        """(Re)make every tensor the losses use in dtype ``dt`` on the device."""
-        dev, nx = self.dev, self.nx
-        self.Qt = torch.as_tensor(self.Qn, dtype=dt, device=dev)
-        self.Rt = torch.as_tensor(self.Rn, dtype=dt, device=dev)
-        fit = self.fit
-        self.xe = torch.as_tensor(np.stack([e.x for e in fit]) if fit
-                                  else np.zeros((0, self.n_in)),
-                                  dtype=dt, device=dev)
-        self.Se = torch.as_tensor(np.stack([e.S for e in fit]) if fit
-                                  else np.zeros((0, nx, nx)), dtype=dt, device=dev)
-        self.Se_n = self.Se.square().sum((-1, -2)) if fit else None
-        self.x_tr_d, self.x_va_d = self.x_tr.to(dev, dt), self.x_va.to(dev, dt)
-        self.sup_x = self.sup_P = self.sup_n2 = None
-        if self.targets is not None:
-            keep = self.targets["valid"]
-            self.sup_x = self.targets["x"][keep].to(dev, dt)
-            self.sup_P = self.targets["Pi"][keep].to(dev, dt)
-            self.sup_n2 = self.sup_P.square().sum((-1, -2))
-        self.iu_wd = self.iu_w.to(dev, dt)
-
-    @property
-    def use_eq(self) -> bool:
-        return bool(self.fit) and self.cfg["eq_weight"] > 0
-
-    # ---- loss terms --------------------------------------------------------------------
-    def _res_weighted(self, model, xb):
-        """Per sample ‖ϱ‖² (eq:P_residual) divided by the size of ϱ's terms (detached) to
-        the power ``res_norm``."""
-        st, cfg, qn = self.st, self.cfg, self.qn
-        r, Pi = pdre_residual(model, st, xb, self.Qt, self.Rt, return_value=True)
-        r2 = r.square().sum((-1, -2))
-        if cfg["res_norm"] > 0:
-            with torch.no_grad():
-                A_, C_ = st.A(xb), st.C(xb)
-                PiAt = Pi @ A_.transpose(-1, -2)
-                PiGPi = Pi @ C_.transpose(-1, -2) @ torch.linalg.solve(self.Rt, C_) @ Pi
-                LfPi = PiAt + PiAt.transpose(-1, -2) - PiGPi + self.Qt - r
-                fro = torch.linalg.matrix_norm
-                scale = (1.0 + (2 * fro(PiAt) + fro(PiGPi) + fro(LfPi)) / math.sqrt(qn)) ** 2
-            return r2 / scale ** cfg["res_norm"]
-        return r2
-
-    def res_loss(self, model, xb):
-        """Mean ‖ϱ‖²/‖Q‖², per sample weighted as in :meth:`_res_weighted`."""
-        return self._res_weighted(model, xb).mean() / self.qn
-
-    def eq_loss(self, model):
-        """``w_eq Σ ‖P̂⁻¹(x_e) − S_e‖²/‖S_e‖²`` over the detectable equilibria."""
-        d = (model(self.xe) - self.Se).square().sum((-1, -2)) / self.Se_n
-        return self.cfg["eq_weight"] * d.sum()
-
-    def adam_loss(self, model, xb, idx_sup):
-        """The mini-batch loss of :func:`train_info` (residual + ARE + supervised term)."""
-        loss = self.res_loss(model, xb)
-        if self.use_eq:
-            loss = loss + self.eq_loss(model)
-        if idx_sup is not None:
-            d = (model(self.sup_x[idx_sup]) - self.sup_P[idx_sup]).square().sum((-1, -2)) \
-                / self.sup_n2[idx_sup]
-            loss = loss + self.cfg["sup_weight"] * d.mean()
-        return loss
-
-    def polish_loss(self, model, x_po, terms):
-        """eq:optimization_P as stated (plain mean ‖ϱ‖²) on a fixed sample, + the ARE term,
-        + ``polish_sup`` × the supervised term on all Riccati targets."""
-        r = pdre_residual(model, self.st, x_po, self.Qt, None, terms=terms)
-        loss = r.square().sum((-1, -2)).mean() / self.qn
-        if self.use_eq:
-            loss = loss + self.eq_loss(model)
-        if self.sup_x is not None and self.cfg["polish_sup"] > 0:
-            d = (model(self.sup_x) - self.sup_P).square().sum((-1, -2)) / self.sup_n2
-            loss = loss + self.cfg["polish_sup"] * d.mean()
-        return loss
-
-    def _res_row(self, P, LfP, Ax, G):
-        return pdre_rho(P, LfP, Ax, G, self.Qt)[self.iu[0], self.iu[1]] * self.iu_wd
-
-    def _value_row(self, P, _, target, norm):
-        return (P - target)[self.iu[0], self.iu[1]] * self.iu_wd / norm
-
-    def lm_rows(self, model, k, x_po, terms) -> FactoredRows:
-        """The rows of :meth:`polish_loss` as a sum of squares for Levenberg–Marquardt step
-        ``k``: ϱ on a random subset of the polish sample, P̂⁻¹ − Π on a subset of the targets,
-        P̂⁻¹(x_e) − S_e; the subsets are drawn from (seed, k), so a resume is exact."""
-        cfg, dev = self.cfg, self.dev
-        gk = generator(self.seed, mult=_LM_ROWS, offset=k)
-        n_res, n_sup = lm_sizes(cfg, self.nx)
-        ir = torch.randperm(x_po.shape[0], generator=gk)[:n_res].to(dev)
-        fx, Ax, G = (t[ir] for t in terms)
-        blocks = [FactoredBlock(self._res_row, x_po[ir], fx, (Ax, G),
-                                1.0 / math.sqrt(ir.numel() * self.qn))]
-        if self.sup_x is not None and cfg["polish_sup"] > 0:
-            js = torch.randperm(self.sup_x.shape[0], generator=gk)[:n_sup].to(dev)
-            blocks.append(FactoredBlock(self._value_row, self.sup_x[js], None,
-                                        (self.sup_P[js], self.sup_n2[js].sqrt()),
-                                        math.sqrt(cfg["polish_sup"] / js.numel())))
-        if self.use_eq:
-            blocks.append(FactoredBlock(self._value_row, self.xe, None,
-                                        (self.Se, self.Se_n.sqrt()),
-                                        math.sqrt(cfg["eq_weight"])))
-        return FactoredRows(model, blocks)
-
-    def val_loss(self, model) -> float:
-        """Mean ‖ϱ‖²/‖Q‖² (+ ARE term) on the validation samples: picks the weights.  Plain
-        (``val_metric="plain"``) or weighted per sample as the Adam residual term
-        (``"relative"``)."""
-        with torch.no_grad():
-            if self.cfg["val_metric"] == "relative":
-                r2 = _batched(lambda xb: self._res_weighted(model, xb), self.x_va_d)
-            else:
-                r2 = _batched(lambda xb: pdre_residual(model, self.st, xb, self.Qt, self.Rt)
-                              .square().sum((-1, -2)), self.x_va_d)
-            v = float(r2.mean()) / self.qn
-            if self.use_eq:
-                v += float(self.eq_loss(model))
-        return v
-
-
-def _init_model(problem: _Problem, cfg: dict, seed: int) -> InfoInvNet:
-    """The SPD network around ``problem.ref``, anchored at the first detectable equilibrium,
-    weights from the seed (torch's global RNG untouched)."""
-    anchor = problem.fit[0].x if (cfg["anchor"] and problem.fit) else None
-    with no_global_rng():
-        model = InfoInvNet(problem.nx, (problem.lower, problem.upper), hidden=cfg["hidden"],
-                           ref=problem.ref, anchor=anchor,
-                           n_in=problem.n_in if problem.n_in != problem.nx else None)
-    model.reset_parameters(generator(seed, offset=_INIT))
-    return model
 
 
 class _Run:
@@ -448,7 +101,7 @@ class _Run:
                                             "architecture", "seed")}
         meta, saved = load_checkpoint(self.ckpt, KIND, expect=expect)
         new = json.loads(json.dumps(self.meta["preset"]))  # as recorded (lists, not tuples)
-        old = _as_trained(meta.get("preset") or {}, new, self.meta["nx"])
+        old = as_trained(meta.get("preset") or {}, new, self.meta["nx"])
         if old != new:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise CheckpointError(f"{self.ckpt} was trained with other stage-1 options "
@@ -485,7 +138,7 @@ def _lr_at(cfg, it: int, total_it: int) -> float:
         1 + math.cos(math.pi * it / max(1, total_it)))
 
 
-def _adam_epoch(problem: _Problem, run: _Run, ep: int, n_it: int, total_it: int, grow) -> float:
+def _adam_epoch(problem: Problem, run: _Run, ep: int, n_it: int, total_it: int, grow) -> float:
     """One Adam epoch over shuffled mini-batches; returns the mean training loss."""
     cfg, model, opt, seed = problem.cfg, run.model, run.opt, problem.seed
     grow_c, grow_it = grow
@@ -523,7 +176,7 @@ def _adam_epoch(problem: _Problem, run: _Run, ep: int, n_it: int, total_it: int,
     return tot / n_it
 
 
-def _adam_phase(problem: _Problem, run: _Run, max_epochs: int, progress: bool) -> int:
+def _adam_phase(problem: Problem, run: _Run, max_epochs: int, progress: bool) -> int:
     """Adam epochs with early stopping on the validation loss (best weights kept); returns
     the number of epochs run in this call."""
     from tqdm.auto import tqdm
@@ -574,7 +227,7 @@ def _adam_phase(problem: _Problem, run: _Run, max_epochs: int, progress: bool) -
     return done
 
 
-def _polish_phase(problem: _Problem, run: _Run, units, progress: bool):
+def _polish_phase(problem: Problem, run: _Run, units, progress: bool):
     """The float64 polish after Adam (L-BFGS or LM, :func:`~.polish._polish`); returns the
     L-BFGS optimizer (its state goes into an unfinished checkpoint) or None."""
     cfg, state, model = problem.cfg, run.state, run.model
@@ -616,27 +269,7 @@ def _final_net(run: _Run) -> InfoInvNet:
     return final
 
 
-def _saved_metrics(out, cfg, seed, Qn, Rn, nx) -> dict | None:
-    """The ``stage1.json`` of a finished run made with these options, or None."""
-    path = Path(out) / METRICS_NAME if out is not None else None
-    if path is None or not path.is_file():
-        return None
-    try:
-        m = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    # stage1.json has no LM sizes; they are this preset's, as the checkpoint's resume checked
-    recorded = dict({k: m[k] for k in _ADDED_OPTIONS if k in m}, lm_rows=cfg["lm_rows"],
-                    lm_sup_rows=cfg["lm_sup_rows"])
-    trained = _as_trained(recorded, cfg, nx)
-    same = (m.get("completed") is True and m.get("seed") == seed
-            and m.get("preset") == cfg["name"] and m.get("n_train") == cfg["n_train"]
-            and all(trained[k] == cfg[k] for k in _ADDED_OPTIONS)
-            and same_weight(m.get("Q"), Qn) and same_weight(m.get("R"), Rn))
-    return m if same else None
-
-
-def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
+def _finish(problem: Problem, run: _Run, cfg, seed, equilibria, completed, out
             ) -> Stage1Result:
     """The best weights as a float64 CPU network, and the metrics on held-out samples."""
     final = _final_net(run)
@@ -661,12 +294,12 @@ def _finish(problem: _Problem, run: _Run, cfg, seed, equilibria, completed, out
     return Stage1Result(final, metrics)
 
 
-def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "quick",
+def train_info_inv(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "quick",
                seed: int = 0, out: str | Path | None = None, device: str = "cpu",
                dtype: torch.dtype | str | None = None, progress: bool = True,
                resume: bool = True, equilibria: Sequence | None = None,
-               overrides: Mapping | None = None, stop_after: int | None = None
-               ) -> Stage1Result:
+               options: Mapping | None = None, stop_after: int | None = None,
+               overrides: Mapping | None = None) -> Stage1Result:
     """Train ``P̂⁻¹(x; θ_P)`` by minimising eq:optimization_P (+ ARE and supervised terms).
 
     Loss per mini-batch ``B`` (``B_s`` a batch of Riccati targets, :func:`riccati_targets`):
@@ -682,14 +315,14 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     Adam, cosine learning rate per iteration, early stopping on a fresh validation set (best
     weights kept); then, with ``polish_iters > 0``, a float64 polish of the same loss with
     ``p = 0`` and ``w_sup = polish_sup``: full-batch L-BFGS (``polish_method="lbfgs"``) or
-    subsampled Levenberg–Marquardt steps (``"lm"``, the paper preset; :data:`PRESETS`).  Early
+    subsampled Levenberg–Marquardt steps (``"lm"``, the paper preset).  Early
     stopping (and the choice of the best weights in the polish) uses the plain mean
     ``‖ϱ‖²/‖Q‖²`` (+ ARE term) on the validation set, the quantity reported as
     ``pdre_residual_rel``.
 
     For a system with known inputs the network is ``P̂⁻¹(x, u)``, sampled on
     ``domain × input_domain`` and trained on the PDRE with the input frozen (the quasi-static
-    approximation, :mod:`kkl_casadi.systems.frozen`); the equilibria are those of the system
+    approximation, :mod:`kkl_casadi.riccati.view`); the equilibria are those of the system
     frozen at the centre of ``input_domain``.
 
     Parameters
@@ -697,7 +330,7 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     system : SymbolicSystem
     Q, R : weights (Q ⪰ 0, R ≻ 0; scalars mean multiples of I).
     preset : "smoke" | "quick" | "paper" | dict
-        See :data:`PRESETS`; a dict updates "quick".
+        See :data:`kkl_casadi.options.STAGE1_PRESETS`; a dict updates "quick".
     seed : int
         Any non-negative integer. Seeds data, initialisation and shuffling (same seed → same
         numbers on CPU); torch's global RNG is not touched.
@@ -714,12 +347,14 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     equilibria : sequence of points, optional
         Replaces ``system.equilibria()`` (with inputs: states of the system frozen at the
         centre of ``input_domain``).
-    overrides : dict, optional
+    options : dict, optional
         Preset entries to change (e.g. ``{"epochs": 10}``), applied after the plant's
         ``system.stage1_options``.
     stop_after : int, optional
         Run at most this many units in this call (Adam epochs, then polish chunks of
         ``polish_chunk`` iterations), then checkpoint and return (resumable).
+    overrides : dict, optional
+        Deprecated name of ``options`` (until 0.3.0).
 
     Returns
     -------
@@ -733,24 +368,27 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
     """
     # the preset, under the plant's own defaults (SymbolicSystem(stage1_options=...)), under
     # the caller's overrides
-    cfg = _resolve_preset(preset, dict(getattr(system, "stage1_options", None) or {},
-                                       **(overrides or {})), dtype)
+    if overrides is not None:
+        warn_renamed_keyword("overrides", "options", "train_info_inv")
+        options = overrides if options is None else {**overrides, **options}
+    cfg = resolve_stage1_options(preset, dict(getattr(system, "stage1_options", None) or {},
+                                              **(options or {})), dtype)
     seed = check_seed(seed)
     Qn, Rn = check_weights(Q, R, int(system.nx), int(system.ny))
     t_setup = time.perf_counter()
-    problem = _Problem(system, Qn, Rn, cfg, seed, equilibria, device)
-    model = _init_model(problem, cfg, seed)
+    problem = Problem(system, Qn, Rn, cfg, seed, equilibria, device)
+    model = init_model(problem, cfg, seed)
     meta = _meta(system, Qn, Rn, cfg, seed, model.config())
-    model = model.to(device=problem.dev, dtype=_DTYPES[cfg["dtype"]])
+    model = model.to(device=problem.dev, dtype=torch_dtype(cfg["dtype"]))
     run = _Run(model, cfg, meta, out)
     if resume:
         run.resume()
     if run.state["completed"]:
-        saved = _saved_metrics(out, cfg, seed, Qn, Rn, problem.nx)
+        saved = saved_metrics(out, cfg, seed, Qn, Rn, problem.nx)
         if saved is not None:  # a finished run: nothing to train or to measure again
             return Stage1Result(_final_net(run), saved)
     problem.prepare_targets()
-    problem.bind(_DTYPES[cfg["dtype"]] if not run.state["adam_done"] else torch.float64)
+    problem.bind(torch_dtype(cfg["dtype"]) if not run.state["adam_done"] else torch.float64)
     if not run.state["completed"]:  # reloading a finished run costs it no training time
         run.state["seconds"] += time.perf_counter() - t_setup
 
@@ -766,3 +404,9 @@ def train_info(system, Q: Any = 1.0, R: Any = 1.0, *, preset: str | Mapping = "q
                                             or run.state["polish_done"])
     run.save(completed, None if completed else lbfgs)
     return _finish(problem, run, cfg, seed, equilibria, completed, out)
+
+
+def train_info(*args, **kwargs) -> Stage1Result:
+    """Deprecated name of :func:`train_info_inv` (until 0.3.0)."""
+    warn_once("fn:train_info", "train_info is spelled train_info_inv since kkl-casadi 0.2.0")
+    return train_info_inv(*args, **kwargs)

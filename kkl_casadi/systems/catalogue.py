@@ -90,7 +90,7 @@ def reverse_duffing() -> SymbolicSystem:
     |x₁| ≤ 3.47, |x₂| ≤ 2.22, while |f| reaches 64 in the corners of X that no trajectory
     visits and that dominate a uniform ℓ_pde. Half of the stage-2 samples are therefore taken
     along trajectories (``stage2_options``; measured on validation trajectories in
-    docs/results.md).
+    docs/notes/2026-12-17-stage2-samples-along-trajectories.md).
     """
     x = ca.SX.sym("x", 2)
     f = ca.vertcat(x[1] ** 3, -x[0])
@@ -180,26 +180,15 @@ def quadruple_tank(time_unit: float = 10.0, *, pumps: bool = False,
 def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> SymbolicSystem:
     """Lorenz: ẋ = σ(x₂ − x₁), x₁(ρ − x₃) − x₂, x₁x₂ − βx₃; y = x₁.
 
-    Initial box [−16, 16] × [−20, 20] × [5, 45]; the domain [−22, 22] × [−30, 30] × [0, 52]
-    was chosen to contain the trajectories from that box, attractor included, with a margin
-    (simulated for 30 s, also under Test W).
-
-    Default weights Q = I, R = 10⁻² (``weights``): the states are O(10) and the error of an
-    open-loop copy grows at the largest Lyapunov exponent (about 0.9 /s), so the unit weights
-    give a filter too slow to catch the attractor — with R = 1 the EKF's Test-M RMSE is 3.7
-    and stage 1 fails (its gain observer no better than the open loop), with R = 10⁻² the EKF
-    reaches 0.64 and stage 1 works (docs/results.md, beyond the paper's two plants).
-    90 % of the stage-2 samples are taken along trajectories (``stage2_options``): on
-    validation trajectories the learned observer went from 11.6× to 1.68× the EKF with it;
-    drawn uniformly in arc length (``traj_speed``) rather than in time, from a median of 1.53×
-    to 1.39× over three stage-2 seeds (worst 3.21× to 1.45×; docs/results.md).  The stage-2
-    seed still moves the observer's accuracy by a factor 1.6 on one stage 1, so each variant is
-    trained from 3 seeds and the best on validation trajectories kept (``restarts``; the
-    measurements in docs/results.md).  ℓ_pde is also taken in the state's units
-    (``w_pde_state`` = 0.01): T̂ is nearly flat in some directions of the attractor, where
-    ‖∂τ̂/∂z‖ turns a small latent residual into a large error in x; on validation
-    trajectories ``kkl_opt_latent`` went from 1.90, 1.22, 1.34 to 1.08, 1.14, 1.07× the EKF
-    for stage-2 seeds 0, 1, 2 (docs/results.md, "ℓ_pde in the state's units").
+    The domain holds the trajectories from the initial box, attractor included, with a margin.
+    The defaults are those under which a learned observer tracks the attractor: R = 10⁻²
+    (the states are O(10) and a chaotic error grows fast, so unit weights give a filter too
+    slow to catch it), stage-2 samples along trajectories and uniform in arc length, the best
+    of 3 stage-2 restarts on validation trajectories, and ℓ_pde also in the state's units
+    (T̂ is nearly flat in some directions of the attractor, where ‖∂τ̂/∂z‖ turns a small
+    latent residual into a large error in x).  Evidence for each:
+    docs/notes/2026-12-17-lorenz-defaults-and-restarts.md and
+    docs/notes/2026-12-17-lorenz-pde-state.md.
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(sigma * (x[1] - x[0]), x[0] * (rho - x[2]) - x[1], x[0] * x[1] - beta * x[2])
@@ -213,22 +202,15 @@ def lorenz(sigma: float = 10.0, rho: float = 28.0, beta: float = 8.0 / 3.0) -> S
 def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
     """Rössler: ẋ = −x₂ − x₃, x₁ + a x₂, b + x₃(x₁ − c); y = x₂.
 
-    Initial box [−6, 6]² × [0, 2] (the attractor's disc, where x₃ stays small between its
-    spikes); the domain [−12, 14] × [−14, 11] × [−0.5, 40] was chosen to contain the
-    trajectories from it, spikes included (simulated for 30 s, also under Test W; x₃ > 0
-    without noise, since ẋ₃ = b > 0 at x₃ = 0, and process noise can push it just below).
-    The attractor fills little of that box (42 % of its states after 5 s lie in the init box,
-    1.1 % of the domain's volume: ``bench_stage2.py where``), so 90 % of the samples of both
-    stages are taken along trajectories (``stage2_options``, ``stage1_options``; measured on
-    validation trajectories in docs/results.md: in stage 1 it brings P̂⁻¹ onto the Riccati
-    flow of the attractor, in stage 2 the maps' fit where the observer runs).  Those stage-2
-    samples are drawn uniformly in arc length (``traj_speed``): the spikes are a small share
-    of the time and most of an observer's squared error, and sampled in time they held few
-    of the samples (the learned observer went from 3.9× to 1.9× the EKF on validation
-    trajectories, median over three stage-2 seeds).  Unlike ``lorenz`` it keeps
-    ``w_pde_state`` = 0: its remaining error is a bias of the maps on the attractor (as large
-    started at the true state), and no weight from 0.01 to 10 helped on two stage-2 seeds
-    (docs/results.md, "Rössler with w_pde_state").
+    The initial box is the attractor's disc, where x₃ stays small between its spikes; the
+    domain holds the trajectories from it, spikes included (x₃ > 0 without noise, since
+    ẋ₃ = b > 0 at x₃ = 0; process noise can push it just below).  The attractor fills little
+    of that domain, so most samples of both stages are taken along trajectories, the stage-2
+    ones uniformly in arc length (the spikes are a small share of the time and most of an
+    observer's squared error); ``w_pde_state`` stays 0, since no weight helped here.
+    Evidence: docs/notes/2026-12-17-rossler-stage1-on-the-attractor.md,
+    docs/notes/2026-12-17-arc-length-samples.md and
+    docs/notes/2026-12-18-rossler-pde-state-and-rate.md.
     """
     x = ca.SX.sym("x", 3)
     f = ca.vertcat(-x[1] - x[2], x[0] + a * x[1], b + x[2] * (x[0] - c))

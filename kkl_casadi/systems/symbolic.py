@@ -16,7 +16,9 @@ import numpy as np
 from torch import nn
 
 from ..errors import ConfigError, SystemDefinitionError
-from ..export import to_torch
+from ..casadi_to_torch import to_torch
+from ..options import (STAGE1_PRESETS, STAGE2_PRESETS, resolve_stage1_options,
+                       resolve_stage2_options)
 from ..weights import check_weights
 
 __all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable"]
@@ -187,13 +189,13 @@ class SymbolicSystem:
         when the user gives none; else ``Q = I``, ``R = 1``.  For a plant whose scale makes
         the unit weights a poor filter design (Lorenz, in the catalogue).
     stage2_options : dict, optional
-        The plant's defaults for stage-2 options (:data:`kkl_casadi.kkl.PRESETS`), applied
-        over every preset's values and under a caller's ``config``: e.g.
+        The plant's defaults for stage-2 options (:data:`kkl_casadi.options.STAGE2_PRESETS`),
+        applied over every preset's values and under a caller's ``options``: e.g.
         ``{"traj_fraction": 0.5}`` for a plant whose trajectories fill a small part of the
         domain (Rössler, Duffing in the catalogue).  Recorded in each stage-2 checkpoint.
     stage1_options : dict, optional
-        The same for stage 1 (:data:`kkl_casadi.riccati.PRESETS`), under the caller's
-        ``overrides`` of :func:`~kkl_casadi.riccati.train_info` (Rössler in the catalogue).
+        The same for stage 1 (:data:`kkl_casadi.options.STAGE1_PRESETS`), under the caller's
+        ``options`` of :func:`~kkl_casadi.riccati.train_info_inv` (Rössler in the catalogue).
 
     Attributes
     ----------
@@ -325,20 +327,18 @@ class SymbolicSystem:
         that stage's training checks them."""
         if opts is None:
             return {}
-        if stage == 1:  # the options' tables are leaf modules; the resolvers import lazily
-            from ..riccati.presets import PRESETS
-            from ..riccati.train import _resolve_preset as resolve
+        if stage == 1:
+            presets, resolve = STAGE1_PRESETS, resolve_stage1_options
         else:
-            from ..kkl.presets import PRESETS
-            from ..kkl.train import _resolve_cfg as resolve
+            presets, resolve = STAGE2_PRESETS, resolve_stage2_options
         what = f"stage{stage}_options"
         if not isinstance(opts, dict):
             raise SystemDefinitionError(f"{what} must be a dict of stage-{stage} options, "
                                         f"got a {type(opts).__name__}")
-        unknown = sorted(map(str, set(opts) - set(PRESETS["quick"])))
+        unknown = sorted(map(str, set(opts) - set(presets["quick"])))
         if unknown:
             raise SystemDefinitionError(f"{what}: unknown stage-{stage} options {unknown}; "
-                                        f"known: {sorted(PRESETS['quick'])}")
+                                        f"known: {sorted(presets['quick'])}")
         try:
             resolve("quick", opts)
         except ConfigError as exc:

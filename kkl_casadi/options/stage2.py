@@ -1,18 +1,4 @@
-"""Stage-2 variants and presets: the tables of :func:`~.train.train_observer`.
-
-:data:`VARIANTS` — the four learned observers (names as in metrics.json):
-
-==========  ==============  ====================================  ==========================
-variant     observer name   latent dynamics φ̂                    loss
-==========  ==============  ====================================  ==========================
-opt         kkl_opt         NodeREN (contracting by construction)  ℓ_pde + ℓ_inv + ℓ_opt
-                                                                   (the paper's form)
-opt_latent  kkl_opt_latent  NodeREN                                ℓ_pde + ℓ_inv + ℓ_opt in
-                                                                   the full latent form, with
-                                                                   the measurement gain
-contract    kkl_contract    NodeREN                                ℓ_pde + ℓ_inv
-heuristic   kkl_heuristic   fixed ż = Dz + Fy (Bessel poles)       ℓ_pde + ℓ_inv
-==========  ==============  ====================================  ==========================
+"""Stage-2 options: the presets of :func:`kkl_casadi.kkl.train_observer` and their check.
 
 :data:`PRESETS` — ``smoke`` is a plumbing check (seconds, untrained), ``quick`` a few CPU
 minutes per variant, ``paper`` the paper's N = 5·10⁴ samples.  Options:
@@ -42,7 +28,7 @@ nq                NodeREN neurons
 val_every,        validation and checkpoint periods (iterations)
 ckpt_every
 dtype             training dtype
-lm_steps,         Levenberg–Marquardt steps after Adam (:mod:`.polish`) and the training points
+lm_steps,         Levenberg–Marquardt steps after Adam (:mod:`kkl_casadi.kkl.polish`) and the points
 lm_points         of each step (0 steps: no polish)
 lm_mu, lm_chunk   initial LM damping; checkpoint every ``lm_chunk`` LM steps
 traj_fraction,    share of the training and validation points drawn along noise-free plant
@@ -51,36 +37,38 @@ traj_horizon      trajectories from the init box over ``traj_horizon`` seconds i
 traj_speed        share of those trajectory points drawn uniformly in arc length (the state
                   scaled by the domain) instead of in time: more samples where the state moves
                   fast (:func:`kkl_casadi.sampling.trajectory_points`)
-restarts,         trainings from as many seeds (:func:`~.train.restart_seed`; the first is the
-restart_select,   run's own); kept is the one of lowest Test-M RMSE on ``restart_traj``
-restart_traj      validation trajectories (``"trajectories"``, :func:`~.train.trajectory_score`)
-                  or of lowest training objective on the validation points (``"loss"``,
-                  :func:`~.train.selection_loss`); the others stay on disk
+restarts,         trainings from as many seeds (:func:`kkl_casadi.kkl.restart_seed`; the first is
+restart_select,   the run's own); kept is the one of lowest Test-M RMSE on ``restart_traj``
+restart_traj      validation trajectories (``"trajectories"``,
+                  :func:`kkl_casadi.kkl.trajectory_score`) or of lowest training objective on
+                  the validation points (``"loss"``, :func:`kkl_casadi.kkl.selection_loss`);
+                  the others stay on disk
 ================  =============================================================================
 
-Why the values are what they are, with the measurements: docs/results.md (stage 2).
+Why the values are what they are, with the measurements: docs/notes/2026-12-16-stage2-polish.md
+and docs/notes/2026-12-16-stage2-gain-term-and-iterations.md.
 """
 
 from __future__ import annotations
 
+import copy
+import math
+from collections.abc import Mapping
 from typing import Any
 
-import torch
+import numpy as np
 
 from ..errors import ConfigError
 
-VARIANTS = {
-    "opt": {"name": "kkl_opt", "latent": "noderen", "l_opt": "paper"},
-    "opt_latent": {"name": "kkl_opt_latent", "latent": "noderen", "l_opt": "latent"},
-    "contract": {"name": "kkl_contract", "latent": "noderen", "l_opt": None},
-    "heuristic": {"name": "kkl_heuristic", "latent": "linear", "l_opt": None},
-}
+__all__ = ["ADDED_OPTIONS", "ARCH_KEYS", "PRESETS", "RESTART_KEYS", "RESTART_SELECT", "default_nz",
+           "poles_arg", "resolve_stage2_options"]
 
 _COMMON = {
     "nz": None,              # None -> default_nz(nx, ny) = max(2 nx, ny (nx + 1))
     "rate": 0.1,             # certified NodeREN contraction rate
     "eps": 1e-3,
-    "affine_injection": True,  # measured better on Test M (docs/results.md)
+    # better on Test M: docs/notes/2026-12-16-stage2-gain-term-and-iterations.md
+    "affine_injection": True,
     "poles": "bessel",       # heuristic variant: "bessel", "butterworth" or a list of poles
     "pole_scale": 1.0,
     "radius": 0.1,           # r of the ball B_r(T̂(x)) for ℓ_opt (and of δy, gain term)
@@ -112,25 +100,74 @@ PRESETS: dict[str, dict[str, Any]] = {
                   hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32",
                   lm_steps=600, lm_points=50, lm_chunk=50),
     # the paper's N = 5·10⁴ samples; the quick networks trained twice as long (the choice,
-    # on validation trajectories, against 64 × 2 maps and longer runs: docs/results.md)
+    # on validation trajectories, against 64 × 2 maps and longer runs: docs/notes/)
     "paper": dict(_COMMON, n_train=50000, n_val=5000, iters=4000, batch=256, lr=3e-3,
                   hidden=32, layers=2, nq=16, val_every=500, ckpt_every=500, dtype="float32",
                   lm_steps=1200, lm_points=50, lm_chunk=50),
 }
 
 #: architecture options recorded in a checkpoint (the model is rebuilt from them)
-_ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
+ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", "poles",
               "pole_scale", "dtype", "init_scale", "skip")
 
+#: options introduced after checkpoints were first written, with the value that reproduces
+#: the behaviour before them (a checkpoint without the key resumes under that value)
+ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
+                  "restarts": 1, "restart_select": "trajectories", "restart_traj": 50,
+                  "w_pde_state": 0.0}
+#: how stage 2 scores a restart
+RESTART_SELECT = ("trajectories", "loss")
+#: the options of the choice among restarts, left out of each restart's own training
+RESTART_KEYS = ("restarts", "restart_select", "restart_traj")
 
-def _dtype(name: str) -> torch.dtype:
-    try:
-        return {"float32": torch.float32, "float64": torch.float64}[name]
-    except KeyError:
-        raise ConfigError(f"dtype must be 'float32' or 'float64', got {name!r}") from None
+
+def resolve_stage2_options(preset: str = "quick", options: Mapping[str, Any] | None = None
+                           ) -> dict:
+    """The stage-2 training options: the preset ``preset`` updated by ``options``, each checked.
+
+    Raises
+    ------
+    ConfigError
+        An unknown preset or option, or a value out of its range.
+    """
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    cfg = copy.deepcopy(PRESETS[preset])
+    for k, v in (options or {}).items():
+        if k not in cfg:
+            raise ConfigError(f"unknown stage-2 option {k!r}; known: {sorted(cfg)}")
+        cfg[k] = v
+    for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq", "lm_points",
+              "lm_chunk", "lm_steps", "restarts", "restart_traj"):
+        low = 0 if k == "lm_steps" else 1
+        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < low:
+            raise ConfigError(f"{k} must be an integer >= {low}, got {cfg[k]!r}")
+    for k in ("lr", "radius", "rate", "eps", "lm_mu"):
+        if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
+            raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
+    for k in ("w_pde", "w_inv", "w_opt", "w_gain", "w_pde_state", "warmup", "traj_fraction",
+              "traj_speed"):
+        if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
+            raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
+    for k in ("traj_fraction", "traj_speed"):
+        if cfg[k] > 1:
+            raise ConfigError(f"{k} is a fraction of the samples in [0, 1], got {cfg[k]!r}")
+    if not (isinstance(cfg["traj_horizon"], (int, float)) and math.isfinite(cfg["traj_horizon"])
+            and cfg["traj_horizon"] > 0):
+        raise ConfigError(f"traj_horizon must be a positive number of seconds, got "
+                          f"{cfg['traj_horizon']!r}")
+    if cfg["restart_select"] not in RESTART_SELECT:
+        raise ConfigError(f"restart_select must be one of {sorted(RESTART_SELECT)}, got "
+                          f"{cfg['restart_select']!r}")
+    if not isinstance(cfg["poles"], str):
+        p = np.asarray(cfg["poles"], dtype=complex).ravel()
+        cfg["poles"] = [[float(a.real), float(a.imag)] for a in p]
+    return cfg
 
 
-def _poles_arg(poles):
+def poles_arg(poles):
+    """The ``poles`` option as the heuristic variant takes it: a name, or complex poles from
+    their ``[re, im]`` pairs."""
     if isinstance(poles, str):
         return poles
     return [complex(a, b) for a, b in poles]

@@ -1,8 +1,10 @@
 """Why the stage-1 Riccati targets of a plant are valid or not.
 
+A historical study (see ``README.md`` here), kept runnable.
+
 Run::
 
-    python benchmarks/bench_targets.py --systems quadtank lorenz rossler vdp [--n 2000]
+    python benchmarks/experiments/bench_targets.py --systems quadtank lorenz rossler vdp [--n 2000]
 
 A Riccati target (:func:`kkl_casadi.riccati.targets.riccati_targets`) integrates the plant
 backward from a sample for up to ``sup_T`` seconds while it stays in the domain, then the
@@ -27,25 +29,28 @@ targets; stage 1 is then fitted by its PDE residual alone.  Nothing is timed.
 
 from __future__ import annotations
 
-import argparse
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
-import torch
 
-from kkl_casadi import systems
-from kkl_casadi.riccati.presets import PRESETS
-from kkl_casadi.riccati.targets import riccati_targets
-from kkl_casadi.riccati.train import _resolve_preset
-from kkl_casadi.sampling import replace_by_trajectories, uniform_points
-from kkl_casadi.seeding import generator
-from kkl_casadi.systems.frozen import stage1_view
-from kkl_casadi.weights import plant_weights
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # benchmarks/common.py
+
+from kkl_casadi import systems  # noqa: E402
+from kkl_casadi.options import STAGE1_PRESETS, resolve_stage1_options  # noqa: E402
+from kkl_casadi.riccati.targets import riccati_targets  # noqa: E402
+from kkl_casadi.riccati.view import stage1_view  # noqa: E402
+from kkl_casadi.sampling import replace_by_trajectories, uniform_points  # noqa: E402
+from kkl_casadi.seeding import generator  # noqa: E402
+from kkl_casadi.weights import plant_weights  # noqa: E402
+
+from common import arguments, pin_threads  # noqa: E402
 
 
 def report(name: str, n: int, preset: str, seed: int) -> None:
     sysm = systems.get_system(name)
-    cfg = _resolve_preset(preset, sysm.stage1_options)  # preset under the plant's options
+    cfg = resolve_stage1_options(preset, sysm.stage1_options)  # the plant's options
     Qn, Rn = plant_weights(sysm)
     st = sysm.to_torch()
     g = generator(seed)
@@ -80,13 +85,12 @@ def report(name: str, n: int, preset: str, seed: int) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = arguments(__doc__, seed=0, threads=1)
     ap.add_argument("--systems", nargs="+", default=["quadtank", "lorenz", "rossler", "vdp"])
     ap.add_argument("--n", type=int, default=2000, help="samples per plant")
-    ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default="quick", choices=sorted(STAGE1_PRESETS))
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    pin_threads(args.threads)
     for name in args.systems:
         report(name, args.n, args.preset, args.seed)
 

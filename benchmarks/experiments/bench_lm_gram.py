@@ -1,8 +1,11 @@
 """Stage-1 kernels side by side: the LM Gram matrix J Jᵀ and the Adam step, old path vs new.
 
+A historical study (see ``README.md`` here), kept runnable: the dense path it compares
+against is the one stage 1 used before ``riccati.gram`` and ``InfoInvNet.jvp``.
+
 Run (one heavy job at a time on shared machines)::
 
-    flock /tmp/kkl_cpu.lock python benchmarks/bench_lm_gram.py
+    flock /tmp/kkl_cpu.lock python benchmarks/experiments/bench_lm_gram.py
 
 On the paper preset's sizes (VdP, InfoInvNet 3×64 tanh with the ARE anchor, 1000 residual
 samples + 500 Riccati targets = 4500 rows against 8707 weights), it prints
@@ -18,33 +21,32 @@ samples + 500 Riccati targets = 4500 rows against 8707 weights), it prints
 
 from __future__ import annotations
 
-import argparse
 import math
-import time
+import sys
+from pathlib import Path
 
 import torch
 from torch.func import functional_call
 
-from kkl_casadi import systems
-from kkl_casadi.riccati import InfoInvNet, pdre_rho, pdre_terms
-from kkl_casadi.riccati.gram import FactoredBlock, FactoredRows
-from kkl_casadi.least_squares import DenseRows, ResidualBlock
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # benchmarks/common.py
+
+from kkl_casadi import systems  # noqa: E402
+from kkl_casadi.least_squares import DenseRows, ResidualBlock  # noqa: E402
+from kkl_casadi.riccati import InfoInvNet, pdre_rho, pdre_terms  # noqa: E402
+from kkl_casadi.riccati.gram import FactoredBlock, FactoredRows  # noqa: E402
+
+from common import arguments, best_time  # noqa: E402
 
 S_VDP = [[2.8612, 3.5933], [3.5933, 9.5490]]  # ARE solution at 0 (R = 1), 4 digits
 
 
 def _best(fn, repeat):
-    fn()  # warm-up (vmap/jacrev tracing)
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+    """Shortest of ``repeat`` timed calls after one warm-up (vmap/jacrev tracing)."""
+    return best_time(fn, repeat, warmup=1)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__)
     ap.add_argument("--rows", type=int, default=1000, help="residual samples (3 rows each)")
     ap.add_argument("--sup-rows", type=int, default=500, help="Riccati targets (3 rows each)")
     ap.add_argument("--repeat", type=int, default=3)

@@ -1,4 +1,5 @@
-"""A system with known inputs seen on the joint space ``ξ = (x, u)`` with the input frozen.
+"""Stage 1's view of a system: with known inputs, the joint space ``ξ = (x, u)``, the input
+frozen.
 
 The learning stages treat a known input the quasi-static way: at every sample ``(x, u)`` of
 ``domain × input_domain`` the model is the autonomous system ``ẋ = f(x, u)``, ``u̇ = 0``.  The
@@ -19,6 +20,8 @@ import dataclasses
 
 import numpy as np
 import torch
+
+from .equilibria import detectable_equilibria
 
 __all__ = ["FrozenInputView", "joint_domain", "stage1_view"]
 
@@ -73,7 +76,6 @@ class FrozenInputView:
         """The detectable-equilibrium records of the system frozen at the centre ``u_c`` of
         ``input_domain``, as joint points ``(x_e, u_c)`` (``equilibria``: states of that frozen
         system, default its own)."""
-        from ..riccati.equilibria import detectable_equilibria
         eqs = detectable_equilibria(self.system.frozen(self.u_centre), Q, R, equilibria)
         return [dataclasses.replace(e, x=np.concatenate([e.x, self.u_centre])) for e in eqs]
 
@@ -91,7 +93,6 @@ class _AutonomousView:
         self.domain = joint_domain(self.system)
 
     def equilibria(self, Q, R, equilibria=None) -> list:
-        from ..riccati.equilibria import detectable_equilibria
         return detectable_equilibria(self.system, Q, R, equilibria)
 
 

@@ -1,7 +1,8 @@
 """Stage 1: which validation loss picks the weights (``val_metric``), on a plant of the catalogue.
 
-For each ``--metrics`` value, trains ``P̂⁻¹`` (``kkl_casadi.riccati.train_info``, the plant's
-own stage-1 options, ``--preset``, ``--seed``) into ``ROOT/<metric>/<system>/stage1`` (an
+A historical study (see ``README.md`` here), kept runnable.  For each ``--metrics`` value,
+trains ``P̂⁻¹`` (``kkl_casadi.riccati.train_info_inv``, the plant's own stage-1 options,
+``--preset``, ``--seed``) into ``ROOT/<metric>/<system>/stage1`` (an
 existing finished training there is reused) and prints, side by side:
 
 * the epoch whose weights were kept and the epochs run,
@@ -13,45 +14,43 @@ existing finished training there is reused) and prints, side by side:
   ``--transient`` s from the init box, median and worst.
 
 The stage-2 observer trained on each of these networks is scored on validation trajectories
-by ``bench_stage2.py polish --stage1 'ROOT/<metric>/{system}'``.
+by ``benchmarks/experiments/bench_stage2_screens.py polish --stage1 'ROOT/<metric>/{system}'``.
 
-Run:  python benchmarks/bench_val_metric.py --root runs/val_metric [--system rossler]
+Run:  python benchmarks/experiments/bench_val_metric.py --root runs/val_metric [--system rossler]
       [--metrics plain relative] [--preset quick] [--seed 0]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
+import sys
 from pathlib import Path
 
-import torch
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # benchmarks/common.py
 
-from kkl_casadi.evaluation.plant import draw_initial_states
-from kkl_casadi.riccati import load_info_inv, train_info
-from kkl_casadi.riccati.oracle import compare_by_forgetting
-from kkl_casadi.systems import get_system
-from kkl_casadi.weights import plant_weights
+from kkl_casadi.evaluation.plant import draw_initial_states  # noqa: E402
+from kkl_casadi.riccati import load_info_inv, train_info_inv  # noqa: E402
+from kkl_casadi.riccati.oracle import compare_by_forgetting  # noqa: E402
+from kkl_casadi.systems import get_system  # noqa: E402
+from kkl_casadi.weights import plant_weights  # noqa: E402
 
-from bench_plants import TRANSIENT  # the oracle's per-plant transient (run from benchmarks/)
+from common import TRANSIENT, arguments, pin_threads  # noqa: E402
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = arguments(__doc__, seed=0, threads=1)
     ap.add_argument("--root", default="runs/val_metric")
     ap.add_argument("--system", default="rossler")
     ap.add_argument("--metrics", nargs="+", default=["plain", "relative"])
     ap.add_argument("--preset", default="quick")
-    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--oracle-points", type=int, default=12)
     ap.add_argument("--transient", type=float, default=None,
                     help="seconds before the oracle starts (default: per plant)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
-    torch.set_num_threads(1)
+    pin_threads(args.threads)
     system = get_system(args.system)
     Q, R = plant_weights(system)
     x0, _ = draw_initial_states(system, args.oracle_points, 12345)
@@ -59,8 +58,8 @@ def main(argv=None) -> int:
     rows = []
     for metric in args.metrics:
         out = Path(args.root) / metric / system.name / "stage1"
-        _, m = train_info(system, Q, R, preset=args.preset, seed=args.seed, out=out,
-                          overrides={"val_metric": metric}, progress=False)
+        _, m = train_info_inv(system, Q, R, preset=args.preset, seed=args.seed, out=out,
+                              options={"val_metric": metric}, progress=False)
         info = load_info_inv(out)
         orc = compare_by_forgetting(info, system, x0.numpy(), Q, R, T=30.0, transient=tr)
         rows.append((metric, m, orc))

@@ -1,0 +1,159 @@
+"""``kkl-casadi export``: a run folder's observer written out for use without torch
+(:func:`export_run`), with the files of :mod:`kkl_casadi.torch_to_casadi.files`."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .._version import __version__
+from ..errors import CheckpointError, ConfigError, KKLError
+from ..evaluation.metrics import DEFAULT_PROTOCOL
+from ..kkl import load_observer
+from ..kkl.checkpoint import observer_path
+from ..options import canonical_variant
+from ..riccati import load_info_inv
+from ..storage import atomic_write_json
+from ..systems import get_system
+from ..torch_to_casadi import to_casadi
+from ..torch_to_casadi.errors import CompilerNotFoundError, DeployError
+from ..torch_to_casadi.files import (BUILD_CMD, C_BASENAME, FORMAT, FUNCTION_PREFIX, build_c,
+                                     check_writable, save_function, signature, write_c_sources)
+
+log = logging.getLogger(__name__)
+
+__all__ = ["export_run"]
+
+
+def _run_config(run_dir: Path) -> dict:
+    p = run_dir / "run.json"
+    if not run_dir.is_dir() or not p.is_file():
+        raise CheckpointError(f"{run_dir} holds no run.json: give the output folder of "
+                              "`kkl-casadi run`")
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{p} is not readable JSON: {exc}") from exc
+
+
+def _protocol_dt(run_dir: Path) -> float:
+    """The step of the run's evaluation (metrics.json), else the protocol default."""
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        return float(metrics["evaluation"]["protocol"]["dt"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return float(DEFAULT_PROTOCOL["dt"])
+
+
+def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = False,
+               system=None) -> dict:
+    """Export the observer of a ``kkl-casadi run`` folder for use without torch.
+
+    Parameters
+    ----------
+    run_dir : path-like
+        The output folder of :func:`kkl_casadi.run` (``run.json``, ``stage1/``, ``stage2/``).
+    variant : str
+        ``kkl_opt``, ``kkl_opt_latent``, ``kkl_contract`` or ``kkl_heuristic`` (the 0.1
+        spellings ``opt``, … warn and work).
+    out : path-like, optional
+        Output folder, default ``RUN_DIR/export/<variant>``.
+    c : bool
+        Also write C sources + header (CasADi's code generator) and ``main.c``, and build
+        ``main`` with the system C compiler.
+    system : SymbolicSystem, optional
+        Needed only when the run was made from a SymbolicSystem object (run.json records no
+        system spec).
+
+    Returns
+    -------
+    dict
+        The metadata written to ``observer.json`` plus ``out`` (the folder), ``files`` (the
+        names written) and, with ``c``, ``binary`` (the path of ``main``).
+
+    Raises
+    ------
+    CheckpointError
+        No run.json, no ``observer_<variant>.pt``, a checkpoint that is not an observer or was
+        trained for another system.
+    DeployError
+        Unknown variant, an output folder that cannot be written.
+    CompilerNotFoundError
+        With ``c``: no C compiler; the CasADi files and C sources are written nevertheless.
+    """
+    try:
+        full = canonical_variant(variant)
+    except ConfigError as exc:
+        raise DeployError(str(exc)) from None
+    run_dir = Path(run_dir)
+    cfg = _run_config(run_dir)
+    if system is None:
+        if cfg.get("system") is None:
+            raise DeployError(f"{run_dir}/run.json records no system spec (the run was made "
+                              "from a SymbolicSystem object); pass system= to export_run")
+        system = get_system(cfg["system"])
+    if cfg.get("fingerprint") not in (None, system.fingerprint):
+        raise CheckpointError(f"{run_dir} was trained for another model of {system.name} "
+                              "(fingerprint mismatch)")
+    ckpt = observer_path(run_dir / "stage2", full)
+    obs = load_observer(ckpt, system, variant=full)
+    out = Path(out) if out is not None else run_dir / "export" / full
+    check_writable(out)
+
+    fns = to_casadi(obs, name=FUNCTION_PREFIX)
+    files = []
+    for key, f in fns.items():
+        save_function(f, out / f"{key}.casadi")
+        files.append(f"{key}.casadi")
+    functions = {key: dict(signature(f), file=f"{key}.casadi") for key, f in fns.items()}
+    info_path = run_dir / "stage1" / "info_inv.pt"
+    if info_path.is_file():
+        try:
+            info = load_info_inv(info_path, expect={"fingerprint": system.fingerprint})
+        except KKLError as exc:
+            log.warning("P̂⁻¹ not exported: %s", exc)
+        else:
+            f = to_casadi(info, name="info_inv")
+            save_function(f, out / "info_inv.casadi")
+            files.append("info_inv.casadi")
+            functions["info_inv"] = dict(signature(f), file="info_inv.casadi")
+    lo, hi = (np.asarray(b, float) for b in system.domain)
+    meta = {"format": FORMAT, "variant": full, "system": system.name,
+            "system_spec": cfg.get("system"), "fingerprint": system.fingerprint,
+            "nx": obs.nx, "ny": obs.ny, "nz": obs.nz, "dt": _protocol_dt(run_dir),
+            "Q": obs.meta.get("Q", cfg.get("Q")), "R": obs.meta.get("R", cfg.get("R")),
+            "domain": [lo.tolist(), hi.tolist()], "xhat0_default": (0.5 * (lo + hi)).tolist(),
+            "preset": obs.meta.get("preset"), "seed": obs.meta.get("seed"),
+            "trained_dtype": str(obs.dtype).replace("torch.", ""),
+            "functions": functions,
+            "usage": ("z = T(xhat0); per sample: z = step(z, y_k, u_k, dt); xhat = tau(z)"
+                      if obs.nu else
+                      "z = T(xhat0); per sample: z = step(z, y_k, dt); xhat = tau(z)"),
+            "versions": {"kkl_casadi": __version__, "casadi": ca.__version__}}
+    if obs.nu:
+        meta["nu"] = obs.nu
+        meta["input_domain"] = [np.asarray(b, float).tolist() for b in system.input_domain]
+    if c:
+        files += write_c_sources(out, fns, meta)
+        meta["c"] = {"sources": [f"{C_BASENAME}.c", f"{C_BASENAME}.h", "main.c"],
+                     "build": "cc " + " ".join(BUILD_CMD),
+                     "run": ("./main [xhat0 ...] < yu.txt  (one 'y u' per line; prints xhat "
+                             "per line)" if obs.nu else
+                             "./main [xhat0 ...] < y.txt  (one y per line; prints xhat per "
+                             "line)")}
+    atomic_write_json(out / "observer.json", meta)
+    files.append("observer.json")
+    result = dict(meta, out=str(out), files=files)
+    if c:
+        try:
+            result["binary"] = str(build_c(out))
+        except CompilerNotFoundError as exc:
+            raise CompilerNotFoundError(
+                f"{exc}; the CasADi files and C sources are written to {out}: build them "
+                f"later with `cc {' '.join(BUILD_CMD)}` there") from None
+        files.append("main")
+    return result

@@ -1,0 +1,294 @@
+"""One stage-2 training, resumable: its data (:func:`draw_samples`), model, optimizer and
+checkpoint (:class:`TrainingRun`), the Adam steps on eq:loss_L and the Levenberg–Marquardt
+polish (:func:`train_run`), the final metrics and files (:func:`finish_run`)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import time
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from .. import storage as _io
+from ..errors import CheckpointError, ConfigError, DataError
+from ..options import VARIANTS, torch_dtype
+from ..options.stage2 import ADDED_OPTIONS, poles_arg
+from ..riccati.view import joint_domain
+from ..sampling import replace_by_trajectories, uniform_points
+from ..seeding import generator
+from ..weights import same_weight
+from .checkpoint import CKPT_KIND, _meta_for, observer_path, recorded_variant, stage2_json_path
+from .losses import sample_ball
+from .model import KKLObserver, Cast, build_model
+from .objective import LossContext, evaluate_losses
+
+log = logging.getLogger(__name__)
+Tensor = torch.Tensor
+
+__all__ = ["Stage2Result", "TrainingRun", "check_provenance", "draw_samples", "finish_run",
+           "train_run"]
+
+
+def _state_hash(mod: nn.Module) -> str:
+    hsh = hashlib.sha256()
+    for k, v in sorted(mod.state_dict().items()):
+        hsh.update(k.encode())
+        hsh.update(v.detach().cpu().to(torch.float64).numpy().tobytes())
+    return hsh.hexdigest()[:16]
+
+
+def draw_samples(system, cfg, gen: torch.Generator, dt) -> tuple[Tensor, Tensor]:
+    """Training and validation points: uniform in the (joint) domain, with the fraction
+    ``traj_fraction`` of each set replaced by states along the plant's trajectories
+    (:func:`kkl_casadi.sampling.trajectory_points`)."""
+    box = joint_domain(system)
+    x_train = uniform_points(cfg["n_train"], box, gen, torch.float64)
+    x_val = uniform_points(cfg["n_val"], box, gen, torch.float64)
+    frac = float(cfg["traj_fraction"])
+    if frac > 0:
+        if getattr(system, "nu", 0):
+            raise ConfigError("traj_fraction > 0 needs an autonomous system (the trajectories "
+                              "of a system with inputs depend on the signal); set it to 0")
+        for xs in (x_train, x_val):
+            replace_by_trajectories(system, xs, frac, cfg["traj_horizon"], gen,
+                                    speed_share=cfg["traj_speed"])
+    return x_train.to(dt), x_val.to(dt)
+
+
+class Stage2Result(NamedTuple):
+    """What :func:`train_observer` returns (unpacks as ``observer, metrics``).
+
+    Attributes
+    ----------
+    observer : KKLObserver
+        The trained observer (eval mode, on the training device).
+    metrics : dict
+        The ``stage2`` block of metrics.json on the validation points
+        (:func:`evaluate_losses`: ``l_pde``, ``l_inv``, ``l_opt``, ``l_opt_rel``,
+        ``contraction_rate``, …) plus ``train_seconds``, ``variant``, ``name``, ``iters``,
+        ``preset``.
+    """
+
+    observer: KKLObserver
+    metrics: dict
+
+
+def check_provenance(info_inv: nn.Module, system, Qm: np.ndarray, Rm: np.ndarray) -> None:
+    """Refuse a ``P̂⁻¹`` whose checkpoint metadata (``info_inv.meta``, set by
+    :func:`~kkl_casadi.riccati.load_info_inv`) names another system, Q or R."""
+    meta = getattr(info_inv, "meta", None)
+    if not isinstance(meta, Mapping):
+        return  # a user's own module (e.g. ConstantInfoInv): nothing recorded to check
+    fp = meta.get("fingerprint")
+    if fp and fp != system.fingerprint:
+        raise CheckpointError(
+            f"the P̂⁻¹ was trained for system {meta.get('system')!r} (fingerprint {fp}), not "
+            f"for {system.name!r} ({system.fingerprint}); train stage 1 for this system")
+    for key, want in (("Q", Qm), ("R", Rm)):
+        got = meta.get(key)
+        if got is not None and not same_weight(got, want):
+            raise CheckpointError(
+                f"the P̂⁻¹ was trained with {key} = {np.asarray(got).tolist()}, not "
+                f"{want.tolist()}; train stage 1 with the same {key} (--{key} on the CLI)")
+
+
+class TrainingRun:
+    """One training: data, model, optimizer, history and the resumable checkpoint."""
+
+    def __init__(self, system, info, Qm, Rm, variant, preset, seed, cfg, out, dev):
+        spec = VARIANTS[variant]
+        self.cfg, self.variant, self.seed, self.dev, self.Rm = cfg, variant, seed, dev, Rm
+        dt = torch_dtype(cfg["dtype"])
+        self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, _state_hash(info))
+        # data (float64 draw, then cast: same points whatever the dtype)
+        # samples of the domain, or with known inputs of domain × input_domain: joint points
+        self.x_train, self.x_val = (v.to(dev) for v in draw_samples(system, cfg,
+                                                                     generator(seed), dt))
+        if not torch.isfinite(self.x_train).all():
+            raise DataError("non-finite training points; check the domain")
+        cfg_b = dict(cfg, poles=poles_arg(cfg["poles"]))
+        self.model = build_model(system.nx, system.ny, system.domain, cfg_b, spec["latent"],
+                                 generator(seed, offset=1),
+                                 x_ref=self.x_train[:, :system.nx].cpu(),
+                                 input_domain=getattr(system, "input_domain", None)
+                                 if getattr(system, "nu", 0) else None).to(dev)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(self.params, lr=cfg["lr"])
+        self.start, self.elapsed, self.history = 0, 0.0, []
+        self.lm_state: dict = {}
+        self.ckpt = self.json_path = None
+        if out is not None:
+            self.ckpt = observer_path(out, variant)
+            self.json_path = stage2_json_path(out, variant)
+        self.observer = KKLObserver(self.model, variant, system=system, meta=self.meta)
+        R_inv = torch.as_tensor(np.linalg.inv(Rm), dtype=dt, device=dev)
+        self.ctx = LossContext(self.model, system.to_torch(), Cast(info), R_inv, spec["l_opt"],
+                        w_gain=cfg["w_gain"], radius=cfg["radius"],
+                        pde_state=cfg["w_pde_state"] > 0)
+
+    def resume(self) -> None:
+        """Continue from (or return) a checkpoint with the same metadata."""
+        if self.ckpt is None or not self.ckpt.is_file():
+            return
+        expect = {k: self.meta[k] for k in ("fingerprint", "Q", "R", "preset", "seed",
+                                            "info_inv_hash")}
+        m_old, st = _io.load_checkpoint(self.ckpt, CKPT_KIND, expect=expect,
+                                        map_location=self.dev)
+        if recorded_variant(m_old) != self.variant:
+            raise CheckpointError(f"{self.ckpt} holds variant {recorded_variant(m_old)!r}, not "
+                                  f"{self.variant!r}; use another --out directory or retrain")
+        # an option added after the checkpoint was written had its default's effect there
+        old_cfg = dict(ADDED_OPTIONS, **m_old.get("config", {}))
+        new_cfg = json.loads(json.dumps(self.cfg))  # as recorded (lists, not tuples)
+        if new_cfg != old_cfg:
+            diff = sorted(k for k in set(old_cfg) | set(new_cfg)
+                          if old_cfg.get(k) != new_cfg.get(k))
+            raise CheckpointError(
+                f"{self.ckpt} was trained with other stage-2 options ({', '.join(diff)}); use "
+                "another --out directory or retrain")
+        self.model.load_state_dict(st["model"])
+        self.start, self.elapsed = int(st["iteration"]), float(st["train_seconds"])
+        self.history = list(m_old.get("history", []))
+        if st.get("optimizer"):
+            self.opt.load_state_dict(st["optimizer"])
+        self.lm_state = dict(st.get("lm") or {})
+        if "restart" in m_old:
+            self.meta["restart"] = m_old["restart"]
+        log.info("stage 2 %s: resuming from %s at iteration %d", self.variant, self.ckpt,
+                 self.start)
+
+    def save(self, it: int, final: bool, secs: float) -> None:
+        if self.ckpt is None:
+            return
+        m = dict(self.meta, history=self.history, done=final)
+        state = {"model": self.model.state_dict(), "iteration": it, "train_seconds": secs,
+                 "optimizer": self.opt.state_dict(), "lm": dict(self.lm_state)}
+        _io.save_checkpoint(self.ckpt, CKPT_KIND, m, state)
+
+
+def _lr_at(cfg, it: int) -> float:
+    """Linear warm-up over ``warmup`` of the iterations, then cosine decay to
+    ``lr · lr_min_ratio``."""
+    iters = cfg["iters"]
+    lr = cfg["lr"] * (cfg["lr_min_ratio"] + (1 - cfg["lr_min_ratio"])
+                      * 0.5 * (1 + math.cos(math.pi * it / iters)))
+    n_warm = int(cfg["warmup"] * iters)
+    if it < n_warm:
+        lr *= (it + 1) / n_warm
+    return lr
+
+
+def _adam_step(run: TrainingRun, it: int, l_opt) -> Tensor:
+    """One Adam step on a mini-batch of eq:loss_L; the batch and the ball samples of
+    iteration ``it`` depend on (seed, it) only, so a resumed run reproduces an uninterrupted
+    one."""
+    cfg, dev = run.cfg, run.dev
+    g = generator(run.seed, mult=1_000_003, offset=it)
+    idx = torch.randint(0, run.x_train.shape[0], (cfg["batch"],), generator=g)
+    xb = run.x_train[idx.to(dev)]
+    e = sample_ball(cfg["batch"], run.observer.nz, cfg["radius"], g).to(
+        device=dev, dtype=xb.dtype)
+    lr = _lr_at(cfg, it)
+    for grp in run.opt.param_groups:
+        grp["lr"] = lr
+    ls = run.ctx.losses(xb, e, l_opt=l_opt if cfg["w_opt"] > 0 else None)
+    loss = cfg["w_pde"] * ls["l_pde"] + cfg["w_inv"] * ls["l_inv"]
+    if "l_opt" in ls:
+        loss = loss + cfg["w_opt"] * ls["l_opt"]
+    if cfg["w_pde_state"] > 0:
+        loss = loss + cfg["w_pde_state"] * ls["l_pde_state"]
+    if not torch.isfinite(loss):
+        raise DataError(f"stage 2 {run.variant}: non-finite loss at iteration {it}; lower lr "
+                        "(options={'lr': ...}) or check P̂⁻¹ / the system on the domain")
+    run.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg["grad_clip"]:
+        torch.nn.utils.clip_grad_norm_(run.params, cfg["grad_clip"])
+    run.opt.step()
+    return loss.detach()
+
+
+def _polish_phase(run: TrainingRun, l_opt, bar, t0: float) -> None:
+    """Levenberg–Marquardt steps after Adam (:mod:`.polish`), checkpointed every
+    ``lm_chunk`` steps; the checkpoint's iteration counts Adam iterations, then LM steps."""
+    from .polish import lm_polish
+    cfg = run.cfg
+    iters, steps = cfg["iters"], cfg["lm_steps"]
+    k = max(run.start - iters, 0)
+    info = run.ctx.info.mod
+    log.info("stage 2 %s: Levenberg–Marquardt polish, %d steps on %d points each",
+             run.variant, steps - k, cfg["lm_points"])
+    while k < steps:
+        nxt = min(k + cfg["lm_chunk"], steps)
+        run.lm_state = lm_polish(run.model, run.ctx.tsys, info, run.ctx.R_inv,
+                                 l_opt if cfg["w_opt"] > 0 else None, cfg,
+                                 run.x_train, seed=run.seed, start=k, steps=nxt,
+                                 state=run.lm_state, bar=bar)
+        k = nxt
+        run.save(iters + k, False, run.elapsed + time.perf_counter() - t0)
+    log.info("stage 2 %s: %d of %d LM steps accepted, last step's loss %.3e", run.variant,
+             run.lm_state.get("accepted", 0), steps, run.lm_state.get("loss", math.nan))
+
+
+def train_run(run: TrainingRun, progress: bool) -> None:
+    """Adam iterations, then the LM polish, from ``run.start`` on (in place on ``run``)."""
+    cfg, variant, info = run.cfg, run.variant, run.ctx.info.mod
+    iters, l_opt = cfg["iters"], VARIANTS[variant]["l_opt"]
+    total = iters + cfg["lm_steps"]
+    bar = None
+    if progress and run.start < total:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=total, initial=run.start, desc=f"stage 2 {variant}", leave=False,
+                   dynamic_ncols=True)
+    run.model.train()
+    t0 = time.perf_counter()
+    for it in range(run.start, iters):
+        loss = _adam_step(run, it, l_opt)
+        done = it + 1
+        if bar is not None:
+            bar.update(1)
+            if done % 10 == 0 or done == iters:  # reading the loss syncs a GPU: not every step
+                bar.set_postfix(loss=f"{float(loss):.3e}")
+        if done % cfg["val_every"] == 0 or done == iters:
+            vm = evaluate_losses(run.observer, info, run.Rm, run.x_val, radius=cfg["radius"],
+                                 seed=run.seed)
+            run.history.append({"iteration": done, **{k: vm[k] for k in
+                                                      ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
+            log.info("stage 2 %s it %d: %s", variant, done, run.history[-1])
+        if done % cfg["ckpt_every"] == 0 or done == iters:
+            run.save(done, False, run.elapsed + time.perf_counter() - t0)
+    if run.start < total and cfg["lm_steps"] > 0:
+        _polish_phase(run, l_opt, bar, t0)
+    if bar is not None:
+        bar.close()
+    if run.start < total:
+        run.elapsed += time.perf_counter() - t0
+        run.start = total
+
+
+def finish_run(run: TrainingRun, info: nn.Module, preset: str) -> Stage2Result:
+    """The validation metrics of a trained run, its final checkpoint and ``stage2_*.json``."""
+    cfg, variant = run.cfg, run.variant
+    total = cfg["iters"] + cfg["lm_steps"]
+    run.model.eval()
+    metrics = evaluate_losses(run.observer, info, run.Rm, run.x_val, radius=cfg["radius"],
+                              seed=run.seed)
+    if cfg["lm_steps"] and (not run.history or run.history[-1]["iteration"] != total):
+        run.history.append({"iteration": total, **{k: metrics[k] for k in
+                                                   ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
+    metrics.update(train_seconds=run.elapsed, variant=variant, name=variant,
+                   iters=cfg["iters"], lm_steps=cfg["lm_steps"],
+                   lm_accepted=int(run.lm_state.get("accepted", 0)), preset=preset)
+    if "restart" in run.meta:
+        metrics["restart"] = run.meta["restart"]
+    if run.ckpt is not None:
+        run.save(total, True, run.elapsed)
+        _io.atomic_write_json(run.json_path, metrics)
+    return Stage2Result(run.observer, metrics)

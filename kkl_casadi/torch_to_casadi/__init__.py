@@ -1,0 +1,24 @@
+"""torch → CasADi → C: the trained observer back in CasADi, and in plain C.
+
+==============  =============================================================================
+module          what it provides
+==============  =============================================================================
+``functions``   :func:`to_casadi`: observer (``phi``, ``tau``, ``T``, ``step``) and ``P̂⁻¹`` as
+                pure SX functions with every parameter baked in as a float64 constant
+``files``       the exported files: :func:`save_function`, :func:`write_c_sources` (C sources
+                and an example ``main``), :func:`build_c`, :func:`find_c_compiler`
+``ekf``         :func:`ekf_step_function`: the EKF baseline's step (Riccati update included)
+``errors``      :class:`DeployError`, :class:`CompilerNotFoundError`
+==============  =============================================================================
+
+A run folder is exported by :func:`kkl_casadi.job.export_run` (``kkl-casadi export``).
+"""
+
+from .ekf import ekf_step_function
+from .errors import CompilerNotFoundError, DeployError
+from .files import build_c, find_c_compiler, save_function, write_c_sources
+from .functions import info_inv_function, observer_functions, to_casadi
+
+__all__ = ["CompilerNotFoundError", "DeployError", "build_c", "ekf_step_function",
+           "find_c_compiler", "info_inv_function", "observer_functions", "save_function",
+           "to_casadi", "write_c_sources"]

@@ -1,0 +1,283 @@
+"""The files of an exported observer: serialized CasADi functions, C sources, a C main.
+
+:func:`kkl_casadi.job.export_run` (``kkl-casadi export RUN_DIR``) writes them with the
+functions here.  Layout of the output folder::
+
+    T.casadi, step.casadi, tau.casadi, phi.casadi   casadi.Function.save (plain casadi loads them)
+    info_inv.casadi                                the run's stage-1 P̂⁻¹ (when the run has one)
+    observer.json                                  nx, ny, nz, dt, fingerprint, Q, R, variant, ...
+    kkl_observer.c, kkl_observer.h                 with c=True: CasADi's CodeGenerator
+    main.c, main                                   with c=True: y from stdin -> x̂ on stdout
+
+Every file is written atomically (:func:`kkl_casadi.storage.atomic_write_bytes`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shlex
+import shutil
+import string
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+from ..storage import atomic_write_bytes, atomic_write_text
+from .errors import CompilerNotFoundError, DeployError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BUILD_CMD", "C_BASENAME", "FORMAT", "FUNCTION_PREFIX", "build_c", "check_writable",
+           "find_c_compiler", "save_function", "signature", "write_c_sources"]
+
+FORMAT = "kkl-casadi-deploy/1"
+C_BASENAME = "kkl_observer"
+FUNCTION_PREFIX = "kkl"
+#: The command that builds the example (run in the output folder).
+BUILD_CMD = ["-O2", "-o", "main", "main.c", f"{C_BASENAME}.c", "-lm"]
+
+_MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system $system)
+ * on measurements read from stdin.
+ *
+ * Written by kkl-casadi export.  Build and run in this folder:
+ *
+ *     cc -O2 -o main main.c $c_file -lm
+ *     ./main [XHAT0_1 ... XHAT0_$nx] < y.txt
+ *
+ * stdin holds one sample per line: the measurement y_k ($ny number(s))$input_doc,
+ * separated by blanks or commas (empty lines and lines starting with '#' are skipped).  The
+ * observer starts at z_0 = T(xhat0) (default xhat0: the centre of the training domain) and
+ * prints xhat_0 = tau(z_0); after each line it takes the RK4 step z_{k+1} = $step_doc with
+ * the sample held over the step and prints xhat_{k+1} = tau(z_{k+1}): $nx numbers per line,
+ * %.17g.
+ */
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "$h_file"
+
+#define NX $nx
+#define NY $ny
+#define NU $nu
+#define NZ $nz
+#define LINE_MAX_CHARS 65536
+
+static const casadi_real DT = $dt;
+static const casadi_real XHAT0[NX] = {$xhat0};
+
+typedef int (*eval_t)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
+typedef int (*work_t)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
+
+static const casadi_real **arg;
+static casadi_real **res;
+static casadi_int *iw;
+static casadi_real *w;
+
+/* One work space large enough for T, step and tau. */
+static int setup(void) {
+  work_t works[3] = {${prefix}_T_work, ${prefix}_step_work, ${prefix}_tau_work};
+  casadi_int n_arg = 4, n_res = 1, n_iw = 1, n_w = 1;
+  for (int i = 0; i < 3; ++i) {
+    casadi_int a, r, ii, ww;
+    if (works[i](&a, &r, &ii, &ww)) return 1;
+    if (a > n_arg) n_arg = a;
+    if (r > n_res) n_res = r;
+    if (ii > n_iw) n_iw = ii;
+    if (ww > n_w) n_w = ww;
+  }
+  arg = malloc(sizeof(*arg) * (size_t)n_arg);
+  res = malloc(sizeof(*res) * (size_t)n_res);
+  iw = malloc(sizeof(*iw) * (size_t)n_iw);
+  w = malloc(sizeof(*w) * (size_t)n_w);
+  return !(arg && res && iw && w);
+}
+
+static int call(eval_t f, const casadi_real *a0, const casadi_real *a1, const casadi_real *a2,
+                const casadi_real *a3, casadi_real *out) {
+  arg[0] = a0;
+  arg[1] = a1;
+  arg[2] = a2;
+  arg[3] = a3;
+  res[0] = out;
+  return f(arg, res, iw, w, 0);
+}
+
+static void print_vec(const casadi_real *v, int n) {
+  for (int i = 0; i < n; ++i) printf(i ? " %.17g" : "%.17g", (double)v[i]);
+  putchar('\n');
+}
+
+/* Parse exactly NY + NU numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
+static int parse_line(char *line, casadi_real *y) {
+  char *p = line;
+  while (*p == ' ' || *p == '\t' || *p == '\r' || *p == '\n') ++p;
+  if (*p == '\0' || *p == '#') return 0;
+  for (int i = 0; i < NY + NU; ++i) {
+    while (*p == ' ' || *p == '\t' || *p == ',') ++p;
+    char *end;
+    y[i] = strtod(p, &end);
+    if (end == p) return -1;
+    p = end;
+  }
+  while (*p == ' ' || *p == '\t' || *p == ',' || *p == '\r' || *p == '\n') ++p;
+  return *p == '\0' ? 1 : -1;
+}
+
+int main(int argc, char **argv) {
+  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY + NU];
+  static char line[LINE_MAX_CHARS];
+  if (argc != 1 && argc != NX + 1) {
+    fprintf(stderr, "usage: %s [XHAT0_1 ... XHAT0_%d] < y.txt\n", argv[0], NX);
+    return 2;
+  }
+  for (int i = 0; i < NX; ++i) {
+    if (argc == 1) {
+      xhat0[i] = XHAT0[i];
+    } else {
+      char *end;
+      xhat0[i] = strtod(argv[i + 1], &end);
+      if (end == argv[i + 1] || *end != '\0') {
+        fprintf(stderr, "xhat0 entry %d is not a number: %s\n", i + 1, argv[i + 1]);
+        return 2;
+      }
+    }
+  }
+  if (setup()) {
+    fprintf(stderr, "cannot allocate the work space\n");
+    return 1;
+  }
+  if (call(${prefix}_T, xhat0, 0, 0, 0, z) || call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
+  print_vec(xhat, NX);
+  long k = 0;
+  while (fgets(line, sizeof line, stdin)) {
+    ++k;
+    int got = parse_line(line, y);
+    if (got == 0) continue;
+    if (got < 0) {
+      fprintf(stderr, "line %ld: expected %d number(s)\n", k, NY + NU);
+      return 1;
+    }
+    if ($step_call) return 1;
+    memcpy(z, z_next, sizeof z);
+    if (call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
+    print_vec(xhat, NX);
+  }
+  return 0;
+}
+""")
+
+
+def check_writable(out: Path) -> None:
+    """Make the folder ``out`` (refused if it is a file or cannot be written)."""
+    if out.exists() and not out.is_dir():
+        raise DeployError(f"--out {out} exists and is not a directory; give a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".kkl_write_test"):
+            pass
+    except OSError as exc:
+        raise DeployError(f"cannot write to --out {out} ({exc.strerror or exc}); give a "
+                          "writable directory") from None
+
+
+def save_function(f: ca.Function, path: Path) -> Path:
+    """``f.save`` into a scratch folder, then an atomic copy to ``path``."""
+    with tempfile.TemporaryDirectory(prefix="kkl_save_") as tmp:
+        scratch = Path(tmp) / path.name
+        f.save(str(scratch))
+        data = scratch.read_bytes()
+    return atomic_write_bytes(path, data)
+
+
+def signature(f: ca.Function) -> dict:
+    """The names and shapes of ``f``'s inputs and outputs, as observer.json lists them."""
+    return {"name": f.name(),
+            "inputs": {f.name_in(i): list(f.size_in(i)) for i in range(f.n_in())},
+            "outputs": {f.name_out(i): list(f.size_out(i)) for i in range(f.n_out())}}
+
+
+def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[str]:
+    """CasADi C code of ``T``, ``step``, ``tau``, ``phi`` (+ header) and the example main.c."""
+    cg = ca.CodeGenerator(f"{C_BASENAME}.c", {"with_header": True})
+    for key in ("T", "step", "tau", "phi"):
+        cg.add(fns[key])
+    names = [f"{C_BASENAME}.c", f"{C_BASENAME}.h"]
+    with tempfile.TemporaryDirectory(prefix="kkl_cg_") as tmp:
+        cg.generate(tmp + os.sep)
+        for fname in names:
+            atomic_write_bytes(out / fname, (Path(tmp) / fname).read_bytes())
+    nu = int(meta.get("nu", 0))
+    p = FUNCTION_PREFIX
+    main = _MAIN_C.substitute(
+        variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"], nu=nu,
+        nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=p,
+        input_doc=f" then the known input u_k ({nu} number(s))" if nu else "",
+        step_doc="step(z_k, y_k, u_k, DT)" if nu else "step(z_k, y_k, DT)",
+        step_call=(f"call({p}_step, z, y, y + NY, &DT, z_next)" if nu
+                   else f"call({p}_step, z, y, &DT, 0, z_next)"),
+        xhat0=", ".join(repr(float(v)) for v in meta["xhat0_default"]),
+        c_file=f"{C_BASENAME}.c", h_file=f"{C_BASENAME}.h")
+    atomic_write_text(out / "main.c", main)
+    return names + ["main.c"]
+
+
+def find_c_compiler() -> list[str]:
+    """The C compiler command: ``$CC`` if set, else the first of cc, gcc, clang on PATH.
+
+    Raises
+    ------
+    CompilerNotFoundError
+    """
+    env = os.environ.get("CC", "").strip()
+    if env:
+        parts = shlex.split(env)
+        exe = shutil.which(parts[0])
+        if exe is None:
+            raise CompilerNotFoundError(f"CC={env!r} is not an executable on PATH; set CC to "
+                                        "a C compiler or unset it")
+        return [exe] + parts[1:]
+    for cand in ("cc", "gcc", "clang"):
+        exe = shutil.which(cand)
+        if exe is not None:
+            return [exe]
+    raise CompilerNotFoundError("no C compiler found (CC is unset and none of cc, gcc, clang "
+                                "is on PATH); install one (e.g. apt-get install gcc) or set CC")
+
+
+def build_c(out, *, timeout: float = 300.0) -> Path:
+    """Compile ``main.c`` + the generated sources in ``out`` into ``out/main`` (atomically).
+
+    Raises
+    ------
+    CompilerNotFoundError
+        No compiler (:func:`find_c_compiler`).
+    DeployError
+        The sources are missing or the compiler failed (its message is included).
+    """
+    out = Path(out)
+    for fname in ("main.c", f"{C_BASENAME}.c", f"{C_BASENAME}.h"):
+        if not (out / fname).is_file():
+            raise DeployError(f"{out / fname} is missing; export with c=True (--c) first")
+    cc = find_c_compiler()
+    fd, tmp = tempfile.mkstemp(prefix=".main.", suffix=".tmp", dir=out)
+    os.close(fd)
+    cmd = cc + ["-O2", "-o", tmp, "main.c", f"{C_BASENAME}.c", "-lm"]
+    try:
+        proc = subprocess.run(cmd, cwd=out, capture_output=True, text=True, timeout=timeout)
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+            raise DeployError(f"the C compiler failed ({' '.join(cmd)}): " + " | ".join(tail))
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, out / "main")
+    except subprocess.TimeoutExpired:
+        raise DeployError(f"the C compiler did not finish within {timeout:g} s") from None
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out / "main"
+
+

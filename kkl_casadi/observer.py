@@ -8,6 +8,13 @@ An observer maps a measurement sequence to a state-estimate sequence,
 * ``xhat0``: Tensor ``(B, nx)``, the initial guess (a KKL observer starts at z_0 = T̂(x̂_0)).
 * returns Tensor ``(B, K + 1, nx)``: x̂(t_0) ... x̂(t_K).
 
+NumPy arrays are accepted for ``y``, ``xhat0`` (and ``u``, ``z0``): every subclass's
+``simulate`` (and ``simulate_with_cov``, ``simulate_latent``) converts them with
+:func:`torch.as_tensor` — in the observer's dtype and device when it has one (a learned KKL
+observer), else in those of the tensor arguments, else as float64 on the CPU — and returns a
+tensor all the same.  Anything else that is not a tensor is refused with an
+:class:`~kkl_casadi.errors.InputTypeError` that says how to convert it.
+
 The learned KKL observers (:mod:`kkl_casadi.kkl`) and the baselines
 (:mod:`kkl_casadi.evaluation.baselines`) all subclass it.
 """
@@ -15,22 +22,100 @@ The learned KKL observers (:mod:`kkl_casadi.kkl`) and the baselines
 from __future__ import annotations
 
 import abc
+import functools
+import inspect
 import math
 from typing import Any
 
+import numpy as np
 import torch
 
-from .errors import DataError, SystemDefinitionError
+from .errors import DataError, InputTypeError, SystemDefinitionError
 
 Tensor = torch.Tensor
 
 __all__ = ["Observer", "torch_model"]
 
+#: The methods whose array arguments a subclass of :class:`Observer` accepts as NumPy arrays.
+_SIMULATE_METHODS = ("simulate", "simulate_with_cov", "simulate_latent")
+#: The arguments converted (the measurement, the initial guesses, the known input).
+_ARRAY_ARGS = ("y", "xhat0", "z0", "u")
+
+
+def _target(observer, values) -> tuple[torch.dtype | None, torch.device | None]:
+    """The dtype and device arrays are converted to: the observer's own (``dtype`` and
+    ``device`` attributes), else those of the first tensor argument, else None (kept)."""
+    dtype = getattr(observer, "dtype", None)
+    device = getattr(observer, "device", None)
+    dtype = dtype if isinstance(dtype, torch.dtype) else None
+    device = device if isinstance(device, torch.device) else None
+    like = next((v for v in values if isinstance(v, torch.Tensor)), None)
+    if like is not None:
+        dtype = dtype or (like.dtype if like.is_floating_point() else None)
+        device = device or like.device
+    return dtype, device
+
+
+def _as_tensor_args(observer, bound: inspect.BoundArguments) -> None:
+    """Convert the NumPy arrays among the :data:`_ARRAY_ARGS` of ``bound`` to tensors (in
+    place), in the dtype and device of :func:`_target`, else float32 for a float32 array and
+    float64 for any other."""
+    args = bound.arguments
+    names = [k for k in _ARRAY_ARGS if isinstance(args.get(k), np.ndarray)]
+    if not names:
+        return
+    dtype, device = _target(observer, [args.get(k) for k in _ARRAY_ARGS])
+    for k in names:
+        a = args[k]
+        if a.dtype not in (np.float32, np.float64):
+            try:
+                a = a.astype(np.float64)
+            except (TypeError, ValueError):
+                raise InputTypeError(f"{k} must be a torch tensor of numbers; got a numpy "
+                                     f"array of {a.dtype}: use torch.as_tensor({k}, "
+                                     "dtype=torch.float64)") from None
+        own = torch.float32 if a.dtype == np.float32 else torch.float64
+        args[k] = torch.as_tensor(a, dtype=dtype or own, device=device)
+
+
+def _accepting_arrays(fn):
+    """Wrap a ``simulate``-like method so that its array arguments may be NumPy arrays."""
+    sig = inspect.signature(fn)
+    if not any(k in sig.parameters for k in _ARRAY_ARGS):
+        return fn
+
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        if any(isinstance(v, np.ndarray) for v in (*args, *kwargs.values())):
+            try:
+                bound = sig.bind(self, *args, **kwargs)
+            except TypeError:
+                return fn(self, *args, **kwargs)  # its own message for a wrong call
+            _as_tensor_args(self, bound)
+            return fn(*bound.args, **bound.kwargs)
+        return fn(self, *args, **kwargs)
+
+    wrapper._accepts_arrays = True
+    return wrapper
+
 
 class Observer(abc.ABC):
-    """Base class: a named state estimator driven by sampled measurements."""
+    """Base class: a named state estimator driven by sampled measurements.
+
+    A subclass implements :meth:`simulate`; its ``simulate`` (and ``simulate_with_cov``,
+    ``simulate_latent``) then take NumPy arrays for ``y``, ``xhat0``, ``z0`` and ``u`` as
+    well as tensors (converted with :func:`torch.as_tensor`, see the module docstring) and
+    return tensors.
+    """
 
     name: str = "observer"
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        for name in _SIMULATE_METHODS:
+            fn = cls.__dict__.get(name)
+            if inspect.isfunction(fn) and not getattr(fn, "_accepts_arrays", False):
+                setattr(cls, name, _accepting_arrays(fn))
 
     @abc.abstractmethod
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float) -> Tensor:
@@ -54,7 +139,8 @@ class Observer(abc.ABC):
         who = f"{self.name}.simulate"
         for key, val in (("y", y), ("xhat0", xhat0)):
             if not isinstance(val, torch.Tensor):
-                raise DataError(f"{who}: {key} must be a torch.Tensor, got {type(val).__name__}")
+                raise not_a_tensor(who, key, val, f"(B, K, {ny if ny is not None else 'ny'})"
+                                   if key == "y" else f"(B, {nx if nx is not None else 'nx'})")
             if not val.is_floating_point():
                 raise DataError(f"{who}: {key} must be floating point, got {val.dtype}")
         if y.ndim != 3 or y.shape[1] < 1 or (ny is not None and y.shape[2] != ny):
@@ -75,6 +161,15 @@ class Observer(abc.ABC):
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (
                 math.isfinite(dt) and dt > 0):
             raise DataError(f"{who}: dt must be a positive finite number, got {dt!r}")
+
+
+def not_a_tensor(who: str, key: str, value: Any, shape: str) -> InputTypeError:
+    """The error for an argument ``key`` of ``who`` that is not a tensor: what it must be,
+    what it is, and the conversion."""
+    got = ("a numpy array" if isinstance(value, np.ndarray)
+           else f"a {type(value).__name__}")
+    return InputTypeError(f"{who}: {key} must be a torch tensor {shape}; got {got}: use "
+                          f"torch.as_tensor({key}, dtype=torch.float64)")
 
 
 def torch_model(system: Any):

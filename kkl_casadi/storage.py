@@ -2,12 +2,18 @@
 
 Every file the toolkit writes goes through :func:`atomic_write_bytes` (write to a temporary
 file in the same directory, ``fsync``, ``os.replace``), so an interrupted run never leaves a
-half-written file behind.  Checkpoints are plain dicts of tensors and JSON-able metadata, saved
+half-written file behind.  A command's output folder is made by :func:`output_dir`: a path that
+cannot be a folder is refused in one line before anything is written, and the folders it made
+are removed again when the command fails before writing a file into them.
+
+Checkpoints are plain dicts of tensors and JSON-able metadata, saved
 with ``torch.save`` and loaded with ``torch.load(..., weights_only=True)`` only.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import json
 import os
@@ -18,7 +24,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from .errors import CheckpointError
+from .errors import CheckpointError, ConfigError, KKLError
 
 FORMAT = "kkl-casadi/1"
 
@@ -28,8 +34,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
     if path.is_dir():
         raise CheckpointError(f"cannot write {path}: it is a directory")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:  # a parent that is a file, a read-only or vanished folder
+        raise ConfigError(f"cannot write {path} ({_reason(exc)}); choose an output folder you "
+                          "can write") from exc
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -46,6 +56,122 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             pass
         raise
     return path
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def _first_existing(path: Path) -> tuple[Path, list[Path]]:
+    """The nearest ancestor of ``path`` (or ``path``) that exists, and the missing folders
+    below it, outermost first."""
+    missing = []
+    p = path
+    while True:
+        try:
+            if p.exists() or p.is_symlink():
+                break
+        except OSError:  # a folder that cannot be searched: treat it as the one that exists
+            break
+        missing.append(p)
+        if p.parent == p:
+            break
+        p = p.parent
+    return p, missing[::-1]
+
+
+def check_output_dir(path: str | os.PathLike, flag: str = "--out",
+                     error: type[KKLError] = ConfigError) -> None:
+    """Refuse, as ``error`` naming ``flag`` and the path, an output folder that cannot be made
+    or written: a file, a path under a file, a folder without write permission.  Writes
+    nothing."""
+    path = Path(path)
+    top, missing = _first_existing(path)
+    if not missing:
+        if not path.is_dir():
+            raise error(f"{flag} {path} exists and is a file; give a directory")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise error(f"cannot write into {flag} {path} (permission denied); choose a folder "
+                        "you can write")
+        return
+    if not top.is_dir():
+        raise error(f"cannot make {flag} {path}: {top} is a file, not a folder; give a path "
+                    "whose parents are folders")
+    if not os.access(top, os.W_OK | os.X_OK):
+        raise error(f"cannot make {flag} {path}: {top} is not writable (permission denied); "
+                    "choose a folder you can write")
+
+
+def make_output_dir(path: str | os.PathLike, flag: str = "--out",
+                    error: type[KKLError] = ConfigError) -> list[Path]:
+    """Make the folder ``path`` and its missing parents (:func:`check_output_dir` first);
+    returns the folders made, outermost first.  A folder that cannot be made is ``error``
+    (one line naming the path), with nothing left behind."""
+    path = Path(path)
+    check_output_dir(path, flag, error)
+    _, missing = _first_existing(path)
+    made: list[Path] = []
+    try:
+        for p in missing:
+            p.mkdir()
+            made.append(p)
+    except OSError as exc:
+        for p in reversed(made):
+            with contextlib.suppress(OSError):
+                p.rmdir()
+        what = ("its parent does not accept new folders"
+                if exc.errno in (errno.ENOENT, errno.EROFS, errno.EPERM, errno.EACCES)
+                else "")
+        reason = _reason(exc) + (f": {what}" if what else "")
+        raise error(f"cannot make {flag} {path} ({reason}); choose a folder you can "
+                    "write") from None
+    return made
+
+
+def remove_empty_dirs(top: str | os.PathLike) -> None:
+    """Remove ``top`` and the folders under it that hold no file (deepest first)."""
+    top = Path(top)
+    if not top.is_dir() or top.is_symlink():
+        return
+    for root, _, files in os.walk(top, topdown=False):
+        if not files:
+            with contextlib.suppress(OSError):  # not empty (a file or a kept folder below)
+                os.rmdir(root)
+
+
+@contextlib.contextmanager
+def removed_if_left_empty(path: str | os.PathLike):
+    """``with removed_if_left_empty(out):`` a command that makes the folder ``out`` and
+    writes into it: if it fails (an exception, Ctrl-C) before a file is written there, the
+    folders that did not exist on entry are removed again (those that existed never are)."""
+    _, missing = _first_existing(Path(path))
+    try:
+        yield
+    except BaseException:
+        if missing:
+            remove_empty_dirs(missing[0])
+        raise
+
+
+@contextlib.contextmanager
+def output_dir(path: str | os.PathLike, flag: str = "--out",
+               error: type[KKLError] = ConfigError):
+    """``with output_dir(out) as out:`` the command that writes into ``out``.
+
+    The folder is made first (:func:`make_output_dir`: refused in one line, before any write,
+    when it cannot be made); if the command then fails before it wrote a file there, the
+    folders made here are removed again (:func:`removed_if_left_empty`), so a failed command
+    leaves no empty folder behind."""
+    path = Path(path)
+    with removed_if_left_empty(path):
+        make_output_dir(path, flag, error)
+        yield path
+
+
+def checkpoint_meta(path: str | os.PathLike, kind: str) -> dict:
+    """The metadata of the checkpoint ``path`` of ``kind`` (refused as by
+    :func:`load_checkpoint`)."""
+    return load_checkpoint(path, kind)[0]
 
 
 def _jsonable(obj: Any) -> Any:

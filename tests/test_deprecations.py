@@ -269,7 +269,7 @@ def test_cli_train_observer_with_old_variant_trains_the_same_observer(vdp, tmp_p
         out = tmp_path / spelling
         assert cli.main(["train-observer", "vdp", "--preset", "smoke", "--seed", "1",
                          "--info", str(info), "--variant", spelling, "--out", str(out),
-                         "--quiet"]) == 0
+                         "--quiet", "--json"]) == 0
         cap = capsys.readouterr()
         runs[spelling] = (out, json.loads(cap.out), cap.err)
     (old_out, old_m, old_err), (new_out, new_m, new_err) = runs["opt"], runs["kkl_opt"]

@@ -166,11 +166,12 @@ def test_trajectory_lines_data_and_styles():
 def test_two_outputs_get_two_styles():
     t, x, est, y = _synthetic(ny=2)
     fig = F.make_trajectory_figure(t, x, est, y)
-    lines = _lines_by_label(fig.axes[-1])
-    assert sorted(lines) == ["measured $y_1$", "measured $y_2$"]
-    a, b = lines.values()
+    assert len(fig.axes) == 4       # two states, then one row per output (noisy: apart)
+    (a,) = _lines_by_label(fig.axes[2]).values()
+    (b,) = _lines_by_label(fig.axes[3]).values()
+    assert (a.get_label(), b.get_label()) == ("measured $y_1$", "measured $y_2$")
+    assert [ax.get_ylabel() for ax in fig.axes[2:]] == ["output $y_1$", "output $y_2$"]
     assert not _same_color(a.get_color(), b.get_color())
-    assert _dash(a) != _dash(b)
     # the legend lists both outputs with their own style
     leg = fig.legends[0]
     labels = [tx.get_text() for tx in leg.get_texts()]
@@ -220,8 +221,9 @@ def test_error_norm_median_and_styles():
     fig = F.make_error_norm_figure(t, x, est)
     ax = fig.axes[0]
     assert ax.get_yscale() == "log"
-    lines = _lines_by_label(ax)
-    assert list(lines) == list(est)
+    by_label = _lines_by_label(ax)
+    assert list(by_label) == [F.display_name(n) for n in est]   # "kkl_opt, R = 0.01"
+    lines = {n: by_label[F.display_name(n)] for n in est}
     table = F.observer_styles(list(est))
     for name, xh in est.items():
         ref = np.median(np.linalg.norm(xh - x, axis=-1), axis=0)
@@ -229,9 +231,11 @@ def test_error_norm_median_and_styles():
         assert _same_color(lines[name].get_color(), table[name]["color"])
         assert lines[name].get_marker() == table[name]["marker"]
         assert _dash(lines[name]) == _dash_of(table[name]["linestyle"])
-    # one quartile band per observer, in its colour, spanning the quartiles of the error
-    assert len(ax.collections) == len(est)
-    for band, (name, xh) in zip(ax.collections, est.items()):
+    # one quartile band per observer, in its colour, spanning the quartiles of the error;
+    # none for a comparison-R variant drawn with its base (two bands of one colour)
+    banded = {n: xh for n, xh in est.items() if "_R" not in n}
+    assert len(ax.collections) == len(banded) == len(PIPELINE_NAMES)
+    for band, (name, xh) in zip(ax.collections, banded.items()):
         e = np.linalg.norm(xh - x, axis=-1)
         assert _same_color(band.get_facecolor()[0][:3], table[name]["color"])
         ys = band.get_paths()[0].vertices[:, 1]

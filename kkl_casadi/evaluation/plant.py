@@ -350,8 +350,9 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         exit_time = torch.where(left, t[first], torch.full_like(t[first], math.inf))
     n_left = int(left.sum().item())
     if n_left:
-        log.warning("%s: %d of %d trajectories left the domain under test %s (flagged)",
-                    getattr(system, "name", "system"), n_left, B, test.name)
+        log.warning("%s: plant trajectories that left the domain (still scored): "
+                    "Test %s: %d of %d", getattr(system, "name", "system"), test.name,
+                    n_left, B)
     return PlantTrajectory(t=t, x=xs, y=y, y_clean=y_clean, w=w, v=v, left_domain=left,
                            exit_time=exit_time, test=test, dt=float(dt), seed=seed, u=u)
 

@@ -48,18 +48,47 @@ SMOKE_BANNER = ("> **Smoke preset: the models are untrained (a plumbing check); 
 # metrics key of an observer run with the comparison weight R (pipeline.compare_name)
 _COMPARE = re.compile(r"^(kkl_opt_latent|kkl_opt|pgain|ekf)_R(.+)$")
 
+#: why a one-trajectory figure shows the trajectory it shows
+_WHY_TRAJECTORY = ("the one with the farthest initial guess among those that stay in the "
+                   "domain")
+
 _FIGURES = [
     (re.compile(r"^trajectory_(\w+)\.png$"),
-     "one Test {0} trajectory (the one with the farthest initial guess among those that stay "
-     "in the domain): true states, estimates and measurement"),
+     "one Test {0} trajectory (" + _WHY_TRAJECTORY + "; its index is in the figure's title): "
+     "true states, estimates and measured outputs"),
     (re.compile(r"^error_norm_(\w+)\.png$"),
      "Test {0}: error |x̂ − x| against time for every observer, median and inter-quartile band "
      "over the trajectories"),
     (re.compile(r"^rmse_bars\.png$"),
      "RMSE of every observer in every test, with the bootstrap interval"),
     (re.compile(r"^weights_R_comparison_(\w+)\.png$"),
-     "the best learned variant trained with the two weights R, on one Test {0} trajectory"),
+     "the best learned variant trained with the two weights R, on one Test {0} trajectory "
+     "(its index is in the figure's title)"),
 ]
+
+
+def _figure_text(fig: str, shown: Mapping) -> str:
+    """What the figure file ``fig`` shows; ``shown`` is metrics["figure_trajectories"]
+    (file name -> {"test", "index", "n_traj"}), naming the trajectory of each one-trajectory
+    figure, where the run recorded it."""
+    t = shown.get(fig) if isinstance(shown, Mapping) else None
+    hit = re.match(r"^(trajectory|weights_R_comparison)_(\w+)\.png$", fig)
+    if hit and isinstance(t, Mapping) and "index" in t:
+        test, i, n = t.get("test", hit[2]), t["index"], t.get("n_traj")
+        which = f"Test {test} trajectory {i}" + (f" (of 0–{n - 1})" if n else "")
+        if hit[1] == "trajectory":
+            return (f"{which}, {_WHY_TRAJECTORY}: true states, estimates and measured "
+                    "outputs")
+        twin = shown.get(f"trajectory_{test}.png")
+        same = (isinstance(twin, Mapping) and twin.get("index") == i
+                and twin.get("test", test) == test)
+        return ("the best learned variant trained with the two weights R, on " + which
+                + (f", the same trajectory as `trajectory_{test}.png`" if same else ""))
+    for pattern, desc in _FIGURES:
+        hit = pattern.match(fig)
+        if hit:
+            return desc.format(*hit.groups())
+    return "figure"
 
 
 def describe_observer(name: str) -> tuple[str, str]:
@@ -166,8 +195,12 @@ def _protocol(ev: Mapping) -> list[str]:
     for name in sorted(tests, key=lambda t: ({"M": 0, "W": 1}.get(t, 2), t)):
         lines.append(f"- **Test {name}**: {_noise(tests[name])}.")
     if left:
-        lines.append("- Plant trajectories that left the training domain (still scored): "
-                     + ", ".join(f"Test {k}: {v} of {n}" for k, v in left.items()) + ".")
+        # the same words as the warning of evaluation.plant.simulate_plant, over the same
+        # trajectories (the n of every test)
+        lines.append("- Plant trajectories that left the domain (still scored): "
+                     + ", ".join(f"Test {k}: {v} of {n}" for k, v in left.items())
+                     + " (the domain: the system's `domain` box, on which the models were "
+                       "trained).")
     lines += [
         "",
         "Columns of the result tables:",
@@ -298,14 +331,9 @@ def _files(m: Mapping, names: list[str]) -> list[str]:
         lines.append("- `compare_R/`: stage 1 and " + ", ".join(f"`{c}`" for c in compared)
                      + " trained with the comparison weight R (same layout as `stage1/` and "
                      "`stage2/`)")
+    shown = m.get("figure_trajectories") or {}
     for fig in m.get("figures", []):
-        text = "figure"
-        for pattern, desc in _FIGURES:
-            hit = pattern.match(fig)
-            if hit:
-                text = desc.format(*hit.groups())
-                break
-        lines.append(f"- `{fig}`: {text}")
+        lines.append(f"- `{fig}`: {_figure_text(fig, shown)}")
     lines.append("- checkpoints are written atomically; rerunning the same `kkl-casadi run` "
                  "command resumes from them")
     return lines + [""]
@@ -332,7 +360,9 @@ def write_report(metrics: Mapping) -> str:
         The dict :func:`kkl_casadi.job.pipeline.run` returns (or ``metrics.json`` loaded back,
         where ``null`` stands for ``inf``): ``system``, ``preset``, ``seed``, ``Q``, ``R``,
         ``stage1``, ``stage2`` (with ``variants``), ``evaluation`` (with ``protocol`` and one
-        block per test), ``figures``.
+        block per test), ``figures``; optionally ``figure_trajectories`` (figure file name ->
+        ``{"test", "index", "n_traj"}``, :attr:`kkl_casadi.evaluation.figures.Figures.
+        trajectories`), which names the trajectory each one-trajectory figure draws.
 
     Returns
     -------

@@ -3,16 +3,26 @@
 ::
 
     kkl-casadi run SYSTEM [--preset smoke|quick|paper] [--R R] [--Q Q] [--seed S] [--out DIR]
-                          [--device cpu|cuda]
-    kkl-casadi evaluate DIR [--device cpu|cuda]
-    kkl-casadi train-info SYSTEM [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR]
+                          [--device cpu|cuda] [--json]
+    kkl-casadi evaluate DIR [--device cpu|cuda] [--json]
+    kkl-casadi export RUN_DIR [--variant ...] [--out DIR] [--c]
+    kkl-casadi train-info SYSTEM [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR] [--json]
     kkl-casadi train-observer SYSTEM --info DIR [--variant kkl_opt|kkl_opt_latent|...]
-                          [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR]
+                          [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR] [--json]
+    kkl-casadi --version
+
+Every subcommand takes ``--quiet`` or ``-v`` / ``-vv``.
 
 SYSTEM is a catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, rossler, forced_vdp,
 ...: the table in README.md) or ``package.module:function`` returning a
 :class:`kkl_casadi.SymbolicSystem`.  R and Q are a number (times the identity) or a JSON
 matrix such as ``"[[1, 0], [0, 2]]"``.
+
+Console: stdout gets the result (a table, or JSON with ``--json``) and where the files are;
+stderr gets progress bars when it is a terminal, warnings and a few milestones (the start
+line: preset, its expected duration, the output folder); ``-v`` adds the stages' details,
+``-vv`` their debug lines, ``--quiet`` leaves warnings only.  ``kkl-casadi --version`` prints
+the versions of kkl-casadi and its key dependencies.
 
 Exit status: 0 on success; 2 for an error the user can fix (bad option, bad system, unusable
 checkpoint, an exception raised by the user's own system module or function), reported as one
@@ -32,6 +42,7 @@ import os
 import sys
 import sysconfig
 import traceback
+from pathlib import Path
 
 from ..errors import USER_ERRORS, ConfigError, KKLError, UserCodeError
 from ..options.variants import LEGACY_VARIANTS, VARIANTS
@@ -65,15 +76,41 @@ def _on_sigterm(signum, frame):
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the cleanup
     raise _Terminated
 
-_EPILOG = """\
+_SYSTEM_TEXT = """\
 SYSTEM is a catalogue name (vdp, duffing, vdp_cubic, quadtank, lorenz, rossler, forced_vdp,
 ...: the table in README.md) or package.module:function returning a
 kkl_casadi.SymbolicSystem (the current directory is searched last).
 R and Q are a number (times the identity) or a JSON matrix such as "[[1, 0], [0, 2]]".
-
+"""
+_CONSOLE_TEXT = """\
+Output: stdout gets the result (a table; JSON with --json) and where the files are; stderr
+gets progress bars on a terminal, warnings and a few milestones; -v adds the stages'
+details, -vv their debug lines, --quiet leaves warnings only.
+"""
+_EXIT_RESUME = """\
 Exit status: 0 success; 2 an error you can fix (one line on stderr says what to change);
 130 interrupted (Ctrl-C), 143 terminated (SIGTERM): rerun the same command to resume
 from the checkpoints.
+Contracts and file formats: docs/design.md."""
+_EPILOG = _SYSTEM_TEXT + "\n" + _CONSOLE_TEXT + "\n" + _EXIT_RESUME
+#: evaluate and export take a run folder, not SYSTEM / R / Q: those come from its run.json
+_EPILOG_EVALUATE = """\
+DIR is a folder written by `kkl-casadi run`: its run.json gives the system, preset, seed, Q,
+R and test input (none of them is an option here). The evaluation is redone from the models
+saved in DIR, and metrics.json, report.md and the figures in DIR are rewritten.
+""" + "\n" + _CONSOLE_TEXT + """
+Exit status: 0 success; 2 an error you can fix (one line on stderr says what to change);
+130 interrupted (Ctrl-C), 143 terminated (SIGTERM): the trained models are untouched, rerun
+the same command to redo the evaluation.
+Contracts and file formats: docs/design.md."""
+_EPILOG_EXPORT = """\
+RUN_DIR is a folder written by `kkl-casadi run`: its run.json gives the system (none of the
+training options is an option here). Writes the observer's CasADi functions (phi, T, step, tau)
+and P̂⁻¹ (info_inv.casadi), with observer.json (their signatures and usage), into OUT;
+--c adds C sources, a header and an example main.c, built into ./main.
+
+Exit status: 0 success; 2 an error you can fix (one line on stderr says what to change);
+130 interrupted (Ctrl-C), 143 terminated (SIGTERM): rerun the same command.
 Contracts and file formats: docs/design.md."""
 
 
@@ -82,7 +119,8 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
     a flag's False (those options say in words what happens without them)."""
 
     def _get_help_string(self, action):
-        if action.default is None or action.default is False:
+        if (action.default is None or action.default is False
+                or isinstance(action, argparse._CountAction)):
             return action.help
         return super()._get_help_string(action)
 
@@ -117,7 +155,15 @@ def _common(p: argparse.ArgumentParser, system: bool = True) -> None:
                        help="seed of the training data, initialisation and evaluation draws")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                    help="where training and evaluation run")
-    p.add_argument("--quiet", action="store_true", help="no progress bars, warnings only")
+    loud = p.add_mutually_exclusive_group()
+    loud.add_argument("--quiet", action="store_true", help="no progress bars, warnings only")
+    loud.add_argument("-v", "--verbose", action="count", default=0,
+                      help="the stages' details on stderr (-vv: also their debug lines)")
+
+
+def _json_flag(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--json", action="store_true",
+                   help=f"print {what} as JSON on stdout instead of the summary")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -128,8 +174,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "given as a CasADi model: the whole pipeline, or one stage of it.")
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
 
-    def add(name: str, text: str) -> argparse.ArgumentParser:
-        return sub.add_parser(name, help=text, description=text, epilog=_EPILOG,
+    ap.add_argument("--version", action=_VersionAction,
+                    help="print the versions of kkl-casadi and its key dependencies, and exit")
+
+    def add(name: str, text: str, epilog: str = _EPILOG) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=text, description=text, epilog=epilog,
                               formatter_class=_Formatter)
 
     p = add("run", "whole pipeline: stage 1, stage 2, baselines, evaluation, report")
@@ -156,10 +205,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("process", "ray"), default="process",
                    help="with --seeds: where the runs execute; ray needs "
                         "pip install \"kkl-casadi[ray]\" and uses RAY_ADDRESS if set")
-    p = add("evaluate", "re-run the evaluation from the models saved in a run directory")
-    p.add_argument("out", help="directory written by `kkl-casadi run`")
+    _json_flag(p, "the result table, the folder and its files (with --seeds: summary.json)")
+    p = add("evaluate", "re-run the evaluation from the models saved in a run directory",
+            _EPILOG_EVALUATE)
+    p.add_argument("out", metavar="DIR", help="directory written by `kkl-casadi run`")
     _common(p, system=False)
-    p = add("export", "deploy a trained observer: CasADi functions, and C sources with --c")
+    _json_flag(p, "the result table, the folder and its files")
+    p = add("export", "deploy a trained observer: CasADi functions, and C sources with --c",
+            _EPILOG_EXPORT)
     p.add_argument("run_dir", metavar="RUN_DIR", help="directory written by `kkl-casadi run`")
     p.add_argument("--variant", default="kkl_opt_latent", type=_variant_arg,
                    metavar="{" + ",".join(VARIANTS) + "}", help="which observer to export")
@@ -174,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("--out", default=None,
                    help="output directory (default: runs/SYSTEM_info)")
+    _json_flag(p, "stage 1's metrics (stage1.json)")
     p = add("train-observer", "stage 2 alone: learn one KKL observer on a stage-1 result")
     _common(p)
     p.add_argument("--info", required=True,
@@ -181,6 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", default="kkl_opt", type=_variant_arg,
                    metavar="{" + ",".join(VARIANTS) + "}", help="which observer to train")
     p.add_argument("--out", default=None, help="output directory (default: runs/SYSTEM_obs)")
+    _json_flag(p, "the observer's stage-2 metrics (stage2_VARIANT.json)")
     return ap
 
 
@@ -189,13 +244,13 @@ def main(argv=None) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
-                        format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    with _sigterm_as_interrupt():
+    # progress bars only for a person watching: a terminal, and not --quiet
+    progress = not args.quiet and _is_terminal(sys.stderr)
+    with _sigterm_as_interrupt(), _console(args.verbose, args.quiet):
         try:
             # log records go through tqdm.write, so they never glue onto a progress bar
             with logging_redirect_tqdm():
-                return _dispatch(args, not args.quiet)
+                return _dispatch(args, progress)
         except USER_ERRORS as exc:
             return _error(_with_user_location(exc))
         except KeyboardInterrupt as exc:
@@ -265,6 +320,144 @@ def _resume_hint(args) -> str:
     where = f" in {args.out}" if getattr(args, "out", None) else ""
     return (f"run the same command again to resume from the checkpoints{where} (finished "
             "stages are not redone)")
+
+
+# --------------------------------------------------------------------------- console
+#: the packages ``--version`` names, in the order it prints them
+_VERSIONED = ("torch", "casadi", "numpy", "scipy", "control")
+
+
+def versions() -> dict:
+    """kkl-casadi's version and those of its key dependencies and of Python, read from the
+    installed distributions (nothing is imported: ``--version`` is quick and loads no torch)."""
+    import platform
+    from importlib import metadata
+
+    from .._version import __version__
+
+    out = {"kkl_casadi": __version__}
+    for name in _VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    out["python"] = platform.python_version()
+    return out
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        v = versions()
+        deps = ", ".join(f"{k} {v[k]}" for k in (*_VERSIONED, "python"))
+        print(f"kkl-casadi {v['kkl_casadi']} ({deps})")
+        parser.exit()
+
+
+def _is_terminal(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # a closed or replaced stream
+        return False
+
+
+#: loggers whose INFO records are milestones, shown without -v: the start line of a run,
+#: the trainings the workers finished, the seeds of a sweep
+_MILESTONE_LOGGERS = ("kkl_casadi.job.pipeline", "kkl_casadi.job.parallel",
+                      "kkl_casadi.job.sweep")
+#: chatty libraries kept at INFO under -vv
+_QUIET_LIBRARIES = ("matplotlib", "PIL")
+#: what a run of each preset is, said at its start
+_PRESET_NOTE = {
+    "smoke": "untrained: a plumbing check of a minute or two, the numbers mean nothing",
+    "quick": "the default: about 10 min for 2 states; --preset smoke is a one-minute "
+             "plumbing check",
+    "paper": "the paper's budget: about 20 min for 2 states on 2 cores, an hour or more for "
+             "3 states; --preset smoke is a one-minute plumbing check",
+}
+
+
+def _start_sentence(record: logging.LogRecord) -> str | None:
+    """The start record of :func:`~.pipeline.run` (``"run %s preset=%s seed=%d -> %s"``)
+    told as a sentence: the preset, what it costs, where the files go."""
+    if (record.name != "kkl_casadi.job.pipeline" or not isinstance(record.args, tuple)
+            or len(record.args) != 4 or not str(record.msg).startswith("run %s preset=")):
+        return None
+    name, preset, seed, out = record.args
+    note = _PRESET_NOTE.get(preset)
+    return (f"run {name} with preset {preset}" + (f" ({note})" if note else "")
+            + f", seed {seed}, into {out}")
+
+
+class _ConsoleFormatter(logging.Formatter):
+    """``kkl-casadi: ...`` sentences (``kkl-casadi: warning: ...`` for warnings); with -v the
+    time and the logger's name instead, as a log file has them."""
+
+    def __init__(self, detailed: bool):
+        super().__init__("%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+        self.detailed = detailed
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = _start_sentence(record)
+        if text is None or self.detailed:
+            text = record.getMessage() if text is None else text
+        if record.levelno >= logging.WARNING:
+            text = f"{record.levelname.lower()}: {text}"
+        if self.detailed:
+            text = f"{self.formatTime(record, self.datefmt)} {record.name}: {text}"
+        else:
+            text = f"kkl-casadi: {text}"
+        if record.exc_info:
+            text += "\n" + self.formatException(record.exc_info)
+        return text
+
+
+@contextlib.contextmanager
+def _console(verbose: int, quiet: bool):
+    """The command's logging: warnings and the milestones by default, the stages' INFO records
+    with ``-v``, DEBUG with ``-vv``, warnings only with ``--quiet``; printed on stderr by
+    :class:`_ConsoleFormatter` unless the caller configured logging already (then only the
+    levels are set).  Levels and handlers are restored afterwards (``main`` may be called
+    several times in one process)."""
+    root = logging.getLogger()
+    if verbose >= 2:
+        levels = {"": logging.DEBUG, **{n: logging.INFO for n in _QUIET_LIBRARIES}}
+    elif verbose == 1:
+        levels = {"": logging.INFO}
+    else:  # the milestones' own level: the workers read the root's, and log warnings only
+        levels = {"": logging.WARNING,
+                  **{n: logging.WARNING if quiet else logging.INFO for n in _MILESTONE_LOGGERS}}
+    saved = {n: logging.getLogger(n).level for n in levels}
+    handler = None
+    if not root.handlers:  # what logging.basicConfig would do
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_ConsoleFormatter(detailed=verbose > 0))
+        root.addHandler(handler)
+    for name, level in levels.items():
+        logging.getLogger(name).setLevel(level)
+    try:
+        yield
+    finally:
+        for name, level in saved.items():
+            logging.getLogger(name).setLevel(level)
+        if handler is not None:
+            root.removeHandler(handler)
+
+
+@contextlib.contextmanager
+def _standalone_training():
+    """``train-info`` and ``train-observer`` train on the torch threads of a run's trainings
+    (:data:`~.pipeline.TRAIN_THREADS`), in and out of its workers: the same numbers, and the
+    same time (torch's default, one thread per core, is many times slower on these small
+    networks, more so on a machine whose cores are busy)."""
+    from ..device import torch_threads
+    from .pipeline import TRAIN_THREADS
+
+    with torch_threads(TRAIN_THREADS):
+        yield
 
 
 # --------------------------------------------------------------------------- user code
@@ -382,6 +575,7 @@ def _dispatch(args, progress: bool) -> int:
     from . import pipeline
     from .parallel import default_jobs
     from ..device import resolve_device
+    from ..storage import check_output_dir, output_dir
     from ..systems import get_system
     from ..weights import plant_weights
 
@@ -391,22 +585,29 @@ def _dispatch(args, progress: bool) -> int:
         if args.input is not None:
             raise ConfigError("--input applies to one run; drop --seeds or --input")
         from .sweep import sweep
+        out = Path(args.out) if args.out is not None else Path("runs") / (
+            f"{str(args.system).replace(':', '_')}_{args.preset}_sweep")
+        check_output_dir(out)
+        for seed in dict.fromkeys(args.seeds):  # every seed's folder, before the first run
+            pipeline.check_run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=seed,
+                               out=out / f"seed_{seed}", device=args.device,
+                               compare_R=not args.no_compare_R, warn=False)
         s = sweep(args.system, args.seeds, jobs=1 if args.jobs is None else args.jobs,
-                  run_jobs=default_jobs(args.device), backend=args.backend, out=args.out,
+                  run_jobs=default_jobs(args.device), backend=args.backend, out=out,
                   preset=args.preset, R=args.R, Q=args.Q, device=args.device,
                   progress=progress, compare_R=not args.no_compare_R)
-        _sweep_summary(s)
+        _sweep_summary(s, args)
         return 0
     if args.cmd == "run":
         m = pipeline.run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=args.seed,
                          out=args.out, device=args.device, progress=progress,
                          compare_R=not args.no_compare_R, test_input=args.input,
                          jobs=default_jobs(args.device) if args.jobs is None else args.jobs)
-        _summary(m)
+        _summary(m, args)
         return 0
     if args.cmd == "evaluate":
         m = pipeline.evaluate(args.out, device=args.device, progress=progress)
-        _summary(m)
+        _summary(m, args)
         return 0
     if args.cmd == "export":
         from .export import export_run
@@ -415,50 +616,140 @@ def _dispatch(args, progress: bool) -> int:
         return 0
     system = get_system(args.system)
     Q, R = plant_weights(system, args.Q, args.R)
+    typed = {k for k in ("Q", "R") if getattr(args, k) is not None}
     if args.cmd == "train-info":
         from ..riccati import train_info_inv
         out = Path(args.out or f"runs/{system.name}_info")
-        pipeline._out_dir(out, system.name, args.preset)
-        _, m = train_info_inv(system, Q, R, preset=args.preset, seed=args.seed, out=out,
-                          device=args.device, progress=progress)
-        print(json.dumps(m, indent=2, default=str))
+        # refused before any write; the folder is removed again if nothing gets written
+        pipeline.check_stage_folder(out, "stage1", system, Q, R, args.preset, args.seed,
+                                    typed=typed)
+        with output_dir(out), _standalone_training():
+            _, m = train_info_inv(system, Q, R, preset=args.preset, seed=args.seed, out=out,
+                                  device=args.device, progress=progress)
+        _stage_summary(args, out, m)
         return 0
     from ..riccati import load_info_inv
     from ..kkl import train_observer
+    from ..kkl.run import check_provenance
     info = load_info_inv(args.info)
+    check_provenance(info, system, Q, R)  # --info made for this system, Q and R
     out = Path(args.out or f"runs/{system.name}_obs")
-    pipeline._out_dir(out, system.name, args.preset)
-    _, m = train_observer(system, info, Q, R, variant=args.variant, preset=args.preset,
-                          seed=args.seed, out=out, device=args.device, progress=progress)
-    print(json.dumps(m, indent=2, default=str))
+    pipeline.check_stage_folder(out, "stage2", system, Q, R, args.preset, args.seed,
+                                typed=typed, variant=args.variant, info=info,
+                                info_arg=args.info)
+    with output_dir(out), _standalone_training():
+        _, m = train_observer(system, info, Q, R, variant=args.variant, preset=args.preset,
+                              seed=args.seed, out=out, device=args.device, progress=progress)
+    _stage_summary(args, out, m)
     return 0
 
 
-def _sweep_summary(s: dict) -> None:
+def _sweep_summary(s: dict, args=None) -> None:
+    rows = s.get("per_seed") or []
+    out = (Path(rows[0]["dir"]).parent if rows and rows[0].get("dir")
+           else Path(getattr(args, "out", None) or "."))
+    if getattr(args, "json", False):
+        print(json.dumps(dict(s, out=str(out)), indent=2, default=str))
+        return
     o = s["over_seeds"]["M_best_over_ekf"]
     print(f"\n{s['system']} ({s['preset']}), seeds {s['seeds']}: best learned KKL / EKF, "
           f"Test-M RMSE")
-    for r in s["per_seed"]:
+    for r in rows:
         v = r["M"]["best_over_ekf"]
         print(f"  seed {r['seed']:<6} {r['M']['best_kkl'] or '-':15s} "
               f"{'-' if v is None else f'{v:.3f}'}")
     if o["median"] is not None:
         print(f"  median {o['median']:.3f}  worst {o['worst']:.3f}  spread {o['spread']:.3f}")
+    print(f"\nreport: {out / 'report.md'}  (figure {out / 'sweep_ratios.png'}, data "
+          f"{out / 'summary.json'}; each seed's run in {out / 'seed_<S>'})")
 
 
-def _summary(m: dict) -> None:
+def _run_dir(m: dict, args) -> Path:
+    """The folder of a run's files: ``--out``, else the pipeline's default."""
+    given = getattr(args, "out", None)
+    return Path(given) if given else Path("runs") / f"{m['system']}_{m['preset']}"
+
+
+def _summary(m: dict, args=None) -> None:
+    """The result table of a run (RMSE per observer and test) and where its files are; with
+    ``--json`` the same as JSON."""
     ev = m["evaluation"]
     tests = [t for t in ("M", "W", "N") if t in ev]
+    out = _run_dir(m, args)
+    figures = list(m.get("figures") or [])
+    if getattr(args, "json", False):
+        table = {t: {name: {"rmse": r.get("rmse"), "diverged": r.get("diverged")}
+                     for name, r in ev[t].items() if isinstance(r, dict) and "rmse" in r}
+                 for t in tests}
+        print(json.dumps({"system": m["system"], "preset": m["preset"], "seed": m.get("seed"),
+                          "out": str(out), "report": str(out / "report.md"),
+                          "metrics": str(out / "metrics.json"),
+                          "figures": [str(out / f) for f in figures], "rmse": table},
+                         indent=2, default=str))
+        return
     print(f"\n{m['system']} ({m['preset']}): RMSE in Test " + " / ".join(tests)
           + (" (N: no noise)" if "N" in tests else ""))
     if m["preset"] == "smoke":
         print("  (smoke preset: the models are untrained, a plumbing check; the numbers mean "
               "nothing)")
-    width = max([len(n) for n in ev["M"]] + [15])
-    for name, r in ev["M"].items():
+    width = max([len(n) for n in ev.get("M", {})] + [15])
+    for name, r in ev.get("M", {}).items():
         vals = [ev[t].get(name, {}).get("rmse") for t in tests]
         cols = "   ".join("   —  " if v is None else f"{v:.4f}" for v in vals)
         print(f"  {name:{width}s}  {cols}   diverged {r['diverged']}")
+    print(f"\nreport:  {out / 'report.md'}  (what the numbers mean)")
+    print(f"metrics: {out / 'metrics.json'}")
+    if figures:
+        import textwrap
+        print(f"figures: {out}{os.sep}")
+        print(textwrap.fill(", ".join(figures), width=92, initial_indent=" " * 9,
+                            subsequent_indent=" " * 9, break_long_words=False,
+                            break_on_hyphens=False))
+
+
+def _stage_summary(args, out: Path, m: dict) -> None:
+    """What ``train-info`` / ``train-observer`` print: a few lines and where the files are;
+    with ``--json`` the metrics themselves."""
+    if getattr(args, "json", False):
+        print(json.dumps(m, indent=2, default=str))
+        return
+    out = Path(out)
+    smoke = ("\n  (smoke preset: untrained, a plumbing check; the numbers mean nothing)"
+             if m.get("preset") == "smoke" else "")
+
+    def num(key, fmt=".3g"):
+        v = m.get(key)
+        return "—" if not isinstance(v, (int, float)) else format(v, fmt)
+
+    if args.cmd == "train-info":
+        from ..riccati.checkpoint import CHECKPOINT_NAME, METRICS_NAME
+        print(f"{m.get('system', args.system)} stage 1, preset {m.get('preset')}, seed "
+              f"{m.get('seed')}: P̂⁻¹ trained in {num('train_seconds', '.1f')} s "
+              f"({m.get('epochs_run')} epochs, {m.get('polish_evals', 0)} polish steps)"
+              + smoke)
+        print(f"  PDRE residual {num('pdre_residual_rel')} (relative, held-out samples); "
+              f"eigenvalues of P̂⁻¹ on the domain in [{num('lambda_min_pinv')}, "
+              f"{num('lambda_max_pinv')}]")
+        if isinstance(m.get("equilibrium_are_rel_err"), (int, float)):
+            print(f"  at the equilibrium: {num('equilibrium_are_rel_err')} relative to the "
+                  "ARE solution")
+        print(f"wrote {out}{os.sep}: {CHECKPOINT_NAME}, {METRICS_NAME} (every metric; "
+              "--json prints it)")
+        print(f"next:  kkl-casadi train-observer {args.system} --info {out} --preset "
+              f"{args.preset}")
+        return
+    from ..kkl.checkpoint import observer_path, stage2_json_path
+    variant = m.get("variant", args.variant)
+    lm = (f", {m.get('lm_accepted')} of {m.get('lm_steps')} LM steps accepted"
+          if m.get("lm_steps") else "")
+    print(f"{args.system} stage 2 {variant}, preset {m.get('preset')}, seed {args.seed}: "
+          f"trained in {num('train_seconds', '.1f')} s ({m.get('iters')} iterations{lm})"
+          + smoke)
+    print(f"  validation losses: l_pde {num('l_pde')}, l_inv {num('l_inv')}, l_opt "
+          f"{num('l_opt')} ({num('l_opt_rel')} relative)")
+    print(f"wrote {out}{os.sep}: {observer_path(out, variant).name}, "
+          f"{stage2_json_path(out, variant).name} (every metric; --json prints it)")
+    print(f"load:  kkl_casadi.load_observer('{observer_path(out, variant)}', system)")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -17,7 +17,7 @@ from ..kkl import load_observer
 from ..kkl.checkpoint import observer_path
 from ..options import canonical_variant
 from ..riccati import load_info_inv
-from ..storage import atomic_write_json
+from ..storage import atomic_write_json, removed_if_left_empty
 from ..systems import get_system
 from ..torch_to_casadi import to_casadi
 from ..torch_to_casadi.errors import CompilerNotFoundError, DeployError
@@ -97,13 +97,20 @@ def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = 
                               "from a SymbolicSystem object); pass system= to export_run")
         system = get_system(cfg["system"])
     if cfg.get("fingerprint") not in (None, system.fingerprint):
-        raise CheckpointError(f"{run_dir} was trained for another model of {system.name} "
-                              "(fingerprint mismatch)")
+        from .pipeline import _another_model
+        raise CheckpointError(_another_model(run_dir, cfg, system, cfg.get("system")))
+    if cfg.get("fingerprint") is not None:  # a folder that mixes two runs is refused
+        from .pipeline import check_run_folder
+        check_run_folder(run_dir, cfg)
     ckpt = observer_path(run_dir / "stage2", full)
     obs = load_observer(ckpt, system, variant=full)
     out = Path(out) if out is not None else run_dir / "export" / full
-    check_writable(out)
+    with removed_if_left_empty(out):  # made now; removed again if nothing gets written
+        check_writable(out)
+        return _export(run_dir, cfg, system, obs, full, out, c)
 
+
+def _export(run_dir: Path, cfg: dict, system, obs, full: str, out: Path, c: bool) -> dict:
     fns = to_casadi(obs, name=FUNCTION_PREFIX)
     files = []
     for key, f in fns.items():

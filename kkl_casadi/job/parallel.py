@@ -214,8 +214,8 @@ def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: st
         with logging_redirect_tqdm(tqdm_class=tqdm), bar, cf.ProcessPoolExecutor(
                 max_workers=jobs, mp_context=ctx, initializer=_worker_init,
                 initargs=(threads, level, queue, os.getpid())) as ex:
-            log.info("run: %d trainings on %d worker processes (%d torch thread(s) each)",
-                     n_tasks, jobs, threads)
+            log.info("%d trainings on %d worker processes (%d torch thread%s each)",
+                     n_tasks, jobs, threads, "" if threads == 1 else "s")
             try:
                 _run_graph(ex, jobs, branches, ready, seconds, bar,
                            (spec, preset, seed, device))
@@ -256,7 +256,10 @@ def _run_graph(ex, jobs: int, branches: dict, ready: list, seconds: dict, bar, a
                 raise ConfigError(
                     f"a training worker process died during {key} {task} ({exc}); out of "
                     "memory? Rerun with fewer --jobs: finished trainings are kept") from exc
-            log.info("run: %s %s done in %.0f s", key, task, seconds[f"{key}/{task}"])
+            log.info("trainings: %d of %d done (%s%s, %.0f s)", len(seconds), bar.total,
+                     "stage 1" if task == "stage1" else f"stage 2 {task}",
+                     "" if key == "R" else f" with the {key.replace('_', ' ')}",
+                     seconds[f"{key}/{task}"])
             bar.update(1)
             bar.set_postfix_str(f"{key} {task} done")
             if task == "stage1":

@@ -116,7 +116,8 @@ def sweep(system: Any, seeds: Sequence[int], *, jobs: int = 1, backend: str = "p
         raise ConfigError(f"--out {out} exists and is a file; give a directory")
     kw = dict(preset=preset, R=R, Q=Q, device=device, compare_R=compare_R)
     dirs = {s: out / f"seed_{s}" for s in seeds}
-    log.info("sweep %s over seeds %s (%d jobs, %s) -> %s", name, seeds, jobs, backend, out)
+    log.info("sweep of %s, preset %s, over seeds %s (%d at a time, %s backend), into %s",
+             name, preset, ", ".join(map(str, seeds)), jobs, backend, out)
     if backend == "ray":
         results = _sweep_ray(system, seeds, dirs, kw, jobs)
     elif jobs == 1:  # one seed after the other, each with its trainings on run_jobs workers
@@ -150,8 +151,8 @@ def _sweep_processes(spec, seeds, dirs, kw, jobs) -> dict:
             for f in cf.as_completed(futs):
                 s = futs[f]
                 results[s] = f.result()
-                log.info("sweep: seed %d finished (%d of %d) -> %s", s, len(results),
-                         len(seeds), dirs[s])
+                log.info("sweep: seed %d done (%d of %d seeds), its run in %s", s,
+                         len(results), len(seeds), dirs[s])
         except BaseException:  # a failed seed, Ctrl-C or SIGTERM: stop the others now
             stop_workers(ex)
             raise

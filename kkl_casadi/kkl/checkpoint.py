@@ -12,6 +12,7 @@ from .. import storage as _io
 from ..errors import CheckpointError
 from ..options import LEGACY_VARIANTS, VARIANTS, canonical_variant, default_nz, legacy_name
 from ..options.stage2 import ARCH_KEYS, poles_arg
+from ..riccati.checkpoint import wrong_system_message
 from ..seeding import generator as seeded
 from .model import KKLModel, KKLObserver, build_model
 
@@ -77,6 +78,55 @@ def _model_from_meta(meta: dict, generator=None) -> KKLModel:
                        input_domain=meta.get("input_domain"))
 
 
+def _variants_in(folder: Path) -> list[str]:
+    """The variants whose checkpoint ``folder`` holds (0.1 spellings in their 0.2 names)."""
+    names = [f.stem[len("observer_"):] for f in sorted(folder.glob("observer_*.pt"))]
+    return [LEGACY_VARIANTS.get(n, n) for n in names]
+
+
+def _stage2_of(folder: Path) -> Path | None:
+    """``folder/stage2`` when ``folder`` is a run folder with observers in it."""
+    sub = folder / "stage2"
+    return sub if sub.is_dir() and _variants_in(sub) else None
+
+
+def _folder_without_variant(p: Path) -> str:
+    found = _variants_in(p)
+    if found:
+        return (f"{p} is a folder of observers ({', '.join(found)}); pass variant=, e.g. "
+                f"load_observer({str(p)!r}, system, variant={found[0]!r}), or the file itself")
+    sub = _stage2_of(p)
+    if sub is not None:
+        return (f"{p} holds no observer but looks like a run folder: pass {sub} and "
+                f"variant= (one of {', '.join(_variants_in(sub))})")
+    return (f"{p} holds no observer_<variant>.pt; check the path, or train one there: "
+            f"kkl-casadi train-observer SYSTEM --info STAGE1 --out {p} (Python: "
+            f"train_observer(system, info_inv, Q, R, out={str(p)!r}))")
+
+
+def _missing_observer(p: Path, variant: str | None) -> str:
+    """``no checkpoint file at …`` for stage 2, with where to look and how to make one."""
+    folder = p.parent
+    if variant is None and p.stem.startswith("observer_"):
+        variant = p.stem[len("observer_"):]
+    found = _variants_in(folder) if folder.is_dir() else []
+    if found:
+        return (f"no checkpoint file at {p}; {folder} holds the variant(s) "
+                f"{', '.join(found)}: pass one of them, or train {variant or 'this one'} "
+                f"there: kkl-casadi train-observer SYSTEM --info STAGE1 --variant "
+                f"{variant or 'VARIANT'} --out {folder}")
+    sub = _stage2_of(folder)
+    if sub is not None:
+        return (f"no checkpoint file at {p}; {folder} looks like a run folder: pass "
+                f"{sub / p.name}")
+    where = "" if folder.is_dir() else f" ({folder} does not exist)"
+    v = variant or "VARIANT"
+    return (f"no checkpoint file at {p}{where}; check the path, or train the observer first: "
+            f"kkl-casadi run SYSTEM (writes RUN/stage2/observer_<variant>.pt) or kkl-casadi "
+            f"train-observer SYSTEM --info STAGE1 --variant {v} --out {folder} (Python: "
+            f"train_observer(system, info_inv, Q, R, variant={v!r}, out={str(folder)!r}))")
+
+
 def load_observer(path, system=None, *, variant: str | None = None,
                   map_location: str | torch.device | None = None) -> KKLObserver:
     """Reload an observer saved by :func:`train_observer`.
@@ -86,8 +136,9 @@ def load_observer(path, system=None, *, variant: str | None = None,
     path : path-like
         ``observer_<variant>.pt``, or the stage-2 directory together with ``variant``.
     system : SymbolicSystem, optional
-        If given, the checkpoint must have been trained on it (fingerprint); it is attached to
-        the observer (needed for Ψ̂_KKL).
+        If given, the checkpoint must have been trained on it (fingerprint; a mismatch names
+        both systems and the call that loads the checkpoint); it is attached to the observer
+        (needed for Ψ̂_KKL).
     variant : str, optional
         With a directory ``path``: which ``observer_<variant>.pt`` to load.
     map_location : device, optional
@@ -96,17 +147,20 @@ def load_observer(path, system=None, *, variant: str | None = None,
     p = Path(path)
     if variant is not None:
         variant = canonical_variant(variant)
-    if p.is_dir():
-        if variant is None:
-            found = sorted(p.glob("observer_*.pt"))
-            raise CheckpointError(f"{p} is a directory; pass variant= (found "
-                                  f"{[f.name for f in found]})")
+    if p.is_dir() and variant is None:
+        raise CheckpointError(_folder_without_variant(p))
+    if variant is not None and (p.is_dir() or p.suffix != ".pt"):
         p = observer_path(p, variant)
-    expect = {"fingerprint": system.fingerprint} if system is not None else None
-    meta, st = _io.load_checkpoint(p, CKPT_KIND, expect=expect,
-                                   map_location=map_location or "cpu")
+    if not p.is_file():
+        raise CheckpointError(_missing_observer(p, variant))
+    meta, st = _io.load_checkpoint(p, CKPT_KIND, map_location=map_location or "cpu")
+    if system is not None and meta.get("fingerprint") != system.fingerprint:
+        raise CheckpointError(wrong_system_message(p, meta, system,
+                                                   "load_observer(path, {system})"))
     if variant is not None and recorded_variant(meta) != variant:
-        raise CheckpointError(f"{p} holds variant {recorded_variant(meta)!r}, not {variant!r}")
+        raise CheckpointError(f"{p} holds variant {recorded_variant(meta)!r}, not {variant!r}; "
+                              f"pass variant={recorded_variant(meta)!r} or the file of "
+                              f"{variant!r}")
     if not meta.get("done", False):
         log.warning("%s is an unfinished training checkpoint", p)
     model = _model_from_meta(meta)

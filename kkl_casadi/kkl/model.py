@@ -15,7 +15,7 @@ from ..errors import ConfigError, DataError
 from ..evaluation.inputs import check_input
 from ..integrate import rollout
 from ..seeding import no_global_rng
-from ..observer import Observer
+from ..observer import Observer, not_a_tensor
 from .losses import psi_kkl, psi_latent
 from .maps import ScaledMLP
 from .noderen import LinearLatent, NodeREN
@@ -140,7 +140,14 @@ class KKLObserver(Observer):
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the model (NumPy arguments of :meth:`simulate` are converted to it)."""
         return _module_dtype(self.model)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the model lives (NumPy arguments of :meth:`simulate` are put there)."""
+        p = next(iter(self.model.parameters()), None)
+        return p.device if p is not None else torch.device("cpu")
 
     def _fun(self):
         mats = self.model.phi.matrices()
@@ -160,11 +167,17 @@ class KKLObserver(Observer):
         return SimpleNamespace(name=self.name, nu=self.nu, input_domain=box)
 
     def _check(self, y: Tensor, s0: Tensor, n: int, what: str, u: Tensor | None = None):
-        if not isinstance(y, Tensor) or y.ndim != 3 or y.shape[-1] != self.ny:
-            raise DataError(f"y must be a tensor (B, K, {self.ny}), got "
-                            f"{getattr(y, 'shape', type(y))}")
+        who = f"{self.name}.simulate"
+        if not isinstance(y, Tensor):
+            raise not_a_tensor(who, "y", y, f"(B, K, {self.ny})")
+        if not isinstance(s0, Tensor):
+            raise not_a_tensor(who, what, s0, f"(B, {n})")
+        if self.nu and u is not None and not isinstance(u, Tensor):
+            raise not_a_tensor(who, "u", u, f"(B, K, {self.nu})")
+        if y.ndim != 3 or y.shape[-1] != self.ny:
+            raise DataError(f"y must be a tensor (B, K, {self.ny}), got {tuple(y.shape)}")
         check_input(self._input_spec(), u, y.shape[0], y.shape[1])  # also: u_k inside U
-        if not isinstance(s0, Tensor) or s0.ndim != 2 or s0.shape != (y.shape[0], n):
+        if s0.ndim != 2 or s0.shape != (y.shape[0], n):
             raise DataError(f"{what} must be a tensor ({y.shape[0]}, {n}), got "
                             f"{getattr(s0, 'shape', type(s0))}")
         if not (torch.isfinite(y).all() and torch.isfinite(s0).all()):
@@ -186,7 +199,10 @@ class KKLObserver(Observer):
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, *, grad: bool = False,
                  u: Tensor | None = None) -> Tensor:
         """Estimates ``(B, K+1, nx)`` from measurements ``y (B, K, ny)`` and ``x̂₀ (B, nx)``
-        (and the known input ``u (B, K, nu)`` of a system with inputs)."""
+        (and the known input ``u (B, K, nu)`` of a system with inputs).
+
+        Tensors, or NumPy arrays (converted to the model's dtype and device); the result is a
+        tensor, in the dtype of a tensor ``y`` (of the model for a NumPy ``y``)."""
         self._check(y, xhat0, self.nx, "xhat0", u)
         with torch.set_grad_enabled(grad):
             z0 = self.model.T(xhat0.to(self.dtype))

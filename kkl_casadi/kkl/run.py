@@ -161,8 +161,13 @@ class TrainingRun:
         self.lm_state = dict(st.get("lm") or {})
         if "restart" in m_old:
             self.meta["restart"] = m_old["restart"]
-        log.info("stage 2 %s: resuming from %s at iteration %d", self.variant, self.ckpt,
-                 self.start)
+        if self.start >= self.cfg["iters"] + self.cfg["lm_steps"]:  # e.g. a --jobs worker's
+            log.debug("stage 2 %s: loaded the finished training in %s", self.variant,
+                      self.ckpt)
+        else:
+            log.info("stage 2 %s: resuming the training in %s at iteration %d of %d",
+                     self.variant, self.ckpt, self.start,
+                     self.cfg["iters"] + self.cfg["lm_steps"])
 
     def save(self, it: int, final: bool, secs: float) -> None:
         if self.ckpt is None:
@@ -261,7 +266,10 @@ def train_run(run: TrainingRun, progress: bool) -> None:
                                  seed=run.seed)
             run.history.append({"iteration": done, **{k: vm[k] for k in
                                                       ("l_pde", "l_inv", "l_opt", "l_opt_rel")}})
-            log.info("stage 2 %s it %d: %s", variant, done, run.history[-1])
+            h = run.history[-1]
+            log.info("stage 2 %s: iteration %d of %d, validation losses l_pde %.3g, "
+                     "l_inv %.3g, l_opt %.3g (%.3g relative)", variant, done, iters,
+                     h["l_pde"], h["l_inv"], h["l_opt"], h["l_opt_rel"])
         if done % cfg["ckpt_every"] == 0 or done == iters:
             run.save(done, False, run.elapsed + time.perf_counter() - t0)
     if run.start < total and cfg["lm_steps"] > 0:

@@ -124,8 +124,15 @@ class Problem:
         keep = tg["valid"]
         self.sup_info = {"n": cfg["sup_n"], "valid": int(keep.sum()),
                          "from_eq": int((keep & tg["from_eq"]).sum())}
-        log.info("stage 1: %d of %d Riccati targets valid (%d from an equilibrium)",
-                 int(keep.sum()), cfg["sup_n"], int(tg["from_eq"].sum()))
+        if keep.any():
+            log.info("stage 1: %d of %d Riccati targets (P⁻¹ integrated along the plant's "
+                     "trajectories) supervise the fit, %d of them started at an equilibrium; "
+                     "the others have too short a history inside the domain to be trusted",
+                     self.sup_info["valid"], cfg["sup_n"], self.sup_info["from_eq"])
+        else:
+            log.info("stage 1: none of the %d Riccati targets is usable (no trajectory stays "
+                     "inside the domain long enough); P̂⁻¹ is fitted to the PDRE alone",
+                     cfg["sup_n"])
         return tg if bool(keep.any()) else None
 
     def bind(self, dt: torch.dtype) -> None:

@@ -119,7 +119,11 @@ class _Run:
         except (KeyError, RuntimeError, ValueError) as exc:
             raise CheckpointError(f"{self.ckpt} cannot be resumed: {exc}; delete it or pass "
                                   "resume=False to start afresh") from exc
-        log.info("resumed stage 1 from %s at epoch %d", self.ckpt, self.state["epoch"])
+        if self.state["completed"]:  # e.g. what a --jobs worker trained: nothing is redone
+            log.debug("stage 1: loaded the finished training in %s", self.ckpt)
+        else:
+            log.info("stage 1: resuming the training in %s at epoch %d", self.ckpt,
+                     self.state["epoch"])
 
     def save(self, completed: bool, lbfgs=None) -> None:
         if self.ckpt is None:

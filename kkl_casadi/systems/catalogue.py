@@ -236,6 +236,33 @@ CATALOGUE = {
 }
 
 
+def _import_error_message(mod_name: str, fn_name: str, spec: str, exc: ImportError) -> str:
+    """Why ``mod_name`` cannot be imported and what to do: a file path given for a module
+    name, the module itself not found (where to run from), or a missing module it imports
+    (what to install)."""
+    if mod_name.endswith(".py") or "/" in mod_name or os.sep in mod_name:
+        name = os.path.splitext(os.path.basename(mod_name))[0] or "my_plants"
+        folder = os.path.dirname(mod_name)
+        cd = f" (cd {folder})" if folder and folder != "." else ""
+        return (f"system {spec!r} names a file; give the module name instead: run from the "
+                f"folder that holds {name}.py{cd}, or add that folder to PYTHONPATH, and "
+                f"write {name}:{fn_name or 'FUNCTION'}")
+    missing = getattr(exc, "name", None)
+    parts = mod_name.split(".")
+    own = {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
+    if isinstance(exc, ModuleNotFoundError) and (missing in own or missing is None):
+        path = os.path.join(*parts) + ".py"
+        return (f"cannot import module {mod_name!r} (system {spec!r}): run from the folder "
+                f"that holds {path}, or add that folder to PYTHONPATH (in Python: "
+                f"sys.path.append(folder))")
+    if isinstance(exc, ModuleNotFoundError):
+        return (f"cannot import module {mod_name!r} (system {spec!r}): it imports "
+                f"{missing!r}, which cannot be found; install it (pip install ...) or fix "
+                f"that import")
+    return (f"cannot import module {mod_name!r} (system {spec!r}): {exc}; fix that import in "
+            f"the module")
+
+
 def get_system(spec) -> SymbolicSystem:
     """Resolve a catalogue name (``vdp``, ``duffing``, ...) or ``package.module:function``.
 
@@ -268,11 +295,19 @@ def get_system(spec) -> SymbolicSystem:
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise SystemDefinitionError(f"cannot import module {mod_name!r} of system {spec!r}: "
-                                    f"{exc}") from exc
+        raise SystemDefinitionError(_import_error_message(mod_name, fn_name, spec, exc)) \
+            from exc
     fn = getattr(mod, fn_name, None)
     if not callable(fn):
-        raise SystemDefinitionError(f"{mod_name!r} has no callable {fn_name!r}")
+        public = sorted(k for k, v in vars(mod).items()
+                        if callable(v) and not k.startswith("_") and not isinstance(v, type)
+                        and getattr(v, "__module__", None) == mod.__name__)
+        where = getattr(mod, "__file__", None)
+        raise SystemDefinitionError(
+            f"{mod_name!r} has no callable {fn_name!r}"
+            + (f" ({where})" if where else "")
+            + (f"; its functions: {', '.join(public)}" if public else "")
+            + f"; write {mod_name}:FUNCTION with a function that returns a SymbolicSystem")
     system = fn()
     if not isinstance(system, SymbolicSystem):
         raise SystemDefinitionError(f"{spec} returned {type(system).__name__}, not a "

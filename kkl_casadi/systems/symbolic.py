@@ -10,6 +10,8 @@ to torch modules (:func:`kkl_casadi.to_torch`).
 from __future__ import annotations
 
 import hashlib
+import logging
+import warnings
 from dataclasses import dataclass
 import casadi as ca
 import numpy as np
@@ -22,6 +24,82 @@ from ..options import (STAGE1_PRESETS, STAGE2_PRESETS, resolve_stage1_options,
 from ..weights import check_weights
 
 __all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable"]
+
+log = logging.getLogger(__name__)
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{float(a):g}" for a in np.asarray(v).reshape(-1)) + "]"
+
+
+def _intervals(lo, hi, sym: str) -> str:
+    return ", ".join(f"{sym}{i + 1} in [{float(a):g}, {float(b):g}]"
+                     for i, (a, b) in enumerate(zip(lo, hi)))
+
+
+def _read_box(box, what: str, n: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower, upper)`` of a box written as ``(lower, upper)`` (two sequences of length
+    ``n``), as ``dict(lower=..., upper=...)``, or as a pair of 1-D NumPy arrays (what
+    ``system.domain`` holds).
+
+    A box written as per-state pairs ``[(lo1, hi1), (lo2, hi2), ...]`` (shape ``(n, 2)``) is
+    refused when ``n != 2``.  For ``n == 2`` a 2 × 2 table of plain numbers reads both ways:
+    it is taken as ``(lower, upper)``; when the per-state reading is also a valid box a
+    warning (logged, and a ``UserWarning``) names both readings and the ``dict`` form that
+    says which one is meant; when only the per-state reading is a box the error says so.
+    """
+    sym = "u" if what == "input_domain" else "x"
+    example = (f"{what}=([{', '.join(f'lo{i + 1}' for i in range(n))}], "
+               f"[{', '.join(f'hi{i + 1}' for i in range(n))}])")
+    if isinstance(box, dict):
+        if set(box) != {"lower", "upper"}:
+            raise SystemDefinitionError(f"{what} as a dict needs exactly the keys 'lower' and "
+                                        f"'upper', got {sorted(map(str, box))}")
+        box = (box["lower"], box["upper"])
+        table = None
+    else:
+        arrays = (isinstance(box, (tuple, list)) and len(box) == 2
+                  and all(isinstance(b, np.ndarray) for b in box))
+        try:
+            table = None if arrays else np.asarray(box, dtype=float)
+        except (TypeError, ValueError):
+            table = None
+        if table is not None and table.ndim != 2:
+            table = None
+    if table is not None and table.shape == (n, 2) and n != 2:
+        pairs = "a per-state (lo, hi) pair" if n == 1 else f"{n} per-state (lo, hi) pairs"
+        raise SystemDefinitionError(
+            f"{what} is written as {pairs} (shape ({n}, 2)); write it as "
+            f"{what}=(lower, upper), e.g. {example}: here {what}=({_fmt(table[:, 0])}, "
+            f"{_fmt(table[:, 1])})")
+    if table is not None and table.shape == (2, 2) and n == 2 and np.all(np.isfinite(table)):
+        rows = bool(np.all(table[0] < table[1]))       # (lower, upper): the reading used
+        cols = bool(np.all(table[:, 0] < table[:, 1]))  # per-state (lo, hi) pairs
+        lo_r, hi_r, lo_c, hi_c = table[0], table[1], table[:, 0], table[:, 1]
+        if cols and not rows:
+            raise SystemDefinitionError(
+                f"{what} [{_fmt(lo_r)}, {_fmt(hi_r)}] read as (lower, upper) is not a box "
+                f"(need lower < upper in every component); if these are per-state (lo, hi) "
+                f"pairs "
+                f"({_intervals(lo_c, hi_c, sym)}), write {what}=({_fmt(lo_c)}, {_fmt(hi_c)})")
+        if cols and rows:
+            kind = "input" if sym == "u" else "state"
+            msg = (f"{name}: {what} [{_fmt(lo_r)}, {_fmt(hi_r)}] of a 2-{kind} system reads "
+                   f"two ways: as (lower, upper), the reading used, "
+                   f"{_intervals(lo_r, hi_r, sym)}; as per-state (lo, hi) pairs, "
+                   f"{_intervals(lo_c, hi_c, sym)}; say which: {what}=dict(lower={_fmt(lo_r)}, "
+                   f"upper={_fmt(hi_r)}) (the reading used) or {what}=dict(lower="
+                   f"{_fmt(lo_c)}, upper={_fmt(hi_c)}) (per-state pairs)")
+            log.warning("%s", msg)
+            warnings.warn(msg, UserWarning, stacklevel=4)
+    try:
+        lo, hi = box
+        lo = np.asarray(lo, dtype=float).reshape(-1)
+        hi = np.asarray(hi, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise SystemDefinitionError(f"{what} must be a (lower, upper) pair of sequences of "
+                                    f"length {n}, e.g. {example}") from exc
+    return lo, hi
 
 
 def _as_sx(expr, what: str) -> ca.SX:
@@ -178,7 +256,13 @@ class SymbolicSystem:
         dt, seed=...)`` and ``to_dict()``, e.g. :class:`~kkl_casadi.evaluation.inputs.
         Multisine`); default ``Multisine()``.  ``run --input`` overrides it.
     domain : (lower, upper)
-        Box ``X`` (the paper's compact set), sequences of length ``nx`` with lower < upper.
+        Box ``X`` (the paper's compact set), sequences of length ``nx`` with lower < upper:
+        ``domain=([lo1, lo2, lo3], [hi1, hi2, hi3])``, or ``dict(lower=..., upper=...)``.
+        Per-state pairs ``[(lo1, hi1), (lo2, hi2), ...]`` are refused; on a 2-state system,
+        where a 2 × 2 table reads both ways, it is taken as ``(lower, upper)``, with a
+        warning when the other reading is a box too (write the ``dict`` form, or a pair of
+        NumPy arrays, to say which is meant).  The same holds for ``init_box`` and
+        ``input_domain``.
     name : str
         A short identifier (used in file names and metrics).
     init_box : (lower, upper), optional
@@ -346,15 +430,11 @@ class SymbolicSystem:
         return dict(opts)
 
     def _box(self, box, what, n=None):
+        """``(lower, upper)`` arrays of a box argument (``domain``, ``init_box``,
+        ``input_domain``), checked; see :func:`_read_box` for the accepted forms."""
         n = self.nx if n is None else n
+        lo, hi = _read_box(box, what, n, self.name)
         dim = "nx" if what != "input_domain" else "nu"
-        try:
-            lo, hi = box
-            lo = np.asarray(lo, dtype=float).reshape(-1)
-            hi = np.asarray(hi, dtype=float).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise SystemDefinitionError(f"{what} must be a (lower, upper) pair of sequences of "
-                                        f"length {n}") from exc
         if lo.size != n or hi.size != n:
             raise SystemDefinitionError(f"{what} bounds must have length {dim}={n}, got "
                                         f"{lo.size} and {hi.size}")

@@ -52,8 +52,13 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
  * observer starts at z_0 = T(xhat0) (default xhat0: the centre of the training domain) and
  * prints xhat_0 = tau(z_0); after each line it takes the RK4 step z_{k+1} = $step_doc with
  * the sample held over the step and prints xhat_{k+1} = tau(z_{k+1}): $nx numbers per line,
- * %.17g.
+ * %.17g.$input_check_doc
+ *
+ * Exit status: 0 at the end of stdin; 1 for a line it refuses (wrong count of numbers, a
+ * number that is not finite$input_exit_doc), with one line on stderr; 2 for wrong
+ * arguments.
  */
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -68,6 +73,10 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
 
 static const casadi_real DT = $dt;
 static const casadi_real XHAT0[NX] = {$xhat0};
+/* input_domain, the box U the observer was trained on (u outside it is refused) */
+static const casadi_real U_LO[NU > 0 ? NU : 1] = {$u_lo};
+static const casadi_real U_HI[NU > 0 ? NU : 1] = {$u_hi};
+static const casadi_real U_TOL = $u_tol;
 
 typedef int (*eval_t)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
 typedef int (*work_t)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
@@ -109,6 +118,31 @@ static int call(eval_t f, const casadi_real *a0, const casadi_real *a1, const ca
 static void print_vec(const casadi_real *v, int n) {
   for (int i = 0; i < n; ++i) printf(i ? " %.17g" : "%.17g", (double)v[i]);
   putchar('\n');
+}
+
+/* 0 if y is finite and u lies in input_domain; else the message on stderr and 1. */
+static int check_sample(long k, const casadi_real *y) {
+  for (int j = 0; j < NY; ++j) {
+    if (!isfinite((double)y[j])) {
+      fprintf(stderr, "line %ld: y_%d = %g is not finite; give finite measurements\n", k,
+              j + 1, (double)y[j]);
+      return 1;
+    }
+  }
+  for (int j = 0; j < NU; ++j) {
+    double v = (double)y[NY + j];
+    if (!isfinite(v)) {
+      fprintf(stderr, "line %ld: u_%d = %g is not finite; give finite inputs\n", k, j + 1, v);
+      return 1;
+    }
+    if (!(v >= U_LO[j] - U_TOL && v <= U_HI[j] + U_TOL)) {
+      fprintf(stderr, "line %ld: u_%d = %.17g leaves input_domain [%.17g, %.17g] (the box U "
+              "the observer was trained on); scale the input into U, or retrain with a wider "
+              "input_domain\n", k, j + 1, v, (double)U_LO[j], (double)U_HI[j]);
+      return 1;
+    }
+  }
+  return 0;
 }
 
 /* Parse exactly NY + NU numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
@@ -161,6 +195,7 @@ int main(int argc, char **argv) {
       fprintf(stderr, "line %ld: expected %d number(s)\n", k, NY + NU);
       return 1;
     }
+    if (check_sample(k, y)) return 1;
     if ($step_call) return 1;
     memcpy(z, z_next, sizeof z);
     if (call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
@@ -201,7 +236,11 @@ def signature(f: ca.Function) -> dict:
 
 
 def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[str]:
-    """CasADi C code of ``T``, ``step``, ``tau``, ``phi`` (+ header) and the example main.c."""
+    """CasADi C code of ``T``, ``step``, ``tau``, ``phi`` (+ header) and the example main.c.
+
+    ``meta`` is observer.json's content; with known inputs (``nu``) its ``input_domain`` is
+    baked into main.c, which refuses a line whose u leaves it (as the torch observer does).
+    """
     cg = ca.CodeGenerator(f"{C_BASENAME}.c", {"with_header": True})
     for key in ("T", "step", "tau", "phi"):
         cg.add(fns[key])
@@ -212,6 +251,15 @@ def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[
             atomic_write_bytes(out / fname, (Path(tmp) / fname).read_bytes())
     nu = int(meta.get("nu", 0))
     p = FUNCTION_PREFIX
+    if nu:
+        if "input_domain" not in meta:
+            raise DeployError("a system with inputs needs meta['input_domain'] (the box U) "
+                              "for the C main; export it with kkl_casadi.job.export_run")
+        u_lo, u_hi = ([float(v) for v in b] for b in meta["input_domain"])
+    else:
+        u_lo = u_hi = [0.0]
+    # the tolerance of kkl_casadi.evaluation.inputs.check_input
+    u_tol = 1e-9 * max([1.0] + [abs(v) for v in u_lo + u_hi])
     main = _MAIN_C.substitute(
         variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"], nu=nu,
         nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=p,
@@ -220,6 +268,10 @@ def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[
         step_call=(f"call({p}_step, z, y, y + NY, &DT, z_next)" if nu
                    else f"call({p}_step, z, y, &DT, 0, z_next)"),
         xhat0=", ".join(repr(float(v)) for v in meta["xhat0_default"]),
+        u_lo=", ".join(map(repr, u_lo)), u_hi=", ".join(map(repr, u_hi)), u_tol=repr(u_tol),
+        input_check_doc=("\n * A line whose u leaves input_domain (the box U the observer "
+                         "was trained on,\n * U_LO..U_HI below) is refused." if nu else ""),
+        input_exit_doc=", a u outside input_domain" if nu else "",
         c_file=f"{C_BASENAME}.c", h_file=f"{C_BASENAME}.h")
     atomic_write_text(out / "main.c", main)
     return names + ["main.c"]

@@ -95,3 +95,69 @@ def test_summary_noise_free_test_and_weight_claim_by_hand():
     # the comparison observer is not a candidate for the best learned KKL
     assert all(r["W"]["best_kkl"] == "kkl_opt_latent" for r in s["per_seed"])
     assert "held for 1 of 2 seeds" in report(s)
+
+
+def test_summary_when_the_ekf_diverged_by_hand():
+    # issue 39: seed 0's EKF diverged on 3 of 100 Test-M trajectories (its RMSE over all of them
+    # is inf; over the other 97 it is 0.09), and on 2 of 100 Test-N ones (RMSE null, as
+    # metrics.json stores inf); seeds 1 and 2 are normal.  A ratio to an infinite RMSE is not
+    # 0.0: it is None with the reason, the ratio over the EKF's non-diverged trajectories beside
+    # it, and the statistics over seeds leave that seed out and say so.
+    rw = [0.4, 0.3, 0.5, 0.6, .3, .2, 2]
+    res = {0: _metrics(0, [0.2, 0.11, 0.3, 0.5, 0.2, np.inf, 2.0], rw),
+           1: _metrics(1, [0.3, 0.12, 0.2, 0.5, 0.2, 0.1, 2.0], rw),
+           2: _metrics(2, [0.3, 0.12, 0.10, 0.5, 0.2, 0.08, 2.0], rw)}
+    res[0]["evaluation"]["M"]["ekf"].update(diverged=3, rmse_finite=0.09, n_traj=100)
+    for seed, m in res.items():
+        m["evaluation"]["N"] = {"kkl_opt_latent": {"rmse": 0.02, "diverged": 0},
+                                "kkl_contract": {"rmse": 0.03, "diverged": 0},
+                                "ekf": {"rmse": 0.01, "diverged": 0}}
+    res[0]["evaluation"]["N"]["ekf"] = {"rmse": None, "diverged": 2, "rmse_finite": 0.04,
+                                        "n_traj": 100}
+    s = summarize(res)
+    r0 = s["per_seed"][0]
+    M = r0["M"]
+    assert M["best_kkl"] == "kkl_opt_latent" and M["rmse"]["ekf"] == np.inf
+    assert M["best_over_ekf"] is None and M["opt_latent_over_ekf"] is None
+    assert "diverged on 3 of 100" in M["best_over_ekf_reason"]
+    assert "diverged on 3 of 100" in M["opt_latent_over_ekf_reason"]
+    assert M["best_over_ekf_finite"] == pytest.approx(0.11 / 0.09, rel=1e-14)
+    assert M["diverged"]["ekf"] == 3
+    N = r0["N"]
+    assert N["best_over_ekf"] is None and N["m_best_over_ekf"] is None
+    assert "diverged on 2 of 100" in N["m_best_over_ekf_reason"]
+    assert N["m_best_over_ekf_finite"] == pytest.approx(0.02 / 0.04, rel=1e-14)
+    # Test W of seed 0 and every test of the other seeds are as before, with no reason
+    assert r0["W"]["best_over_ekf"] == pytest.approx(0.3 / 0.2, rel=1e-14)
+    assert r0["W"]["best_over_ekf_reason"] is None
+    r1 = s["per_seed"][1]["M"]
+    assert r1["best_over_ekf"] == pytest.approx(0.12 / 0.1, rel=1e-14)
+    assert r1["best_over_ekf_reason"] is None
+    assert r1["best_over_ekf_finite"] == pytest.approx(0.12 / 0.1, rel=1e-14)
+    # over seeds: seed 0 is left out of Test M's and Test N's statistics, said so
+    o = s["over_seeds"]
+    ratios = [0.12 / 0.1, 0.10 / 0.08]
+    for key in ("M_best_over_ekf", "M_opt_latent_over_ekf", "N_m_best_over_ekf"):
+        assert o[key]["n"] == 2 and o[key]["left_out"] == 1, key
+        [left] = o[key]["left_out_seeds"]
+        assert left["seed"] == 0 and "diverged" in left["reason"]
+    assert o["M_best_over_ekf"]["median"] == pytest.approx(np.median(ratios), rel=1e-14)
+    assert o["M_best_over_ekf"]["best"] == pytest.approx(min(ratios), rel=1e-14)
+    assert o["M_best_over_ekf"]["worst"] == pytest.approx(max(ratios), rel=1e-14)
+    assert o["M_best_over_ekf"]["spread"] == pytest.approx(max(ratios) - min(ratios),
+                                                           rel=1e-12)
+    assert o["W_best_over_ekf"]["n"] == 3 and o["W_best_over_ekf"]["left_out"] == 0
+    # the ratio over the EKF's non-diverged trajectories, over all seeds, beside it
+    assert o["M_best_over_ekf_finite"]["n"] == 3
+    assert o["M_best_over_ekf_finite"]["median"] == pytest.approx(0.11 / 0.09, rel=1e-14)
+    assert o["M_best_over_ekf_finite"]["worst"] == pytest.approx(max(ratios), rel=1e-14)
+    # the report prints no 0.000 for seed 0: the ratio over the 97 others, marked f3
+    text = report(s)
+    line = next(ln for ln in text.splitlines() if ln.startswith("| 0 |"))
+    assert "0.000" not in line and f"{0.11 / 0.09:.3f}f3" in line
+    assert "left out" in text and "diverged on 3 of 100" in text
+    # the same from metrics.json as read back from disk (inf written as null)
+    back = summarize(json.loads(json.dumps(res, default=float).replace("Infinity", "null")))
+    assert back["per_seed"][0]["M"]["best_over_ekf"] is None
+    assert "diverged on 3 of 100" in back["per_seed"][0]["M"]["best_over_ekf_reason"]
+    assert back["over_seeds"]["M_best_over_ekf"]["left_out"] == 1

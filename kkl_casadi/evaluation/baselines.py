@@ -286,6 +286,10 @@ class UKF(_CovFilter):
     is exact, so this is the discrete Kalman filter of the RK4 transition matrix.  With known
     inputs, ``h(χ, u_k)`` and ``F(χ, u_k)`` with ``u_k`` held over the step.
 
+    On a strongly nonlinear drift with a large S (Van der Pol with Q = I) the sigma-point mean
+    of ``F`` lags the propagated mean and damps the predicted orbit, so this filter is then
+    well behind the EKF (docs/results.md, "The UKF on Van der Pol").
+
     Parameters
     ----------
     system : SymbolicSystem (or torch model with ``f, h`` and ``nx, ny``)

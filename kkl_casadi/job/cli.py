@@ -654,12 +654,16 @@ def _sweep_summary(s: dict, args=None) -> None:
     o = s["over_seeds"]["M_best_over_ekf"]
     print(f"\n{s['system']} ({s['preset']}), seeds {s['seeds']}: best learned KKL / EKF, "
           f"Test-M RMSE")
+    def num(v):
+        return "-" if v is None else f"{v:.3f}"
     for r in rows:
-        v = r["M"]["best_over_ekf"]
-        print(f"  seed {r['seed']:<6} {r['M']['best_kkl'] or '-':15s} "
-              f"{'-' if v is None else f'{v:.3f}'}")
+        v, why = r["M"]["best_over_ekf"], r["M"].get("best_over_ekf_reason")
+        print(f"  seed {r['seed']:<6} {r['M']['best_kkl'] or '-':15s} {num(v)}"
+              + (f"  ({why})" if v is None and why else ""))
     if o["median"] is not None:
-        print(f"  median {o['median']:.3f}  worst {o['worst']:.3f}  spread {o['spread']:.3f}")
+        print(f"  median {num(o['median'])}  worst {num(o['worst'])}  "
+              f"spread {num(o['spread'])}"
+              + (f"  ({o['left_out']} seed(s) left out)" if o.get("left_out") else ""))
     print(f"\nreport: {out / 'report.md'}  (figure {out / 'sweep_ratios.png'}, data "
           f"{out / 'summary.json'}; each seed's run in {out / 'seed_<S>'})")
 

@@ -8,6 +8,12 @@
 ``summary.json``
     per seed: Test-M / Test-W RMSE of every observer, the best learned KKL and its ratio to the
     EKF, divergences; over seeds: median, worst, best and spread (max − min) of the ratios.
+    The ratios follow the one divergence rule of the benchmarks (``benchmarks/common.py``,
+    ``best_over_yardstick``): over all trajectories; None, with the reason beside it
+    (``*_reason``), if the EKF diverged on any trajectory or has no finite RMSE — never a
+    division by inf — and beside it ``*_finite``, over the EKF's RMSE on its non-diverged
+    trajectories.  The statistics over seeds leave the None ones out and say which
+    (``left_out``, ``left_out_seeds``).
 ``report.md``
     the same as tables, with what they cover (seeds; each RMSE is over the run's trajectories).
 ``sweep_ratios.png``
@@ -177,44 +183,107 @@ def _sweep_ray(spec, seeds, dirs, kw, jobs) -> dict:
 # ---------------------------------------------------------------------------------------------
 # summary
 # ---------------------------------------------------------------------------------------------
-def _stats(values: Sequence[float]) -> dict:
+def _stats(values: Sequence[float], seeds: Sequence[int] | None = None,
+           reasons: Sequence[str | None] | None = None) -> dict:
+    """median, worst, best, spread (max − min of the finite ones) and n of the values that are
+    not None; ``left_out`` counts the None ones and ``left_out_seeds`` gives each one's seed and
+    reason, ``[{"seed", "reason"}]`` (when ``seeds`` / ``reasons`` are given)."""
+    values = list(values)
+    seeds = list(seeds) if seeds is not None else list(range(len(values)))
+    reasons = list(reasons) if reasons is not None else [None] * len(values)
+    left = [{"seed": s, "reason": r or "no ratio"}
+            for s, x, r in zip(seeds, values, reasons) if x is None]
     v = np.asarray([x for x in values if x is not None], float)
-    if v.size == 0:
-        return {"median": None, "worst": None, "best": None, "spread": None, "n": 0}
-    fin = v[np.isfinite(v)]
-    return {"median": float(np.median(v)), "worst": float(np.max(v)),
-            "best": float(np.min(v)),
-            "spread": float(fin.max() - fin.min()) if fin.size else None, "n": int(v.size)}
+    out = {"median": None, "worst": None, "best": None, "spread": None, "n": 0}
+    if v.size:
+        fin = v[np.isfinite(v)]
+        out = {"median": float(np.median(v)), "worst": float(np.max(v)),
+               "best": float(np.min(v)),
+               "spread": float(fin.max() - fin.min()) if fin.size else None, "n": int(v.size)}
+    out.update(left_out=len(left), left_out_seeds=left)
+    return out
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _over_ekf(test: str, block: dict, name: str | None, n_traj: int | None = None,
+              yardstick: str = "ekf") -> tuple[float | None, float | None, str | None]:
+    """``name``'s Test-``test`` RMSE over the ``yardstick``'s, by the one divergence rule of
+    ``benchmarks/common.py`` (``best_over_yardstick``): ``(ratio, ratio_finite, reason)``.
+
+    ``ratio`` is over all trajectories; it is None — never a division by inf — if the yardstick
+    diverged on any trajectory or has no positive finite RMSE (``reason`` says which), and
+    ``inf`` if ``name`` has no finite RMSE (it diverged; ``reason`` says so, as summary.json
+    writes inf as null).  ``ratio_finite`` divides by the yardstick's RMSE over its
+    non-diverged trajectories (``rmse_finite``; its ``rmse`` when it diverged nowhere), None
+    without one.
+    """
+    if name is None:
+        return None, None, (f"no learned observer ({', '.join(LEARNED)}) has a finite "
+                            f"Test-{test} RMSE")
+    for n in (name, yardstick):
+        if not isinstance(block.get(n), dict):
+            return None, None, f"Test {test} has no {n}"
+    num = block[name].get("rmse")
+    y = block[yardstick]
+    y_rmse, y_div = y.get("rmse"), int(y.get("diverged") or 0)
+    reason = None
+    if not _finite(num):
+        num = math.inf  # the observer diverged on this test: an infinite ratio, said so
+        reason = f"{name} has no finite Test-{test} RMSE ({block[name].get('rmse')})"
+    who = "the EKF" if yardstick == "ekf" else yardstick
+    fin = y.get("rmse_finite", y_rmse if y_div == 0 else None)
+    ratio_finite = num / fin if (_finite(fin) and fin > 0) else None
+    if y_div > 0:
+        n = y.get("n_traj", n_traj)
+        of = f" of {n}" if n is not None else ""
+        return None, ratio_finite, f"{who} diverged on {y_div}{of} Test-{test} trajectories"
+    if not (_finite(y_rmse) and y_rmse > 0):
+        return None, ratio_finite, f"{who} has no positive finite Test-{test} RMSE ({y_rmse})"
+    return num / y_rmse, ratio_finite, reason
+
+
+def _rmse_or_inf(v) -> float:
+    return float(v) if _finite(v) else math.inf
+
+
+def _put(d: dict, key: str, r: tuple) -> None:
+    """``key`` (the ratio), ``key_finite`` and ``key_reason`` into ``d``."""
+    d[key], d[f"{key}_finite"], d[f"{key}_reason"] = r
 
 
 def _seed_row(m: dict) -> dict:
     ev = m["evaluation"]
+    n_traj = (ev.get("protocol") or {}).get("n_traj")
     row: dict[str, Any] = {"seed": m.get("seed")}
     for test in [t for t in ("M", "W", "N") if t in ev]:
         block = ev.get(test, {})
         rmse = {k: block[k]["rmse"] for k in block if isinstance(block[k], dict)
                 and "rmse" in block[k]}
-        learned = {k: v for k, v in rmse.items() if k in LEARNED and v is not None
-                   and math.isfinite(v)}
+        learned = {k: v for k, v in rmse.items() if k in LEARNED and _finite(v)}
         best = min(learned, key=learned.get) if learned else None
-        ekf = rmse.get("ekf")
-        row[test] = {
-            "rmse": rmse,
-            "best_kkl": best,
-            "best_over_ekf": (learned[best] / ekf) if (best and ekf) else None,
-            "opt_latent_over_ekf": (rmse["kkl_opt_latent"] / ekf)
-            if (ekf and rmse.get("kkl_opt_latent") is not None) else None,
-            "diverged": {k: int(block[k].get("diverged", 0)) for k in block
-                         if isinstance(block[k], dict) and "diverged" in block[k]},
-        }
+        row[test] = {"rmse": rmse, "best_kkl": best}
+        _put(row[test], "best_over_ekf", _over_ekf(test, block, best, n_traj))
+        if "kkl_opt_latent" in block:
+            _put(row[test], "opt_latent_over_ekf",
+                 _over_ekf(test, block, "kkl_opt_latent", n_traj))
+        else:
+            _put(row[test], "opt_latent_over_ekf", (None, None, f"Test {test} has no "
+                                                    "kkl_opt_latent"))
+        row[test]["diverged"] = {k: int(block[k].get("diverged", 0)) for k in block
+                                 if isinstance(block[k], dict) and "diverged" in block[k]}
     mm = row["M"]["rmse"]
     if "N" in row:
         # the noise-free error of the observer one would publish: the Test-M best
-        nn, pick = row["N"]["rmse"], row["M"]["best_kkl"]
-        row["N"]["m_best_over_ekf"] = (nn[pick] / nn["ekf"]) if (
-            pick in nn and nn.get("ekf")) else None
-    row["opt_latent_below_contract"] = (
-        bool(mm["kkl_opt_latent"] < mm["kkl_contract"])
+        pick = row["M"]["best_kkl"]
+        r = _over_ekf("N", ev["N"], pick, n_traj)
+        if pick is not None and pick not in ev["N"]:
+            r = (None, None, f"Test N has no {pick} (the Test-M best)")
+        _put(row["N"], "m_best_over_ekf", r)
+    row["opt_latent_below_contract"] = (  # a diverged one (inf; null on disk) is not below
+        bool(_rmse_or_inf(mm["kkl_opt_latent"]) < _rmse_or_inf(mm["kkl_contract"]))
         if {"kkl_opt_latent", "kkl_contract"} <= mm.keys() else None)
     row["learned_diverged"] = sum(v for t in ("M", "W") for k, v in row[t]["diverged"].items()
                                   if k in LEARNED)
@@ -237,7 +306,8 @@ def _weight_claim(m: dict) -> dict | None:
         return None
     main, other = w["kkl_opt_latent"]["rmse"], w[hit[0]]["rmse"]
     low, high = (other, main) if r_other < r_main else (main, other)
-    ratio = low / high if high else None
+    finite = all(v is not None and math.isfinite(v) for v in (low, high))
+    ratio = low / high if finite and high > 0 else None  # inf is stored as null
     return {"observer": "kkl_opt_latent", "R_low": min(r_other, r_main),
             "R_high": max(r_other, r_main), "W_low_over_high": ratio,
             "holds": bool(ratio is not None and ratio < 1.0)}
@@ -255,13 +325,18 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
     -------
     dict
         ``system``, ``preset``, ``seeds``; ``per_seed`` (one row per seed: Test-M / Test-W RMSE
-        of every observer, ``best_kkl``, ``best_over_ekf``, ``opt_latent_over_ekf``,
-        divergences, ``opt_latent_below_contract``, ``weight_claim`` (§6.3 for
-        ``kkl_opt_latent``: Test-W RMSE trained with the lower R over the higher R, and
-        whether it is below 1)); ``over_seeds`` with ``median``, ``worst``, ``best``,
-        ``spread`` (max − min) of ``M_best_over_ekf``, ``W_best_over_ekf``,
+        of every observer, ``best_kkl``, ``best_over_ekf``, ``opt_latent_over_ekf`` (each
+        None if the EKF diverged on a trajectory of the test or has no positive finite RMSE,
+        with ``<key>_reason`` saying why — also when it is inf, the observer having diverged;
+        None otherwise — and ``<key>_finite`` the ratio over the EKF's RMSE on its
+        non-diverged trajectories), divergences, ``opt_latent_below_contract``,
+        ``weight_claim`` (§6.3 for ``kkl_opt_latent``: Test-W RMSE trained with the lower R
+        over the higher R, and whether it is below 1)); ``over_seeds`` with ``median``,
+        ``worst``, ``best``, ``spread`` (max − min) of ``M_best_over_ekf``, ``W_best_over_ekf``,
         ``N_best_over_ekf`` (Test N, no noise), ``N_m_best_over_ekf`` (Test N ratio of the
-        observer that is best on Test M) and ``M_opt_latent_over_ekf``,
+        observer that is best on Test M) and ``M_opt_latent_over_ekf`` (each over the seeds
+        whose ratio is not None; ``left_out`` counts the others and ``left_out_seeds`` lists
+        ``{"seed", "reason"}``; the same over the ``_finite`` ratios as ``<key>_finite``),
         ``learned_diverged`` (total), ``opt_latent_below_contract`` and
         ``weight_claim_holds`` (counts of seeds); ``covers`` says what the statistics are
         over.
@@ -273,18 +348,29 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
     for r in rows:
         if dirs is not None:
             r["dir"] = str(dirs[r["seed"]])
+
+    def stats(test: str, key: str, suffix: str = "") -> dict:
+        have = [r for r in rows if test in r]
+        return _stats([r[test].get(key + suffix) for r in have], [r["seed"] for r in have],
+                      [r[test].get(f"{key}_reason") for r in have])
+
     over = {
-        "M_best_over_ekf": _stats([r["M"]["best_over_ekf"] for r in rows]),
-        "W_best_over_ekf": _stats([r["W"]["best_over_ekf"] for r in rows]),
-        "M_opt_latent_over_ekf": _stats([r["M"]["opt_latent_over_ekf"] for r in rows]),
-        "N_best_over_ekf": _stats([r["N"]["best_over_ekf"] for r in rows if "N" in r]),
-        "N_m_best_over_ekf": _stats([r["N"]["m_best_over_ekf"] for r in rows if "N" in r]),
+        "M_best_over_ekf": stats("M", "best_over_ekf"),
+        "W_best_over_ekf": stats("W", "best_over_ekf"),
+        "M_opt_latent_over_ekf": stats("M", "opt_latent_over_ekf"),
+        "N_best_over_ekf": stats("N", "best_over_ekf"),
+        "N_m_best_over_ekf": stats("N", "m_best_over_ekf"),
         "weight_claim_holds": int(sum(bool(r["weight_claim"] and r["weight_claim"]["holds"])
                                       for r in rows)),
         "learned_diverged": int(sum(r["learned_diverged"] for r in rows)),
         "opt_latent_below_contract": int(sum(bool(r["opt_latent_below_contract"])
                                              for r in rows)),
     }
+    # beside each: the same ratios over the EKF's RMSE on its non-diverged trajectories
+    for key in ("M_best_over_ekf", "W_best_over_ekf", "M_opt_latent_over_ekf",
+                "N_best_over_ekf", "N_m_best_over_ekf"):
+        test, name = key.split("_", 1)
+        over[f"{key}_finite"] = stats(test, name, "_finite")
     n_traj = first["evaluation"].get("protocol", {}).get("n_traj")
     return {"system": first.get("system"), "preset": first.get("preset"),
             "seeds": [r["seed"] for r in rows], "per_seed": rows, "over_seeds": over,
@@ -298,6 +384,19 @@ def _f(v, nd=3) -> str:
     if isinstance(v, float) and not math.isfinite(v):
         return str(v)
     return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+def _ratio_cell(row: dict, key: str, nd: int = 3) -> str:
+    """A ratio of a per-seed row by the one divergence rule: ``key`` over all trajectories;
+    else ``key_finite`` (over the EKF's non-diverged trajectories) marked ``f<k>``, k the EKF's
+    diverged trajectories; else ``—``."""
+    v = row.get(key)
+    if v is not None:
+        return _f(v, nd)
+    fin = row.get(f"{key}_finite")
+    if fin is None:
+        return "—"
+    return f"{_f(fin, nd)}f{int((row.get('diverged') or {}).get('ekf', 0))}"
 
 
 def report(summary: dict) -> str:
@@ -314,23 +413,36 @@ def report(summary: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for r in summary["per_seed"]:
         claim = r.get("weight_claim") or {}
-        lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | {_f(r['M']['best_over_ekf'])} | "
-                     f"{_f(r['M']['opt_latent_over_ekf'])} | {_f(r['W']['best_over_ekf'])} | "
-                     f"{_f(r.get('N', {}).get('m_best_over_ekf'))} | "
+        lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | "
+                     f"{_ratio_cell(r['M'], 'best_over_ekf')} | "
+                     f"{_ratio_cell(r['M'], 'opt_latent_over_ekf')} | "
+                     f"{_ratio_cell(r['W'], 'best_over_ekf')} | "
+                     f"{_ratio_cell(r.get('N', {}), 'm_best_over_ekf')} | "
                      f"{r['learned_diverged']} | {r['opt_latent_below_contract']} | "
                      f"{_f(claim.get('W_low_over_high'))} |")
-    lines += ["", "| over seeds | median | worst | best | spread (max − min) |",
-              "|---|---|---|---|---|"]
+    lines += ["", "| over seeds | median | worst | best | spread (max − min) | "
+              "seeds left out |", "|---|---|---|---|---|---|"]
+    left: list[str] = []
     for key, label in (("M_best_over_ekf", "best / EKF, Test M"),
                        ("M_opt_latent_over_ekf", "kkl_opt_latent / EKF, Test M"),
                        ("W_best_over_ekf", "best / EKF, Test W"),
                        ("N_m_best_over_ekf", "Test-M best KKL / EKF, Test N (no noise)"),
                        ("N_best_over_ekf", "best / EKF, Test N (no noise)")):
         s = o.get(key)
-        if not s or not s["n"]:
+        if not s or not (s["n"] or s.get("left_out")):
             continue
+        out = s.get("left_out", 0)
         lines.append(f"| {label} | {_f(s['median'])} | {_f(s['worst'])} | {_f(s['best'])} | "
-                     f"{_f(s['spread'])} |")
+                     f"{_f(s['spread'])} | {out} |")
+        left += [f"{label}: seed {q['seed']} left out ({q['reason']})"
+                 for q in s.get("left_out_seeds") or []]
+    if left:
+        lines += ["", "A ratio to an EKF that diverged on a trajectory or has no finite RMSE "
+                  "(or with no learned observer of finite RMSE) is not a number: its seed is "
+                  "left out of the statistics above; the per-seed table gives, marked "
+                  "`f<k>`, the ratio over the EKF's RMSE on its trajectories that did not "
+                  "diverge (k: those that did).", ""]
+        lines += [f"- {x}" for x in left]
     lines += ["", f"Learned observers diverged on {o['learned_diverged']} trajectories in "
               f"total; kkl_opt_latent beat kkl_contract on Test M for "
               f"{o['opt_latent_below_contract']} of {len(summary['seeds'])} seeds; the "

@@ -33,10 +33,11 @@ log = logging.getLogger(__name__)
 Tensor = torch.Tensor
 
 __all__ = ["Stage2Result", "TrainingRun", "check_provenance", "draw_samples", "finish_run",
-           "train_run"]
+           "state_hash", "train_run"]
 
 
-def _state_hash(mod: nn.Module) -> str:
+def state_hash(mod: nn.Module) -> str:
+    """A short hash of a module's weights (a stage-2 checkpoint records that of its P̂⁻¹)."""
     hsh = hashlib.sha256()
     for k, v in sorted(mod.state_dict().items()):
         hsh.update(k.encode())
@@ -106,7 +107,7 @@ class TrainingRun:
         spec = VARIANTS[variant]
         self.cfg, self.variant, self.seed, self.dev, self.Rm = cfg, variant, seed, dev, Rm
         dt = torch_dtype(cfg["dtype"])
-        self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, _state_hash(info))
+        self.meta = _meta_for(system, Qm, Rm, variant, preset, seed, cfg, state_hash(info))
         # data (float64 draw, then cast: same points whatever the dtype)
         # samples of the domain, or with known inputs of domain × input_domain: joint points
         self.x_train, self.x_val = (v.to(dev) for v in draw_samples(system, cfg,

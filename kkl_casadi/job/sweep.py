@@ -56,9 +56,11 @@ def _run_one(spec: str, seed: int, kwargs: dict, threads: int,
 
     from .pipeline import run
 
+    # force: a worker process (of the pool or of Ray) runs several seeds one after the other,
+    # and each one's records carry its own seed and the level of the process that sent it
     logging.basicConfig(level=log_level,
                         format=f"%(asctime)s seed {seed} %(name)s: %(message)s",
-                        datefmt="%H:%M:%S")
+                        datefmt="%H:%M:%S", force=True)
     if threads:
         torch.set_num_threads(threads)
     return run(spec, seed=seed, **kwargs)
@@ -172,12 +174,34 @@ def _sweep_ray(spec, seeds, dirs, kw, jobs) -> dict:
         raise ConfigError("backend='ray' needs Ray: pip install \"kkl-casadi[ray]\"") from exc
     if not ray.is_initialized():
         ray.init(address=os.environ.get("RAY_ADDRESS"))
-    cpus = max(1, int(ray.available_resources().get("CPU", 1)) // jobs)
+    # CPUs (and torch threads) per task: the cluster's over jobs, as the process backend's
+    # cores // jobs, but never more than one node has (a task needing more would never start)
+    nodes = [n.get("Resources", {}).get("CPU", 0) for n in ray.nodes() if n.get("Alive")]
+    total = int(ray.cluster_resources().get("CPU", 1))
+    cpus = max(1, min(total // jobs, int(max(nodes, default=1))))
     task = ray.remote(num_cpus=cpus)(_run_one)
     args = dict(kw, progress=False)
-    refs = {s: task.remote(spec, s, dict(args, out=str(dirs[s].resolve())), cpus)
+    level = logging.getLogger().getEffectiveLevel()  # the workers log as the process ones do
+    refs = {task.remote(spec, s, dict(args, out=str(dirs[s].resolve())), cpus, level): s
             for s in seeds}
-    return {s: ray.get(r) for s, r in refs.items()}
+    results, pending = {}, list(refs)
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            s = refs[done[0]]
+            results[s] = ray.get(done[0])
+            log.info("sweep: seed %d done (%d of %d seeds), its run in %s", s, len(results),
+                     len(seeds), dirs[s])
+    except BaseException as exc:  # a failed seed, Ctrl-C or SIGTERM: stop the others now
+        for r in pending:
+            ray.cancel(r, force=True)
+        cause = getattr(exc, "cause", None)
+        if isinstance(exc, ray.exceptions.RayTaskError) and isinstance(cause, Exception):
+            # the seed's own error, as the process backend raises it (a KKLError stays a
+            # one-line message); the task's traceback is chained below it
+            raise cause from exc
+        raise
+    return results
 
 
 # ---------------------------------------------------------------------------------------------

@@ -191,13 +191,13 @@ def test_progress_bars_only_on_a_terminal_and_not_quiet(tty, quiet, bars, monkey
         seen["progress"] = progress
         return _fake_metrics()
     monkeypatch.setattr(pipeline, "run", fake_run)
-    monkeypatch.setattr(cli, "_is_terminal", lambda stream: tty)
+    monkeypatch.setattr(cli, "is_terminal", lambda stream: tty)
     assert cli.main(["run", "vdp"] + (["--quiet"] if quiet else [])) == 0
     assert seen["progress"] is bars
 
 
 def test_the_start_line_says_the_preset_its_cost_and_the_smoke_hint():
-    fmt = cli._ConsoleFormatter(detailed=False)
+    fmt = cli.ConsoleFormatter(detailed=False)
 
     def start(preset):
         rec = logging.LogRecord("kkl_casadi.job.pipeline", logging.INFO, __file__, 1,
@@ -215,7 +215,7 @@ def test_the_start_line_says_the_preset_its_cost_and_the_smoke_hint():
 
 def test_console_levels_are_restored(monkeypatch):
     monkeypatch.setattr(pipeline, "run", lambda *a, **k: _fake_metrics())
-    names = ("", *cli._MILESTONE_LOGGERS)
+    names = ("", *cli.MILESTONE_LOGGERS)
     before = {n: logging.getLogger(n).level for n in names}
     for argv in (["run", "vdp"], ["run", "vdp", "-vv"], ["run", "vdp", "--quiet"]):
         assert cli.main(argv) == 0

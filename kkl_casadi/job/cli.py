@@ -37,15 +37,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import logging
-import os
 import sys
-import sysconfig
-import traceback
 from pathlib import Path
 
-from ..errors import USER_ERRORS, ConfigError, KKLError, UserCodeError
+from ..errors import USER_ERRORS, ConfigError
 from ..options.variants import LEGACY_VARIANTS, VARIANTS
+from .console import (MILESTONE_LOGGERS, ConsoleFormatter, VersionAction, console,  # noqa: F401
+                      is_terminal, run_summary, stage_summary,
+                      standalone_training, sweep_summary)
+from .usercode import one_line, user_code_error, with_user_location
 
 PRESETS = ("smoke", "quick", "paper")
 
@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "given as a CasADi model: the whole pipeline, or one stage of it.")
     sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
 
-    ap.add_argument("--version", action=_VersionAction,
+    ap.add_argument("--version", action=VersionAction,
                     help="print the versions of kkl-casadi and its key dependencies, and exit")
 
     def add(name: str, text: str, epilog: str = _EPILOG) -> argparse.ArgumentParser:
@@ -245,14 +245,14 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     # progress bars only for a person watching: a terminal, and not --quiet
-    progress = not args.quiet and _is_terminal(sys.stderr)
-    with _sigterm_as_interrupt(), _console(args.verbose, args.quiet):
+    progress = not args.quiet and is_terminal(sys.stderr)
+    with _sigterm_as_interrupt(), console(args.verbose, args.quiet):
         try:
             # log records go through tqdm.write, so they never glue onto a progress bar
             with logging_redirect_tqdm():
                 return _dispatch(args, progress)
         except USER_ERRORS as exc:
-            return _error(_with_user_location(exc))
+            return _error(with_user_location(exc))
         except KeyboardInterrupt as exc:
             return _interrupted(args, exc)
         except Exception as exc:
@@ -304,12 +304,8 @@ def _caused_by_interrupt(exc: BaseException) -> KeyboardInterrupt | None:
     return None
 
 
-def _one_line(text: str) -> str:
-    return " ".join(part.strip() for part in str(text).splitlines() if part.strip())
-
-
 def _error(message) -> int:
-    print(f"kkl-casadi: error: {_one_line(message)}", file=sys.stderr)
+    print(f"kkl-casadi: error: {one_line(message)}", file=sys.stderr)
     return EXIT_USAGE
 
 
@@ -322,255 +318,8 @@ def _resume_hint(args) -> str:
             "stages are not redone)")
 
 
-# --------------------------------------------------------------------------- console
-#: the packages ``--version`` names, in the order it prints them
-_VERSIONED = ("torch", "casadi", "numpy", "scipy", "control")
-
-
-def versions() -> dict:
-    """kkl-casadi's version and those of its key dependencies and of Python, read from the
-    installed distributions (nothing is imported: ``--version`` is quick and loads no torch)."""
-    import platform
-    from importlib import metadata
-
-    from .._version import __version__
-
-    out = {"kkl_casadi": __version__}
-    for name in _VERSIONED:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    out["python"] = platform.python_version()
-    return out
-
-
-class _VersionAction(argparse.Action):
-    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
-                 help=None):
-        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        v = versions()
-        deps = ", ".join(f"{k} {v[k]}" for k in (*_VERSIONED, "python"))
-        print(f"kkl-casadi {v['kkl_casadi']} ({deps})")
-        parser.exit()
-
-
-def _is_terminal(stream) -> bool:
-    try:
-        return bool(stream.isatty())
-    except (AttributeError, ValueError):  # a closed or replaced stream
-        return False
-
-
-#: loggers whose INFO records are milestones, shown without -v: the start line of a run,
-#: the trainings the workers finished, the seeds of a sweep
-_MILESTONE_LOGGERS = ("kkl_casadi.job.pipeline", "kkl_casadi.job.parallel",
-                      "kkl_casadi.job.sweep")
-#: chatty libraries kept at INFO under -vv
-_QUIET_LIBRARIES = ("matplotlib", "PIL")
-#: what a run of each preset is, said at its start
-_PRESET_NOTE = {
-    "smoke": "untrained: a plumbing check of a minute or two, the numbers mean nothing",
-    "quick": "the default: about 10 min for 2 states; --preset smoke is a one-minute "
-             "plumbing check",
-    "paper": "the paper's budget: about 20 min for 2 states on 2 cores, an hour or more for "
-             "3 states; --preset smoke is a one-minute plumbing check",
-}
-
-
-def _start_sentence(record: logging.LogRecord) -> str | None:
-    """The start record of :func:`~.pipeline.run` (``"run %s preset=%s seed=%d -> %s"``)
-    told as a sentence: the preset, what it costs, where the files go."""
-    if (record.name != "kkl_casadi.job.pipeline" or not isinstance(record.args, tuple)
-            or len(record.args) != 4 or not str(record.msg).startswith("run %s preset=")):
-        return None
-    name, preset, seed, out = record.args
-    note = _PRESET_NOTE.get(preset)
-    return (f"run {name} with preset {preset}" + (f" ({note})" if note else "")
-            + f", seed {seed}, into {out}")
-
-
-class _ConsoleFormatter(logging.Formatter):
-    """``kkl-casadi: ...`` sentences (``kkl-casadi: warning: ...`` for warnings); with -v the
-    time and the logger's name instead, as a log file has them."""
-
-    def __init__(self, detailed: bool):
-        super().__init__("%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-        self.detailed = detailed
-
-    def format(self, record: logging.LogRecord) -> str:
-        text = _start_sentence(record)
-        if text is None or self.detailed:
-            text = record.getMessage() if text is None else text
-        if record.levelno >= logging.WARNING:
-            text = f"{record.levelname.lower()}: {text}"
-        if self.detailed:
-            text = f"{self.formatTime(record, self.datefmt)} {record.name}: {text}"
-        else:
-            text = f"kkl-casadi: {text}"
-        if record.exc_info:
-            text += "\n" + self.formatException(record.exc_info)
-        return text
-
-
-@contextlib.contextmanager
-def _console(verbose: int, quiet: bool):
-    """The command's logging: warnings and the milestones by default, the stages' INFO records
-    with ``-v``, DEBUG with ``-vv``, warnings only with ``--quiet``; printed on stderr by
-    :class:`_ConsoleFormatter` unless the caller configured logging already (then only the
-    levels are set).  Levels and handlers are restored afterwards (``main`` may be called
-    several times in one process)."""
-    root = logging.getLogger()
-    if verbose >= 2:
-        levels = {"": logging.DEBUG, **{n: logging.INFO for n in _QUIET_LIBRARIES}}
-    elif verbose == 1:
-        levels = {"": logging.INFO}
-    else:  # the milestones' own level: the workers read the root's, and log warnings only
-        levels = {"": logging.WARNING,
-                  **{n: logging.WARNING if quiet else logging.INFO for n in _MILESTONE_LOGGERS}}
-    saved = {n: logging.getLogger(n).level for n in levels}
-    handler = None
-    if not root.handlers:  # what logging.basicConfig would do
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(_ConsoleFormatter(detailed=verbose > 0))
-        root.addHandler(handler)
-    for name, level in levels.items():
-        logging.getLogger(name).setLevel(level)
-    try:
-        yield
-    finally:
-        for name, level in saved.items():
-            logging.getLogger(name).setLevel(level)
-        if handler is not None:
-            root.removeHandler(handler)
-
-
-@contextlib.contextmanager
-def _standalone_training():
-    """``train-info`` and ``train-observer`` train on the torch threads of a run's trainings
-    (:data:`~.pipeline.TRAIN_THREADS`), in and out of its workers: the same numbers, and the
-    same time (torch's default, one thread per core, is many times slower on these small
-    networks, more so on a machine whose cores are busy)."""
-    from ..device import torch_threads
-    from .pipeline import TRAIN_THREADS
-
-    with torch_threads(TRAIN_THREADS):
-        yield
-
-
-# --------------------------------------------------------------------------- user code
-def _module_name(frame) -> str:
-    return frame.f_globals.get("__name__", "") or ""
-
-
-def _is_ours(frame) -> bool:
-    name = _module_name(frame)
-    return name == "kkl_casadi" or name.startswith("kkl_casadi.")
-
-
-_LIBRARY_DIRS = tuple({os.path.realpath(p) + os.sep for key, p in sysconfig.get_paths().items()
-                       if key in ("stdlib", "platstdlib", "purelib", "platlib")})
-
-
-def _is_user(frame, top: str) -> bool:
-    """Whether ``frame`` runs the user's code: the system's package, or a file that belongs
-    neither to kkl-casadi nor to the Python installation."""
-    name = _module_name(frame)
-    if top and (name == top or name.startswith(top + ".")):
-        return True
-    path = frame.f_code.co_filename
-    return not (path.startswith("<") or _is_ours(frame)
-                or os.path.realpath(path).startswith(_LIBRARY_DIRS))
-
-
-def _short_path(path: str) -> str:
-    rel = os.path.relpath(path) if os.path.isabs(path) else path
-    return path if rel.startswith("..") else rel
-
-
-def _user_frames(exc: BaseException):
-    """``(spec, phase, frames)`` for an exception that went through ``get_system`` while it
-    imported (``phase == "import"``) or called (``"call"``) a user system; frames are the
-    ``(frame, lineno)`` inner to ``get_system``.  None if it did not go through it."""
-    import importlib
-
-    from ..systems import catalogue
-
-    frames = list(traceback.walk_tb(exc.__traceback__))
-    at = next((i for i, (f, _) in enumerate(frames)
-               if f.f_code is catalogue.get_system.__code__), None)
-    if at is None:
-        return None
-    spec = frames[at][0].f_locals.get("spec")
-    if not isinstance(spec, str) or ":" not in spec:
-        return None     # a catalogue system: kkl-casadi's own code
-    inner = frames[at + 1:]
-    phase = ("import" if inner and inner[0][0].f_code is importlib.import_module.__code__
-             else "call")
-    return spec, phase, inner
-
-
-def _location(exc: BaseException, inner, top: str) -> str | None:
-    if isinstance(exc, SyntaxError) and exc.filename:
-        return f"{_short_path(exc.filename)}:{exc.lineno}"
-    user = [(f, ln) for f, ln in inner if _is_user(f, top)]
-    if not user:
-        return None
-    frame, lineno = user[-1]
-    return f"{_short_path(frame.f_code.co_filename)}:{lineno}"
-
-
-def user_code_error(exc: BaseException) -> UserCodeError | None:
-    """Describe in one line an exception raised by the user's own system module or function.
-
-    ``kkl-casadi run my_plants:f`` imports ``my_plants`` and calls ``f()``
-    (:func:`kkl_casadi.systems.get_system`); an exception raised there by the user's code is
-    not a kkl-casadi bug.  Returns a :class:`~kkl_casadi.errors.UserCodeError` naming the system,
-    the exception and its location (``file:line`` of the innermost frame in the user's files),
-    or None when ``exc`` did not come from user code — including when kkl-casadi code called by
-    the user's function raised, which is a kkl-casadi bug.
-    """
-    found = _user_frames(exc)
-    if found is None:
-        return None
-    spec, phase, inner = found
-    top = spec.partition(":")[0].split(".")[0]
-    user_at = [i for i, (f, _) in enumerate(inner) if _is_user(f, top)]
-    below = inner[user_at[-1] + 1:] if user_at else inner
-    if any(_is_ours(f) for f, _ in below):
-        return None
-    loc = _location(exc, inner, top)
-    what = exc.msg if isinstance(exc, SyntaxError) else _one_line(exc)
-    raised = f"{type(exc).__name__}" + (f": {what}" if what else "")
-    at = f" (at {loc})" if loc else ""
-    mod = spec.partition(":")[0]
-    if phase == "import":
-        return UserCodeError(f"importing module {mod!r} of system {spec!r} raised {raised}{at}; "
-                             "fix the module so that it imports")
-    return UserCodeError(f"system function {spec!r} raised {raised}{at}; fix it so that it "
-                         "returns a kkl_casadi.SymbolicSystem")
-
-
-def _with_user_location(exc: KKLError) -> str:
-    """The message of a KKLError, with where in the user's system module or function it was
-    raised (a SymbolicSystem built with wrong shapes, an import that fails) when it came from
-    there."""
-    for source in (exc, exc.__cause__):
-        found = _user_frames(source) if source is not None else None
-        if found is None:
-            continue
-        spec, _, inner = found
-        loc = _location(source, inner, spec.partition(":")[0].split(".")[0])
-        if loc:
-            return f"{exc} (system {spec!r}, at {loc})"
-    return str(exc)
-
-
 # --------------------------------------------------------------------------- commands
 def _dispatch(args, progress: bool) -> int:
-    from pathlib import Path
 
     from . import pipeline
     from .parallel import default_jobs
@@ -596,18 +345,18 @@ def _dispatch(args, progress: bool) -> int:
                   run_jobs=default_jobs(args.device), backend=args.backend, out=out,
                   preset=args.preset, R=args.R, Q=args.Q, device=args.device,
                   progress=progress, compare_R=not args.no_compare_R)
-        _sweep_summary(s, args)
+        sweep_summary(s, args)
         return 0
     if args.cmd == "run":
         m = pipeline.run(args.system, preset=args.preset, R=args.R, Q=args.Q, seed=args.seed,
                          out=args.out, device=args.device, progress=progress,
                          compare_R=not args.no_compare_R, test_input=args.input,
                          jobs=default_jobs(args.device) if args.jobs is None else args.jobs)
-        _summary(m, args)
+        run_summary(m, args)
         return 0
     if args.cmd == "evaluate":
         m = pipeline.evaluate(args.out, device=args.device, progress=progress)
-        _summary(m, args)
+        run_summary(m, args)
         return 0
     if args.cmd == "export":
         from .export import export_run
@@ -623,10 +372,10 @@ def _dispatch(args, progress: bool) -> int:
         # refused before any write; the folder is removed again if nothing gets written
         pipeline.check_stage_folder(out, "stage1", system, Q, R, args.preset, args.seed,
                                     typed=typed)
-        with output_dir(out), _standalone_training():
+        with output_dir(out), standalone_training():
             _, m = train_info_inv(system, Q, R, preset=args.preset, seed=args.seed, out=out,
                                   device=args.device, progress=progress)
-        _stage_summary(args, out, m)
+        stage_summary(args, out, m)
         return 0
     from ..riccati import load_info_inv
     from ..kkl import train_observer
@@ -637,123 +386,11 @@ def _dispatch(args, progress: bool) -> int:
     pipeline.check_stage_folder(out, "stage2", system, Q, R, args.preset, args.seed,
                                 typed=typed, variant=args.variant, info=info,
                                 info_arg=args.info)
-    with output_dir(out), _standalone_training():
+    with output_dir(out), standalone_training():
         _, m = train_observer(system, info, Q, R, variant=args.variant, preset=args.preset,
                               seed=args.seed, out=out, device=args.device, progress=progress)
-    _stage_summary(args, out, m)
+    stage_summary(args, out, m)
     return 0
-
-
-def _sweep_summary(s: dict, args=None) -> None:
-    rows = s.get("per_seed") or []
-    out = (Path(rows[0]["dir"]).parent if rows and rows[0].get("dir")
-           else Path(getattr(args, "out", None) or "."))
-    if getattr(args, "json", False):
-        print(json.dumps(dict(s, out=str(out)), indent=2, default=str))
-        return
-    o = s["over_seeds"]["M_best_over_ekf"]
-    print(f"\n{s['system']} ({s['preset']}), seeds {s['seeds']}: best learned KKL / EKF, "
-          f"Test-M RMSE")
-    def num(v):
-        return "-" if v is None else f"{v:.3f}"
-    for r in rows:
-        v, why = r["M"]["best_over_ekf"], r["M"].get("best_over_ekf_reason")
-        print(f"  seed {r['seed']:<6} {r['M']['best_kkl'] or '-':15s} {num(v)}"
-              + (f"  ({why})" if v is None and why else ""))
-    if o["median"] is not None:
-        print(f"  median {num(o['median'])}  worst {num(o['worst'])}  "
-              f"spread {num(o['spread'])}"
-              + (f"  ({o['left_out']} seed(s) left out)" if o.get("left_out") else ""))
-    print(f"\nreport: {out / 'report.md'}  (figure {out / 'sweep_ratios.png'}, data "
-          f"{out / 'summary.json'}; each seed's run in {out / 'seed_<S>'})")
-
-
-def _run_dir(m: dict, args) -> Path:
-    """The folder of a run's files: ``--out``, else the pipeline's default."""
-    given = getattr(args, "out", None)
-    return Path(given) if given else Path("runs") / f"{m['system']}_{m['preset']}"
-
-
-def _summary(m: dict, args=None) -> None:
-    """The result table of a run (RMSE per observer and test) and where its files are; with
-    ``--json`` the same as JSON."""
-    ev = m["evaluation"]
-    tests = [t for t in ("M", "W", "N") if t in ev]
-    out = _run_dir(m, args)
-    figures = list(m.get("figures") or [])
-    if getattr(args, "json", False):
-        table = {t: {name: {"rmse": r.get("rmse"), "diverged": r.get("diverged")}
-                     for name, r in ev[t].items() if isinstance(r, dict) and "rmse" in r}
-                 for t in tests}
-        print(json.dumps({"system": m["system"], "preset": m["preset"], "seed": m.get("seed"),
-                          "out": str(out), "report": str(out / "report.md"),
-                          "metrics": str(out / "metrics.json"),
-                          "figures": [str(out / f) for f in figures], "rmse": table},
-                         indent=2, default=str))
-        return
-    print(f"\n{m['system']} ({m['preset']}): RMSE in Test " + " / ".join(tests)
-          + (" (N: no noise)" if "N" in tests else ""))
-    if m["preset"] == "smoke":
-        print("  (smoke preset: the models are untrained, a plumbing check; the numbers mean "
-              "nothing)")
-    width = max([len(n) for n in ev.get("M", {})] + [15])
-    for name, r in ev.get("M", {}).items():
-        vals = [ev[t].get(name, {}).get("rmse") for t in tests]
-        cols = "   ".join("   —  " if v is None else f"{v:.4f}" for v in vals)
-        print(f"  {name:{width}s}  {cols}   diverged {r['diverged']}")
-    print(f"\nreport:  {out / 'report.md'}  (what the numbers mean)")
-    print(f"metrics: {out / 'metrics.json'}")
-    if figures:
-        import textwrap
-        print(f"figures: {out}{os.sep}")
-        print(textwrap.fill(", ".join(figures), width=92, initial_indent=" " * 9,
-                            subsequent_indent=" " * 9, break_long_words=False,
-                            break_on_hyphens=False))
-
-
-def _stage_summary(args, out: Path, m: dict) -> None:
-    """What ``train-info`` / ``train-observer`` print: a few lines and where the files are;
-    with ``--json`` the metrics themselves."""
-    if getattr(args, "json", False):
-        print(json.dumps(m, indent=2, default=str))
-        return
-    out = Path(out)
-    smoke = ("\n  (smoke preset: untrained, a plumbing check; the numbers mean nothing)"
-             if m.get("preset") == "smoke" else "")
-
-    def num(key, fmt=".3g"):
-        v = m.get(key)
-        return "—" if not isinstance(v, (int, float)) else format(v, fmt)
-
-    if args.cmd == "train-info":
-        from ..riccati.checkpoint import CHECKPOINT_NAME, METRICS_NAME
-        print(f"{m.get('system', args.system)} stage 1, preset {m.get('preset')}, seed "
-              f"{m.get('seed')}: P̂⁻¹ trained in {num('train_seconds', '.1f')} s "
-              f"({m.get('epochs_run')} epochs, {m.get('polish_evals', 0)} polish steps)"
-              + smoke)
-        print(f"  PDRE residual {num('pdre_residual_rel')} (relative, held-out samples); "
-              f"eigenvalues of P̂⁻¹ on the domain in [{num('lambda_min_pinv')}, "
-              f"{num('lambda_max_pinv')}]")
-        if isinstance(m.get("equilibrium_are_rel_err"), (int, float)):
-            print(f"  at the equilibrium: {num('equilibrium_are_rel_err')} relative to the "
-                  "ARE solution")
-        print(f"wrote {out}{os.sep}: {CHECKPOINT_NAME}, {METRICS_NAME} (every metric; "
-              "--json prints it)")
-        print(f"next:  kkl-casadi train-observer {args.system} --info {out} --preset "
-              f"{args.preset}")
-        return
-    from ..kkl.checkpoint import observer_path, stage2_json_path
-    variant = m.get("variant", args.variant)
-    lm = (f", {m.get('lm_accepted')} of {m.get('lm_steps')} LM steps accepted"
-          if m.get("lm_steps") else "")
-    print(f"{args.system} stage 2 {variant}, preset {m.get('preset')}, seed {args.seed}: "
-          f"trained in {num('train_seconds', '.1f')} s ({m.get('iters')} iterations{lm})"
-          + smoke)
-    print(f"  validation losses: l_pde {num('l_pde')}, l_inv {num('l_inv')}, l_opt "
-          f"{num('l_opt')} ({num('l_opt_rel')} relative)")
-    print(f"wrote {out}{os.sep}: {observer_path(out, variant).name}, "
-          f"{stage2_json_path(out, variant).name} (every metric; --json prints it)")
-    print(f"load:  kkl_casadi.load_observer('{observer_path(out, variant)}', system)")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -36,12 +36,13 @@ import torch
 from kkl_casadi import to_casadi
 from kkl_casadi.integrate import rk4_step
 from kkl_casadi.kkl import KKLObserver, build_model, load_observer
-from kkl_casadi.options import STAGE2_PRESETS, resolve_stage2_options
+from kkl_casadi.kkl.checkpoint import observer_path
+from kkl_casadi.options import STAGE2_PRESETS, canonical_variant, resolve_stage2_options
 from kkl_casadi.seeding import generator
 from kkl_casadi.systems import get_system
 from kkl_casadi.torch_to_casadi import ekf_step_function, find_c_compiler
 
-from common import add_run_argument, arguments, median_per_call, pin_threads, variant_file
+from common import add_run_argument, arguments, median_per_call, pin_threads
 
 DT = 0.01
 _NOT_OPS = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_ASSIGN}
@@ -209,7 +210,7 @@ def main(argv=None) -> None:
     pin_threads(args.threads)
     system = get_system("vdp")
     if args.run is not None:
-        obs = load_observer(variant_file(args.run / "stage2", args.variant))
+        obs = load_observer(observer_path(args.run / "stage2", canonical_variant(args.variant)))
         bench(obs, get_system(obs.meta["system"]), args.calls, args.repeat)
         return
     for preset in args.preset:

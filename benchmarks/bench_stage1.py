@@ -34,8 +34,9 @@ import torch
 
 from kkl_casadi import systems
 from kkl_casadi.riccati import compare_to_characteristics, pdre_residual, train_info_inv
+from kkl_casadi.riccati.metrics import grid_points
 
-from common import arguments, grid_points, timed, write_json
+from common import arguments, timed, write_json
 
 VDP_POINTS = np.array([[0.5, 0.0], [0.0, 1.0], [-1.0, 0.5], [1.0, -1.0], [1.5, 0.5],
                        [0.2, 0.2], [-0.1, 0.05], [-1.5, -0.5]])

@@ -7,8 +7,6 @@ own folder first on ``sys.path``); those of ``benchmarks/experiments/`` put this
 Runs
     :func:`load_run` reads a ``kkl-casadi run`` directory (``run.json``, ``metrics.json``, the
     plant, Q, R, seed, preset); :func:`read_metrics` only its ``metrics.json``;
-    :func:`variant_file` finds a variant's file under the current name
-    (``stage2/observer_kkl_opt.pt``) or the name older runs wrote (``observer_opt.pt``);
     :func:`load_learned`, :func:`load_stage1` and :func:`baselines` load the observers;
     :func:`stage1_info_inv` makes a stage-1 ``P̂⁻¹`` for the stage-2 benchmarks.
 
@@ -103,26 +101,17 @@ def load_run(run_dir, *, need_metrics: bool = False) -> Run:
     return Run(d, cfg, m, get_system(spec), Q, R, seed, preset)
 
 
-def variant_file(folder, name: str, prefix: str = "observer_", suffix: str = ".pt") -> Path:
-    """``folder/<prefix><name><suffix>`` of a learned variant: the current file name
-    (``observer_kkl_opt.pt``), else the one older runs wrote (``observer_opt.pt``); the
-    current one when neither exists (so that the caller's error names it)."""
-    from kkl_casadi.options import canonical_variant, legacy_name
-    name = canonical_variant(name)
-    new = Path(folder) / f"{prefix}{name}{suffix}"
-    old = Path(folder) / f"{prefix}{legacy_name(name)}{suffix}"
-    return old if (not new.exists() and old.exists()) else new
-
-
 def load_learned(run_dir, system=None, names: Iterable[str] = LEARNED, *,
                  missing_ok: bool = False) -> dict:
     """The learned observers ``{name: KKLObserver}`` of ``run_dir/stage2`` (``run_dir`` may
     also be a run's ``compare_R`` folder); with ``missing_ok`` those without a file are left
     out."""
     from kkl_casadi.kkl import load_observer
+    from kkl_casadi.kkl.checkpoint import observer_path
+    from kkl_casadi.options import canonical_variant
     out = {}
     for name in names:
-        p = variant_file(Path(run_dir) / "stage2", name)
+        p = observer_path(Path(run_dir) / "stage2", canonical_variant(name))
         if missing_ok and not p.is_file():
             continue
         out[name] = load_observer(p, system)
@@ -286,12 +275,6 @@ def seed_stats(values: Iterable[float | None]) -> dict:
         return {"median": None, "worst": None, "spread": None, "n": 0}
     return {"median": statistics.median(v), "worst": max(v), "spread": max(v) - min(v),
             "n": len(v)}
-
-
-def grid_points(lower, upper, per_dim: int) -> np.ndarray:
-    """The ``per_dim ** n`` points of a regular grid of the box ``[lower, upper]``, ``(N, n)``."""
-    axes = [np.linspace(lo, hi, per_dim) for lo, hi in zip(lower, upper)]
-    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
 
 
 # ------------------------------------------------------------------------------------------

@@ -49,10 +49,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))   # benchmarks/c
 from kkl_casadi import systems  # noqa: E402
 from kkl_casadi.integrate import rk4_step  # noqa: E402
 from kkl_casadi.kkl import train_observer  # noqa: E402
+from kkl_casadi.kkl.checkpoint import observer_path, restarts_dir, stage2_json_path  # noqa: E402
 
 from common import (LEARNED, best_over_yardstick, format_ratio, load_run,  # noqa: E402
                     merged, parse_stage2_arguments, rmse_cell, stage1_info_inv,
-                    stage2_arguments, timed, variant_file)
+                    stage2_arguments, timed)
 
 D64 = torch.float64
 
@@ -217,12 +218,12 @@ def bench_restarts(args):
           f"{rmse_cell(ref['M']['ekf'])}, N {rmse_cell(ref['N']['ekf'])}")
     stage2 = run.dir / "stage2"
     for v in LEARNED:
-        js = variant_file(stage2, v, prefix="stage2_", suffix=".json")
+        js = stage2_json_path(stage2, v)
         if not js.is_file() or "restart" not in json.loads(js.read_text()):
             continue
         info = json.loads(js.read_text())["restart"]
-        folder = variant_file(stage2, v, prefix="restarts_", suffix="")
-        obs = {f"r{r}": load_observer(variant_file(folder / f"r{r}", v), sysm)
+        folder = restarts_dir(stage2, v)
+        obs = {f"r{r}": load_observer(observer_path(folder / f"r{r}", v), sysm)
                for r in range(len(info["seeds"]))}
         e = merged(ref, evaluate_observers(sysm, obs, test=("M", "N"), progress=False,
                                            **val).block)

@@ -22,7 +22,8 @@ from .pdre import pdre_residual
 Tensor = torch.Tensor
 
 
-def _grid(lower: np.ndarray, upper: np.ndarray, per_dim: int) -> np.ndarray:
+def grid_points(lower, upper, per_dim: int) -> np.ndarray:
+    """The ``per_dim ** n`` points of a regular grid of the box ``[lower, upper]``, ``(N, n)``."""
     axes = [np.linspace(lo, hi, per_dim) for lo, hi in zip(lower, upper)]
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(lower))
 
@@ -103,7 +104,7 @@ def stage1_metrics(model: nn.Module, system, Q: Any, R: Any, *, x_val: Tensor | 
     with torch.no_grad():
         r2 = _batched(res_sq, x_val)
         r2_traj = None if x_traj is None else _batched(res_sq, x_traj)
-        xg = torch.as_tensor(_grid(lower, upper, _grid_size(n_in, grid)))
+        xg = torch.as_tensor(grid_points(lower, upper, _grid_size(n_in, grid)))
         lam = _batched(lambda xb: torch.linalg.eigvalsh(model(xb)), xg)
     qn = float(np.sum(Qn ** 2))
     out: dict[str, Any] = {

@@ -19,7 +19,7 @@ from ..sampling import replace_by_trajectories, uniform_points
 from ..options.stage1 import lm_sizes
 from ..seeding import generator, no_global_rng
 from .gram import FactoredBlock, FactoredRows
-from .metrics import _batched, _check_system_on, _grid, _grid_size
+from .metrics import _batched, _check_system_on, grid_points, _grid_size
 from .network import InfoInvNet, _as_domain
 from .pdre import pdre_residual, pdre_rho
 from .targets import riccati_targets
@@ -87,7 +87,7 @@ class Problem:
                 replace_by_trajectories(system, xs, cfg["traj_fraction"], cfg["traj_horizon"],
                                         g, speed_share=cfg["traj_speed"])
         _check_system_on(self.st, self.x_tr, "the training samples")
-        _check_system_on(self.st, torch.as_tensor(_grid(self.lower, self.upper,
+        _check_system_on(self.st, torch.as_tensor(grid_points(self.lower, self.upper,
                                                         _grid_size(self.n_in, 21))),
                          "a grid of the domain")
         self.eqs = self.st.equilibria(Qn, Rn, equilibria)

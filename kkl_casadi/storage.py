@@ -113,7 +113,12 @@ def make_output_dir(path: str | os.PathLike, flag: str = "--out",
     made: list[Path] = []
     try:
         for p in missing:
-            p.mkdir()
+            try:
+                p.mkdir()
+            except FileExistsError:
+                if p.is_dir():  # made meanwhile by another process (the seeds of a sweep)
+                    continue
+                raise
             made.append(p)
     except OSError as exc:
         for p in reversed(made):

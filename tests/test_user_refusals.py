@@ -316,3 +316,23 @@ def test_output_dir_removes_only_the_folders_it_made(tmp_path):
             (out / "f.txt").write_text("1")
             raise RuntimeError
     assert (kept / "x" / "f.txt").read_text() == "1"
+
+
+def test_a_folder_made_meanwhile_by_another_process_is_taken(tmp_path, monkeypatch):
+    """Two seeds of a sweep may make their common parent at the same time: the one that finds
+    it made between its check and its mkdir goes on (and does not count it as its own)."""
+    from kkl_casadi import storage
+    parent, child = tmp_path / "sweep", tmp_path / "sweep" / "seed_0"
+    real = storage._first_existing
+
+    def raced(path):
+        top, missing = real(path)
+        if parent in missing and not parent.exists() and len(missing) == 2:
+            raced.calls += 1
+            if raced.calls == 2:  # make_output_dir's own look (the first is the check's)
+                parent.mkdir()    # the other seed's process, after this one looked
+        return top, missing
+    raced.calls = 0
+    monkeypatch.setattr(storage, "_first_existing", raced)
+    made = storage.make_output_dir(child)
+    assert child.is_dir() and made == [child]

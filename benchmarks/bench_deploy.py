@@ -1,16 +1,20 @@
 """Benchmark of the deployed observer (issue 20): one observer update at batch 1.
 
-One update is ``z⁺ = step(z, y, dt)`` (RK4 of φ̂ with y held) and ``x̂⁺ = tau(z⁺)``, timed
-five ways on the same observer (float64, one CPU thread unless ``--threads``):
+One update is ``z⁺ = step(z, y_prev, y, dt)`` (RK4 of φ̂ over one sample interval with y linear
+from the previous sample to the new one, the scheme of the evaluation) and ``x̂⁺ = tau(z⁺)``,
+timed five ways on the same observer (float64, one CPU thread unless ``--threads``):
 
 * ``C``: the code of CasADi's code generator, ``cc -O2``, called in a loop by a C main;
 * ``casadi.external``: the same compiled library loaded as a CasADi function, called from Python;
 * ``CasADi SX``: the functions of :func:`kkl_casadi.to_casadi`, called from Python;
-* ``torch``: the model's own step — :func:`kkl_casadi.integrate.rk4_step` of
-  ``NodeREN.apply`` with the derived matrices computed once (as
+* ``torch``: the model's own step — :func:`kkl_casadi.integrate.rk4_step` (``u_next``: y
+  linear over the step) of ``NodeREN.apply`` with the derived matrices computed once (as
   ``KKLObserver.simulate_latent`` does) and ``tau``, under ``no_grad``, in the model's dtype;
-* the EKF step in CasADi (:func:`kkl_casadi.torch_to_casadi.ekf_step_function`, Riccati update
-  included), in C and as SX from Python.
+* the EKF steps in CasADi, in C and as SX from Python: the sampled-data EKF ``ekf``
+  (:func:`kkl_casadi.torch_to_casadi.ekf_step_function`: the update with y_k and the
+  prediction to t_{k+1}, Φ from the variational equation) and the continuous-time EKF
+  ``ekf_ct`` (:func:`~kkl_casadi.torch_to_casadi.ekf_ct_step_function`, Riccati update
+  included).
 
 FLOPs per update: the arithmetic instructions of the SX functions (``n_instructions`` minus
 inputs, outputs, constants and copies), tanh / exp / log1p counted as one each.  The observer is
@@ -40,7 +44,7 @@ from kkl_casadi.kkl.checkpoint import observer_path
 from kkl_casadi.options import STAGE2_PRESETS, canonical_variant, resolve_stage2_options
 from kkl_casadi.seeding import generator
 from kkl_casadi.systems import get_system
-from kkl_casadi.torch_to_casadi import ekf_step_function, find_c_compiler
+from kkl_casadi.torch_to_casadi import ekf_ct_step_function, ekf_step_function, find_c_compiler
 
 from common import add_run_argument, arguments, median_per_call, pin_threads
 
@@ -65,18 +69,20 @@ static double now(void) {
 int main(int argc, char **argv) {
   long calls = atol(argv[1]);
   int repeat = atoi(argv[2]);
-  static double z[NZ], z1[NZ], xh[NX], x[NX], x1[NX], S[NX * NX], S1[NX * NX], ys[1024];
+  static double z[NZ], z1[NZ], xh[NX], x[NX], x1[NX], S[NX * NX], S1[NX * NX], ys[1025];
+  static double xf[NX], Sf[NX * NX];
   static casadi_int iw[1 << 16];
   static double w[1 << 20];
   const double *arg[8];
   double *res[8];
   double dt = DT, sink = 0.0;
-  for (int i = 0; i < 1024; ++i) ys[i] = 0.5 * ((i * 37) % 101) / 101.0 - 0.25;
+  for (int i = 0; i < 1025; ++i) ys[i] = 0.5 * ((i * 37) % 101) / 101.0 - 0.25;
   for (int i = 0; i < NZ; ++i) z[i] = 0.1 * (i + 1);
   for (int r = 0; r < repeat; ++r) {
     double t0 = now();
     for (long k = 0; k < calls; ++k) {
-      arg[0] = z; arg[1] = &ys[k & 1023]; arg[2] = &dt; res[0] = z1;
+      arg[0] = z; arg[1] = &ys[k & 1023]; arg[2] = &ys[(k & 1023) + 1]; arg[3] = &dt;
+      res[0] = z1;
       kkl_step(arg, res, iw, w, 0);
       arg[0] = z1; res[0] = xh;
       kkl_tau(arg, res, iw, w, 0);
@@ -89,14 +95,27 @@ int main(int argc, char **argv) {
     double t2 = now();
     for (long k = 0; k < calls; ++k) {
       arg[0] = x; arg[1] = S; arg[2] = &ys[k & 1023]; arg[3] = &dt;
-      res[0] = x1; res[1] = S1;
+      res[0] = xf; res[1] = Sf; res[2] = x1; res[3] = S1;
       ekf_step(arg, res, iw, w, 0);
+      memcpy(x, x1, sizeof x);
+      memcpy(S, S1, sizeof S);
+      sink += xf[0];
+    }
+    double t3 = now();
+    for (int i = 0; i < NX; ++i) x[i] = 0.1 * (i + 1);
+    for (int i = 0; i < NX * NX; ++i) S[i] = (i % (NX + 1) == 0) ? 1.0 : 0.0;
+    double t4 = now();
+    for (long k = 0; k < calls; ++k) {
+      arg[0] = x; arg[1] = S; arg[2] = &ys[k & 1023]; arg[3] = &ys[(k & 1023) + 1];
+      arg[4] = &dt;
+      res[0] = x1; res[1] = S1;
+      ekf_ct_step(arg, res, iw, w, 0);
       memcpy(x, x1, sizeof x);
       memcpy(S, S1, sizeof S);
       sink += x[0];
     }
-    double t3 = now();
-    printf("%.6e %.6e\n", (t1 - t0) / calls, (t3 - t2) / calls);
+    double t5 = now();
+    printf("%.6e %.6e %.6e\n", (t1 - t0) / calls, (t3 - t2) / calls, (t5 - t4) / calls);
   }
   fprintf(stderr, "%g\n", sink);
   return 0;
@@ -117,13 +136,13 @@ def make_observer(preset: str, system) -> KKLObserver:
     return KKLObserver(model.eval(), f"kkl_opt_latent[{preset}]")
 
 
-def time_c(fns: dict, ekf: ca.Function, nx: int, nz: int, calls: int, repeat: int,
-           work: Path) -> tuple[float, float, Path]:
+def time_c(fns: dict, ekf: ca.Function, ekf_ct: ca.Function, nx: int, nz: int, calls: int,
+           repeat: int, work: Path) -> tuple[float, float, float, Path]:
     cg = ca.CodeGenerator("bench_fns.c", {"with_header": True})
-    for f in (fns["step"], fns["tau"], ekf):
+    for f in (fns["step"], fns["tau"], ekf, ekf_ct):
         cg.add(f)
     cg.generate(str(work) + "/")
-    for f in (fns["step"], fns["tau"], ekf):
+    for f in (fns["step"], fns["tau"], ekf, ekf_ct):
         if f.sz_iw() > 1 << 16 or f.sz_w() > 1 << 20:
             raise SystemExit(f"{f.name()} needs more work space than the bench main has")
     (work / "bench_main.c").write_text(f"#define NX {nx}\n#define NZ {nz}\n#define DT {DT!r}\n"
@@ -136,7 +155,8 @@ def time_c(fns: dict, ekf: ca.Function, nx: int, nz: int, calls: int, repeat: in
     out = subprocess.run([str(work / "bench"), str(calls * 10), str(repeat)], cwd=work,
                          check=True, capture_output=True, text=True).stdout
     t = np.array([[float(v) for v in ln.split()] for ln in out.splitlines()])
-    return float(np.median(t[:, 0])), float(np.median(t[:, 1])), work / "bench_fns.so"
+    return (float(np.median(t[:, 0])), float(np.median(t[:, 1])), float(np.median(t[:, 2])),
+            work / "bench_fns.so")
 
 
 def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
@@ -144,32 +164,37 @@ def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
         raise SystemExit("the C loop feeds one measurement per step: a system with ny = 1")
     fns = to_casadi(obs)
     ekf = ekf_step_function(system, 1.0, 1.0)
+    ekf_ct = ekf_ct_step_function(system, 1.0, 1.0)
     nx, nz = obs.nx, obs.nz
     z0 = np.asarray(fns["T"](0.5 * (system.domain[0] + system.domain[1]))).ravel()
-    y = np.array([0.3])
+    y_prev, y = np.array([0.2]), np.array([0.3])
+    z_dm, yp_dm, y_dm = ca.DM(z0), ca.DM(y_prev), ca.DM(y)
     with tempfile.TemporaryDirectory(prefix="bench_deploy_") as tmp:
-        c_obs, c_ekf, so = time_c(fns, ekf, nx, nz, calls, repeat, Path(tmp))
+        c_obs, c_ekf, c_ekf_ct, so = time_c(fns, ekf, ekf_ct, nx, nz, calls, repeat, Path(tmp))
         ext_step, ext_tau = ca.external("kkl_step", str(so)), ca.external("kkl_tau", str(so))
-        z_dm, y_dm = ca.DM(z0), ca.DM(y)
-        t_ext = median_per_call(lambda: ext_tau(ext_step(z_dm, y_dm, DT)), calls, repeat)
-    t_sx = median_per_call(lambda: fns["tau"](fns["step"](z_dm, y_dm, DT)), calls, repeat)
+        t_ext = median_per_call(lambda: ext_tau(ext_step(z_dm, yp_dm, y_dm, DT)), calls, repeat)
+    t_sx = median_per_call(lambda: fns["tau"](fns["step"](z_dm, yp_dm, y_dm, DT)), calls,
+                           repeat)
     x_dm, S_dm = ca.DM([0.1, 0.2]), ca.DM.eye(nx)
     t_ekf_sx = median_per_call(lambda: ekf(x_dm, S_dm, y_dm, DT), calls, repeat)
+    t_ekf_ct_sx = median_per_call(lambda: ekf_ct(x_dm, S_dm, yp_dm, y_dm, DT), calls, repeat)
     model = obs.model
     with torch.no_grad():
         mats = model.phi.matrices()
     zt = torch.as_tensor(z0, dtype=obs.dtype)[None]   # torch runs in the model's own dtype
+    ypt = torch.as_tensor(y_prev, dtype=obs.dtype)[None]
     yt = torch.as_tensor(y, dtype=obs.dtype)[None]
 
     def torch_update():
         with torch.no_grad():
-            z1 = rk4_step(lambda a, b: model.phi.apply(mats, a, b), zt, yt, DT)
+            z1 = rk4_step(lambda a, b: model.phi.apply(mats, a, b), zt, ypt, DT, u_next=yt)
             return model.tau(z1)
 
     t_torch = median_per_call(torch_update, max(calls // 10, 10), repeat)
     ops_step, tr_step = n_ops(fns["step"])
     ops_tau, tr_tau = n_ops(fns["tau"])
     ops_ekf, tr_ekf = n_ops(ekf)
+    ops_ekf_ct, tr_ekf_ct = n_ops(ekf_ct)
     try:
         import l4casadi  # noqa: F401
         l4 = "importable, not timed by this script"
@@ -180,7 +205,8 @@ def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
           f"hidden={model.T.hidden} x {model.T.layers} ({origin}); "
           f"torch in {str(obs.dtype).replace('torch.', '')}, C and CasADi in float64")
     print(f"FLOPs per update: observer step {ops_step} ({tr_step} tanh/exp) + tau {ops_tau} "
-          f"({tr_tau}) = {ops_step + ops_tau};  EKF step {ops_ekf} ({tr_ekf} transcendental)")
+          f"({tr_tau}) = {ops_step + ops_tau};  EKF step {ops_ekf} ({tr_ekf} transcendental), "
+          f"continuous-time EKF step {ops_ekf_ct} ({tr_ekf_ct})")
     rows = [("C (CasADi codegen, cc -O2, C loop)", c_obs),
             ("casadi.external (same .so, from Python)", t_ext),
             ("CasADi SX Function (from Python)", t_sx),
@@ -189,10 +215,11 @@ def bench(obs: KKLObserver, system, calls: int, repeat: int) -> None:
     print(f"{'observer update, batch 1':<44} {'time/call':>12} {'/ C obs':>9} {'torch /':>9}")
     for name, t in rows:
         print(f"{name:<44} {t * 1e6:10.3f} us {t / c_obs:9.1f} {t_torch / t:9.1f}")
-    print(f"{'EKF step in C (CasADi codegen, cc -O2)':<44} {c_ekf * 1e6:10.3f} us "
-          f"{c_ekf / c_obs:9.1f} {t_torch / c_ekf:9.1f}")
-    print(f"{'EKF step, CasADi SX Function (from Python)':<44} {t_ekf_sx * 1e6:10.3f} us "
-          f"{t_ekf_sx / c_obs:9.1f} {t_torch / t_ekf_sx:9.1f}")
+    for name, t in (("EKF step in C (CasADi codegen, cc -O2)", c_ekf),
+                    ("EKF step, CasADi SX Function (from Python)", t_ekf_sx),
+                    ("ekf_ct step in C (CasADi codegen, cc -O2)", c_ekf_ct),
+                    ("ekf_ct step, CasADi SX (from Python)", t_ekf_ct_sx)):
+        print(f"{name:<44} {t * 1e6:10.3f} us {t / c_obs:9.1f} {t_torch / t:9.1f}")
     print(f"l4casadi: {l4}")
     print(f"target C >= 50x faster than torch: {t_torch / c_obs:.0f}x "
           f"({'met' if t_torch / c_obs >= 50 else 'NOT met'})")

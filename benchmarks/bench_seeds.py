@@ -4,18 +4,20 @@ Runs ``kkl_casadi.job.sweep.sweep`` for each system (one run per seed under
 ``ROOT/<system>/seed_<s>/``; existing runs resume, finished ones are only re-evaluated) and
 prints, per system, one row per seed:
 
-* best learned KKL / EKF on Test M, Test W and Test N (no noise), ``kkl_opt_latent`` / EKF,
+* the best learned observer (chosen by each run on its validation trajectories) over the
+  yardstick (the lowest RMSE of ``ekf``, ``ukf``, ``ekf_ct``, named per row) on Test M, Test W
+  and Test N (no noise), ``kkl_opt_latent`` / yardstick,
   divergences of the learned observers, ``kkl_opt_latent < kkl_contract``, and the §6.3 ratio
   (Test-W RMSE of ``kkl_opt_latent`` trained with R = 10⁻² over R = 1; below 1 the claim holds);
 * where the time went: stage 1 (both R), each stage-2 variant (training incl. the LM polish),
   the evaluation's simulations and the run's wall time.
 
 The ratios follow the one divergence rule of ``benchmarks/common.py`` (recomputed here from each
-seed's ``metrics.json``): where the EKF diverged on k trajectories of a test the ratio is to its
+seed's ``metrics.json``): where the yardstick diverged on k trajectories of a test the ratio is to its
 RMSE over the others, printed ``f<k>``.
 
 Then the statistics over seeds (median, worst, spread) against the issue's targets: quick
-median ≤ 1.15 and worst ≤ 1.25, paper median ≤ 1.08 and worst ≤ 1.15 (best / EKF, Test M),
+median ≤ 1.15 and worst ≤ 1.25, paper median ≤ 1.08 and worst ≤ 1.15 (best / yardstick, Test M),
 Test N ≤ 1.5, no divergence, ``kkl_opt_latent`` below ``kkl_contract`` on every seed.
 
 Run:  python benchmarks/bench_seeds.py [--preset quick] [--systems vdp duffing]
@@ -55,6 +57,8 @@ def _ratios(run_dir: Path) -> dict:
     if "N" in ev:   # the noise-free error of the observer one would publish: the Test-M best
         out["N"] = best_over_yardstick(ev, "N", LEARNED, pick="M")
     out["lat"] = best_over_yardstick(ev, "M", ["kkl_opt_latent"])
+    if "ekf_ct" in ev.get("M", {}):   # the continuous-time EKF, the 0.1 yardstick's form
+        out["ct"] = best_over_yardstick(ev, "M", LEARNED, yardstick="ekf_ct")
     return out
 
 
@@ -81,8 +85,8 @@ def _times(run_dir: Path) -> dict:
 def report(system: str, s: dict, preset: str) -> None:
     med_t, worst_t = TARGETS[preset]
     print(f"\n== {system}  preset={preset}  seeds={s['seeds']}")
-    print(f"  {'seed':>4s} {'best (M)':15s} {'M':>6s} {'W':>6s} {'N':>6s} {'lat/EKF':>7s} "
-          f"{'div':>4s} {'lat<con':>7s} {'§6.3 W':>7s}")
+    print(f"  {'seed':>4s} {'best (M)':15s} {'yardstick':9s} {'M':>6s} {'W':>6s} {'N':>6s} "
+          f"{'lat/yd':>7s} {'M/ekf_ct':>8s} {'div':>4s} {'lat<con':>7s} {'§6.3 W':>7s}")
     per = {r["seed"]: _ratios(Path(r["dir"])) for r in s["per_seed"]}
 
     def cell(seed, key):
@@ -91,15 +95,16 @@ def report(system: str, s: dict, preset: str) -> None:
     for r in s["per_seed"]:
         claim = r.get("weight_claim") or {}
         q = r["seed"]
-        print(f"  {q:>4d} {str(per[q]['M']['best']):15s} {cell(q, 'M'):>6s} "
-              f"{cell(q, 'W'):>6s} {cell(q, 'N'):>6s} {cell(q, 'lat'):>7s} "
+        print(f"  {q:>4d} {str(per[q]['M']['best']):15s} {per[q]['M']['yardstick']:9s} "
+              f"{cell(q, 'M'):>6s} {cell(q, 'W'):>6s} {cell(q, 'N'):>6s} {cell(q, 'lat'):>7s} "
+              f"{cell(q, 'ct'):>8s} "
               f"{r['learned_diverged']:>4d} {str(r['opt_latent_below_contract']):>7s} "
               f"{_f(claim.get('W_low_over_high')):>7s}")
     o = s["over_seeds"]
     st = {key: seed_stats(ratio_value(p[key]) if key in p else None for p in per.values())
           for key in ("M", "W", "N")}
-    for key, label in (("M", "best/EKF Test M"), ("W", "best/EKF Test W"),
-                       ("N", "M-best/EKF Test N")):
+    for key, label in (("M", "best/yardstick Test M"), ("W", "best/yardstick Test W"),
+                       ("N", "best/yardstick Test N")):
         if st[key]["n"]:
             print(f"  {label}: median {_f(st[key]['median'])}  worst {_f(st[key]['worst'])}  "
                   f"spread {_f(st[key]['spread'])}")

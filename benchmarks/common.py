@@ -49,8 +49,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-#: the learned observers of a run (kkl_casadi.options.VARIANTS), in the order tables print them
-LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic")
+#: the learned observers of a run (kkl_casadi.options.VARIANTS, and kkl_regress where a
+#: benchmark fits it), in the order tables print them
+LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "kkl_regress")
+#: the filters that compete for the yardstick (kkl_casadi.evaluation.yardstick.FILTERS)
+FILTERS = ("ekf", "ukf", "ekf_ct")
 #: the tests of a run: the protocol's M and W, and N (Test M without its noise)
 TESTS = ("M", "W", "N")
 #: seconds before the forgetting oracle starts, per plant (on the attractor of a chaotic one)
@@ -125,9 +128,30 @@ def load_stage1(run_dir):
 
 
 def baselines(system, info_inv, Q, R) -> dict:
-    """The run's references with weights Q, R: ``pgain`` (on ``info_inv``) and ``ekf``."""
-    from kkl_casadi.evaluation.baselines import EKF, PGain
-    return {"pgain": PGain(system, info_inv, R), "ekf": EKF(system, Q, R)}
+    """The run's references with weights Q, R: ``pgain`` (on ``info_inv``) and the
+    yardstick's filters ``ekf`` (sampled-data), ``ukf`` and ``ekf_ct`` (continuous-time)."""
+    from kkl_casadi.evaluation.baselines import EKF, UKF, EKFContinuous, PGain
+    return {"pgain": PGain(system, info_inv, R), "ekf": EKF(system, Q, R),
+            "ukf": UKF(system, Q, R), "ekf_ct": EKFContinuous(system, Q, R)}
+
+
+def yardstick_of(block: Mapping, test: str = "M") -> str:
+    """The yardstick of ``test`` in an evaluation block: the filter (``ekf``, ``ukf``,
+    ``ekf_ct``) with the lowest RMSE, as the library defines it
+    (:func:`kkl_casadi.evaluation.yardstick.yardstick_name`); ``ekf`` if none was run."""
+    from kkl_casadi.evaluation.yardstick import yardstick_name
+    return yardstick_name(block.get(test, {})) or "ekf"
+
+
+def check_versions(runs: Mapping[str, Mapping]) -> int:
+    """The one evaluation-protocol version of several runs' metrics (``{label: metrics}``);
+    exits with the library's message when they differ."""
+    from kkl_casadi.errors import ConfigError
+    from kkl_casadi.evaluation.protocol import check_protocol_versions
+    try:
+        return check_protocol_versions(runs)
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def stage1_info_inv(system, R, how: str):
@@ -178,7 +202,7 @@ def merged(*blocks: Mapping) -> dict:
 
 
 def best_over_yardstick(block: Mapping, test: str = "M", learned: Iterable[str] = LEARNED,
-                        yardstick: str = "ekf", pick: str | None = None) -> dict:
+                        yardstick: str | None = None, pick: str | None = None) -> dict:
     """RMSE of the best of ``learned`` over the ``yardstick``'s, on ``test``.
 
     Parameters
@@ -187,8 +211,11 @@ def best_over_yardstick(block: Mapping, test: str = "M", learned: Iterable[str] 
         ``{test: {observer: {"rmse", "rmse_finite", "diverged", ...}}}``
     test : the test whose RMSEs are divided
     learned : the candidates (one name: that observer's ratio)
-    yardstick : the observer divided by (the EKF by default)
-    pick : the test that picks the best candidate (lowest finite RMSE); default ``test``
+    yardstick : the observer divided by; default the test's yardstick (the
+        lowest RMSE of ``ekf``, ``ukf``, ``ekf_ct``, :func:`yardstick_of`)
+    pick : the test that picks the best candidate (lowest finite RMSE); default: the observer
+        the run chose on its validation trajectories (``block["selection"]["chosen"]``) when
+        it is among ``learned``, else ``test`` (a protocol-1 run chose none)
 
     Returns
     -------
@@ -198,16 +225,24 @@ def best_over_yardstick(block: Mapping, test: str = "M", learned: Iterable[str] 
     ``ratio_finite`` (over the yardstick's RMSE on its non-diverged trajectories, None
     without one) and ``reason`` (why ``ratio`` is None; None otherwise).
     """
+    learned = list(learned)
+    chosen = (block.get("selection") or {}).get("chosen")
+    if pick is None and chosen in learned and len(learned) > 1:
+        pick = "validation"
     pick = test if pick is None else pick
+    yardstick = yardstick_of(block, test) if yardstick is None else yardstick
     out = {"test": test, "pick": pick, "best": None, "rmse": None, "yardstick": yardstick,
            "yardstick_rmse": None, "yardstick_diverged": None, "ratio": None,
            "ratio_finite": None, "reason": None}
-    cand = {n: block[pick][n]["rmse"] for n in learned
-            if n in block.get(pick, {}) and _finite(block[pick][n].get("rmse"))}
-    if not cand:
-        out["reason"] = f"no observer of {list(learned)} has a finite Test-{pick} RMSE"
-        return out
-    best = min(cand, key=cand.get)
+    if pick == "validation":
+        best = chosen
+    else:
+        cand = {n: block[pick][n]["rmse"] for n in learned
+                if n in block.get(pick, {}) and _finite(block[pick][n].get("rmse"))}
+        if not cand:
+            out["reason"] = f"no observer of {list(learned)} has a finite Test-{pick} RMSE"
+            return out
+        best = min(cand, key=cand.get)
     out["best"] = best
     if best not in block.get(test, {}) or yardstick not in block.get(test, {}):
         missing = best if best not in block.get(test, {}) else yardstick

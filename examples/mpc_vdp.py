@@ -4,19 +4,23 @@ The plant is the Van der Pol oscillator with an input on the second state,
 
     ẋ₁ = x₂,   ẋ₂ = μ(1 − x₁²) x₂ − x₁ + u,   y = x₁ + v,   μ = 1,
 
-sampled every dt = 0.01 s with measurement noise v ~ N(0, σ²).  A model-predictive controller
-built with ``casadi.Opti`` (multiple shooting, RK4, horizon N control intervals of Ts = 0.1 s,
-|u| ≤ u_max) steers it from its limit cycle to the origin.  It is fed four ways:
+sampled every dt = 0.01 s with measurement noise v ~ N(0, σ²): y_k = x₁(t_k) + v_k.  A
+model-predictive controller built with ``casadi.Opti`` (multiple shooting, RK4, horizon N
+control intervals of Ts = 0.1 s, |u| ≤ u_max) steers it from its limit cycle to the origin.
+It is fed four ways, each estimate at t_k from y_0 … y_k (the sample alignment of the
+evaluation, docs/design.md):
 
 * ``true state``: the state itself (the reference);
 * ``kkl``: x̂ of the learned KKL observer of the unforced plant (system ``vdp``), as exported
-  by ``kkl-casadi export`` and loaded with ``casadi.Function.load`` (``z = T(x̂₀)``,
-  ``z = step(z, y_k, dt)``, ``x̂ = tau(z)``): torch is not used in the loop;
+  by ``kkl-casadi export`` and loaded with ``casadi.Function.load`` (``z = T(x̂₀)`` at t_0,
+  then at each later sample ``z = step(z, y_{k-1}, y_k, dt)``; ``x̂_k = tau(z)``): torch is not
+  used in the loop;
 * ``kkl (input)``: x̂ of the input-aware KKL observer ``ż = φ̂(z, y, u)`` learned on
   ``forced_vdp`` (the same plant, |u| ≤ 1 as input), exported the same way and stepped with
-  the MPC's input, ``z = step(z, y_k, u_k, dt)``;
-* ``ekf``: x̂ of the EKF (:func:`kkl_casadi.torch_to_casadi.ekf_step_function`), which uses the model
-  *with* the input.
+  the MPC's input held over the interval, ``z = step(z, y_{k-1}, y_k, u_{k-1}, dt)``;
+* ``ekf``: x̂_{k|k} of the sampled-data EKF
+  (:func:`kkl_casadi.torch_to_casadi.ekf_step_function`: the update with y_k, then the
+  prediction to t_{k+1} with the input u_k held), which uses the model *with* the input.
 
 Phase 1 (``--t-warm`` seconds, u = 0): the plant is the autonomous system the observer was
 trained for, and both observers converge from x̂₀ = 0.  Phase 2 (``--t-final`` seconds): the
@@ -138,14 +142,22 @@ def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: c
     xhat0 = np.asarray(meta["xhat0_default"], float)
     z = obs["T"](xhat0)
     zu = obs_u["T"](xhat0)
-    xk, S = ca.DM(xhat0), ca.DM.eye(2)
+    xp, Sp = ca.DM(xhat0), ca.DM.eye(2)     # the EKF's prediction at t_k (at t_0: the prior)
     Xg, Ug = ca.DM.zeros(2, N + 1), ca.DM.zeros(1, N)
     u, cost, errs, errs_warm, us = 0.0, 0.0, [], [], []
     n_tail = min(n_warm, int(round(2.0 / dt)))   # the last 2 s of the warm-up
     t0 = time.perf_counter()
+    y_prev = None
     for k in range(n_warm + n_ctrl):
+        y = x[0] + v[k]                      # y_k arrives at t_k; u is still u_{k-1}
+        if k > 0:                            # the observers' step over [t_{k-1}, t_k]
+            z = obs["step"](z, y_prev, y, dt)
+            zu = obs_u["step"](zu, y_prev, y, u, dt)
+        # the EKF: the update with y_k (h does not see u, so x̂_{k|k} holds whatever u is
+        # passed), the prediction with u held over [t_k, t_{k+1}]
+        xf, _, xp_next, Sp_next = ekf(xp, Sp, y, u, dt)
         xh_kkl = np.asarray(obs["tau"](z)).ravel()
-        xh_ekf = np.asarray(xk).ravel()
+        xh_ekf = np.asarray(xf).ravel()
         xh_u = np.asarray(obs_u["tau"](zu)).ravel()
         xhat = {"true state": x, "kkl": xh_kkl, "kkl (input)": xh_u, "ekf": xh_ekf}[feedback]
         control = k >= n_warm
@@ -153,17 +165,17 @@ def closed_loop(feedback: str, obs: dict, meta: dict, ekf: ca.Function, plant: c
             errs_warm.append(np.linalg.norm(xhat - x))
         if control and (k - n_warm) % n_sub == 0:
             u0, Xg, Ug = mpc(xhat, Xg, Ug)
-            u = float(u0)
+            u_new = float(u0)
             Xg = ca.horzcat(Xg[:, 1:], Xg[:, -1])   # shift the guess for the next solve
             Ug = ca.horzcat(Ug[:, 1:], Ug[:, -1])
+            if u_new != u:   # the EKF's prediction with the input now held
+                _, _, xp_next, Sp_next = ekf(xp, Sp, y, u_new, dt)
+            u = u_new
         if control:
             cost += dt * (float(x @ x) + args.rho * u * u)
             errs.append(np.linalg.norm(xhat - x))
             us.append(abs(u))
-        y = x[0] + v[k]
-        z = obs["step"](z, y, dt)
-        zu = obs_u["step"](zu, y, u, dt)
-        xk, S = ekf(xk, S, y, u, dt)
+        xp, Sp, y_prev = xp_next, Sp_next, y
         x = np.asarray(plant(x, u, dt)).ravel()
     return {"cost": cost, "est_rmse": float(np.sqrt(np.mean(np.square(errs)))),
             "est_rmse_warm": float(np.sqrt(np.mean(np.square(errs_warm)))) if errs_warm

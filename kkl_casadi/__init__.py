@@ -30,7 +30,8 @@ from ._version import __version__  # noqa: F401  (in __all__)
 _LAZY = {
     "ConstantInfoInv": "riccati", "InfoInvNet": "riccati", "load_info_inv": "riccati",
     "train_info_inv": "riccati", "train_info": "riccati",
-    "EKF": "evaluation", "OpenLoop": "evaluation", "PGain": "evaluation",
+    "EKF": "evaluation", "EKFContinuous": "evaluation", "OpenLoop": "evaluation",
+    "PGain": "evaluation",
     "evaluate_observers": "evaluation", "simulate_plant": "evaluation",
     "KKLError": "errors",
     "KKLObserver": "kkl", "NodeREN": "kkl", "load_observer": "kkl", "train_observer": "kkl",

@@ -12,7 +12,7 @@ import torch
 
 from kkl_casadi import SymbolicSystem, systems
 from kkl_casadi.errors import ConfigError, DataError, SystemDefinitionError
-from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop, PGain
+from kkl_casadi.evaluation.baselines import EKF, UKF, EKFContinuous, OpenLoop, PGain
 from kkl_casadi.evaluation.mhe import MHE
 from kkl_casadi.evaluation.plant import NoiseSpec, simulate_plant
 from kkl_casadi.systems import linear, van_der_pol
@@ -33,6 +33,16 @@ def vdp():
     return van_der_pol()
 
 
+def _rk4_lin(fun, x, y0, y1, dt):
+    """RK4 of ``x' = fun(x, y(t))`` with y linear from y0 to y1 over the step."""
+    ym = 0.5 * (y0 + y1)
+    k1 = fun(x, y0)
+    k2 = fun(x + dt / 2 * k1, ym)
+    k3 = fun(x + dt / 2 * k2, ym)
+    k4 = fun(x + dt * k3, y1)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def _rk4(fun, x, dt):
     k1 = fun(x)
     k2 = fun(x + dt / 2 * k1)
@@ -41,8 +51,9 @@ def _rk4(fun, x, dt):
     return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _numpy_ekf(f, h, A, C, Q, R, y, x0, dt):
-    """Hand-written continuous EKF, joint RK4 on the stacked (x, vec S)."""
+def _numpy_ekf_ct(f, h, A, C, Q, R, y, x0, dt):
+    """Hand-written continuous EKF, joint RK4 on the stacked (x, vec S), y linear between the
+    samples (RK4 stages at y_k, the midpoint twice, y_{k+1}): the estimate at every sample."""
     n = x0.size
     Ri = np.linalg.inv(R)
 
@@ -55,16 +66,52 @@ def _numpy_ekf(f, h, A, C, Q, R, y, x0, dt):
 
     z = np.concatenate([x0, np.eye(n).ravel()])
     xs, Ss = [x0], [np.eye(n)]
-    for k in range(y.shape[0]):
-        z = _rk4(lambda zz: rhs(zz, y[k]), z, dt)
+    for k in range(y.shape[0] - 1):
+        y0, y1 = y[k], y[k + 1]
+        ym = 0.5 * (y0 + y1)
+        k1 = rhs(z, y0)
+        k2 = rhs(z + dt / 2 * k1, ym)
+        k3 = rhs(z + dt / 2 * k2, ym)
+        k4 = rhs(z + dt * k3, y1)
+        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         xs.append(z[:n])
         Ss.append(z[n:].reshape(n, n))
     return np.array(xs), np.array(Ss)
 
 
-def test_ekf_riccati_converges_to_are_and_kalman_gain(lin):
-    ekf = EKF(lin, Q_LIN, R_LIN)
-    y = torch.zeros(1, 2500, 1, dtype=torch.float64)
+def _casadi_rk4_map(fx, xs, dt):
+    """The RK4 step of ``ẋ = fx(xs)`` over dt and its Jacobian, built and differentiated by
+    CasADi (an independent reference for the EKF's prediction)."""
+    f = ca.Function("f", [xs], [fx])
+    k1 = f(xs)
+    k2 = f(xs + dt / 2 * k1)
+    k3 = f(xs + dt / 2 * k2)
+    k4 = f(xs + dt * k3)
+    step = xs + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("F", [xs], [step, ca.jacobian(step, xs)])
+
+
+def _numpy_ekf_sd(F, h, C, Q, R, S0, y, x0, dt):
+    """Hand-written sampled-data EKF: at each sample the update with y_k (R_d = R / dt), then
+    the prediction with the RK4 map F and its Jacobian (Q_d = Q dt); x̂_{k|k} and S_{k|k}."""
+    Qd, Rd = Q * dt, R / dt
+    x, S = x0.copy(), S0.copy()
+    xs, Ss = [], []
+    for k, yk in enumerate(y):
+        Ck = C(x)
+        G = S @ Ck.T @ np.linalg.inv(Ck @ S @ Ck.T + Rd)
+        x = x + G @ (yk - h(x))
+        S = S - G @ Ck @ S
+        xs.append(x)
+        Ss.append(S)
+        step, Phi = F(x)
+        x, S = np.array(step).ravel(), np.array(Phi) @ S @ np.array(Phi).T + Qd
+    return np.array(xs), np.array(Ss)
+
+
+def test_ekf_ct_riccati_converges_to_are_and_kalman_gain(lin):
+    ekf = EKFContinuous(lin, Q_LIN, R_LIN)
+    y = torch.zeros(1, 2501, 1, dtype=torch.float64)
     _, S = ekf.simulate_with_cov(y, torch.zeros(1, 2, dtype=torch.float64), 0.01)
     S_are = scipy.linalg.solve_continuous_are(A_LIN.T, C_LIN.T, Q_LIN, R_LIN)
     S_end = S[0, -1].numpy()
@@ -75,48 +122,101 @@ def test_ekf_riccati_converges_to_are_and_kalman_gain(lin):
     assert np.allclose(P, S_are, rtol=1e-9)
 
 
+def test_ekf_riccati_converges_to_the_discrete_are(lin):
+    """The sampled-data EKF's prediction covariance tends to the discrete ARE of the RK4
+    transition matrix with Q_d = Q dt, R_d = R / dt (scipy), its filtered one to the update
+    of it, and both to the continuous ARE as dt → 0."""
+    dt = 0.01
+    y = torch.zeros(1, 3000, 1, dtype=torch.float64)
+    _, S = EKF(lin, Q_LIN, R_LIN).simulate_with_cov(y, torch.zeros(1, 2, dtype=torch.float64),
+                                                    dt)
+    Phi = sum(np.linalg.matrix_power(dt * A_LIN, k) / math.factorial(k) for k in range(5))
+    P = scipy.linalg.solve_discrete_are(Phi.T, C_LIN.T, Q_LIN * dt, R_LIN / dt)
+    G = P @ C_LIN.T @ np.linalg.inv(C_LIN @ P @ C_LIN.T + R_LIN / dt)
+    S_filt = P - G @ C_LIN @ P
+    assert np.linalg.norm(S[0, -1].numpy() - S_filt) / np.linalg.norm(S_filt) < 1e-9
+    S_are = scipy.linalg.solve_continuous_are(A_LIN.T, C_LIN.T, Q_LIN, R_LIN)
+    assert np.linalg.norm(S_filt - S_are) / np.linalg.norm(S_are) < 0.02
+
+
 def test_ekf_on_linear_plant_equals_hand_written_kalman_filter(lin):
     x0 = torch.tensor([[1.0, -1.0], [0.5, 2.0], [-2.0, 0.0]], dtype=torch.float64)
     xh0 = torch.tensor([[-1.0, 1.0], [0.0, 0.0], [2.0, 2.0]], dtype=torch.float64)
     plant = simulate_plant(lin, x0, NoiseSpec("MW", sigma_v=0.5, sigma_w=0.25), dt=0.01,
                            n_steps=400, seed=5)
-    ekf = EKF(lin, Q_LIN, R_LIN)
-    xh, S = ekf.simulate_with_cov(plant.y, xh0, 0.01)
-    assert torch.equal(ekf.simulate(plant.y, xh0, 0.01), xh)
-    for i in range(3):
-        ref_x, ref_S = _numpy_ekf(lambda x: A_LIN @ x, lambda x: C_LIN @ x, lambda x: A_LIN,
-                                  lambda x: C_LIN, Q_LIN, R_LIN, plant.y[i].numpy(),
-                                  xh0[i].numpy(), 0.01)
-        assert np.max(np.abs(xh[i].numpy() - ref_x)) < 1e-10
-        assert np.max(np.abs(S[i].numpy() - ref_S)) < 1e-10
-    # the filter works: late error far below the initial one
-    assert (xh[:, -100:] - plant.x[:, -100:]).norm(dim=-1).mean() < 0.5
+    for ekf, ref in ((EKFContinuous(lin, Q_LIN, R_LIN), "ct"), (EKF(lin, Q_LIN, R_LIN), "sd")):
+        xh, S = ekf.simulate_with_cov(plant.y, xh0, 0.01)
+        assert xh.shape == plant.x.shape
+        assert torch.equal(ekf.simulate(plant.y, xh0, 0.01), xh)
+        for i in range(3):
+            yi, x0i = plant.y[i].numpy(), xh0[i].numpy()
+            if ref == "ct":
+                ref_x, ref_S = _numpy_ekf_ct(lambda x: A_LIN @ x, lambda x: C_LIN @ x,
+                                             lambda x: A_LIN, lambda x: C_LIN, Q_LIN, R_LIN,
+                                             yi, x0i, 0.01)
+            else:
+                ref_x, ref_S, _ = _kalman_filtered(A_LIN, C_LIN, Q_LIN, R_LIN, np.eye(2), yi,
+                                                   x0i, 0.01)
+            assert np.max(np.abs(xh[i].numpy() - ref_x)) < 1e-10
+            assert np.max(np.abs(S[i].numpy() - ref_S)) < 1e-10
+        # the filter works: late error far below the initial one
+        assert (xh[:, -100:] - plant.x[:, -100:]).norm(dim=-1).mean() < 0.5
 
 
 def test_ekf_on_vdp_uses_the_casadi_jacobians(vdp):
     x0 = torch.tensor([[1.0, 1.0], [-1.5, 2.0]], dtype=torch.float64)
     xh0 = torch.tensor([[0.0, 0.0], [1.0, -2.0]], dtype=torch.float64)
     plant = simulate_plant(vdp, x0, "M", dt=0.01, n_steps=150, seed=2)
-    ekf = EKF(vdp, 1.0, 1.0)
-    xh, S = ekf.simulate_with_cov(plant.y, xh0, 0.01)
     xs = ca.SX.sym("x", 2)
     fx = ca.vertcat(xs[1], (1 - xs[0] ** 2) * xs[1] - xs[0])
     Af = ca.Function("A", [xs], [ca.jacobian(fx, xs)])
     ff = ca.Function("f", [xs], [fx])
+    F = _casadi_rk4_map(fx, xs, 0.01)
+    xh, S = EKFContinuous(vdp, 1.0, 1.0).simulate_with_cov(plant.y, xh0, 0.01)
+    xd, Sd = EKF(vdp, 1.0, 1.0).simulate_with_cov(plant.y, xh0, 0.01)
     for i in range(2):
-        ref_x, ref_S = _numpy_ekf(lambda x: np.array(ff(x)).ravel(), lambda x: x[:1],
-                                  lambda x: np.array(Af(x)), lambda x: np.array([[1.0, 0.0]]),
-                                  np.eye(2), np.eye(1), plant.y[i].numpy(), xh0[i].numpy(),
-                                  0.01)
+        ref_x, ref_S = _numpy_ekf_ct(lambda x: np.array(ff(x)).ravel(), lambda x: x[:1],
+                                     lambda x: np.array(Af(x)), lambda x: np.array([[1.0, 0.0]]),
+                                     np.eye(2), np.eye(1), plant.y[i].numpy(), xh0[i].numpy(),
+                                     0.01)
         assert np.max(np.abs(xh[i].numpy() - ref_x)) < 1e-10
         assert np.max(np.abs(S[i].numpy() - ref_S)) < 1e-10
+        ref_x, ref_S = _numpy_ekf_sd(F, lambda x: x[:1], lambda x: np.array([[1.0, 0.0]]),
+                                     np.eye(2), np.eye(1), np.eye(2), plant.y[i].numpy(),
+                                     xh0[i].numpy(), 0.01)
+        assert np.max(np.abs(xd[i].numpy() - ref_x)) < 1e-10
+        assert np.max(np.abs(Sd[i].numpy() - ref_S)) < 1e-10
+
+
+def test_sampled_data_ekf_has_no_bias_without_noise(vdp):
+    """Without noise the sampled-data EKF converges to the plant (up to the integrators'
+    error), and the continuous-time one with y linear between samples carries no one-sample
+    lag: its error shrinks like dt²."""
+    x0 = torch.tensor([[1.0, 1.0], [-1.5, 2.0]], dtype=torch.float64)
+    errs = {}
+    for dt in (0.02, 0.01):
+        plant = simulate_plant(vdp, x0, "N", dt=dt, horizon=20.0)
+        late = plant.t >= 15.0
+        for name, obs in (("ekf", EKF(vdp)), ("ekf_ct", EKFContinuous(vdp))):
+            e = (obs.simulate(plant.y, x0 * 0, dt) - plant.x)[:, late].norm(dim=-1).max()
+            errs[name, dt] = float(e)
+    assert errs["ekf", 0.01] < 1e-5 and errs["ekf", 0.02] < 1e-5, errs
+    assert errs["ekf_ct", 0.01] < 1e-4, errs
+    # the held-y lag of the 0.1 scheme gave an O(dt) error (about 1e-2 here), halving with dt;
+    # y linear between samples leaves an O(dt²) one
+    assert errs["ekf_ct", 0.01] < errs["ekf_ct", 0.02] / 3.5, errs
 
 
 def test_open_loop_equals_noise_free_plant(vdp):
     x0 = torch.tensor([[1.0, 1.0], [-1.5, 2.0]], dtype=torch.float64)
-    plant = simulate_plant(vdp, x0, NoiseSpec("q"), dt=0.01, n_steps=120)
-    xh = OpenLoop(vdp).simulate(plant.y, x0, 0.01)
-    assert torch.equal(xh, plant.x)
+    coarse = simulate_plant(vdp, x0, NoiseSpec("q"), dt=0.01, n_steps=120, substeps=1)
+    xh = OpenLoop(vdp).simulate(coarse.y, x0, 0.01)
+    assert xh.shape == coarse.x.shape
+    assert torch.equal(xh, coarse.x)
+    # the protocol's plant is integrated more finely: close to the observer's RK4, not equal
+    fine = simulate_plant(vdp, x0, NoiseSpec("q"), dt=0.01, n_steps=120)
+    d = float((fine.x - xh).abs().max())
+    assert 0 < d < 1e-7, d
 
 
 def test_pgain_with_are_inverse_is_the_steady_state_kalman_filter(lin):
@@ -133,7 +233,8 @@ def test_pgain_with_are_inverse_is_the_steady_state_kalman_filter(lin):
         x = xh0[i].numpy()
         ref = [x]
         for k in range(300):
-            x = _rk4(lambda z: A_LIN @ z + K @ (yk[k] - C_LIN @ z), x, 0.01)
+            x = _rk4_lin(lambda z, y: A_LIN @ z + K @ (y - C_LIN @ z), x, yk[k], yk[k + 1],
+                         0.01)
             ref.append(x)
         assert np.max(np.abs(xh[i].numpy() - np.array(ref))) < 1e-12
 
@@ -158,22 +259,24 @@ def test_pgain_state_dependent_gain_on_vdp(vdp):
 
     x = xh0[0].numpy()
     for k in range(100):
-        x = _rk4(lambda z: rhs(z, yk[k]), x, 0.01)
+        x = _rk4_lin(rhs, x, yk[k], yk[k + 1], 0.01)
         assert np.max(np.abs(xh[k + 1] - x)) < 1e-12
 
 
-def test_observers_are_causal(vdp):
-    """x̂(t_j) depends on y_0 ... y_{j-1} only (zero-order hold)."""
+def test_observers_are_causal_without_lag(vdp):
+    """x̂(t_j) depends on y_0 ... y_j only, and on y_j already (no one-sample lag)."""
     x0 = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
     plant = simulate_plant(vdp, x0, "M", dt=0.01, n_steps=60, seed=1)
     y2 = plant.y.clone()
     y2[:, 30:] += 5.0
     xh0 = torch.zeros(1, 2, dtype=torch.float64)
-    for obs in (EKF(vdp), PGain(vdp, lambda x: torch.eye(2, dtype=x.dtype).expand(
-            *x.shape[:-1], 2, 2))):
+    for obs in (EKF(vdp), EKFContinuous(vdp), UKF(vdp), OpenLoop(vdp),
+                PGain(vdp, lambda x: torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2))):
         a, b = obs.simulate(plant.y, xh0, 0.01), obs.simulate(y2, xh0, 0.01)
-        assert torch.equal(a[:, :31], b[:, :31])
-        assert not torch.equal(a[:, 31], b[:, 31])
+        assert a.shape == (1, 61, 2)
+        assert torch.equal(a[:, :30], b[:, :30]), obs.name
+        if obs.name != "open_loop":
+            assert not torch.equal(a[:, 30], b[:, 30]), obs.name
 
 
 def test_bad_input_gives_typed_errors(vdp):
@@ -213,21 +316,23 @@ def test_bad_input_gives_typed_errors(vdp):
 
 
 # ---------------------------------------------------------------- UKF and MHE
-def _kalman_reference(A, C, Q, R, S0, y, x0, dt):
+def _kalman_filtered(A, C, Q, R, S0, y, x0, dt):
     """Discrete Kalman filter (matrix formulas, numpy) of the RK4 transition matrix
-    Φ = Σ_{k≤4} (dt A)^k / k!, with Q_d = Q dt, R_d = R / dt: update with y_k, then predict."""
+    Φ = Σ_{k≤4} (dt A)^k / k!, with Q_d = Q dt, R_d = R / dt: update with y_k, then predict.
+    Returns the filtered x̂_{k|k}, P_{k|k} and the predictions x̂_{k|k-1}."""
     Phi = sum(np.linalg.matrix_power(dt * A, k) / math.factorial(k) for k in range(5))
     Qd, Rd = Q * dt, R / dt
-    xs, Ps = [x0.copy()], [S0.copy()]
+    xs, Ps, pred = [], [], []
     x, P = x0.copy(), S0.copy()
     for yk in y:
+        pred.append(x)
         Sy = C @ P @ C.T + Rd
         G = P @ C.T @ np.linalg.inv(Sy)
         x, P = x + G @ (yk - C @ x), P - G @ Sy @ G.T
-        x, P = Phi @ x, Phi @ P @ Phi.T + Qd
         xs.append(x)
         Ps.append(P)
-    return np.array(xs), np.array(Ps)
+        x, P = Phi @ x, Phi @ P @ Phi.T + Qd
+    return np.array(xs), np.array(Ps), np.array(pred)
 
 
 def _linear_case():
@@ -244,7 +349,7 @@ def test_ukf_is_the_kalman_filter_of_a_linear_plant():
     sysm, A, C, Q, R, S0, y, x0, dt = _linear_case()
     xs, Ss = UKF(sysm, Q, R, S0=S0).simulate_with_cov(y, x0, dt)
     for b in range(y.shape[0]):
-        xr, Pr = _kalman_reference(A, C, Q, R, S0, y[b].numpy(), x0[b].numpy(), dt)
+        xr, Pr, _ = _kalman_filtered(A, C, Q, R, S0, y[b].numpy(), x0[b].numpy(), dt)
         np.testing.assert_allclose(xs[b].numpy(), xr, rtol=0, atol=1e-12)
         np.testing.assert_allclose(Ss[b].numpy(), Pr, rtol=0, atol=1e-12)
 
@@ -258,7 +363,7 @@ def test_mhe_is_the_kalman_filter_of_a_linear_plant(horizon):
     xs = mhe.simulate(y[:2, :25], x0[:2], dt)
     assert mhe.failures == 0 and mhe.seconds_per_step > 0
     for b in range(2):
-        xr, _ = _kalman_reference(A, C, Q, R, S0, y[b, :25].numpy(), x0[b].numpy(), dt)
+        xr, _, _ = _kalman_filtered(A, C, Q, R, S0, y[b, :25].numpy(), x0[b].numpy(), dt)
         np.testing.assert_allclose(xs[b].numpy(), xr, rtol=0, atol=1e-9)
 
 
@@ -275,11 +380,10 @@ def test_ukf_update_is_exact_for_a_quadratic_output():
     yhat = m[0] ** 2 + s1 + m[1]
     Pxy = np.array([2 * m[0] * s1, s2])
     Pyy = 2 * s1 ** 2 + 4 * m[0] ** 2 * s1 + s2 + R / dt
-    np.testing.assert_allclose(xs[0, 1].numpy(), m + Pxy / Pyy * (yv - yhat), rtol=0,
+    np.testing.assert_allclose(xs[0, 0].numpy(), m + Pxy / Pyy * (yv - yhat), rtol=0,
                                atol=1e-13)
-    np.testing.assert_allclose(Ss[0, 1].numpy(),
-                               np.diag([s1, s2]) - np.outer(Pxy, Pxy) / Pyy + 0.4 * dt * np.eye(2),
-                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(Ss[0, 0].numpy(),
+                               np.diag([s1, s2]) - np.outer(Pxy, Pxy) / Pyy, rtol=0, atol=1e-13)
 
 
 def test_mhe_tracks_van_der_pol_without_noise():

@@ -11,7 +11,7 @@ import torch
 
 from kkl_casadi import SymbolicSystem, systems
 from kkl_casadi.errors import ConfigError, DataError, SystemDefinitionError
-from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop
+from kkl_casadi.evaluation.baselines import EKF, UKF, EKFContinuous, OpenLoop
 from kkl_casadi.evaluation.inputs import Multisine, check_input, signal_from_dict
 from kkl_casadi.evaluation.metrics import evaluate_observers
 from kkl_casadi.evaluation.mhe import MHE
@@ -86,8 +86,8 @@ def test_check_input_refuses_bad_signals():
 def test_driven_plant_is_the_rk4_recursion_of_the_linear_plant():
     sysm, dt = _driven_linear(), 0.05
     x0 = torch.tensor([[1.0, -0.5], [0.2, 0.3]], dtype=torch.float64)
-    u = Multisine().sample(sysm, 2, 60, dt, seed=1)
-    run = simulate_plant(sysm, x0, "N", dt=dt, n_steps=60, u=u)
+    u = Multisine().sample(sysm, 2, 61, dt, seed=1)
+    run = simulate_plant(sysm, x0, "N", dt=dt, n_steps=60, u=u, substeps=1)
     Phi, Gam = _rk4_matrices(dt)
     for b in range(2):
         x = x0[b].numpy()
@@ -95,7 +95,19 @@ def test_driven_plant_is_the_rk4_recursion_of_the_linear_plant():
             np.testing.assert_allclose(run.y[b, k].numpy(), C @ x, rtol=0, atol=1e-13)
             x = Phi @ x + Gam @ u[b, k].numpy()
             np.testing.assert_allclose(run.x[b, k + 1].numpy(), x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(run.y[:, 60].numpy(), run.x[:, 60].numpy() @ C.T, atol=1e-13)
     assert run.u is u or torch.equal(run.u, u)
+    # in s substeps the plant is the RK4 recursion of the step dt / s, u_k held over dt
+    fine = simulate_plant(sysm, x0, "N", dt=dt, n_steps=60, u=u, substeps=4)
+    Phi4, Gam4 = _rk4_matrices(dt / 4)
+    x = x0[0].numpy()
+    for k in range(60):
+        for _ in range(4):
+            x = Phi4 @ x + Gam4 @ u[0, k].numpy()
+    np.testing.assert_allclose(fine.x[0, -1].numpy(), x, rtol=0, atol=1e-12)
+    # a signal one sample short (the 0.1 length) has its last sample held to t_K
+    short = simulate_plant(sysm, x0, "N", dt=dt, n_steps=60, u=u[:, :60], substeps=1)
+    torch.testing.assert_close(short.x, run.x, rtol=0, atol=0)
     with pytest.raises(DataError, match="known input"):
         simulate_plant(sysm, x0, "N", dt=dt, n_steps=60)
 
@@ -103,13 +115,13 @@ def test_driven_plant_is_the_rk4_recursion_of_the_linear_plant():
 def _kalman_with_input(Q, R, S0, y, u, x0, dt):
     Phi, Gam = _rk4_matrices(dt)
     Qd, Rd = Q * dt, R / dt
-    x, P, xs = x0.copy(), S0.copy(), [x0.copy()]
+    x, P, xs = x0.copy(), S0.copy(), []
     for yk, uk in zip(y, u):
         Sy = C @ P @ C.T + Rd
         G = P @ C.T @ np.linalg.inv(Sy)
         x, P = x + G @ (yk - C @ x), P - G @ Sy @ G.T
+        xs.append(x)                                     # x̂_{k|k}
         x, P = Phi @ x + Gam @ uk, Phi @ P @ Phi.T + Qd
-        xs.append(x)
     return np.array(xs)
 
 
@@ -121,28 +133,31 @@ def test_ukf_and_mhe_with_input_are_the_kalman_filter():
     x0 = torch.randn(2, 2, generator=g, dtype=torch.float64)
     u = Multisine().sample(sysm, 2, 30, dt, seed=2)
     xu = UKF(sysm, Q, R, S0=S0).simulate(y, x0, dt, u=u)
+    xe = EKF(sysm, Q, R, S0=S0).simulate(y, x0, dt, u=u)
     xm = MHE(sysm, Q, R, S0=S0, horizon=4, ipopt={"tol": 1e-12}).simulate(y, x0, dt, u=u)
     for b in range(2):
         ref = _kalman_with_input(Q, R, S0, y[b].numpy(), u[b].numpy(), x0[b].numpy(), dt)
         np.testing.assert_allclose(xu[b].numpy(), ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(xe[b].numpy(), ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(xm[b].numpy(), ref, rtol=0, atol=1e-9)
 
 
 def test_open_loop_and_ekf_follow_the_input():
     sysm, dt = _driven_linear(), 0.01
     x0 = torch.tensor([[1.0, -0.5]], dtype=torch.float64)
-    u = Multisine(freqs=(0.3, 0.7)).sample(sysm, 1, 1000, dt, seed=5)
-    run = simulate_plant(sysm, x0, "N", dt=dt, n_steps=1000, u=u)
+    u = Multisine(freqs=(0.3, 0.7)).sample(sysm, 1, 1001, dt, seed=5)
+    run = simulate_plant(sysm, x0, "N", dt=dt, n_steps=1000, u=u, substeps=1)
     # the open loop from the true state is the plant itself
     xo = OpenLoop(sysm).simulate(run.y, x0, dt, u=u)
     torch.testing.assert_close(xo, run.x, rtol=0, atol=1e-12)
-    # the EKF from a wrong guess converges onto the driven state (up to the O(dt) lag of a
-    # held measurement); told u = 0 instead, it does not
-    err = {}
-    for label, uu in (("u", u), ("zero", torch.zeros_like(u))):
-        xe = EKF(sysm, 1.0, 0.1).simulate(run.y, torch.zeros_like(x0), dt, u=uu)
-        err[label] = float((xe[0, -300:] - run.x[0, -300:]).norm(dim=-1).max())
-    assert err["u"] < 0.02 and err["zero"] > 10 * err["u"], err
+    # either EKF from a wrong guess converges onto the driven state; told u = 0 instead, it
+    # does not
+    for ekf in (EKF(sysm, 1.0, 0.1), EKFContinuous(sysm, 1.0, 0.1)):
+        err = {}
+        for label, uu in (("u", u), ("zero", torch.zeros_like(u))):
+            xe = ekf.simulate(run.y, torch.zeros_like(x0), dt, u=uu)
+            err[label] = float((xe[0, -300:] - run.x[0, -300:]).norm(dim=-1).max())
+        assert err["u"] < 1e-3 and err["zero"] > 100 * err["u"], (ekf.name, err)
     with pytest.raises(DataError, match="known input"):
         EKF(sysm).simulate(run.y, x0, dt)
 
@@ -153,7 +168,7 @@ def test_evaluation_drives_plant_and_observers_with_one_multisine():
     ev = evaluate_observers(sysm, obs, test="N", n_traj=4, horizon=20.0, t_window=(10.0, 20.0),
                             progress=False)
     assert ev.block["protocol"]["input"]["kind"] == "multisine"
-    assert ev.runs["N"].plant.u.shape == (4, 2000, 1)
+    assert ev.runs["N"].plant.u.shape == (4, 2001, 1)
     assert ev.block["N"]["ekf"]["rmse"] < 0.05 < ev.block["N"]["open_loop"]["rmse"]
     with pytest.raises(ConfigError, match="no inputs"):
         evaluate_observers(systems.van_der_pol(), {"ekf": EKF(systems.van_der_pol())},

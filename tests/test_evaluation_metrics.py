@@ -127,7 +127,7 @@ def test_evaluate_observers_bad_input():
         name = "wrong"
 
         def simulate(self, y, xhat0, dt):
-            return torch.zeros(y.shape[0], y.shape[1], 2, dtype=y.dtype)  # one sample short
+            return torch.zeros(y.shape[0], y.shape[1] - 1, 2, dtype=y.dtype)  # one sample short
 
     kw = dict(n_traj=2, horizon=0.5, t_window=(0.0, 0.5), progress=False, n_boot=10)
     with pytest.raises(DataError):

@@ -36,33 +36,39 @@ def test_noise_free_plant_matches_solve_ivp_and_numpy_rk4(vdp):
     x0 = torch.tensor([[1.5, -2.0], [-0.3, 0.7], [0.0, 2.5]], dtype=torch.float64)
     quiet = NoiseSpec("quiet")
     run = simulate_plant(vdp, x0, quiet, dt=0.01, horizon=3.0, seed=0)
-    assert run.x.shape == (3, 301, 2) and run.y.shape == (3, 300, 1)
-    assert torch.equal(run.y, run.x[:, :-1, :1])            # y_k = h(x_k), no noise
+    assert run.x.shape == (3, 301, 2) and run.y.shape == (3, 301, 1)
+    assert run.n_steps == 300
+    assert torch.equal(run.y, run.x[:, :, :1])              # y_k = h(x_k) at every sample
     t = run.t.numpy()
     assert np.allclose(t, 0.01 * np.arange(301), atol=0, rtol=1e-15)
     for i in range(3):
-        ref = solve_ivp(_vdp_rhs, (0, 3.0), x0[i].numpy(), t_eval=t, rtol=1e-12, atol=1e-12,
+        ref = solve_ivp(_vdp_rhs, (0, 3.0), x0[i].numpy(), t_eval=t, rtol=1e-13, atol=1e-13,
                         method="DOP853")
+        # the protocol's plant: 10 RK4 substeps per sample, far below any estimator's step
         err = np.max(np.abs(run.x[i].numpy() - ref.y.T))
-        assert err < 5e-8
-        # fourth order: halving dt divides the global error by ~16
-        half = simulate_plant(vdp, x0[i:i + 1], quiet, dt=0.005, horizon=3.0)
+        assert err < 1e-11, err
+        one = simulate_plant(vdp, x0[i:i + 1], quiet, dt=0.01, horizon=3.0, substeps=1)
+        err1 = np.max(np.abs(one.x[0].numpy() - ref.y.T))
+        assert err1 < 5e-8 and err1 / err > 1e3   # fourth order: 10⁴ for 10 substeps, to the floor
+        rk = _rk4_numpy(lambda x: np.array(_vdp_rhs(0, x)), x0[i].numpy(), 0.001, 3000)
+        assert np.max(np.abs(run.x[i].numpy() - rk[::10])) < 1e-12
+        # fourth order: halving dt divides the global error of one step per sample by ~16
+        half = simulate_plant(vdp, x0[i:i + 1], quiet, dt=0.005, horizon=3.0, substeps=1)
         err2 = np.max(np.abs(half.x[0, ::2].numpy() - ref.y.T))
-        assert 12 < err / err2 < 20
-        rk = _rk4_numpy(lambda x: np.array(_vdp_rhs(0, x)), x0[i].numpy(), 0.01, 300)
-        assert np.max(np.abs(run.x[i].numpy() - rk)) < 1e-12
+        assert 12 < err1 / err2 < 20
 
 
 def test_process_noise_is_held_over_each_step_and_added_to_drift(vdp):
     x0 = torch.tensor([[0.5, 0.5], [1.0, -1.0]], dtype=torch.float64)
-    run = simulate_plant(vdp, x0, TEST_W, dt=0.05, n_steps=40, seed=3)
+    run = simulate_plant(vdp, x0, TEST_W, dt=0.05, n_steps=40, seed=3, substeps=4)
     assert torch.equal(run.v, torch.zeros_like(run.v))
     assert torch.equal(run.y, run.y_clean)
+    assert run.w.shape == (2, 40, 2)                        # one draw per sample interval
     for i in range(2):
         x = x0[i].numpy()
         for k in range(40):
             wk = run.w[i, k].numpy()
-            x = _rk4_numpy(lambda z: np.array(_vdp_rhs(0, z)) + wk, x, 0.05, 1)[-1]
+            x = _rk4_numpy(lambda z: np.array(_vdp_rhs(0, z)) + wk, x, 0.0125, 4)[-1]
             assert np.max(np.abs(run.x[i, k + 1].numpy() - x)) < 1e-12
 
 
@@ -80,7 +86,7 @@ def test_seeds_reproduce_bit_for_bit(vdp):
     w = simulate_plant(vdp, x0, "W", dt=0.01, n_steps=50, seed=7)
     gen = torch.Generator().manual_seed(7)
     ew = torch.randn((5, 50, 2), generator=gen, dtype=torch.float64)
-    ev = torch.randn((5, 50, 1), generator=gen, dtype=torch.float64)
+    ev = torch.randn((5, 51, 1), generator=gen, dtype=torch.float64)
     assert torch.equal(w.w, 0.25 * ew) and torch.equal(a.v, 0.5 * ev)
     assert noise_seed(0, "M") != noise_seed(0, "W") and noise_seed(0, "M") == noise_seed(0, "M")
 

@@ -99,19 +99,21 @@ def _filterpy_ukf(plant, y, u, alpha, beta, kappa, *, use_input=True, order="upd
         fx=lambda x, dt, u=None: _rk4_np(f, x, u, dt), hx=lambda x, u=None: h(x, u))
     Qd, Rd = Q * DT, R / DT
     ukf.x, ukf.P, ukf.Q, ukf.R = XHAT0.copy(), S0.copy(), Qd, Rd
-    xs, Ss = [ukf.x.copy()], [ukf.P.copy()]
+    xs, Ss = [], []
     for k in range(len(y)):
         uk = None if u is None else (u[k] if use_input else np.zeros_like(u[k]))
-        if order == "update_first":
+        if order == "update_first":   # x̂_{k|k}: the update with y_k, recorded, then predict
             ukf.sigmas_f = points.sigma_points(ukf.x, ukf.P)
             ukf.update(y[k], u=uk)
+            xs.append(ukf.x.copy())
+            Ss.append(ukf.P.copy())
             ukf.predict(u=uk)
         else:   # the other convention, prediction first (for the sensitivity test only)
             ukf.predict(u=uk)
             ukf.sigmas_f = points.sigma_points(ukf.x, ukf.P)
             ukf.update(y[k], u=uk)
-        xs.append(ukf.x.copy())
-        Ss.append(ukf.P.copy())
+            xs.append(ukf.x.copy())
+            Ss.append(ukf.P.copy())
     return np.array(xs), np.array(Ss)
 
 
@@ -147,7 +149,7 @@ def test_ukf_matches_filterpy_step_by_step(case, alpha, beta, kappa):
     plant, y, u = case
     xs, Ss = _ours(plant, y, u, alpha, beta, kappa)
     xr, Sr = _filterpy_ukf(plant, y, u, alpha, beta, kappa)
-    assert xs.shape == xr.shape == (K + 1, plant.nx)
+    assert xs.shape == xr.shape == (K, plant.nx)
     scale_x = 1.0 + np.abs(xr).max()
     scale_S = 1.0 + np.abs(Sr).max()
     np.testing.assert_allclose(xs, xr, rtol=RTOL, atol=RTOL * scale_x)

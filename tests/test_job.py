@@ -13,7 +13,7 @@ from kkl_casadi.job import cli, export_run, pipeline
 from kkl_casadi.errors import CheckpointError, ConfigError
 
 OBSERVERS = {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "pgain", "ekf",
-             "open_loop"}
+             "ukf", "ekf_ct", "open_loop"}
 
 
 @pytest.fixture(scope="module")
@@ -505,8 +505,8 @@ def test_export_subcommand_writes_loadable_functions(vdp_run, tmp_path, capsys):
     step = ca.Function.load(str(out / "step.casadi"))
     obs = load_observer(vdp_run / "stage2" / "observer_kkl_opt.pt")
     z0 = torch.tensor([[0.1, -0.2, 0.3, 0.05]], dtype=torch.float64)
-    y = torch.tensor([[[0.7]]], dtype=torch.float64)
+    y = torch.tensor([[[0.7], [-0.4]]], dtype=torch.float64)      # y_0, y_1
     ref = obs.simulate_latent(y, z0.to(obs.dtype), 0.01)[0, 1].double().numpy()
-    got = np.asarray(step(z0[0].numpy(), y[0, 0].numpy(), 0.01)).ravel()
+    got = np.asarray(step(z0[0].numpy(), y[0, 0].numpy(), y[0, 1].numpy(), 0.01)).ravel()
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
     assert cli.main(["export", str(tmp_path / "nothing"), "--quiet"]) == 2

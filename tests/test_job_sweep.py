@@ -39,7 +39,7 @@ def test_summary_statistics_by_hand():
     assert s["over_seeds"]["opt_latent_below_contract"] == 2
     assert s["over_seeds"]["learned_diverged"] == 4  # seed 1: 2 in M + 2 in W
     text = report(s)
-    assert "| 2 | kkl_contract | 1.250 |" in text and "Smoke" not in text
+    assert "| 2 | kkl_contract | ekf / ekf | 1.250 |" in text and "Smoke" not in text
     with pytest.raises(ConfigError):
         summarize({})
 
@@ -63,10 +63,18 @@ def test_smoke_sweep_two_seeds_in_parallel(tmp_path):
     for row in on_disk["per_seed"]:
         m = json.loads((out / f"seed_{row['seed']}" / "metrics.json").read_text())
         assert m["seed"] == row["seed"]
-        M = m["evaluation"]["M"]
-        best = min(M[k]["rmse"] for k in ("kkl_opt", "kkl_opt_latent", "kkl_contract",
-                                          "kkl_heuristic"))
-        assert row["M"]["best_over_ekf"] == pytest.approx(best / M["ekf"]["rmse"], rel=1e-14)
+        ev = m["evaluation"]
+        M = ev["M"]
+        # the observer chosen on the validation trajectories, over the lowest RMSE of the
+        # three filters (the yardstick), whichever each of them is
+        sel = ev["selection"]
+        chosen = min(sel["rmse"], key=sel["rmse"].get)
+        assert row["M"]["best_kkl"] == chosen == sel["chosen"]
+        ys = min(M[k]["rmse"] for k in ("ekf", "ukf", "ekf_ct"))
+        assert row["M"]["yardstick"] == ev["yardstick"]["M"]["observer"]
+        assert M[row["M"]["yardstick"]]["rmse"] == ys
+        assert row["M"]["best_over_ekf"] == pytest.approx(M[chosen]["rmse"] / ys, rel=1e-14)
+        assert m["protocol_version"] == on_disk["protocol_version"] == 2
     a, b = (json.loads((out / f"seed_{k}" / "metrics.json").read_text()) for k in (0, 1))
     assert a["evaluation"]["M"]["kkl_opt"]["rmse"] != b["evaluation"]["M"]["kkl_opt"]["rmse"]
     assert s["over_seeds"]["M_best_over_ekf"]["n"] == 2

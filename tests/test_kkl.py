@@ -318,35 +318,64 @@ def test_w_pde_state_enters_the_training_objective(monkeypatch):
                        progress=False, options={"w_pde_state": -1.0})
 
 
-def test_observer_simulate_is_rk4_zero_order_hold_and_causal():
+def test_observer_simulate_is_rk4_with_linear_interpolation_and_causal():
+    """x̂(t_0) = τ̂(T̂(x̂_0)); the step t_k → t_{k+1} is RK4 of ż = φ̂(z, y(t)) with y linear
+    from y_k to y_{k+1} (stages at y_k, the midpoint twice, y_{k+1}); one estimate per
+    sample, that at t_k from y_0 … y_k: independent of y_{k+1}, … and moved by y_k (no lag
+    of a held sample)."""
     sysm = systems.van_der_pol()
     model = _smoke_model(sysm, affine=False)
     obs = KKLObserver(model, "kkl_opt", system=sysm)
     g = torch.Generator().manual_seed(1)
     y = torch.randn(3, 20, 1, generator=g, dtype=D64)
     x0 = uniform_points(3, sysm.domain, g, D64)
-    xh = obs.simulate(y, x0, 0.01)
-    assert xh.shape == (3, 21, 2)
+    dt = 0.01
+    xh = obs.simulate(y, x0, dt)
+    assert xh.shape == (3, 20, 2)
     # manual RK4, z0 = T̂(x̂0)
     with torch.no_grad():
         z = model.T(x0)
         ref = [model.tau(z)]
-        for k in range(20):
-            z = rk4_step(model.phi, z, y[:, k], 0.01)
+        for k in range(19):
+            ya, yb = y[:, k], y[:, k + 1]
+            ym = 0.5 * (ya + yb)
+            k1 = model.phi(z, ya)
+            k2 = model.phi(z + 0.5 * dt * k1, ym)
+            k3 = model.phi(z + 0.5 * dt * k2, ym)
+            k4 = model.phi(z + dt * k3, yb)
+            z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             ref.append(model.tau(z))
+        # the zero-order hold of y_k (the scheme of protocol version 1) is another trajectory
+        zh = model.T(x0)
+        for k in range(19):
+            zh = rk4_step(model.phi, zh, y[:, k], dt)
+        xh_held = model.tau(zh)
     assert torch.allclose(xh, torch.stack(ref, 1), atol=1e-13, rtol=0)
+    assert float((xh_held - xh[:, -1]).abs().min()) > 1e-4
     assert torch.allclose(xh[:, 0], model.tau(model.T(x0)).detach(), atol=1e-14, rtol=0)
-    # x̂(t_{k+1}) depends on y_0..y_k only
-    y2 = y.clone()
-    y2[:, 10:] += 5.0
-    xh2 = obs.simulate(y2, x0, 0.01)
-    assert torch.equal(xh[:, :11], xh2[:, :11]) and not torch.allclose(xh[:, 12], xh2[:, 12])
-    zz = obs.simulate_latent(y, model.T(x0).detach(), 0.01)
+    # x̂(t_k) depends on y_0..y_k only, and y_j moves x̂(t_j) at once
+    for j in (0, 1, 10, 19):
+        y2 = y.clone()
+        y2[:, j:] += 5.0
+        xh2 = obs.simulate(y2, x0, dt)
+        assert torch.equal(xh[:, :j], xh2[:, :j]), j
+        if j:
+            assert float((xh[:, j] - xh2[:, j]).abs().min()) > 1e-6, j
+        else:  # x̂(t_0) is the initial guess's, whatever y_0
+            assert torch.equal(xh[:, 0], xh2[:, 0])
+            assert float((xh[:, 1] - xh2[:, 1]).abs().min()) > 1e-6
+    zz = obs.simulate_latent(y, model.T(x0).detach(), dt)
+    assert zz.shape == (3, 20, obs.nz)
     assert torch.allclose(model.tau(zz).detach(), xh, atol=1e-13, rtol=0)
+    one = obs.simulate(y[:, :1], x0, dt)          # a single sample: the initial estimate
+    assert one.shape == (3, 1, 2)
+    assert torch.allclose(one[:, 0], xh[:, 0], atol=1e-14, rtol=0)
     with pytest.raises(DataError):
-        obs.simulate(y[:, :, 0], x0, 0.01)
+        obs.simulate(y[:, :, 0], x0, dt)
     with pytest.raises(DataError):
-        obs.simulate(y, x0[:2], 0.01)
+        obs.simulate(y, x0[:2], dt)
+    with pytest.raises(DataError, match="N >= 1"):
+        obs.simulate(y[:, :0], x0, dt)
 
 
 def _lmi_max_eig(phi, P, rate, z, y, h=1e-6):
@@ -401,14 +430,15 @@ def test_train_smoke_all_variants_metrics_and_certificate(tmp_path):
         else:  # linear latent: (I, −max Re pole), tight on the slowest block
             assert rate > 0 and float(lam.max()) <= tol
         # two trajectories of the trained latent dynamics driven by the same y
-        dt, K = 0.01, 500
-        ts = dt * torch.arange(K, dtype=D64)
-        yk = (1.5 * torch.sin(1.3 * ts) + 0.5 * torch.cos(4.0 * ts)).reshape(1, K, 1)
-        za, zb = (obs.simulate_latent(yk.expand(3, K, 1), 2 * torch.randn(3, obs.nz, generator=g,
+        dt, N = 0.01, 500
+        ts = dt * torch.arange(N, dtype=D64)
+        yk = (1.5 * torch.sin(1.3 * ts) + 0.5 * torch.cos(4.0 * ts)).reshape(1, N, 1)
+        za, zb = (obs.simulate_latent(yk.expand(3, N, 1), 2 * torch.randn(3, obs.nz, generator=g,
                                                                           dtype=D64), dt)
                   for _ in range(2))
+        assert za.shape == (3, N, obs.nz)      # one latent state per sample, z(t_0) = z_0
         d = torch.einsum("bki,ij,bkj->bk", za - zb, P, za - zb).sqrt()
-        t = dt * torch.arange(K + 1, dtype=D64)
+        t = ts
         assert torch.all(d <= d[:, :1] * torch.exp(-rate * t) * (1 + 1e-8)), variant
     with pytest.raises(ConfigError):
         train_observer(sysm, info, 1.0, 1.0, variant="nope", preset="smoke")

@@ -65,6 +65,17 @@ def _random_info(sysm, seed=0):
 
 
 # ---- stage 1 ---------------------------------------------------------------------------
+
+def _rk4_linear_y(rhs, x, ya, ye, uk, dt):
+    """One hand-written RK4 step of ``x' = rhs(x, y(t), u_k)``: y linear from ``ya`` to ``ye``
+    over the step, the input ``uk`` held (the scheme of docs/design.md, written out)."""
+    ym = 0.5 * (ya + ye)
+    k1 = rhs(x, ya, uk)
+    k2 = rhs(x + dt / 2 * k1, ym, uk)
+    k3 = rhs(x + dt / 2 * k2, ym, uk)
+    k4 = rhs(x + dt * k3, ye, uk)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
 def test_pdre_residual_with_inputs_is_the_frozen_systems():
     """ϱ at a joint point (x, u0) is eq:P_residual of the CasADi system frozen at u0 (f, h
     substituted symbolically), with P̂⁻¹(·, u0) differentiated by torch.func.jvp."""
@@ -107,8 +118,9 @@ def test_stage1_with_inputs_anchors_at_the_centre_inputs_equilibrium():
 
 # ---- the P̂⁻¹-gain observer with u ---------------------------------------------------------
 def test_pgain_with_inputs_is_the_rk4_of_its_ode():
-    """x̂' = Ax̂ + Bu + P(u) Cᵀ R⁻¹ (y − Cx̂), P(u) = S (1 + u²) a gain of the joint point,
-    u and y held: numpy RK4 of the same ODE."""
+    """x̂' = Ax̂ + Bu + P(u) Cᵀ R⁻¹ (y − Cx̂), P(u) = S (1 + u²) a gain of the joint point:
+    numpy RK4 of the same ODE with u_k held over [t_k, t_{k+1}] (in the drift and the gain)
+    and y linear from y_k to y_{k+1}; one estimate per sample, x̂(t_0) = x̂_0."""
     sysm, dt = _driven_linear(), 0.02
     S = np.array([[1.2, 0.3], [0.3, 0.8]])
     R = np.array([[0.4]])
@@ -123,17 +135,15 @@ def test_pgain_with_inputs_is_the_rk4_of_its_ode():
     x0 = torch.randn(2, 2, generator=g, dtype=D64)
     u = Multisine().sample(sysm, 2, 40, dt, seed=3)
     xs = PGain(sysm, gain, R).simulate(y, x0, dt, u=u)
+    assert xs.shape == (2, 40, 2)
     Ri = np.linalg.inv(R)
     for b in range(2):
         def rhs(x, yk, uk):
             return A @ x + B @ uk + S * (1 + uk[0] ** 2) @ C.T @ Ri @ (yk - C @ x)
         x, ref = x0[b].numpy(), [x0[b].numpy()]
-        for yk, uk in zip(y[b].numpy(), u[b].numpy()):
-            k1 = rhs(x, yk, uk)
-            k2 = rhs(x + dt / 2 * k1, yk, uk)
-            k3 = rhs(x + dt / 2 * k2, yk, uk)
-            k4 = rhs(x + dt * k3, yk, uk)
-            x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        yb, ub = y[b].numpy(), u[b].numpy()
+        for k in range(39):
+            x = _rk4_linear_y(rhs, x, yb[k], yb[k + 1], ub[k], dt)
             ref.append(x)
         np.testing.assert_allclose(xs[b].numpy(), np.array(ref), rtol=0, atol=1e-12)
     with pytest.raises(DataError, match="known input"):
@@ -241,23 +251,36 @@ def test_observer_with_inputs_trains_round_trips_and_checks_u(tmp_path):
     back = load_observer(tmp_path / "observer_kkl_opt_latent.pt", sysm)
     assert back.meta["input_domain"] == [[-1.0], [2.0]]
     torch.testing.assert_close(back.simulate(y, x0, dt, u=u), xh, rtol=0, atol=0)
-    # ż = φ̂(z, y, u): a constant input is the frozen latent dynamics, RK4 with y held
-    u0 = torch.full((3, 50, 1), 1.3, dtype=D64)
-    z = obs.simulate_latent(y, obs.model.T(x0), dt, u=u0)
+    assert xh.shape == (3, 50, 2)
+    # ż = φ̂(z, y, ū): RK4 with y linear from y_k to y_{k+1} and u_k held over the step,
+    # ū = (u − c)/r the input scaled by U = [−1, 2] (c = 0.5, r = 1.5); a constant input is
+    # the frozen latent dynamics
     mats = obs.model.phi.matrices()
-
-    def phi(zz, yk):
-        return obs.model.phi.apply(mats, zz, torch.cat([yk, torch.full_like(yk, 0.8 / 1.5)],
-                                                       -1))
-    zr = obs.model.T(x0)
-    for k in range(50):
-        yk = y[:, k]
-        k1 = phi(zr, yk)
-        k2 = phi(zr + dt / 2 * k1, yk)
-        k3 = phi(zr + dt / 2 * k2, yk)
-        k4 = phi(zr + dt * k3, yk)
-        zr = zr + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    torch.testing.assert_close(z[:, -1], zr.detach(), rtol=0, atol=1e-12)
+    ubar = (u - 0.5) / 1.5
+    u0 = torch.full((3, 50, 1), 1.3, dtype=D64)
+    for uu, ub in ((u, ubar), (u0, torch.full_like(u0, 0.8 / 1.5))):
+        def phi(zz, yk, uk):
+            return obs.model.phi.apply(mats, zz, torch.cat([yk, uk], -1))
+        with torch.no_grad():
+            zr = obs.model.T(x0)
+            ref = [zr]
+            for k in range(49):
+                zr = _rk4_linear_y(phi, zr, y[:, k], y[:, k + 1], ub[:, k], dt)
+                ref.append(zr)
+            ref = torch.stack(ref, 1)
+        z = obs.simulate_latent(y, obs.model.T(x0), dt, u=uu)
+        assert z.shape == (3, 50, obs.nz)
+        torch.testing.assert_close(z, ref, rtol=0, atol=1e-12)
+        if uu is u:
+            torch.testing.assert_close(xh, obs.model.tau(ref).detach(), rtol=0, atol=1e-12)
+    # causal in y and u: x̂(t_k) from y_0 … y_k and u_0 … u_{k-1} (u_k acts on the step after t_k)
+    y2, u2 = y.clone(), u.clone()
+    y2[:, 30:] += 1.0
+    u2[:, 30:] = 0.5 * (u2[:, 30:] + 0.5)            # still inside U
+    xy, xu = obs.simulate(y2, x0, dt, u=u), obs.simulate(y, x0, dt, u=u2)
+    assert torch.equal(xy[:, :30], xh[:, :30]) and torch.equal(xu[:, :31], xh[:, :31])
+    assert float((xy[:, 30] - xh[:, 30]).abs().min()) > 1e-6
+    assert float((xu[:, 31] - xh[:, 31]).abs().min()) > 1e-7
     with pytest.raises(DataError, match="pass u"):
         obs.simulate(y, x0, dt)
     with pytest.raises(DataError, match="u must have shape"):

@@ -1,19 +1,21 @@
 """kkl_casadi.kkl.regress: the KKL observer with fixed filters, maps fitted by regression.
 
-References: the matrix exponential of scipy (the filter's exact step), the discrete Sylvester
-equation solved with numpy (the exact linear immersion), the closed form of the latent error.
+References: scipy's first-order-hold discretisation and the matrix exponential (the filter's
+exact step, y linear between samples), the closed form of a ramp's response, the discrete and
+continuous Sylvester equations (the linear immersion), the closed form of the latent error.
 """
 
 import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.signal
 import torch
 
 from kkl_casadi import systems
 from kkl_casadi.errors import CheckpointError, ConfigError, DataError
 from kkl_casadi.evaluation.metrics import evaluate_observers
-from kkl_casadi.evaluation.plant import simulate_plant
+from kkl_casadi.evaluation.plant import PLANT_SUBSTEPS, simulate_plant
 from kkl_casadi.kkl.regress import (RegressionKKL, default_eigenvalues, filter_bank,
                                     filter_outputs, fit_regression_kkl,
                                     load_regression_kkl)
@@ -35,52 +37,133 @@ def test_filter_bank_layout_two_outputs():
                                0.2 * 10.0 ** (np.arange(7) / 6), rtol=1e-14)
 
 
-def test_filter_outputs_is_the_exact_zero_order_hold_step():
-    """Against expm([[F, G], [0, 0]] dt), the exact discretisation with y held."""
+def _foh_coefficients(f, g, dt):
+    """``(Φ, Γ₀, Γ₁)`` of the exact step ``z_{k+1} = Φ z_k + Γ₀ y_k + Γ₁ (y_{k+1} − y_k)`` of
+    ``ż = diag(f) z + G y`` with y linear over the step, from the matrix exponential of the
+    augmented system ``(z, y, s)``, ``ẏ = s/dt``, ``ṡ = 0`` (independent of the closed form in
+    the library)."""
+    n, m = g.shape
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n], big[:n, n:n + m] = np.diag(f) * dt, g * dt
+    big[n:n + m, n + m:] = np.eye(m)
+    E = scipy.linalg.expm(big)
+    return E[:n, :n], E[:n, n:n + m], E[:n, n + m:]
+
+
+def test_filter_outputs_is_the_exact_first_order_hold_step():
+    """Against scipy.signal.cont2discrete(method="foh") run by scipy.signal.dlsim (its state
+    is ξ_k = z_k − D_d y_k), and against the closed form of a ramp: y linear between samples,
+    the step is exact; one sample in, one latent state out, z[:, 0] = z_0."""
     rng = np.random.default_rng(0)
     f, g = filter_bank([0.3, 1.1, 4.0], ny=2)
-    dt, K = 0.05, 40
-    y = rng.standard_normal((3, K, 2))
+    dt, N = 0.05, 40
+    y = rng.standard_normal((3, N, 2))
     z0 = rng.standard_normal((3, f.size))
     z = filter_outputs(torch.from_numpy(y), torch.from_numpy(f), torch.from_numpy(g), dt,
                        torch.from_numpy(z0)).numpy()
-    n, m = f.size, 2
-    big = np.zeros((n + m, n + m))
-    big[:n, :n], big[:n, n:] = np.diag(f), g
-    E = scipy.linalg.expm(big * dt)
-    Phi, Gam = E[:n, :n], E[:n, n:]
-    ref = np.empty((3, K + 1, n))
-    ref[:, 0] = z0
-    for k in range(K):
-        ref[:, k + 1] = ref[:, k] @ Phi.T + y[:, k] @ Gam.T
-    np.testing.assert_allclose(z, ref, rtol=0, atol=1e-13)
+    assert z.shape == (3, N, f.size)
+    n = f.size
+    Ad, Bd, Cd, Dd, _ = scipy.signal.cont2discrete((np.diag(f), g, np.eye(n),
+                                                    np.zeros((n, 2))), dt, method="foh")
+    for b in range(3):
+        _, ref, _ = scipy.signal.dlsim((Ad, Bd, Cd, Dd, dt), y[b], x0=z0[b] - Dd @ y[b, 0])
+        np.testing.assert_allclose(z[b], ref, rtol=0, atol=1e-13)
+    # the augmented exponential agrees (the step as the library states it)
+    Phi, G0, G1 = _foh_coefficients(f, g, dt)
+    np.testing.assert_allclose(z[:, 1], z0 @ Phi.T + y[:, 0] @ G0.T
+                               + (y[:, 1] - y[:, 0]) @ G1.T, rtol=0, atol=1e-14)
+    # a ramp y = α + β t: z = y − β/λ + (z_0 − α + β/λ) e^{−λt} at every sample, which
+    # the zero-order hold misses by about β dt / 2
+    lam = -f
+    t = dt * np.arange(N)[:, None]
+    alpha, beta = 0.4, -1.3
+    yr = np.broadcast_to(alpha + beta * t, (N, 2))[None].copy()
+    zr0 = rng.standard_normal((1, n))
+    zr = filter_outputs(torch.from_numpy(yr), torch.from_numpy(f), torch.from_numpy(g), dt,
+                        torch.from_numpy(zr0)).numpy()[0]
+    ref = alpha + beta * t - beta / lam + (zr0 - alpha + beta / lam) * np.exp(-lam * t)
+    np.testing.assert_allclose(zr, ref, rtol=0, atol=1e-13)
+    # a single sample: the initial state alone
+    one = filter_outputs(torch.from_numpy(y[:, :1]), torch.from_numpy(f), torch.from_numpy(g),
+                         dt, torch.from_numpy(z0))
+    assert one.shape == (3, 1, n) and torch.equal(one[:, 0], torch.from_numpy(z0))
+
+
+def test_filter_coefficients_keep_their_digits_in_float32():
+    """λ dt = 2·10⁻⁴: one step from z_0 = 0 with y = (0, 1) is g·b₁, the weight of the
+    slope, within a few float32 roundings of b₁ = (x − (1 − e^{−x}))/(λx), x = λ dt (the
+    direct float32 formula 1/λ − (1 − a)/(λ² dt) is off by up to a relative 2ε/x² ≈ 3, ε the
+    rounding of a); with y = (1, 1) it is
+    g·b₀, b₀ = (1 − e^{−x})/λ, checked in float64 (in float32 b₀ follows the rounded a, which
+    keeps the DC gain of the step)."""
+    lam, dt = 0.2, 1e-3
+    f, g = filter_bank([lam], ny=1)
+    x = lam * dt
+    b1 = (x + np.expm1(-x)) / (lam * x)       # float64 cancellation: relative 2 eps/x ≈ 1e-12
+    b0 = -np.expm1(-x) / lam
+    for y, ref, dtypes in (([0.0, 1.0], lam * b1, (torch.float64, torch.float32)),
+                           ([1.0, 1.0], lam * b0, (torch.float64,))):
+        for dtype in dtypes:
+            rtol = 1e-11 if dtype == torch.float64 else 4e-7
+            z = filter_outputs(torch.tensor([[[y[0]], [y[1]]]], dtype=dtype),
+                               torch.from_numpy(f).to(dtype), torch.from_numpy(g).to(dtype),
+                               dt, torch.zeros(1, 1, dtype=dtype))
+            assert z.dtype == dtype
+            np.testing.assert_allclose(float(z[0, 1, 0]), ref, rtol=rtol, atol=0)
+    # y ≡ 1 from z_0 = 1 stays at 1 in float32: the step's DC gain is 1 in its own dtype
+    ones = torch.ones(1, 200, 1, dtype=torch.float32)
+    z = filter_outputs(ones, torch.from_numpy(f).float(), torch.from_numpy(g).float(), dt,
+                       torch.ones(1, 1))
+    assert torch.equal(z, torch.ones_like(z))
 
 
 def test_filtered_output_of_a_linear_plant_is_T_x():
-    """On a linear plant the filter state tends to T x, T the solution of the discrete
-    Sylvester equation T Φ = e^{F dt} T + Γ C (Φ the plant's RK4 step); the error left is
-    e^{F t}(z_0 − T x_0), below 1e-12 after 40 s with λ ≥ 1."""
+    """The oscillator's output through the filters, y linear between the samples.
+
+    Sampled: with the exact sample-to-sample flow Φ = e^{A dt}, z_k − T_d x_k = e^{F t_k}
+    (z_0 − T_d x_0) exactly, T_d the solution of the discrete Sylvester equation
+    T_d Φ = e^{F dt} T_d + (Γ₀ − Γ₁) C + Γ₁ C Φ of the step.  The plant integrates RK4 in
+    PLANT_SUBSTEPS = s substeps h = dt/s, a flow within s·h⁵/100 of e^{A dt} (‖A‖ = 1): each
+    sample kicks z − T_d x by at most (1 + ‖T_d‖) s h⁵/100 |x|, forgotten at the rate λ_min,
+    far below the rounding tolerance 1e-12 (asserted).
+
+    Continuous: T_c A = F T_c + G C (T_c x is the filtered smooth output), and
+    ė = F e + G (y_lin − y) for e = z − T_c x: with unit DC gain and a positive impulse
+    response, |e| ≤ e^{−λt}|e_0| + max |y_lin − y| ≤ e^{−λt}|e_0| + dt²/8 · max |ÿ|, ÿ = −x₁,
+    |x| constant; the mean of y_lin − y over a step is dt²/12 · ÿ, so the error is about
+    dt²/12 · |T_c x| (not less than half of that here).  The zero-order hold would leave a lag
+    of about dt/2 · |ẏ|, 400 times more.
+    """
     sysm = _oscillator()
     dt = 0.01
     A = np.array([[0.0, 1.0], [-1.0, 0.0]])
     C = np.array([[1.0, 0.0]])
-    M = A * dt
-    Phi = np.eye(2) + M + M @ M / 2 + M @ M @ M / 6 + M @ M @ M @ M / 24  # RK4 on ẋ = Ax
     f, g = filter_bank([1.0, 1.7, 2.5, 3.1, 4.4], ny=1)
-    a = np.exp(f * dt)
-    Gam = ((a - 1) / f)[:, None] * g
     n = f.size
-    # vec(T Φ − diag(a) T) = (Φᵀ ⊗ I − I ⊗ diag(a)) vec(T) = vec(Γ C)
-    lhs = np.kron(Phi.T, np.eye(n)) - np.kron(np.eye(2), np.diag(a))
-    T = np.linalg.solve(lhs, (Gam @ C).reshape(-1, order="F")).reshape(n, 2, order="F")
+    Phi_z, G0, G1 = _foh_coefficients(f, g, dt)
+    Phi = scipy.linalg.expm(A * dt)
+    # vec(T Φ − diag(a) T) = (Φᵀ ⊗ I − I ⊗ diag(a)) vec(T) = vec((Γ₀ − Γ₁) C + Γ₁ C Φ)
+    lhs = np.kron(Phi.T, np.eye(n)) - np.kron(np.eye(2), Phi_z)
+    rhs = (G0 - G1) @ C + G1 @ C @ Phi
+    T_d = np.linalg.solve(lhs, rhs.reshape(-1, order="F")).reshape(n, 2, order="F")
+    T_c = scipy.linalg.solve_sylvester(-np.diag(f), A, g @ C)   # −F T + T A = G C
     x0 = torch.tensor([[0.7, -0.2], [-0.4, 0.9]], dtype=torch.float64)
     tr = simulate_plant(sysm, x0, "N", dt=dt, horizon=60.0)
+    K = tr.n_steps
+    assert tr.y.shape == (2, K + 1, 1) and tr.x.shape == (2, K + 1, 2)
     z = filter_outputs(tr.y, torch.from_numpy(f), torch.from_numpy(g), dt,
                        torch.zeros(2, n, dtype=torch.float64)).numpy()
     x = tr.x.numpy()
-    k0 = 4000
-    np.testing.assert_allclose(z[:, k0:], x[:, k0:] @ T.T, rtol=0, atol=1e-12)
-    assert np.abs(z[:, 10] - x[:, 10] @ T.T).max() > 1e-3   # the zero start is not T x_0
+    r = float(np.linalg.norm(x0.numpy(), axis=1).max())
+    k0 = 4000                         # e^{−λ t} < e^{−40}: the zero start is forgotten
+    s = PLANT_SUBSTEPS
+    kick = (1 + np.abs(T_d).sum(1).max()) * s * (dt / s) ** 5 / 100 * r
+    assert kick / (1 - np.exp(f.max() * dt)) < 1e-13   # the plant's substeps make Φ exact
+    np.testing.assert_allclose(z[:, k0:], x[:, k0:] @ T_d.T, rtol=0, atol=1e-12)
+    err_c = np.abs(z[:, k0:] - x[:, k0:] @ T_c.T).max()
+    assert err_c <= dt ** 2 / 8 * r + 1e-12
+    assert err_c > dt ** 2 / 24 * r    # the interpolation's own error, not zero: T_c ≠ T_d
+    assert np.abs(z[:, 10] - x[:, 10] @ T_d.T).max() > 1e-3   # the zero start is not T x_0
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +193,7 @@ def test_latent_error_is_exactly_e_Ft(fitted):
     za, zb = torch.from_numpy(rng.standard_normal((2, 1, 3)))
     dt = 0.02
     d = (fitted.latent(y, za, dt) - fitted.latent(y, zb, dt))[0].numpy()
-    t = dt * np.arange(301)[:, None]
+    t = dt * np.arange(300)[:, None]     # one latent state per sample, z(t_0) = z_0
     lam = np.asarray(fitted.eigenvalues)
     np.testing.assert_allclose(d, np.exp(-lam * t) * (za - zb).numpy(), rtol=1e-11,
                                atol=1e-15)
@@ -143,7 +226,7 @@ def test_default_burn_leaves_a_quarter_percent_of_the_zero_start():
 def test_simulate_follows_the_input_dtype_and_keeps_the_fit(fitted):
     y = torch.zeros(2, 5, 1, dtype=torch.float32)
     out = fitted.simulate(y, torch.zeros(2, 2, dtype=torch.float32), 0.01)
-    assert out.dtype == torch.float32 and out.shape == (2, 6, 2)
+    assert out.dtype == torch.float32 and out.shape == (2, 5, 2)   # one per sample
     assert next(fitted.tau.parameters()).dtype == torch.float64
     with pytest.raises(DataError, match="no input"):
         fitted.simulate(y, torch.zeros(2, 2, dtype=torch.float32), 0.01,

@@ -200,7 +200,7 @@ def test_simulate_accepts_numpy_arrays(untrained, vdp):
     assert isinstance(got, torch.Tensor) and got.dtype == untrained.dtype
     assert torch.equal(got, ref)
     z = untrained.simulate_latent(y, np.zeros((2, untrained.nz)), 0.01)
-    assert z.shape == (2, 7, untrained.nz)
+    assert z.shape == (2, 6, untrained.nz)   # one latent state per sample
     # the baselines inherit it from Observer; a tensor argument sets the dtype
     for obs in (EKF(vdp, Q=np.eye(2), R=1.0), OpenLoop(vdp)):
         a = obs.simulate(y, x0, 0.01)
@@ -299,9 +299,9 @@ def test_c_main_refuses_u_outside_input_domain(tmp_path):
         return subprocess.run([main], input=text, capture_output=True, text=True, timeout=60)
 
     ok = run(f"0.1 {u_max}\n0.2 {-u_max}\n")
-    assert ok.returncode == 0 and len(ok.stdout.splitlines()) == 3, ok.stderr
+    assert ok.returncode == 0 and len(ok.stdout.splitlines()) == 2, ok.stderr  # one per line
     bad = run(f"0.1 0.0\n0.2 {1.5 * u_max}\n0.3 0.0\n")
-    assert bad.returncode == 1 and len(bad.stdout.splitlines()) == 2   # x̂_0, x̂_1, then stop
+    assert bad.returncode == 1 and len(bad.stdout.splitlines()) == 1   # x̂_0, then stop
     err = bad.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"line 2: u_1 = {1.5 * u_max:g} leaves "
                                                f"input_domain [{-u_max:g}, {u_max:g}]")

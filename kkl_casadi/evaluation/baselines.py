@@ -4,16 +4,25 @@ An observer maps a measurement sequence to a state-estimate sequence:
 
 ``observer.simulate(y, xhat0, dt) -> xhat``
 
-* ``y``: Tensor ``(B, K, ny)``, the measurements y_0 ... y_{K-1}; the step from t_k to
-  t_{k+1} uses y_k only (zero-order hold, protocol of docs/design.md).
-* ``xhat0``: Tensor ``(B, nx)``, the initial guess (a KKL observer starts at z_0 = T̂(x̂_0)).
-* returns Tensor ``(B, K + 1, nx)``: x̂(t_0) ... x̂(t_K).
+* ``y``: Tensor ``(B, N, ny)``, the measurements y_0 ... y_{N-1} at t_k = k·dt;
+* ``xhat0``: Tensor ``(B, nx)``, the initial guess at t_0, before y_0 (a KKL observer starts at
+  z_0 = T̂(x̂_0));
+* returns Tensor ``(B, N, nx)``: x̂(t_0) ... x̂(t_{N-1}), the estimate at t_k from y_0 ... y_k
+  (the sample alignment of docs/design.md).
+
+The sampled-data filters (:class:`EKF`, :class:`UKF`, the MHE) return x̂_{k|k}, the estimate
+updated with y_k; the continuous-time observers (:class:`OpenLoop`, :class:`PGain`,
+:class:`EKFContinuous`) start at x̂(t_0) = x̂_0 and integrate each step [t_k, t_{k+1}] with RK4
+once y_{k+1} has arrived, y linear between y_k and y_{k+1}
+(:func:`~kkl_casadi.integrate.rollout_sampled`).  A known input ``u (B, N, nu)`` is held over
+each step (``u_k`` on [t_k, t_{k+1}], as the plant receives it).
 
 Adding an observer is one subclass of :class:`Observer` that implements ``simulate``.  The
-baselines of docs/design.md live here: :class:`OpenLoop` (``open_loop``), :class:`EKF` (``ekf``),
+baselines of docs/design.md live here: :class:`OpenLoop` (``open_loop``), the sampled-data
+:class:`EKF` (``ekf``), the continuous-time :class:`EKFContinuous` (``ekf_ct``),
 :class:`PGain` (``pgain``) and the sampled-data :class:`UKF` (``ukf``); the moving-horizon
-estimator is :class:`kkl_casadi.evaluation.mhe.MHE`; the learned KKL observers live with stage 2.
-All of them integrate with classical RK4 and the measurement held over each step.
+estimator is :class:`kkl_casadi.evaluation.mhe.MHE`; the learned KKL observers live with
+stage 2.
 """
 
 from __future__ import annotations
@@ -34,7 +43,8 @@ from .inputs import check_input
 
 Tensor = torch.Tensor
 
-__all__ = ["EKF", "Observer", "OpenLoop", "PGain", "UKF", "discrete_weights"]
+__all__ = ["EKF", "EKFContinuous", "Observer", "OpenLoop", "PGain", "UKF",
+           "discrete_weights"]
 
 
 class _ModelObserver(Observer):
@@ -63,12 +73,15 @@ class _ModelObserver(Observer):
         return fun if self.nu else (lambda x, _u: fun(x))
 
     def _run(self, rhs, y: Tensor, x0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
-        xs = torch.empty((x0.shape[0], y.shape[1] + 1, x0.shape[-1]), dtype=x0.dtype,
+        """``rhs(x, (y, u))`` integrated through the samples: x̂(t_0) = x0, then one RK4 step
+        per interval with y linear from y_k to y_{k+1} and u_k held; ``(B, N, nx)``."""
+        xs = torch.empty((x0.shape[0], y.shape[1], x0.shape[-1]), dtype=x0.dtype,
                          device=x0.device)
         xs[:, 0] = x0
         x = x0
-        for k in range(y.shape[1]):
-            x = rk4_step(rhs, x, (y[:, k], None if u is None else u[:, k]), dt)
+        for k in range(y.shape[1] - 1):
+            uk = None if u is None else u[:, k]
+            x = rk4_step(rhs, x, (y[:, k], uk), dt, u_next=(y[:, k + 1], uk))
             xs[:, k + 1] = x
         return xs
 
@@ -86,8 +99,8 @@ class OpenLoop(_ModelObserver):
         super().__init__(system, name)
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
-        """RK4 of ``x̂' = f(x̂)`` (``f(x̂, u_k)`` with inputs) from ``xhat0`` over the ``K``
-        steps of ``y``."""
+        """RK4 of ``x̂' = f(x̂)`` (``f(x̂, u_k)`` with inputs) from ``xhat0`` through the ``N``
+        sample times of ``y`` (``y`` itself is not used)."""
         self.check_inputs(y, xhat0, dt)
         u = self._input(y, u)
         f = self._fh("f")
@@ -113,24 +126,64 @@ class _CovFilter(_ModelObserver):
     last_cov: Tensor | None = None
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
-        """Run the filter and return ``xhat`` ``(B, K+1, nx)`` (``S`` kept in ``last_cov``)."""
+        """Run the filter and return ``xhat`` ``(B, N, nx)`` (``S`` kept in ``last_cov``)."""
         xs, Ss = self.simulate_with_cov(y, xhat0, dt, u)
         self.last_cov = Ss
         return xs
 
 
-class EKF(_CovFilter):
-    """Continuous-time extended Kalman filter with the same weights Q, R as the KKL design.
+class _Weighted(_CovFilter):
+    """The weights ``Q``, ``R``, ``S0`` of a filter, checked, and the Jacobians it needs."""
+
+    def __init__(self, system: Any, Q: Any, R: Any, S0: Any, name: str,
+                 jacobians: tuple[str, ...] = ("A", "C")):
+        super().__init__(system, name)
+        for key in jacobians:
+            if not callable(getattr(self.model, key, None)):
+                raise SystemDefinitionError(
+                    f"{type(self).__name__} needs the Jacobian {key} of the model")
+        self.Q = weight_matrix(Q, self.nx, "Q", definite=False)
+        self.R = weight_matrix(R, self.ny, "R", definite=True)
+        self.S0 = weight_matrix(np.eye(self.nx) if S0 is None else S0, self.nx, "S0",
+                                definite=True)
+        self.R_inv = np.linalg.inv(self.R)
+        self.R_inv = 0.5 * (self.R_inv + self.R_inv.T)
+        self.last_cov: Tensor | None = None
+
+    def _start(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None):
+        """Checked arguments and the empty outputs ``(u, xs, Ss, S0)``."""
+        self.check_inputs(y, xhat0, dt)
+        u = self._input(y, u)
+        B, N, nx = y.shape[0], y.shape[1], self.nx
+        dtype, device = xhat0.dtype, xhat0.device
+        xs = torch.empty((B, N, nx), dtype=dtype, device=device)
+        Ss = torch.empty((B, N, nx, nx), dtype=dtype, device=device)
+        S = torch.as_tensor(self.S0, dtype=dtype, device=device).expand(B, nx, nx).clone()
+        return u, xs, Ss, S
+
+
+class EKF(_Weighted):
+    """Sampled-data (continuous–discrete) extended Kalman filter with the weights Q, R of the
+    KKL design (``ekf``).
+
+    At every sample t_k, the measurement update with ``y_k``, then the prediction to t_{k+1}
+    through the RK4 step ``F`` of ``f`` and its Jacobian ``Φ = ∂F/∂x``:
 
     .. math::
 
-        \\dot{\\hat x} = f(\\hat x) + S C(\\hat x)^\\top R^{-1} (y - h(\\hat x)), \\qquad
-        \\dot S = A(\\hat x) S + S A(\\hat x)^\\top + Q - S C(\\hat x)^\\top R^{-1} C(\\hat x) S,
+        K_k = S C^\\top (C S C^\\top + R_d)^{-1}, \\quad
+        \\hat x_{k|k} = \\hat x + K_k (y_k - h(\\hat x)), \\quad
+        S_{k|k} = (I - K_k C) S (I - K_k C)^\\top + K_k R_d K_k^\\top,
 
-    with ``S(0) = S0`` (default ``I``), ``A = ∂f/∂x`` and ``C = ∂h/∂x`` the exported CasADi
-    Jacobians, and one joint RK4 step on ``(x̂, S)`` per sample with ``y_k`` held.  ``S`` is the
-    error covariance, i.e. the inverse of the information matrix ``P`` of eq:PDRE; on a linear
-    plant this is exactly the Kalman–Bucy filter and ``S`` tends to the ARE solution.
+        \\hat x_{k+1} = F(\\hat x_{k|k}), \\qquad S_{k+1} = Φ S_{k|k} Φ^\\top + Q_d,
+
+    with ``C = ∂h/∂x`` at the predicted ``x̂``, ``(Q_d, R_d) = (Q dt, R / dt)``
+    (:func:`discrete_weights`), ``x̂_0 = xhat0`` and ``S_0 = S0`` (default ``I``).  ``Φ`` is
+    the RK4 step of the variational equation ``Φ' = A(x)Φ``, ``Φ(0) = I``, taken jointly with
+    the state: exactly the Jacobian of the RK4 map ``F``.  On a linear plant this is the
+    discrete Kalman filter of the RK4 transition matrix.  :meth:`simulate` returns
+    ``x̂_{k|k}``, the estimate at t_k from ``y_0 … y_k``; with known inputs ``u_k`` is held
+    over [t_k, t_{k+1}] and enters ``h(x, u_k)``.
 
     Parameters
     ----------
@@ -139,21 +192,81 @@ class EKF(_CovFilter):
     R : scalar, diagonal or ``(ny, ny)`` matrix, positive definite
     S0 : ``(nx, nx)`` matrix, positive definite, default identity
     name : str, default ``"ekf"``
+
+    See Also
+    --------
+    EKFContinuous : the continuous-time (Kalman–Bucy) form, ``ekf_ct``.
     """
 
     def __init__(self, system: Any, Q: Any = 1.0, R: Any = 1.0, *, S0: Any = None,
                  name: str = "ekf"):
-        super().__init__(system, name)
-        for key in ("A", "C"):
-            if not callable(getattr(self.model, key, None)):
-                raise SystemDefinitionError(f"EKF needs the Jacobian {key} of the model")
-        self.Q = weight_matrix(Q, self.nx, "Q", definite=False)
-        self.R = weight_matrix(R, self.ny, "R", definite=True)
-        self.S0 = weight_matrix(np.eye(self.nx) if S0 is None else S0, self.nx, "S0",
-                                definite=True)
-        self.R_inv = np.linalg.inv(self.R)
-        self.R_inv = 0.5 * (self.R_inv + self.R_inv.T)
-        self.last_cov: Tensor | None = None
+        super().__init__(system, Q, R, S0, name)
+
+    def simulate_with_cov(self, y: Tensor, xhat0: Tensor, dt: float,
+                          u: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Run the filter; return ``x̂_{k|k}`` ``(B, N, nx)`` and ``S_{k|k}``
+        ``(B, N, nx, nx)``."""
+        u, xs, Ss, S = self._start(y, xhat0, dt, u)
+        dtype, device = xhat0.dtype, xhat0.device
+        Qd, Rd = discrete_weights(self.Q, self.R, float(dt))
+        Qd = torch.as_tensor(Qd, dtype=dtype, device=device)
+        Rd = torch.as_tensor(Rd, dtype=dtype, device=device)
+        f, h, A, C = (self._fh(k) for k in ("f", "h", "A", "C"))
+        eye = torch.eye(self.nx, dtype=dtype, device=device)
+
+        def variational(xp, uk):            # (x' = f(x), Φ' = A(x) Φ)
+            x_, P_ = xp
+            return f(x_, uk), A(x_, uk) @ P_
+
+        x = xhat0
+        N = y.shape[1]
+        with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()), \
+                _one_thread(device):
+            for k in range(N):
+                uk = None if u is None else u[:, k]
+                Ck = C(x, uk)                                    # update with y_k
+                CS = Ck @ S
+                Syy = CS @ Ck.transpose(-1, -2) + Rd
+                gain = torch.linalg.solve(Syy, CS).transpose(-1, -2)
+                x = x + (gain @ (y[:, k] - h(x, uk)).unsqueeze(-1)).squeeze(-1)
+                IKC = eye - gain @ Ck
+                S = IKC @ S @ IKC.transpose(-1, -2) + gain @ Rd @ gain.transpose(-1, -2)
+                S = 0.5 * (S + S.transpose(-1, -2))
+                xs[:, k], Ss[:, k] = x, S
+                if k + 1 < N:                                    # prediction to t_{k+1}
+                    Phi0 = eye.expand_as(S)
+                    x, Phi = rk4_step(variational, (x, Phi0), uk, dt)
+                    S = Phi @ S @ Phi.transpose(-1, -2) + Qd
+                    S = 0.5 * (S + S.transpose(-1, -2))
+        return xs, Ss
+
+
+class EKFContinuous(_Weighted):
+    """Continuous-time extended Kalman filter (Kalman–Bucy form) with the weights Q, R of the
+    KKL design (``ekf_ct``).
+
+    .. math::
+
+        \\dot{\\hat x} = f(\\hat x) + S C(\\hat x)^\\top R^{-1} (y - h(\\hat x)), \\qquad
+        \\dot S = A(\\hat x) S + S A(\\hat x)^\\top + Q - S C(\\hat x)^\\top R^{-1} C(\\hat x) S,
+
+    with ``S(0) = S0`` (default ``I``), ``A = ∂f/∂x`` and ``C = ∂h/∂x`` the exported CasADi
+    Jacobians, and one joint RK4 step on ``(x̂, S)`` per interval [t_k, t_{k+1}] once y_{k+1}
+    has arrived, y linear between the two samples (the causal scheme of the continuous-time
+    observers; no lag of a held sample).  ``S`` is the error covariance, i.e. the inverse of
+    the information matrix ``P`` of eq:PDRE; on a linear plant this is the Kalman–Bucy filter
+    and ``S`` tends to the ARE solution.
+
+    Parameters
+    ----------
+    system : SymbolicSystem (or torch model with ``f, h, A, C`` and ``nx, ny``)
+    Q, R, S0 : as for :class:`EKF`
+    name : str, default ``"ekf_ct"``
+    """
+
+    def __init__(self, system: Any, Q: Any = 1.0, R: Any = 1.0, *, S0: Any = None,
+                 name: str = "ekf_ct"):
+        super().__init__(system, Q, R, S0, name)
 
     def rhs(self, x: Tensor, S: Tensor, y: Tensor, Q: Tensor, R_inv: Tensor,
             u: Tensor | None = None):
@@ -171,30 +284,25 @@ class EKF(_CovFilter):
 
     def simulate_with_cov(self, y: Tensor, xhat0: Tensor, dt: float,
                           u: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Run the EKF; return ``xhat`` ``(B, K+1, nx)`` and ``S`` ``(B, K+1, nx, nx)``."""
-        self.check_inputs(y, xhat0, dt)
-        u = self._input(y, u)
-        B, K = y.shape[0], y.shape[1]
-        nx = self.nx
+        """Run the EKF; return ``xhat`` ``(B, N, nx)`` and ``S`` ``(B, N, nx, nx)``."""
+        u, xs, Ss, S = self._start(y, xhat0, dt, u)
         dtype, device = xhat0.dtype, xhat0.device
         Q = torch.as_tensor(self.Q, dtype=dtype, device=device)
         R_inv = torch.as_tensor(self.R_inv, dtype=dtype, device=device)
-        S = torch.as_tensor(self.S0, dtype=dtype, device=device).expand(B, nx, nx).clone()
         with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()):
-            xs = torch.empty((B, K + 1, nx), dtype=dtype, device=device)
-            Ss = torch.empty((B, K + 1, nx, nx), dtype=dtype, device=device)
             x = xhat0
             xs[:, 0], Ss[:, 0] = x, S
+
             def joint(xs_, yu):
                 return self.rhs(xs_[0], xs_[1], yu[0], Q, R_inv, yu[1])
 
-            for k in range(K):
+            for k in range(y.shape[1] - 1):
                 uk = None if u is None else u[:, k]
-                x, S = rk4_step(joint, (x, S), (y[:, k], uk), dt)  # (x̂, S), y_k, u_k held
+                x, S = rk4_step(joint, (x, S), (y[:, k], uk), dt,
+                                u_next=(y[:, k + 1], uk))   # y linear on [t_k, t_k+1]
                 S = 0.5 * (S + S.transpose(-1, -2))   # remove rounding asymmetry
                 xs[:, k + 1], Ss[:, k + 1] = x, S
         return xs, Ss
-
 
 
 class PGain(_ModelObserver):
@@ -231,8 +339,9 @@ class PGain(_ModelObserver):
         self.R_inv = 0.5 * (self.R_inv + self.R_inv.T)
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
-        """RK4 of the P̂⁻¹-gain observer from ``xhat0`` with ``y_k`` (and ``u_k``) held on each
-        step; with inputs the gain is ``P̂⁻¹(x̂, u_k)`` of the joint point."""
+        """RK4 of the P̂⁻¹-gain observer from ``xhat0`` through the samples (y linear between
+        y_k and y_{k+1}, ``u_k`` held on each step); with inputs the gain is ``P̂⁻¹(x̂, u_k)``
+        of the joint point."""
         self.check_inputs(y, xhat0, dt)
         u = self._input(y, u)
         f, h, C = (self._fh(k) for k in ("f", "h", "C"))
@@ -262,9 +371,9 @@ def discrete_weights(Q: np.ndarray, R: np.ndarray, dt: float) -> tuple[np.ndarra
 
     Q and R of eq:PDRE are the spectral densities of white process and measurement noise; over
     a step dt the process noise accumulates a covariance ``Q dt`` and a sample of a measurement
-    averaged over dt has covariance ``R / dt`` (first order in dt).  The discrete filters
-    (:class:`UKF`, :class:`~kkl_casadi.evaluation.mhe.MHE`) use them, so that they weigh model
-    and data as the continuous EKF with the same Q, R does.
+    averaged over dt has covariance ``R / dt`` (first order in dt).  The sampled-data filters
+    (:class:`EKF`, :class:`UKF`, :class:`~kkl_casadi.evaluation.mhe.MHE`) use them, so that
+    they weigh model and data as the continuous-time filter with the same Q, R does.
     """
     return np.asarray(Q, float) * dt, np.asarray(R, float) / dt
 
@@ -272,7 +381,8 @@ def discrete_weights(Q: np.ndarray, R: np.ndarray, dt: float) -> tuple[np.ndarra
 class UKF(_CovFilter):
     """Unscented Kalman filter on the sampled plant, with the same Q, R as the EKF.
 
-    At every sample ``t_k``: the measurement update with ``y_k``, then the time update through
+    At every sample ``t_k``: the measurement update with ``y_k`` (:meth:`simulate` returns this
+    ``x̂_{k|k}``), then the time update through
     the RK4 step ``F`` of ``f`` over dt (the sigma points are propagated through ``F``
     exactly; no Jacobian is used)::
 
@@ -293,7 +403,7 @@ class UKF(_CovFilter):
     Parameters
     ----------
     system : SymbolicSystem (or torch model with ``f, h`` and ``nx, ny``)
-    Q, R : weights as for :class:`EKF`
+    Q, R : weights as for :class:`EKF` (the same ``Q_d``, ``R_d``)
     S0 : ``(nx, nx)``, default identity
     alpha, beta, kappa : float
         Spread of the sigma points (default 1, 2, 0: ``λ = 0``, all weights ≥ 0 but Wc₀).
@@ -339,7 +449,7 @@ class UKF(_CovFilter):
 
     def simulate_with_cov(self, y: Tensor, xhat0: Tensor, dt: float,
                           u: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Run the UKF; return ``xhat`` ``(B, K+1, nx)`` and ``S`` ``(B, K+1, nx, nx)``."""
+        """Run the UKF; return ``x̂_{k|k}`` ``(B, N, nx)`` and ``S_{k|k}`` ``(B, N, nx, nx)``."""
         self.check_inputs(y, xhat0, dt)
         u = self._input(y, u)
         B, K, n = y.shape[0], y.shape[1], self.nx
@@ -358,9 +468,8 @@ class UKF(_CovFilter):
 
         x = xhat0
         S = torch.as_tensor(self.S0, dtype=dtype, device=device).expand(B, n, n).clone()
-        xs = torch.empty((B, K + 1, n), dtype=dtype, device=device)
-        Ss = torch.empty((B, K + 1, n, n), dtype=dtype, device=device)
-        xs[:, 0], Ss[:, 0] = x, S
+        xs = torch.empty((B, K, n), dtype=dtype, device=device)
+        Ss = torch.empty((B, K, n, n), dtype=dtype, device=device)
         with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()), \
                 _one_thread(device):
             for k in range(K):
@@ -372,11 +481,14 @@ class UKF(_CovFilter):
                 gain = torch.linalg.solve(Pyy, Pxy.transpose(-1, -2)).transpose(-1, -2)
                 x = x + (gain @ (y[:, k] - yhat).unsqueeze(-1)).squeeze(-1)
                 S = S - gain @ Pyy @ gain.transpose(-1, -2)
+                S = 0.5 * (S + S.transpose(-1, -2))
+                xs[:, k], Ss[:, k] = x, S                                # x̂_{k|k}
+                if k + 1 == K:
+                    break
                 chi = self._sigma(x, S)                                  # time update
                 chi = rk4_step(f, chi, uk, dt)
                 x, _, S = mean_cov(chi)
                 S = S + Qd
                 S = 0.5 * (S + S.transpose(-1, -2))
-                xs[:, k + 1], Ss[:, k + 1] = x, S
         return xs, Ss
 

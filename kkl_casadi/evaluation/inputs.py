@@ -194,7 +194,7 @@ def check_input(system: Any, u: Any, n_traj: int, n_steps: int, *,
         raise DataError(f"u must be a torch.Tensor (B, K, {nu}), got {type(u).__name__}")
     if u.ndim != 3 or tuple(u.shape) != (int(n_traj), int(n_steps), nu):
         raise DataError(f"u must have shape ({n_traj}, {n_steps}, nu={nu}) — one sample per "
-                        f"step and trajectory — got {tuple(u.shape)}")
+                        f"sample time and trajectory — got {tuple(u.shape)}")
     if not u.is_floating_point():
         raise DataError(f"u must be floating point, got {u.dtype}")
     if not torch.isfinite(u).all():

@@ -25,6 +25,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from .._deprecation import warn_once
 from ..device import resolve_device
 from ..errors import ConfigError, DataError, InputTypeError
 from ..observer import torch_model
@@ -39,7 +40,7 @@ from .plant import (
     simulate_plant,
     stack_tests,
 )
-from .protocol import DEFAULT_PROTOCOL, Protocol
+from .protocol import ALIGNMENT, DEFAULT_PROTOCOL, PROTOCOL_VERSION, Protocol
 
 Tensor = torch.Tensor
 log = logging.getLogger(__name__)
@@ -328,8 +329,8 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     device = None if device is None else resolve_device(device)
     _check_observers(observers)
     x0, xhat0, n_traj = _initial_states(system, p, x0, xhat0, dtype, device)
-    u_sig, u_desc = _input_signal(system, u, n_traj, n_steps_for(p.dt, p.horizon), p.dt,
-                                  p.seed, x0)
+    u_sig, u_desc = _input_signal(system, u, n_traj, n_steps_for(p.dt, p.horizon) + 1,
+                                  p.dt, p.seed, x0)
     block: dict = {"protocol": _protocol_block(p, n_traj, tests, u_desc)}
     plants = _simulate_plants(system, x0, tests, p, u_sig)
     res, estimates = _run_observers(observers, tests, plants, xhat0, p, progress=progress,
@@ -388,7 +389,11 @@ def _protocol_block(p: Protocol, n_traj: int, tests: Sequence[NoiseSpec],
         "dt": p.dt, "horizon": p.horizon, "n_traj": int(n_traj), "seed": p.seed,
         "t_window": list(p.t_window), "conv_threshold": p.threshold, "div_bound": p.div_bound,
         "bootstrap": {"n_boot": p.n_boot, "level": p.ci_level},
-        "integrator": "RK4, measurement held over each step (y_k on [t_k, t_{k+1}])",
+        "version": PROTOCOL_VERSION, "plant_substeps": int(p.plant_substeps),
+        "alignment": ALIGNMENT,
+        "integrator": (f"plant: RK4 in {int(p.plant_substeps)} substeps per sample, process "
+                       "noise held per sample; continuous-time observers: RK4 per sample "
+                       "interval, y linear between y_k and y_{k+1}, u_k held"),
         "x0": "uniform in init_box, x̂0 independent uniform in init_box",
         "tests": {s.name: s.to_dict() for s in tests}}
     if u_desc is not None:
@@ -405,7 +410,8 @@ def _simulate_plants(system: Any, x0: Tensor, tests: Sequence[NoiseSpec], p: Pro
     for spec in tests:
         t0 = time.perf_counter()
         plant = simulate_plant(system, x0, spec, dt=p.dt, horizon=p.horizon,
-                               seed=noise_seed(p.seed, spec), model=model, u=u_sig)
+                               seed=noise_seed(p.seed, spec), model=model, u=u_sig,
+                               substeps=p.plant_substeps)
         log.info("test %s: plant simulated (%d traj x %d steps) in %.2f s, %d left domain",
                  spec.name, plant.n_traj, plant.n_steps, time.perf_counter() - t0,
                  int(plant.left_domain.sum()))
@@ -459,10 +465,27 @@ def _rollout(name: str, obs: Any, plants: Sequence[PlantTrajectory], y_all: Tens
               else obs.simulate(y_all, xhat0_all, dt, u=u_all))
     secs = (time.perf_counter() - t1) / len(plants)
     want = (y_all.shape[0], *plants[0].x.shape[1:])
+    if isinstance(xh_all, torch.Tensor) and xh_all.ndim == 3 \
+            and tuple(xh_all.shape) == (want[0], want[1] + 1, want[2]):
+        xh_all = _old_alignment(name, obs, xh_all)
     if not isinstance(xh_all, torch.Tensor) or tuple(xh_all.shape) != want:
         raise DataError(f"observer {name!r} returned shape "
                         f"{tuple(getattr(xh_all, 'shape', ()))}, expected {want}")
     return xh_all, secs
+
+
+def _old_alignment(name: str, obs: Any, xh: Tensor) -> Tensor:
+    """The estimates of an observer written for the 0.1 alignment (``N + 1`` estimates for
+    ``N`` samples, the one at t_k from ``y_0 … y_{k-1}``), cut to the N sample times, with a
+    deprecation warning: they carry the one-sample lag of a held measurement."""
+    warn_once(
+        f"alignment:{type(obs).__qualname__}",
+        f"observer {name!r} ({type(obs).__name__}.simulate) returned one estimate more than "
+        "there are samples: the 0.1 alignment (x̂ at t_k from y_0 … y_{k-1}). Return "
+        "(B, N, nx), the estimate at t_k from y_0 … y_k (docs/design.md, 'Sample "
+        "alignment'); its first N estimates are scored, with their lag",
+        stacklevel=4)
+    return xh[:, :-1]
 
 
 def _score(plant: PlantTrajectory, xh: Tensor, p: Protocol) -> dict:
@@ -511,7 +534,7 @@ def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt:
     """Contraction of the latent dynamics observed along trajectories, vs the certified rate.
 
     Two latent trajectories ``z_a, z_b`` driven by the same ``y``
-    (``observer.simulate_latent(y, z0, dt) -> (B, K+1, nz)``).  With the certificate
+    (``observer.simulate_latent(y, z0, dt) -> (B, N, nz)``).  With the certificate
     ``(P, rate)`` of eq:contraction_latent_dynamics (``P dφ/dz + dφ/dzᵀ P <= -2 rate P``), the
     distance ``d(t) = |z_a - z_b|_P`` satisfies ``d(t) <= d(0) e^{-rate t}``.  The measured decay
     rate of a trajectory is
@@ -522,16 +545,16 @@ def observed_contraction(observer: Any, y: Tensor, z0a: Tensor, z0b: Tensor, dt:
     ----------
     observer : has ``simulate_latent``; ``certificate()`` (on itself or ``.phi``) gives
         ``(P, rate)`` unless ``certificate`` is passed
-    y : Tensor ``(B, K, ny)``; z0a, z0b : Tensor ``(B, nz)``
+    y : Tensor ``(B, N, ny)``; z0a, z0b : Tensor ``(B, nz)``
     dt : float; t_skip : ignore ``t < t_skip`` for the fitted rate; floor : relative floor
-    u : Tensor ``(B, K, nu)``, optional
+    u : Tensor ``(B, N, nu)``, optional
         The known input driving both trajectories (an observer of a system with inputs).
 
     Returns
     -------
     dict with ``certified_rate``, ``observed_rate_min`` / ``observed_rate_median`` (over
     trajectories), ``bound_holds`` (``d(t_k) <= d(0) e^{-rate t_k}`` up to 1e-6 relative at
-    every sample, None without a rate), ``max_bound_ratio`` and ``d`` (numpy ``(B, K+1)``).
+    every sample, None without a rate), ``max_bound_ratio`` and ``d`` (numpy ``(B, N)``).
     """
     if not callable(getattr(observer, "simulate_latent", None)):
         raise ConfigError(f"{observer!r} has no simulate_latent(y, z0, dt) method")

@@ -14,8 +14,8 @@ covariance recursion along the MHE's estimates.  On a linear plant with Gaussian
 arrival cost is exact and the MHE is the Kalman filter for every window length — the property
 its test checks.  The NLP (single shooting, unconstrained) is built once per window length as
 a ``casadi.nlpsol`` with IPOPT, which ships with casadi, and warm-started from the previous
-window.  The estimate reported at ``t_{k+1}`` is ``F(x̂_{k|k})``, so that, as for every observer
-of the protocol, the step from ``t_k`` to ``t_{k+1}`` uses the measurements up to ``y_k``.  A
+window.  The estimate reported at ``t_k`` is ``x̂_{k|k}``, the last state of the window that
+ends with ``y_k`` (the sample alignment of every observer of the protocol).  A
 system with known inputs uses ``F(x_j, u_j)`` and ``h(x_j, u_j)`` with the input held over
 each step, the window's inputs being parameters of the NLP.
 """
@@ -151,8 +151,9 @@ class MHE(Observer):
     # ------------------------------------------------------------------ the filter
     def _one(self, y: np.ndarray, xhat0: np.ndarray, dt: float, u: np.ndarray) -> np.ndarray:
         K, nx, N = y.shape[0], self.nx, self.horizon
-        pred = np.empty((K + 1, nx))
-        Ppred = np.empty((K + 1, nx, nx))
+        pred = np.empty((K, nx))
+        Ppred = np.empty((K, nx, nx))
+        est = np.full((K, nx), np.nan)     # x̂_{k|k}, the last state of window k
         pred[0], Ppred[0] = xhat0, self.S0
         guess = None
         for k in range(K):
@@ -171,7 +172,9 @@ class MHE(Observer):
             v = np.array(sol["x"], dtype=float).ravel()
             xk = np.array(last(v, u[j0:k + 1].T), dtype=float).ravel()
             if not np.all(np.isfinite(xk)):
-                pred[k + 1:] = np.nan
+                break
+            est[k] = xk
+            if k + 1 == K:
                 break
             # filtering arrival cost: EKF covariance recursion along the estimates
             H = np.array(self._Cx(xk, u[k]), dtype=float)
@@ -190,7 +193,7 @@ class MHE(Observer):
                 guess = np.concatenate([v, np.zeros(nx)])
             else:
                 guess = None
-        return pred
+        return est
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
         """Run the MHE on every trajectory (a Python loop over IPOPT solves; CPU); ``u`` the

@@ -7,9 +7,11 @@ The plant is the paper's eq:sys,
     \\dot x = f(x) + w, \\qquad y = h(x) + v,
 
 sampled on the grid ``t_k = k dt``, ``k = 0 .. K``.  The drift is integrated with classical RK4
-(:func:`kkl_casadi.integrate.rk4_step`); the process noise ``w_k ~ N(0, sigma_w^2 I)`` is held
-constant over the step ``t_k -> t_{k+1}`` and added to the drift; the measurements are
-``y_k = h(x(t_k)) + v_k`` with ``v_k ~ N(0, sigma_v^2 I)`` i.i.d.  Everything is batched over
+(:func:`kkl_casadi.integrate.rk4_step`) on a grid :data:`PLANT_SUBSTEPS` times finer than the
+samples, so that no estimator shares the plant's integrator; the process noise
+``w_k ~ N(0, sigma_w^2 I)`` is one draw per sample, held constant over ``t_k -> t_{k+1}`` and
+added to the drift; the measurements are ``y_k = h(x(t_k)) + v_k`` at every sample
+``k = 0 .. K`` with ``v_k ~ N(0, sigma_v^2 I)`` i.i.d.  Everything is batched over
 trajectories in torch.  The noise is drawn from a seeded CPU :class:`torch.Generator` in float64
 and only then moved to the target device/dtype, so a seed gives the same noise on CPU and GPU and
 bit-identical trajectories on CPU.
@@ -42,7 +44,12 @@ from .inputs import check_input
 Tensor = torch.Tensor
 log = logging.getLogger(__name__)
 
+#: RK4 steps of the plant per sample interval: the plant is integrated more finely than any
+#: estimator's own step (no estimator shares the plant's integrator, docs/design.md).
+PLANT_SUBSTEPS = 10
+
 __all__ = [
+    "PLANT_SUBSTEPS",
     "TESTS",
     "TEST_M",
     "TEST_N",
@@ -52,10 +59,12 @@ __all__ = [
     "TestSpec",
     "draw_initial_states",
     "get_test",
+    "initial_state_seed",
     "input_seed",
     "n_steps_for",
     "noise_seed",
     "simulate_plant",
+    "validation_seed",
     "time_grid",
 ]
 
@@ -152,6 +161,19 @@ def input_seed(seed: int) -> int:
     return _derived_seed(seed, b"known input u")
 
 
+def initial_state_seed(seed: int) -> int:
+    """Seed of the initial states ``(x0, x̂0)`` of an evaluation, derived from the protocol
+    seed with its own label (the trainings of a run draw from ``generator(seed)`` and streams
+    of their own: no training sample is a test's initial state)."""
+    return _derived_seed(seed, b"initial states")
+
+
+def validation_seed(seed: int) -> int:
+    """Seed of the validation trajectories of a run (initial states and noise), derived from
+    the run seed with its own label: the choices made on them never see the test's."""
+    return _derived_seed(seed, b"validation trajectories")
+
+
 def noise_seed(seed: int, test: NoiseSpec | str) -> int:
     """Seed of the noise stream of ``test`` derived from the run seed (stable across runs)."""
     return _derived_seed(seed, get_test(test).name.encode())
@@ -170,7 +192,9 @@ def draw_initial_states(system: Any, n: int, seed: int, *, dtype: torch.dtype = 
     n : int
         Number of trajectories.
     seed : int
-        Seed of a CPU :class:`torch.Generator`; same seed -> same numbers.
+        The protocol seed; the draw comes from a stream derived from it with its own label
+        (:func:`initial_state_seed`), so it shares no numbers with the training draws of a run
+        of the same seed; same seed -> same numbers.
     dtype, device : torch dtype and device of the result (drawn in float64 on CPU first).
 
     Returns
@@ -180,7 +204,7 @@ def draw_initial_states(system: Any, n: int, seed: int, *, dtype: torch.dtype = 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"n (number of trajectories) must be a positive integer, got {n!r}")
     lo, hi = _box(system, "init_box")
-    gen = _seeded(check_seed(seed))
+    gen = _seeded(initial_state_seed(seed))
     lo_t, hi_t = torch.from_numpy(lo), torch.from_numpy(hi)
     u = torch.rand((2, int(n), lo.size), generator=gen, dtype=torch.float64)
     pts = lo_t + (hi_t - lo_t) * u
@@ -213,17 +237,17 @@ class PlantTrajectory:
     ----------
     t : Tensor ``(K+1,)``, the times ``t_k = k dt``.
     x : Tensor ``(B, K+1, nx)``, the true states ``x(t_0) ... x(t_K)``.
-    y : Tensor ``(B, K, ny)``, the measurements ``y_0 ... y_{K-1}`` (observer input: the step
-        ``t_k -> t_{k+1}`` uses ``y_k``).
-    y_clean : Tensor ``(B, K, ny)``, ``h(x(t_k))`` without noise.
+    y : Tensor ``(B, K+1, ny)``, the measurements ``y_0 ... y_K`` (the observers' input; the
+        estimate at t_k uses ``y_0 ... y_k``).
+    y_clean : Tensor ``(B, K+1, ny)``, ``h(x(t_k))`` without noise.
     w : Tensor ``(B, K, nx)``, the process noise held over each step.
-    v : Tensor ``(B, K, ny)``, the measurement noise.
+    v : Tensor ``(B, K+1, ny)``, the measurement noise.
     left_domain : Tensor ``(B,)`` bool, True where ``x`` left ``system.domain`` (or became
         non-finite) at some ``t_k``.
     exit_time : Tensor ``(B,)``, first time outside the domain (``inf`` if never).
     test : NoiseSpec, dt : float, seed : int or None.
-    u : Tensor ``(B, K, nu)`` or None, the known input held over each step (systems with
-        inputs only; every observer is driven by the same one).
+    u : Tensor ``(B, K+1, nu)`` or None, the known input at each sample, held over the step
+        that follows it (systems with inputs only; every observer is driven by the same one).
     """
 
     t: Tensor
@@ -245,7 +269,8 @@ class PlantTrajectory:
 
     @property
     def n_steps(self) -> int:
-        return self.y.shape[1]
+        """K, the number of sample intervals (``y`` has K + 1 samples)."""
+        return self.x.shape[1] - 1
 
     def summary(self) -> dict:
         """JSON-able summary: number of trajectories and how many left the domain."""
@@ -256,17 +281,19 @@ class PlantTrajectory:
 def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: float = 0.01,
                    horizon: float = 30.0, n_steps: int | None = None, seed: int = 0,
                    generator: torch.Generator | None = None,
-                   model: Any = None, u: Tensor | None = None) -> PlantTrajectory:
+                   model: Any = None, u: Tensor | None = None,
+                   substeps: int | None = None) -> PlantTrajectory:
     """Simulate eq:sys with held process noise and sampled noisy measurements.
 
-    RK4 on ``x' = f(x) + w_k`` over ``[t_k, t_{k+1}]`` with ``w_k`` held (zero-order hold), and
-    ``y_k = h(x(t_k)) + v_k``:
+    RK4 on ``x' = f(x) + w_k`` over ``[t_k, t_{k+1}]`` in ``substeps`` steps of ``dt /
+    substeps`` with ``w_k`` held (zero-order hold), and ``y_k = h(x(t_k)) + v_k`` at every
+    sample:
 
     .. math::
 
-        x_{k+1} = \\mathrm{RK4}(f(\\cdot) + w_k, x_k, dt), \\quad
+        x_{k+1} = \\mathrm{RK4}^{s}(f(\\cdot) + w_k, x_k, dt / s), \\quad
         w_k \\sim N(0, \\sigma_w^2 I), \\quad y_k = h(x_k) + v_k, \\quad
-        v_k \\sim N(0, \\sigma_v^2 I).
+        v_k \\sim N(0, \\sigma_v^2 I), \\quad k = 0 \\dots K.
 
     Parameters
     ----------
@@ -274,20 +301,26 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
     x0 : Tensor ``(B, nx)``; its dtype/device are used throughout.
     test : NoiseSpec or ``"M"`` / ``"W"``
     dt, horizon : float
-        Step and horizon (``horizon`` a multiple of ``dt``); or give ``n_steps`` directly.
+        Sample time and horizon (``horizon`` a multiple of ``dt``); or give ``n_steps``
+        (K, the number of intervals) directly.
     seed : int
         Seed of the noise generator (ignored when ``generator`` is given). Standard normals for
-        ``w`` (``(B, K, nx)``) then ``v`` (``(B, K, ny)``) are always drawn in that order, so
-        the streams do not depend on the sigmas (common random numbers across tests).
+        ``w`` (``(B, K, nx)``) then ``v`` (``(B, K + 1, ny)``) are always drawn in that order,
+        so the streams do not depend on the sigmas (common random numbers across tests).
     generator : torch.Generator, optional (CPU)
     model : the torch model to use instead of ``system.to_torch()`` (saves re-exporting).
-    u : Tensor ``(B, K, nu)``, the known input of a system with inputs (required there,
-        refused otherwise; :func:`~kkl_casadi.evaluation.inputs.check_input`): the drift is
-        ``f(x, u_k) + w_k`` over the step and ``y_k = h(x_k, u_k) + v_k``.
+    u : Tensor ``(B, K + 1, nu)``, the known input of a system with inputs, one sample per
+        sample time (required there, refused otherwise;
+        :func:`~kkl_casadi.evaluation.inputs.check_input`): the drift is ``f(x, u_k) + w_k``
+        over ``[t_k, t_{k+1}]`` and ``y_k = h(x_k, u_k) + v_k``.  ``(B, K, nu)`` is accepted
+        too, its last sample then held to t_K.
+    substeps : int, default :data:`PLANT_SUBSTEPS`
+        RK4 steps per sample interval.
 
     Returns
     -------
     PlantTrajectory
+        ``x`` and ``y`` at the K + 1 sample times.
     """
     test = get_test(test)
     if n_steps is None:
@@ -307,10 +340,17 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         raise DataError("x0 contains NaN or inf")
     if not x0.is_floating_point():
         raise DataError(f"x0 must be a floating-point tensor, got {x0.dtype}")
+    substeps = PLANT_SUBSTEPS if substeps is None else substeps
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) \
+            or substeps < 1:
+        raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
     model = model if model is not None else torch_model(system)
     B = x0.shape[0]
     dtype, device = x0.dtype, x0.device
-    u = check_input(system, u, B, n_steps, like=x0)
+    if u is not None and getattr(system, "nu", 0) and isinstance(u, Tensor) \
+            and u.ndim == 3 and u.shape[1] == n_steps:
+        u = torch.cat([u, u[:, -1:]], 1)       # the last sample held to t_K
+    u = check_input(system, u, B, n_steps + 1, like=x0)
     f, h = _driven(model, u)
 
     with torch.no_grad():
@@ -320,7 +360,7 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         else:
             seed = None
         ew = torch.randn((B, n_steps, nx), generator=generator, dtype=torch.float64)
-        ev = torch.randn((B, n_steps, ny), generator=generator, dtype=torch.float64)
+        ev = torch.randn((B, n_steps + 1, ny), generator=generator, dtype=torch.float64)
         w = (test.sigma_w * ew).to(dtype=dtype, device=device)
         v = (test.sigma_v * ev).to(dtype=dtype, device=device)
 
@@ -330,10 +370,12 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         xs = torch.empty((B, n_steps + 1, nx), dtype=dtype, device=device)
         xs[:, 0] = x0
         x = x0
+        h_sub = dt / int(substeps)
         for k in range(n_steps):
-            x = rk4_step(drift, x, (k, w[:, k]), dt)
+            for _ in range(int(substeps)):
+                x = rk4_step(drift, x, (k, w[:, k]), h_sub)
             xs[:, k + 1] = x
-        y_clean = h(xs[:, :-1], None)
+        y_clean = h(xs, None)
         y = y_clean + v
         t = time_grid(n_steps, dt, dtype=dtype, device=device)
 

@@ -16,7 +16,20 @@ from typing import Any
 
 from ..errors import ConfigError
 
-__all__ = ["DEFAULT_PROTOCOL", "Protocol"]
+__all__ = ["ALIGNMENT", "DEFAULT_PROTOCOL", "PROTOCOL_VERSION", "Protocol",
+           "check_protocol_versions", "protocol_version"]
+
+#: Version of the evaluation protocol, written to run.json and metrics.json.  Version 2 (0.2.0):
+#: measurements at every sample t_0 … t_K and one estimate per sample from y_0 … y_k, the
+#: continuous-time observers integrating with y linear between samples, the plant in
+#: substeps, ``ekf`` the sampled-data EKF.  Version 1 (0.1, no key written): y held over each
+#: step, the estimate at t_k from y_0 … y_{k-1}, plant and observers on one RK4 grid, ``ekf``
+#: the continuous-time EKF.  Numbers of different versions are not comparable.
+PROTOCOL_VERSION = 2
+
+#: The sample alignment of version 2, as the protocol block of metrics.json states it.
+ALIGNMENT = ("y_k at t_k = k dt, k = 0..K; the estimate at t_k uses y_0..y_k; x̂(t_0) = x̂0 "
+             "for continuous-time observers, x̂_{0|0} for the sampled-data filters")
 
 
 @dataclass(frozen=True)
@@ -39,6 +52,8 @@ class Protocol:
         ``|x̂|`` above which a trajectory counts as diverged.
     n_boot, ci_level : int, float
         Bootstrap resamples and level of the RMSE interval.
+    plant_substeps : int
+        RK4 steps of the plant per sample interval (finer than any estimator's step).
 
     The values are stored as given and checked where they are used, with the messages of
     :mod:`kkl_casadi.evaluation.metrics`.
@@ -53,6 +68,7 @@ class Protocol:
     div_bound: float = 100.0
     n_boot: int = 1000
     ci_level: float = 0.95
+    plant_substeps: int = 10
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -97,3 +113,35 @@ DEFAULT_PROTOCOL = {"dt": _DEFAULT.dt, "horizon": _DEFAULT.horizon, "n_traj": _D
                     "t_window": _DEFAULT.t_window, "conv_threshold": _DEFAULT.threshold,
                     "div_bound": _DEFAULT.div_bound, "n_boot": _DEFAULT.n_boot,
                     "ci_level": _DEFAULT.ci_level}
+
+
+def protocol_version(block: Mapping[str, Any] | None) -> int:
+    """The protocol version of a metrics.json (or its ``evaluation`` / ``protocol`` block, or a
+    run.json): its ``protocol_version`` / ``version`` key, 1 where there is none (0.1)."""
+    if not isinstance(block, Mapping):
+        return 1
+    if "protocol_version" in block:
+        return int(block["protocol_version"])
+    for key in ("evaluation", "protocol"):
+        if isinstance(block.get(key), Mapping):
+            return protocol_version(block[key])
+    return int(block.get("version", 1))
+
+
+def check_protocol_versions(named: Mapping[str, Any], *, what: str = "runs") -> int:
+    """The one protocol version of several metrics (``{label: metrics}``).
+
+    Raises
+    ------
+    ConfigError
+        The metrics come from different protocol versions: their numbers are not comparable.
+    """
+    versions = {label: protocol_version(m) for label, m in named.items()}
+    found = sorted(set(versions.values()))
+    if len(found) > 1:
+        by = "; ".join(f"version {v}: " + ", ".join(sorted(k for k, x in versions.items()
+                                                            if x == v)) for v in found)
+        raise ConfigError(f"these {what} were evaluated under different protocol versions "
+                          f"({by}); their numbers are not comparable: rerun the older ones "
+                          f"with `kkl-casadi evaluate RUN_DIR` (version {PROTOCOL_VERSION})")
+    return found[0] if found else PROTOCOL_VERSION

@@ -34,13 +34,20 @@ OBSERVERS: dict[str, tuple[str, str]] = {
                                  "poles); only T̂ and τ̂ are trained, on ℓ_pde + ℓ_inv"),
     "pgain": ("baseline", "x̂' = f(x̂) + P̂⁻¹(x̂)C(x̂)ᵀR⁻¹(y − h(x̂)): the stage-1 P̂⁻¹ used "
                           "directly as the gain, no KKL map"),
-    "ekf": ("baseline", "continuous-time extended Kalman filter with the same Q and R, "
-                        "covariance S(0) = I"),
+    "ekf": ("baseline", "sampled-data extended Kalman filter with the same Q and R "
+                        "(Q_d = Q·dt, R_d = R/dt), covariance S(0) = I: at each sample the "
+                        "update with y_k, then the RK4 prediction with its Jacobian"),
+    "ukf": ("baseline", "sampled-data unscented Kalman filter with the same Q, R and S(0) as "
+                        "the EKF"),
+    "ekf_ct": ("baseline", "continuous-time (Kalman–Bucy) extended Kalman filter with the same "
+                           "Q, R and S(0) = I, y linear between samples"),
+    "kkl_regress": ("learned", "fixed linear filters ż = Fz + Gy, T̂ and τ̂ regressed on "
+                               "simulated trajectories"),
     "open_loop": ("baseline", "x̂' = f(x̂): the model alone, ignoring y; any observer should "
                               "beat it"),
 }
 #: the reference observers the learned ``kkl_*`` observers are compared with
-BASELINES = ("ekf", "pgain", "open_loop")
+BASELINES = ("ekf", "ukf", "ekf_ct", "pgain", "open_loop")
 #: first line under the title of a smoke-preset report
 SMOKE_BANNER = ("> **Smoke preset: the models are untrained (a plumbing check); the numbers "
                 "below mean nothing.**")
@@ -144,7 +151,7 @@ def _input_line(desc: dict) -> str:
                 f"u(t) = c + r Σ a_k sin(2π f_k t + φ_k) / Σ a_k with f = {freqs} Hz, r = "
                 f"{_num(desc.get('fill'))} × the half-width of input_domain, phases per "
                 f"trajectory and channel from the input stream of seed {desc.get('seed')}; "
-                "u_k is held over each step like y_k.")
+                "u_k is held over each step [t_k, t_{k+1}] (a zero-order-hold actuator).")
     if desc.get("kind") == "constant":
         vals = ", ".join(_num(v) for v in desc.get("value", []))
         return (f"**Known input**: plant and every observer are driven by the same constant "
@@ -227,7 +234,8 @@ def _protocol(ev: Mapping) -> list[str]:
 
 def _test_names(ev: Mapping) -> list[str]:
     """The tests of an evaluation block (``M``, ``W`` first), without its other entries."""
-    names = [t for t in ev if t not in ("protocol", "contraction") and isinstance(ev[t], Mapping)]
+    names = [t for t in ev if t not in ("protocol", "contraction", "selection", "yardstick")
+             and isinstance(ev[t], Mapping)]
     return sorted(names, key=lambda t: ({"M": 0, "W": 1}.get(t, 2), names.index(t)))
 
 
@@ -259,6 +267,32 @@ def _results(ev: Mapping) -> list[str]:
                          f"{r.get('diverged', '—')} |")
         lines.append("")
     return lines
+
+
+def _yardstick(ev: Mapping) -> list[str]:
+    """The chosen observer against the yardstick of each test."""
+    ys, sel = ev.get("yardstick"), ev.get("selection") or {}
+    if not ys:
+        return []
+    chosen = sel.get("chosen")
+    lines = ["## Against the yardstick", "",
+             "The yardstick of a test is the lowest RMSE among the filters given the same Q, R "
+             "and S₀ (`ekf`, `ukf`, `ekf_ct`). The learned observer to deploy was chosen "
+             f"before the test, on {sel.get('n_traj', '?')} validation trajectories of their "
+             f"own seed ({sel.get('rule', 'lowest Test-M RMSE')}): **{chosen or 'none'}**.", "",
+             "| test | yardstick | its RMSE | chosen / yardstick | same, where both converge "
+             "(trajectories) | chosen diverged | yardstick diverged |",
+             "|---|---|---|---|---|---|---|"]
+    for test in _test_names(ev):
+        y = ys.get(test)
+        if not y:
+            continue
+        r = (y.get("ratios") or {}).get(chosen) or {}
+        lines.append(f"| {test} | {y['observer']} | {_num(y.get('rmse'))} | "
+                     f"{_num(r.get('ratio'), 3)} | {_num(r.get('ratio_both'), 3)} "
+                     f"({r.get('n_both', '—')}) | {r.get('diverged', '—')} | "
+                     f"{y.get('diverged', '—')} |")
+    return lines + [""]
 
 
 def _observers(names: list[str]) -> list[str]:
@@ -393,10 +427,12 @@ def write_report(metrics: Mapping) -> str:
     lines += [(f"System `{spec}`; " if spec else "")
               + f"Q = {np.asarray(metrics.get('Q')).tolist()}, "
               f"R = {np.asarray(metrics.get('R')).tolist()}; kkl-casadi "
-              f"{metrics.get('versions', {}).get('kkl_casadi', '?')}.", ""]
+              f"{metrics.get('versions', {}).get('kkl_casadi', '?')}, evaluation protocol "
+              f"version {metrics.get('protocol_version', 1)}.", ""]
     lines += _warnings(metrics)
     lines += _protocol(ev)
     lines += _results(ev)
+    lines += _yardstick(ev)
     lines += _observers(names)
     lines += _stages(metrics)
     lines += _files(metrics, names)

@@ -161,13 +161,14 @@ def sweep_summary(s: dict, args=None) -> None:
         print(json.dumps(dict(s, out=str(out)), indent=2, default=str))
         return
     o = s["over_seeds"]["M_best_over_ekf"]
-    print(f"\n{s['system']} ({s['preset']}), seeds {s['seeds']}: best learned KKL / EKF, "
-          f"Test-M RMSE")
+    print(f"\n{s['system']} ({s['preset']}), seeds {s['seeds']}: best learned (chosen on "
+          f"validation) / yardstick, Test-M RMSE")
     def num(v):
         return "-" if v is None else f"{v:.3f}"
     for r in rows:
         v, why = r["M"]["best_over_ekf"], r["M"].get("best_over_ekf_reason")
         print(f"  seed {r['seed']:<6} {r['M']['best_kkl'] or '-':15s} {num(v)}"
+              f"  (yardstick {r['M'].get('yardstick', 'ekf')})"
               + (f"  ({why})" if v is None and why else ""))
     if o["median"] is not None:
         print(f"  median {num(o['median'])}  worst {num(o['worst'])}  "
@@ -210,6 +211,12 @@ def run_summary(m: dict, args=None) -> None:
         vals = [ev[t].get(name, {}).get("rmse") for t in tests]
         cols = "   ".join("   —  " if v is None else f"{v:.4f}" for v in vals)
         print(f"  {name:{width}s}  {cols}   diverged {r['diverged']}")
+    chosen = (ev.get("selection") or {}).get("chosen")
+    ys = (ev.get("yardstick") or {}).get("M") or {}
+    ratio = ((ys.get("ratios") or {}).get(chosen) or {}).get("ratio")
+    if chosen and ys.get("observer"):
+        print(f"\nchosen on validation: {chosen}; Test M {chosen} / yardstick "
+              f"({ys['observer']}) = " + ("—" if ratio is None else f"{ratio:.3f}"))
     print(f"\nreport:  {out / 'report.md'}  (what the numbers mean)")
     print(f"metrics: {out / 'metrics.json'}")
     if figures:

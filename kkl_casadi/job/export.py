@@ -13,6 +13,7 @@ import numpy as np
 from .._version import __version__
 from ..errors import CheckpointError, ConfigError, KKLError
 from ..evaluation.metrics import DEFAULT_PROTOCOL
+from ..evaluation.protocol import PROTOCOL_VERSION
 from ..kkl import load_observer
 from ..kkl.checkpoint import observer_path
 from ..options import canonical_variant
@@ -27,6 +28,17 @@ from ..torch_to_casadi.files import (BUILD_CMD, C_BASENAME, FORMAT, FUNCTION_PRE
 log = logging.getLogger(__name__)
 
 __all__ = ["export_run"]
+
+#: observer.json["usage"]: the causal scheme of the evaluation (docs/design.md, "Sample
+#: alignment"), one estimate per sample: the step to t_k is taken once y_k has arrived.
+_USAGE = ("z = T(xhat0); xhat_0 = tau(z); then for each later sample k = 1, 2, ...: "
+          "z = step(z, y_{k-1}, y_k, dt); xhat_k = tau(z)  (N samples give N estimates; "
+          "y linear between the two samples over the step)")
+_USAGE_U = ("z = T(xhat0); xhat_0 = tau(z); then for each later sample k = 1, 2, ...: "
+            "z = step(z, y_{k-1}, y_k, u_{k-1}, dt); xhat_k = tau(z)  (N samples give N "
+            "estimates; y linear between the two samples, u_{k-1} held over [t_{k-1}, t_k])")
+_ALIGNMENT = ("y_k at t_k = k dt; the estimate at t_k uses y_0..y_k (and u_0..u_{k-1}); "
+              "xhat_0 = tau(T(xhat0))")
 
 
 def _run_config(run_dir: Path) -> dict:
@@ -137,9 +149,8 @@ def _export(run_dir: Path, cfg: dict, system, obs, full: str, out: Path, c: bool
             "preset": obs.meta.get("preset"), "seed": obs.meta.get("seed"),
             "trained_dtype": str(obs.dtype).replace("torch.", ""),
             "functions": functions,
-            "usage": ("z = T(xhat0); per sample: z = step(z, y_k, u_k, dt); xhat = tau(z)"
-                      if obs.nu else
-                      "z = T(xhat0); per sample: z = step(z, y_k, dt); xhat = tau(z)"),
+            "protocol_version": PROTOCOL_VERSION, "sample_alignment": _ALIGNMENT,
+            "usage": _USAGE_U if obs.nu else _USAGE,
             "versions": {"kkl_casadi": __version__, "casadi": ca.__version__}}
     if obs.nu:
         meta["nu"] = obs.nu
@@ -148,10 +159,10 @@ def _export(run_dir: Path, cfg: dict, system, obs, full: str, out: Path, c: bool
         files += write_c_sources(out, fns, meta)
         meta["c"] = {"sources": [f"{C_BASENAME}.c", f"{C_BASENAME}.h", "main.c"],
                      "build": "cc " + " ".join(BUILD_CMD),
-                     "run": ("./main [xhat0 ...] < yu.txt  (one 'y u' per line; prints xhat "
-                             "per line)" if obs.nu else
-                             "./main [xhat0 ...] < y.txt  (one y per line; prints xhat per "
-                             "line)")}
+                     "run": ("./main [xhat0 ...] < yu.txt  (one sample 'y_k u_k' per line; "
+                             "prints xhat_k per line, one line per sample)" if obs.nu else
+                             "./main [xhat0 ...] < y.txt  (one sample y_k per line; prints "
+                             "xhat_k per line, one line per sample)")}
     atomic_write_json(out / "observer.json", meta)
     files.append("observer.json")
     result = dict(meta, out=str(out), files=files)

@@ -38,6 +38,7 @@ from .folders import (check_run_dir, check_run_folder, check_stage_folder,  # no
                       checkpoint_files, comparison_weight, read_run_json)
 from ..options import VARIANTS
 from ..evaluation.inputs import check_input, default_signal, parse_input, signal_from_dict
+from ..evaluation.protocol import PROTOCOL_VERSION
 from ..seeding import check_seed
 from ..systems import get_system
 from ..weights import plant_weights
@@ -114,9 +115,34 @@ def _load_all(system, out: Path, variants, device="cpu"):
 
 
 def _baselines(system, info, Q, R):
-    from ..evaluation.baselines import EKF, OpenLoop, PGain
+    """The reference observers of a run: the yardstick's filters (``ekf``, ``ukf``, ``ekf_ct``,
+    all with the run's Q, R and S₀ = I), ``pgain`` and ``open_loop``."""
+    from ..evaluation.baselines import EKF, UKF, EKFContinuous, OpenLoop, PGain
     return {"pgain": PGain(system, info, R), "ekf": EKF(system, Q, R),
+            "ukf": UKF(system, Q, R), "ekf_ct": EKFContinuous(system, Q, R),
             "open_loop": OpenLoop(system)}
+
+
+def _select_on_validation(system, kkl, seed, signal, device, n_traj) -> dict:
+    """The learned observer to report and deploy, chosen before the test: the lowest Test-M
+    RMSE on validation trajectories (initial states and noise from
+    :func:`~kkl_casadi.evaluation.plant.validation_seed` of the run seed, never the test's)."""
+    from ..evaluation.metrics import evaluate_observers
+    from ..evaluation.plant import validation_seed
+    from ..evaluation.yardstick import LEARNED
+    vseed = validation_seed(seed)
+    names = [n for n in LEARNED if n in kkl]
+    ev = evaluate_observers(system, {n: kkl[n] for n in names}, test="M", seed=vseed,
+                            u=signal, device=device, progress=False, n_traj=n_traj,
+                            keep_trajectories=False, n_boot=1)
+    rmse = {n: ev.block["M"][n]["rmse"] for n in names}
+    finite = {n: v for n, v in rmse.items() if v is not None and np.isfinite(v)}
+    chosen = min(finite, key=lambda n: (finite[n], names.index(n))) if finite else None
+    log.info("validation (seed %d, %d trajectories, Test M): %s chosen", vseed, n_traj,
+             chosen)
+    return {"rule": "lowest Test-M RMSE on validation trajectories (own seed)",
+            "seed": vseed, "n_traj": int(n_traj), "test": "M", "rmse": rmse,
+            "chosen": chosen}
 
 
 def run(system, *, preset: str = "quick", R: Any = None, Q: Any = None, seed: int = 0,
@@ -245,7 +271,7 @@ def _plan(system, *, preset, R, Q, seed, out, device, compare_R, spec, test_inpu
     _check_jobs(jobs, spec)
     record = {"system": spec, "system_name": system.name, "fingerprint": system.fingerprint,
               "preset": preset, "seed": seed, "Q": Qm.tolist(), "R": Rm.tolist(),
-              "compare_R": bool(compare_R)}
+              "compare_R": bool(compare_R), "protocol_version": PROTOCOL_VERSION}
     if signal is not None:
         record["input"] = signal.to_dict()
     out = Path(out) if out is not None else default_out(system.name, preset)
@@ -377,6 +403,7 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
     from ..evaluation.figures import SMOKE_NOTE, figures_from_evaluation
     from ..evaluation.metrics import evaluate_observers, observed_contraction
     from ..evaluation.report import write_report
+    from ..evaluation.yardstick import compare_with_yardstick
     observers = dict(kkl)
     observers.update(_baselines(system, info, Qm, Rm))
     if extra:  # §6.3: the same observer trained with the other R, on the same data
@@ -387,6 +414,8 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
         refs = _baselines(system, extra["info"], Qm, extra["R"])
         for name in ("pgain", "ekf"):
             observers[compare_name(extra["R"], name)] = refs[name]
+    selection = _select_on_validation(system, kkl, seed, signal, device,
+                                      EVAL[preset]["n_traj"])
     ev = evaluate_observers(system, observers, test=TESTS, seed=seed, u=signal,
                             device=device, progress=progress, **EVAL[preset])
     compared = None
@@ -398,6 +427,8 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
                                    note=SMOKE_NOTE if preset == "smoke" else None,
                                    weight_comparison=compared, weight_test="W")
     block = dict(ev.block)
+    block["selection"] = selection
+    block["yardstick"] = compare_with_yardstick(ev)
     # contraction of the learned latent dynamics observed along trajectories
     runM = ev.runs["M"]
     block["contraction"] = _contraction(kkl["kkl_opt"], runM.plant.y, runM,
@@ -405,6 +436,7 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
     stage2 = dict(s2["kkl_opt"])
     stage2["variants"] = s2
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
+               "protocol_version": PROTOCOL_VERSION,
                "Q": Qm, "R": Rm, "versions": _versions(), "stage1": s1, "stage2": stage2,
                "evaluation": block, "figures": [p.name for p in figs],
                "figure_trajectories": figs.trajectories}

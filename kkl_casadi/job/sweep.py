@@ -33,8 +33,10 @@ from typing import Any
 
 import numpy as np
 
-from ..options import VARIANTS
 from ..errors import ConfigError
+from ..evaluation.protocol import check_protocol_versions, protocol_version
+from ..evaluation.yardstick import LEARNED as YARDSTICK_LEARNED
+from ..evaluation.yardstick import yardstick_name
 from ..seeding import check_seed
 from ..storage import atomic_write_json, atomic_write_text
 from .parallel import guard_worker, stop_workers
@@ -45,8 +47,8 @@ __all__ = ["BACKENDS", "summarize", "sweep"]
 
 #: how the per-seed runs are executed
 BACKENDS = ("process", "ray")
-#: observers whose Test-M RMSE competes for "best learned KKL"
-LEARNED = tuple(VARIANTS)
+#: observers that compete for "best learned" (chosen on validation trajectories by the run)
+LEARNED = YARDSTICK_LEARNED
 
 
 def _run_one(spec: str, seed: int, kwargs: dict, threads: int,
@@ -257,7 +259,7 @@ def _over_ekf(test: str, block: dict, name: str | None, n_traj: int | None = Non
     if not _finite(num):
         num = math.inf  # the observer diverged on this test: an infinite ratio, said so
         reason = f"{name} has no finite Test-{test} RMSE ({block[name].get('rmse')})"
-    who = "the EKF" if yardstick == "ekf" else yardstick
+    who = f"the yardstick ({yardstick})"
     fin = y.get("rmse_finite", y_rmse if y_div == 0 else None)
     ratio_finite = num / fin if (_finite(fin) and fin > 0) else None
     if y_div > 0:
@@ -278,21 +280,35 @@ def _put(d: dict, key: str, r: tuple) -> None:
     d[key], d[f"{key}_finite"], d[f"{key}_reason"] = r
 
 
+def _yardstick_of(ev: dict, test: str) -> str:
+    """The yardstick filter of a run's test (recorded by the run; ``ekf`` for a protocol-1
+    run, which had no other filter)."""
+    rec = (ev.get("yardstick") or {}).get(test) or {}
+    return rec.get("observer") or yardstick_name(ev.get(test, {})) or "ekf"
+
+
 def _seed_row(m: dict) -> dict:
     ev = m["evaluation"]
     n_traj = (ev.get("protocol") or {}).get("n_traj")
-    row: dict[str, Any] = {"seed": m.get("seed")}
+    row: dict[str, Any] = {"seed": m.get("seed"), "protocol_version": protocol_version(m)}
+    chosen = (ev.get("selection") or {}).get("chosen")
+    row["best_rule"] = ("chosen on validation trajectories" if chosen else
+                        "lowest RMSE per test (the run chose none on validation)")
     for test in [t for t in ("M", "W", "N") if t in ev]:
         block = ev.get(test, {})
         rmse = {k: block[k]["rmse"] for k in block if isinstance(block[k], dict)
                 and "rmse" in block[k]}
         learned = {k: v for k, v in rmse.items() if k in LEARNED and _finite(v)}
-        best = min(learned, key=learned.get) if learned else None
-        row[test] = {"rmse": rmse, "best_kkl": best}
-        _put(row[test], "best_over_ekf", _over_ekf(test, block, best, n_traj))
+        best = chosen if chosen else (min(learned, key=learned.get) if learned else None)
+        ys = _yardstick_of(ev, test)
+        row[test] = {"rmse": rmse, "best_kkl": best, "yardstick": ys}
+        _put(row[test], "best_over_ekf", _over_ekf(test, block, best, n_traj, ys))
+        both = (((ev.get("yardstick") or {}).get(test) or {}).get("ratios") or {}).get(best)
+        row[test]["best_over_ekf_both"] = None if both is None else both.get("ratio_both")
+        row[test]["n_both"] = None if both is None else both.get("n_both")
         if "kkl_opt_latent" in block:
             _put(row[test], "opt_latent_over_ekf",
-                 _over_ekf(test, block, "kkl_opt_latent", n_traj))
+                 _over_ekf(test, block, "kkl_opt_latent", n_traj, ys))
         else:
             _put(row[test], "opt_latent_over_ekf", (None, None, f"Test {test} has no "
                                                     "kkl_opt_latent"))
@@ -302,7 +318,7 @@ def _seed_row(m: dict) -> dict:
     if "N" in row:
         # the noise-free error of the observer one would publish: the Test-M best
         pick = row["M"]["best_kkl"]
-        r = _over_ekf("N", ev["N"], pick, n_traj)
+        r = _over_ekf("N", ev["N"], pick, n_traj, row["N"]["yardstick"])
         if pick is not None and pick not in ev["N"]:
             r = (None, None, f"Test N has no {pick} (the Test-M best)")
         _put(row["N"], "m_best_over_ekf", r)
@@ -368,6 +384,8 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
     if not results:
         raise ConfigError("nothing to summarize: no seed finished")
     first = next(iter(results.values()))
+    version = check_protocol_versions({f"seed {s}": results[s] for s in results},
+                                      what="seeds")
     rows = [_seed_row(results[s]) for s in sorted(results)]
     for r in rows:
         if dirs is not None:
@@ -396,7 +414,9 @@ def summarize(results: dict[int, dict], dirs: dict | None = None) -> dict:
         test, name = key.split("_", 1)
         over[f"{key}_finite"] = stats(test, name, "_finite")
     n_traj = first["evaluation"].get("protocol", {}).get("n_traj")
+    yardsticks = sorted({r[t]["yardstick"] for r in rows for t in ("M", "W", "N") if t in r})
     return {"system": first.get("system"), "preset": first.get("preset"),
+            "protocol_version": version, "yardstick_filters": yardsticks,
             "seeds": [r["seed"] for r in rows], "per_seed": rows, "over_seeds": over,
             "covers": (f"statistics over {len(rows)} training seeds; each seed's RMSE is over "
                        f"its {n_traj} Test-M / Test-W trajectories (protocol seeds fixed)")}
@@ -420,7 +440,8 @@ def _ratio_cell(row: dict, key: str, nd: int = 3) -> str:
     fin = row.get(f"{key}_finite")
     if fin is None:
         return "—"
-    return f"{_f(fin, nd)}f{int((row.get('diverged') or {}).get('ekf', 0))}"
+    ys = row.get("yardstick", "ekf")
+    return f"{_f(fin, nd)}f{int((row.get('diverged') or {}).get(ys, 0))}"
 
 
 def report(summary: dict) -> str:
@@ -428,16 +449,20 @@ def report(summary: dict) -> str:
     o = summary["over_seeds"]
     lines = [f"# Sweep: {summary['system']}, preset {summary['preset']}, "
              f"seeds {summary['seeds']}", "",
-             f"{summary['covers']}. Ratios are best learned KKL (lowest RMSE of "
-             f"{', '.join(LEARNED)}) over the EKF with the same Q, R; below 1 the learned "
-             "observer is better.", "",
-             "| seed | best KKL (M) | best / EKF, Test M | kkl_opt_latent / EKF, M | "
-             "best / EKF, Test W | Test N (no noise): M-best / EKF | learned diverged | "
-             "opt_latent < contract | §6.3: W(low R) / W(high R) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"{summary['covers']}. Ratios are the best learned observer (of "
+             f"{', '.join(LEARNED)}, chosen on each run's validation trajectories) over the "
+             "yardstick: the lowest RMSE of the filters with the same Q, R and S₀ (the "
+             "sampled-data EKF `ekf`, the UKF `ukf`, the continuous-time EKF `ekf_ct`), named "
+             "per seed and test; below 1 the learned observer is better. Protocol version "
+             f"{summary.get('protocol_version', 1)}.", "",
+             "| seed | best learned | yardstick M / W / N | best / yardstick, Test M | "
+             "kkl_opt_latent / yardstick, M | best / yardstick, Test W | Test N (no noise) | "
+             "learned diverged | opt_latent < contract | §6.3: W(low R) / W(high R) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary["per_seed"]:
         claim = r.get("weight_claim") or {}
-        lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | "
+        yards = " / ".join(str(r[t].get("yardstick", "ekf")) for t in ("M", "W", "N") if t in r)
+        lines.append(f"| {r['seed']} | {r['M']['best_kkl']} | {yards} | "
                      f"{_ratio_cell(r['M'], 'best_over_ekf')} | "
                      f"{_ratio_cell(r['M'], 'opt_latent_over_ekf')} | "
                      f"{_ratio_cell(r['W'], 'best_over_ekf')} | "
@@ -447,11 +472,10 @@ def report(summary: dict) -> str:
     lines += ["", "| over seeds | median | worst | best | spread (max − min) | "
               "seeds left out |", "|---|---|---|---|---|---|"]
     left: list[str] = []
-    for key, label in (("M_best_over_ekf", "best / EKF, Test M"),
-                       ("M_opt_latent_over_ekf", "kkl_opt_latent / EKF, Test M"),
-                       ("W_best_over_ekf", "best / EKF, Test W"),
-                       ("N_m_best_over_ekf", "Test-M best KKL / EKF, Test N (no noise)"),
-                       ("N_best_over_ekf", "best / EKF, Test N (no noise)")):
+    for key, label in (("M_best_over_ekf", "best / yardstick, Test M"),
+                       ("M_opt_latent_over_ekf", "kkl_opt_latent / yardstick, Test M"),
+                       ("W_best_over_ekf", "best / yardstick, Test W"),
+                       ("N_m_best_over_ekf", "best / yardstick, Test N (no noise)")):
         s = o.get(key)
         if not s or not (s["n"] or s.get("left_out")):
             continue
@@ -461,11 +485,11 @@ def report(summary: dict) -> str:
         left += [f"{label}: seed {q['seed']} left out ({q['reason']})"
                  for q in s.get("left_out_seeds") or []]
     if left:
-        lines += ["", "A ratio to an EKF that diverged on a trajectory or has no finite RMSE "
-                  "(or with no learned observer of finite RMSE) is not a number: its seed is "
-                  "left out of the statistics above; the per-seed table gives, marked "
-                  "`f<k>`, the ratio over the EKF's RMSE on its trajectories that did not "
-                  "diverge (k: those that did).", ""]
+        lines += ["", "A ratio to a yardstick that diverged on a trajectory or has no finite "
+                  "RMSE (or with no learned observer of finite RMSE) is not a number: its seed "
+                  "is left out of the statistics above; the per-seed table gives, marked "
+                  "`f<k>`, the ratio over the yardstick's RMSE on its trajectories that did "
+                  "not diverge (k: those that did).", ""]
         lines += [f"- {x}" for x in left]
     lines += ["", f"Learned observers diverged on {o['learned_diverged']} trajectories in "
               f"total; kkl_opt_latent beat kkl_contract on Test M for "
@@ -506,7 +530,7 @@ def _plot(summary: dict, path: Path) -> str:
     ax.axhline(1.0, color="black", linewidth=0.8)
     ax.set_xticks(x, seeds)
     ax.set_xlabel("training seed")
-    ax.set_ylabel("best learned KKL RMSE / EKF RMSE")
+    ax.set_ylabel("best learned RMSE / yardstick RMSE")
     ax.set_title(f"{summary['system']} ({summary['preset']} preset)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=8)
     save_figure(fig, path)

@@ -13,7 +13,7 @@ from torch import nn
 
 from ..errors import ConfigError, DataError
 from ..evaluation.inputs import check_input
-from ..integrate import rollout
+from ..integrate import rollout_sampled
 from ..seeding import no_global_rng
 from ..observer import Observer, not_a_tensor
 from .losses import psi_kkl, psi_latent
@@ -174,8 +174,8 @@ class KKLObserver(Observer):
             raise not_a_tensor(who, what, s0, f"(B, {n})")
         if self.nu and u is not None and not isinstance(u, Tensor):
             raise not_a_tensor(who, "u", u, f"(B, K, {self.nu})")
-        if y.ndim != 3 or y.shape[-1] != self.ny:
-            raise DataError(f"y must be a tensor (B, K, {self.ny}), got {tuple(y.shape)}")
+        if y.ndim != 3 or y.shape[-1] != self.ny or y.shape[1] < 1:
+            raise DataError(f"y must be a tensor (B, N >= 1, {self.ny}), got {tuple(y.shape)}")
         check_input(self._input_spec(), u, y.shape[0], y.shape[1])  # also: u_k inside U
         if s0.ndim != 2 or s0.shape != (y.shape[0], n):
             raise DataError(f"{what} must be a tensor ({y.shape[0]}, {n}), got "
@@ -185,21 +185,30 @@ class KKLObserver(Observer):
 
     def simulate_latent(self, y: Tensor, z0: Tensor, dt: float, *, grad: bool = False,
                         u: Tensor | None = None) -> Tensor:
-        """Latent trajectory ``(B, K+1, nz)`` from ``z0 (B, nz)``; RK4, y_k (and the known
-        input u_k) held on [t_k, t_k+1]."""
+        """Latent trajectory ``(B, N, nz)`` at the N sample times of ``y (B, N, ny)`` from
+        ``z0 (B, nz)`` at t_0: RK4 on [t_k, t_{k+1}] with y linear from y_k to y_{k+1} (the
+        known input u_k held), the causal scheme of docs/design.md."""
         self._check(y, z0, self.nz, "z0", u)
         dt = float(dt)
         if not dt > 0:
             raise DataError(f"dt must be > 0, got {dt}")
         d = self.dtype
         with torch.set_grad_enabled(grad):
-            v = self.model.latent_input(y.to(d), None if u is None else u.to(d))
-            return rollout(self._fun(), z0.to(d), v, dt)
+            yd = y.to(d)
+            if u is None:
+                return rollout_sampled(self._fun(), z0.to(d), self.model.latent_input(yd, None),
+                                       dt)
+            ud = u.to(d)
+            v = self.model.latent_input(yd, ud)
+            # the end of step k: y_{k+1} with u_k still held
+            v_end = self.model.latent_input(torch.cat([yd[:, 1:], yd[:, -1:]], 1), ud)
+            return rollout_sampled(self._fun(), z0.to(d), v, dt, v_end=v_end)
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, *, grad: bool = False,
                  u: Tensor | None = None) -> Tensor:
-        """Estimates ``(B, K+1, nx)`` from measurements ``y (B, K, ny)`` and ``x̂₀ (B, nx)``
-        (and the known input ``u (B, K, nu)`` of a system with inputs).
+        """Estimates ``(B, N, nx)`` at the sample times of ``y (B, N, ny)`` from the guess
+        ``x̂₀ (B, nx)`` at t_0 (``z_0 = T̂(x̂₀)``; and the known input ``u (B, N, nu)`` of a
+        system with inputs, u_k held over [t_k, t_{k+1}]).
 
         Tensors, or NumPy arrays (converted to the model's dtype and device); the result is a
         tensor, in the dtype of a tensor ``y`` (of the model for a NumPy ``y``)."""

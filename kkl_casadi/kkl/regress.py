@@ -93,20 +93,50 @@ def filter_bank(eigenvalues: Any, ny: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def filter_outputs(y: Tensor, f_diag: Tensor, g: Tensor, dt: float, z0: Tensor) -> Tensor:
-    """Run ``ż = F z + G y`` over ``y`` ``(B, K, ny)`` held per step, exactly.
+    """Run ``ż = F z + G y`` through the samples ``y`` ``(B, N, ny)``, exactly.
 
-    The zero-order-hold step of a diagonal ``F``:
-    ``z_{k+1} = e^{F dt} z_k + F⁻¹(e^{F dt} − I) G y_k``.  Returns ``(B, K+1, nz)``.
+    y is linear between samples (the causal scheme of the continuous-time observers, the step
+    [t_k, t_{k+1}] taken once y_{k+1} has arrived).  For a diagonal ``F = −diag(λ)``, with
+    ``a = e^{−λ dt}``, the exact first-order-hold step is
+
+    .. math::
+
+        z_{k+1} = a z_k + G (b_0 y_k + b_1 (y_{k+1} - y_k)), \\qquad
+        b_0 = \\frac{1 - a}{λ}, \\quad
+        b_1 = \\frac{1}{λ} - \\frac{1 - a}{λ^2 dt}.
+
+    Returns ``(B, N, nz)``, ``z[:, 0] = z0``.
+
+    The coefficients are computed in float64 and then rounded to the dtype of ``y``: ``b_1``
+    without the cancellation of its two nearly equal terms (``b_1 ≈ dt/2``, while the
+    rounding ``ε`` of ``a`` makes the direct formula off by ``ε/(λ² dt)``, a relative
+    ``2ε/(λ dt)²``: no digit left in float32 for ``λ dt`` near ``√ε``), and ``b_0 = (1 − a)/λ``
+    from the rounded ``a``, so that the step keeps the DC gain ``G/λ`` of the filter in the
+    dtype it runs in.
     """
-    a = torch.exp(f_diag * dt)
-    b = ((a - 1.0) / f_diag).unsqueeze(-1) * g          # (nz, ny)
-    B, K = y.shape[0], y.shape[1]
-    gy = y @ b.transpose(0, 1)                           # (B, K, nz): the input term per step
-    z = torch.empty((B, K + 1, f_diag.numel()), dtype=y.dtype, device=y.device)
+    lam = (-f_diag).detach().to(device="cpu", dtype=torch.float64)
+    x = lam * float(dt)
+    like = dict(dtype=y.dtype, device=y.device)
+    a = torch.exp(-x).to(**like)
+    b0 = (1.0 - a.to(device="cpu", dtype=torch.float64)) / lam   # 1 − a: exact for a ≥ ½
+    om = -torch.expm1(-x)                               # 1 − e^{−x}, to full precision
+    # b1 = ∫₀^dt e^{−λ(dt−s)} s/dt ds = (x − (1 − e^{−x})) / (λ x) = dt Σ_m (−x)^m / (m+2)!;
+    # the series (to m = 9, its remainder below 1e-18 relative) where x < 0.1, the closed
+    # form (relative error about 2·eps/x) above
+    series = torch.zeros_like(x)
+    for m in range(9, -1, -1):
+        series = 1.0 / math.factorial(m + 2) - x * series
+    b1 = torch.where(x < 0.1, float(dt) * series, (x - om) / (lam * x))
+    g0 = b0.to(**like).unsqueeze(-1) * g                # (nz, ny)
+    g1 = b1.to(**like).unsqueeze(-1) * g
+    B, N = y.shape[0], y.shape[1]
+    gy0 = y[:, :-1] @ g0.transpose(0, 1)               # (B, N-1, nz): y_k's term
+    gy1 = (y[:, 1:] - y[:, :-1]) @ g1.transpose(0, 1)  # the slope's term
+    z = torch.empty((B, N, f_diag.numel()), dtype=y.dtype, device=y.device)
     zk = z0
     z[:, 0] = zk
-    for k in range(K):
-        zk = a * zk + gy[:, k]
+    for k in range(N - 1):
+        zk = a * zk + gy0[:, k] + gy1[:, k]
         z[:, k + 1] = zk
     return z
 
@@ -159,11 +189,13 @@ class RegressionKKL(Observer):
         return copy.deepcopy(self.T).to(y), copy.deepcopy(self.tau).to(y)
 
     def latent(self, y: Tensor, z0: Tensor, dt: float) -> Tensor:
-        """The latent trajectory ``(B, K+1, nz)`` from ``z0`` ``(B, nz)``."""
+        """The latent trajectory ``(B, N, nz)`` at the sample times of ``y`` from ``z0``
+        ``(B, nz)`` at t_0."""
         return filter_outputs(y, self._f_diag.to(y), self._g.to(y), dt, z0)
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
-        """Run the observer on ``y`` ``(B, K, ny)`` from ``xhat0``; return ``(B, K+1, nx)``."""
+        """Run the observer on ``y`` ``(B, N, ny)`` from ``xhat0``; return the estimates at
+        the N sample times, ``(B, N, nx)``."""
         if u is not None:
             raise DataError(f"{self.name}.simulate: this observer has no input (its system "
                             "has nu = 0); call it without u=")
@@ -205,7 +237,7 @@ def load_regression_kkl(path, system: Any = None) -> RegressionKKL:
 
 def _simulate_training(system, n_traj: int, seed: int, dt: float, horizon: float):
     """Noise-free plant trajectories from uniform initial states in the init box, those that
-    stay in the domain: ``x`` ``(n, K+1, nx)`` and ``y`` ``(n, K, ny)``."""
+    stay in the domain: ``x`` ``(n, K+1, nx)`` and ``y`` ``(n, K+1, ny)``."""
     from ..evaluation.plant import simulate_plant, _box
     lo, hi = _box(system, "init_box")
     gen = generator(seed, mult=_DATA_STREAM[0], offset=_DATA_STREAM[1])

@@ -7,18 +7,20 @@ module          what it provides
                 pure SX functions with every parameter baked in as a float64 constant
 ``files``       the exported files: :func:`save_function`, :func:`write_c_sources` (C sources
                 and an example ``main``), :func:`build_c`, :func:`find_c_compiler`
-``ekf``         :func:`ekf_step_function`: the EKF baseline's step (Riccati update included)
+``ekf``         :func:`ekf_step_function`: the sampled-data EKF's step (``ekf``: update with
+                y_k, then the prediction); :func:`ekf_ct_step_function`: the continuous-time
+                EKF's step (``ekf_ct``, Riccati update included)
 ``errors``      :class:`DeployError`, :class:`CompilerNotFoundError`
 ==============  =============================================================================
 
 A run folder is exported by :func:`kkl_casadi.job.export_run` (``kkl-casadi export``).
 """
 
-from .ekf import ekf_step_function
+from .ekf import ekf_ct_step_function, ekf_step_function
 from .errors import CompilerNotFoundError, DeployError
 from .files import build_c, find_c_compiler, save_function, write_c_sources
 from .functions import info_inv_function, observer_functions, to_casadi
 
-__all__ = ["CompilerNotFoundError", "DeployError", "build_c", "ekf_step_function",
-           "find_c_compiler", "info_inv_function", "observer_functions", "save_function",
-           "to_casadi", "write_c_sources"]
+__all__ = ["CompilerNotFoundError", "DeployError", "build_c", "ekf_ct_step_function",
+           "ekf_step_function", "find_c_compiler", "info_inv_function", "observer_functions",
+           "save_function", "to_casadi", "write_c_sources"]

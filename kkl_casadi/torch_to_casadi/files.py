@@ -33,7 +33,10 @@ log = logging.getLogger(__name__)
 __all__ = ["BUILD_CMD", "C_BASENAME", "FORMAT", "FUNCTION_PREFIX", "build_c", "check_writable",
            "find_c_compiler", "save_function", "signature", "write_c_sources"]
 
-FORMAT = "kkl-casadi-deploy/1"
+#: observer.json["format"].  2 (0.2.0): ``step(z, y_prev, y, [u,] dt)``, y linear over the step,
+#: and main.c prints one estimate per sample (protocol version 2); 1 (0.1): ``step(z, y, [u,]
+#: dt)`` with y held, main.c printing one line more than it read.
+FORMAT = "kkl-casadi-deploy/2"
 C_BASENAME = "kkl_observer"
 FUNCTION_PREFIX = "kkl"
 #: The command that builds the example (run in the output folder).
@@ -47,12 +50,12 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
  *     cc -O2 -o main main.c $c_file -lm
  *     ./main [XHAT0_1 ... XHAT0_$nx] < y.txt
  *
- * stdin holds one sample per line: the measurement y_k ($ny number(s))$input_doc,
- * separated by blanks or commas (empty lines and lines starting with '#' are skipped).  The
- * observer starts at z_0 = T(xhat0) (default xhat0: the centre of the training domain) and
- * prints xhat_0 = tau(z_0); after each line it takes the RK4 step z_{k+1} = $step_doc with
- * the sample held over the step and prints xhat_{k+1} = tau(z_{k+1}): $nx numbers per line,
- * %.17g.$input_check_doc
+ * stdin holds one sample per line, at t_k = k * DT: the measurement y_k ($ny number(s))$input_doc,
+ * separated by blanks or commas (empty lines and lines starting with '#' are skipped).  It
+ * prints one line per sample, the estimate at t_k from y_0 ... y_k ($nx numbers, %.17g): for
+ * the first sample xhat_0 = tau(z_0), z_0 = T(xhat0) (default xhat0: the centre of the
+ * training domain); for each later one the RK4 step z_k = $step_doc over [t_{k-1}, t_k],
+ * y linear between the two samples, then xhat_k = tau(z_k).$input_check_doc
  *
  * Exit status: 0 at the end of stdin; 1 for a line it refuses (wrong count of numbers, a
  * number that is not finite$input_exit_doc), with one line on stderr; 2 for wrong
@@ -89,7 +92,7 @@ static casadi_real *w;
 /* One work space large enough for T, step and tau. */
 static int setup(void) {
   work_t works[3] = {${prefix}_T_work, ${prefix}_step_work, ${prefix}_tau_work};
-  casadi_int n_arg = 4, n_res = 1, n_iw = 1, n_w = 1;
+  casadi_int n_arg = 5, n_res = 1, n_iw = 1, n_w = 1;
   for (int i = 0; i < 3; ++i) {
     casadi_int a, r, ii, ww;
     if (works[i](&a, &r, &ii, &ww)) return 1;
@@ -106,11 +109,12 @@ static int setup(void) {
 }
 
 static int call(eval_t f, const casadi_real *a0, const casadi_real *a1, const casadi_real *a2,
-                const casadi_real *a3, casadi_real *out) {
+                const casadi_real *a3, const casadi_real *a4, casadi_real *out) {
   arg[0] = a0;
   arg[1] = a1;
   arg[2] = a2;
   arg[3] = a3;
+  arg[4] = a4;
   res[0] = out;
   return f(arg, res, iw, w, 0);
 }
@@ -162,7 +166,7 @@ static int parse_line(char *line, casadi_real *y) {
 }
 
 int main(int argc, char **argv) {
-  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY + NU];
+  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY + NU], prev[NY + NU];
   static char line[LINE_MAX_CHARS];
   if (argc != 1 && argc != NX + 1) {
     fprintf(stderr, "usage: %s [XHAT0_1 ... XHAT0_%d] < y.txt\n", argv[0], NX);
@@ -184,9 +188,8 @@ int main(int argc, char **argv) {
     fprintf(stderr, "cannot allocate the work space\n");
     return 1;
   }
-  if (call(${prefix}_T, xhat0, 0, 0, 0, z) || call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
-  print_vec(xhat, NX);
-  long k = 0;
+  if (call(${prefix}_T, xhat0, 0, 0, 0, 0, z)) return 1;
+  long k = 0, n = 0;
   while (fgets(line, sizeof line, stdin)) {
     ++k;
     int got = parse_line(line, y);
@@ -196,10 +199,13 @@ int main(int argc, char **argv) {
       return 1;
     }
     if (check_sample(k, y)) return 1;
-    if ($step_call) return 1;
-    memcpy(z, z_next, sizeof z);
-    if (call(${prefix}_tau, z, 0, 0, 0, xhat)) return 1;
+    if (n++ > 0) { /* the step over [t_{k-1}, t_k], now that y_k has arrived */
+      if ($step_call) return 1;
+      memcpy(z, z_next, sizeof z);
+    }
+    if (call(${prefix}_tau, z, 0, 0, 0, 0, xhat)) return 1;
     print_vec(xhat, NX);
+    memcpy(prev, y, sizeof prev);
   }
   return 0;
 }
@@ -264,9 +270,10 @@ def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[
         variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"], nu=nu,
         nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=p,
         input_doc=f" then the known input u_k ({nu} number(s))" if nu else "",
-        step_doc="step(z_k, y_k, u_k, DT)" if nu else "step(z_k, y_k, DT)",
-        step_call=(f"call({p}_step, z, y, y + NY, &DT, z_next)" if nu
-                   else f"call({p}_step, z, y, &DT, 0, z_next)"),
+        step_doc=("step(z_{k-1}, y_{k-1}, y_k, u_{k-1}, DT) (u held over the step)" if nu
+                  else "step(z_{k-1}, y_{k-1}, y_k, DT)"),
+        step_call=(f"call({p}_step, z, prev, y, prev + NY, &DT, z_next)" if nu
+                   else f"call({p}_step, z, prev, y, &DT, 0, z_next)"),
         xhat0=", ".join(repr(float(v)) for v in meta["xhat0_default"]),
         u_lo=", ".join(map(repr, u_lo)), u_hi=", ".join(map(repr, u_hi)), u_tol=repr(u_tol),
         input_check_doc=("\n * A line whose u leaves input_domain (the box U the observer "

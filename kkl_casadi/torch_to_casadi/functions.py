@@ -24,7 +24,8 @@ The translation follows the torch code operation by operation:
 * ``LinearLatent``: ``ż = Dz + Fy``;
 * ``InfoInvNet``: scaling, MLP, anchor shift, ``softplus(· + log(e − 1))`` on the diagonal
   (torch's threshold 20 included), the scatter into ``L``, ``M L (M L)ᵀ + εI``;
-* the observer step: the RK4 step of :func:`kkl_casadi.integrate.rk4_step` with ``y`` held.
+* the observer step: the RK4 step of :func:`kkl_casadi.integrate.rk4_step` over [t_k, t_{k+1}]
+  with y linear from y_k to y_{k+1} (the causal scheme of the evaluation, docs/design.md).
 """
 
 from __future__ import annotations
@@ -253,10 +254,12 @@ def observer_functions(observer: KKLObserver, *, name: str = "kkl") -> dict[str,
     dict
         ``"phi"``: ``(z (nz), y (ny)) -> zdot (nz)``, the latent dynamics φ̂;
         ``"tau"``: ``z -> xhat (nx)``; ``"T"``: ``x (nx) -> z``;
-        ``"step"``: ``(z, y, dt) -> z_next``, one RK4 step of φ̂ with ``y`` held over the step
-        (the step of :meth:`KKLObserver.simulate_latent`).  An observer of a system with known
-        inputs takes the input too, unscaled (the scaling to [−1, 1] is inside):
-        ``phi(z, y, u)`` and ``step(z, y, u, dt)``.
+        ``"step"``: ``(z, y_prev, y, dt) -> z_next``, one RK4 step of φ̂ from t_k to
+        t_{k+1} = t_k + dt taken when ``y = y_{k+1}`` arrives, the measurement linear from
+        ``y_prev = y_k`` to ``y`` over the step (the step of
+        :meth:`KKLObserver.simulate_latent`).  An observer of a system with known inputs takes
+        the input too, unscaled (the scaling to [−1, 1] is inside), ``u = u_k`` held over the
+        step: ``phi(z, y, u)`` and ``step(z, y_prev, y, u, dt)``.
     """
     if not isinstance(observer, KKLObserver):
         raise DeployError(f"expected a KKLObserver, got {_type_name(observer)}")
@@ -285,18 +288,20 @@ def observer_functions(observer: KKLObserver, *, name: str = "kkl") -> dict[str,
         if e.shape != (n, 1):
             raise DeployError(f"{what} translates to shape {e.shape}, expected ({n}, 1)")
     phi = ca.Function(f"{name}_phi", ins, [phi_expr], names, ["zdot"])
-    held = ins[1:]
-    k1 = phi(z, *held)
-    k2 = phi(z + 0.5 * dt * k1, *held)
-    k3 = phi(z + 0.5 * dt * k2, *held)
-    k4 = phi(z + dt * k3, *held)
+    y_prev = ca.SX.sym("y_prev", ny)
+    held = ins[2:]                      # the known input, held over the step
+    y_mid = 0.5 * (y_prev + y)          # y linear from y_k to y_{k+1}: RK4's stage values
+    k1 = phi(z, y_prev, *held)
+    k2 = phi(z + 0.5 * dt * k1, y_mid, *held)
+    k3 = phi(z + 0.5 * dt * k2, y_mid, *held)
+    k4 = phi(z + dt * k3, y, *held)
     z_next = z + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return {
         "phi": phi,
         "tau": ca.Function(f"{name}_tau", [z], [tau_expr], ["z"], ["xhat"]),
         "T": ca.Function(f"{name}_T", [x], [T_expr], ["x"], ["z"]),
-        "step": ca.Function(f"{name}_step", [*ins, dt], [z_next], [*names, "dt"],
-                            ["z_next"]),
+        "step": ca.Function(f"{name}_step", [z, y_prev, *ins[1:], dt], [z_next],
+                            ["z", "y_prev", *names[1:], "dt"], ["z_next"]),
     }
 
 

@@ -13,8 +13,9 @@ with the median convergence time and the RMSE over the converged trajectories (w
 [15, 30] s), and the cost of one observer step for one trajectory (µs, CPU, 300 steps timed).
 
 Observers: the run's learned KKL observers (R of the run; ``kkl_opt_latent`` also with the
-comparison R) and baselines with both weights — EKF, UKF (:class:`~kkl_casadi.evaluation.
-baselines.UKF`), the P̂⁻¹-gain observer — the open loop, and the CasADi/IPOPT moving-horizon
+comparison R) and baselines with both weights — the sampled-data EKF (``ekf``), the
+continuous-time EKF (``ekf_ct``), the UKF (:class:`~kkl_casadi.evaluation.baselines.UKF`),
+the P̂⁻¹-gain observer — the open loop, and the CasADi/IPOPT moving-horizon
 estimator (:class:`~kkl_casadi.evaluation.mhe.MHE`, window 10 samples) on the first
 ``--mhe-traj`` trajectories only (it solves one NLP per sample; the EKF on the same subset is
 printed next to it).
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kkl_casadi.evaluation.baselines import EKF, UKF, OpenLoop, PGain
+from kkl_casadi.evaluation.baselines import EKF, UKF, EKFContinuous, OpenLoop, PGain
 from kkl_casadi.evaluation.metrics import convergence_times, diverged_mask, per_trajectory_mse
 from kkl_casadi.evaluation.mhe import MHE
 from kkl_casadi.evaluation.plant import draw_initial_states, noise_seed, simulate_plant
@@ -55,6 +56,7 @@ def _observers(system, run: Path, Q, R, preset: str):
         obs[compare_name(R2, "pgain")] = PGain(system, info2, R2)
     obs.update(baselines(system, info, Q, R))
     obs[compare_name(R2, "ekf")] = EKF(system, Q, R2)
+    obs[compare_name(R2, "ekf_ct")] = EKFContinuous(system, Q, R2)
     obs["ukf"] = UKF(system, Q, R)
     obs[compare_name(R2, "ukf")] = UKF(system, Q, R2)
     obs["open_loop"] = OpenLoop(system)

@@ -62,8 +62,8 @@ def _load(out: Path):
 
 
 def _over_ekf(block: dict, test: str, names) -> str:
-    """Test ``test`` RMSE of the best of ``names`` (picked on Test M) over the EKF's, by the
-    one divergence rule of benchmarks/common.py."""
+    """Test ``test`` RMSE of the best of ``names`` (picked on Test M) over the yardstick's, by
+    the one divergence rule of benchmarks/common.py."""
     return format_ratio(best_over_yardstick(block, test, learned=names, pick="M"))
 
 
@@ -74,8 +74,8 @@ def _table(title: str, block: dict, names) -> None:
     if r["best"] is None:
         print("best learned: none has a finite Test-M RMSE")
         return
-    print(f"best learned: {r['best']}, Test M / EKF = {format_ratio(r)}; "
-          f"Test W / EKF = {_over_ekf(block, 'W', LEARNED)}")
+    print(f"best learned: {r['best']}, Test M / yardstick ({r['yardstick']}) = "
+          f"{format_ratio(r)}; Test W / yardstick = {_over_ekf(block, 'W', LEARNED)}")
 
 
 def _forced(out: Path) -> tuple:

@@ -60,10 +60,11 @@ def _table(name: str, out: Path, n_oracle: int, transient: float | None) -> None
           f"the oracle's two flows {orc['max_spread']:.1e}; points above 1e-6 are not scored)")
     observer_rows(ev, list(ev["M"]))
     res = best_over_yardstick(ev, "M", LEARNED)
-    note = " (EKF over its non-diverged runs)" if res["yardstick_diverged"] else ""
+    note = " (yardstick over its non-diverged runs)" if res["yardstick_diverged"] else ""
     below = all(ev["M"][k]["rmse"] < ev["M"]["kkl_contract"]["rmse"]
                 for k in ("kkl_opt", "kkl_opt_latent"))
-    print(f"best learned: {res['best']}, Test M / EKF = {format_ratio(res)}{note}; kkl_opt and "
+    print(f"best learned: {res['best']}, Test M / yardstick ({res['yardstick']}) = "
+          f"{format_ratio(res)}{note}; kkl_opt and "
           f"kkl_opt_latent below kkl_contract: {below}")
 
 

@@ -3,10 +3,17 @@
 An observer maps a measurement sequence to a state-estimate sequence,
 ``observer.simulate(y, xhat0, dt) -> xhat``:
 
-* ``y``: Tensor ``(B, K, ny)``, the measurements y_0 ... y_{K-1}; the step from t_k to
-  t_{k+1} uses y_k only (zero-order hold, the evaluation protocol of docs/design.md).
-* ``xhat0``: Tensor ``(B, nx)``, the initial guess (a KKL observer starts at z_0 = T̂(x̂_0)).
-* returns Tensor ``(B, K + 1, nx)``: x̂(t_0) ... x̂(t_K).
+* ``y``: Tensor ``(B, N, ny)``, the measurements y_0 ... y_{N-1} at t_k = k·dt;
+* ``xhat0``: Tensor ``(B, nx)``, the initial guess at t_0, before y_0 (a KKL observer starts
+  at z_0 = T̂(x̂_0));
+* returns Tensor ``(B, N, nx)``: one estimate per sample, x̂(t_k) from y_0 ... y_k only (the
+  sample alignment of docs/design.md §4, protocol version 2).  A sampled-data filter returns
+  x̂_{k|k}; a continuous-time observer returns x̂(t_0) = x̂_0 and integrates each interval
+  [t_k, t_{k+1}] once y_{k+1} has arrived (:func:`kkl_casadi.integrate.rollout_sampled`).
+
+A subclass written for 0.1, which returned ``(B, N + 1, nx)`` (x̂(t_k) from y_0 ... y_{k-1}),
+is still scored by :func:`~kkl_casadi.evaluation.metrics.evaluate_observers` on its first N
+estimates, with a :class:`DeprecationWarning`, until 0.3.0.
 
 NumPy arrays are accepted for ``y``, ``xhat0`` (and ``u``, ``z0``): every subclass's
 ``simulate`` (and ``simulate_with_cov``, ``simulate_latent``) converts them with
@@ -119,10 +126,11 @@ class Observer(abc.ABC):
 
     @abc.abstractmethod
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float) -> Tensor:
-        """Run the observer on ``y`` (B, K, ny) from ``xhat0`` (B, nx); return (B, K+1, nx).
+        """Run the observer on ``y`` (B, N, ny) from ``xhat0`` (B, nx); return (B, N, nx), the
+        estimate at each sample time from the samples up to it.
 
-        Observers of systems with known inputs also take ``u=`` (B, K, nu), the input held
-        over each step (:mod:`kkl_casadi.evaluation.inputs`)."""
+        Observers of systems with known inputs also take ``u=`` (B, N, nu), u_k held over
+        [t_k, t_{k+1}] (:mod:`kkl_casadi.evaluation.inputs`)."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r})"
@@ -131,7 +139,7 @@ class Observer(abc.ABC):
                      ny: int | None = None) -> None:
         """Check the arguments of :meth:`simulate` and raise :class:`DataError` if unusable.
 
-        ``y`` must be a finite floating tensor ``(B, K, ny)`` with K >= 1, ``xhat0`` a finite
+        ``y`` must be a finite floating tensor ``(B, N, ny)`` with N >= 1, ``xhat0`` a finite
         tensor ``(B, nx)`` of the same dtype and device, ``dt`` a positive finite number.
         """
         nx = getattr(self, "nx", None) if nx is None else nx
@@ -139,12 +147,12 @@ class Observer(abc.ABC):
         who = f"{self.name}.simulate"
         for key, val in (("y", y), ("xhat0", xhat0)):
             if not isinstance(val, torch.Tensor):
-                raise not_a_tensor(who, key, val, f"(B, K, {ny if ny is not None else 'ny'})"
+                raise not_a_tensor(who, key, val, f"(B, N, {ny if ny is not None else 'ny'})"
                                    if key == "y" else f"(B, {nx if nx is not None else 'nx'})")
             if not val.is_floating_point():
                 raise DataError(f"{who}: {key} must be floating point, got {val.dtype}")
         if y.ndim != 3 or y.shape[1] < 1 or (ny is not None and y.shape[2] != ny):
-            raise DataError(f"{who}: y must have shape (B, K>=1, ny={ny}), got {tuple(y.shape)}")
+            raise DataError(f"{who}: y must have shape (B, N>=1, ny={ny}), got {tuple(y.shape)}")
         if xhat0.ndim != 2 or (nx is not None and xhat0.shape[1] != nx):
             raise DataError(
                 f"{who}: xhat0 must have shape (B, nx={nx}), got {tuple(xhat0.shape)}")

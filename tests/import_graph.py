@@ -46,6 +46,7 @@ LAYERS = {
     "kkl_casadi.integrate": 1,
     "kkl_casadi.least_squares": 1,
     "kkl_casadi.seeding": 1,
+    "kkl_casadi.datasets": 1,
     "kkl_casadi.device": 1,
     "kkl_casadi.weights": 1,
     "kkl_casadi.storage": 1,

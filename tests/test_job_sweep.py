@@ -103,6 +103,8 @@ def test_summary_noise_free_test_and_weight_claim_by_hand():
     # the comparison observer is not a candidate for the best learned KKL
     assert all(r["W"]["best_kkl"] == "kkl_opt_latent" for r in s["per_seed"])
     assert "held for 1 of 2 seeds" in report(s)
+    # the report gives Test N as the best observer's own RMSE beside the yardstick's
+    assert "| 0.0200 (yardstick 0.0100) |" in report(s)
 
 
 def test_summary_when_the_ekf_diverged_by_hand():

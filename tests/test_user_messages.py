@@ -216,7 +216,7 @@ def test_simulate_refuses_other_types_with_the_conversion(untrained, vdp):
         with pytest.raises(InputTypeError) as err:
             obs.simulate([[[0.1]]], x0, 0.01)
         msg = _one_line(str(err.value))
-        assert "y must be a torch tensor (B, K, 1); got a list: use torch.as_tensor(y" in msg
+        assert "y must be a torch tensor (B, N, 1); got a list: use torch.as_tensor(y" in msg
 
 
 # ------------------------------------------------------------------ 5. per-state pairs

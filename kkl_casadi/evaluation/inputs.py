@@ -2,7 +2,8 @@
 
 A system with inputs (``SymbolicSystem(..., u=, input_domain=)``) is driven, in the plant and
 in every observer, by the same sampled signal ``u_k = u(t_k)``, held over ``[t_k, t_{k+1}]``
-like the measurement (zero-order hold).  A signal is a tensor ``(B, K, nu)``; this module makes
+(a zero-order-hold actuator; the measurement, by contrast, is a sample at each t_k).  A
+signal is a tensor ``(B, N, nu)``, one sample per sample time; this module makes
 the protocol's default one, :class:`Multisine`, and checks any signal against the system
 (:func:`check_input`).
 """
@@ -188,7 +189,7 @@ def check_input(system: Any, u: Any, n_traj: int, n_steps: int, *,
                             "(or declare the system with u= and input_domain=)")
         return None
     if u is None:
-        raise DataError(f"{name} has {nu} known input(s): pass u, a tensor (B, K, {nu}) "
+        raise DataError(f"{name} has {nu} known input(s): pass u, a tensor (B, N, {nu}) "
                         "(e.g. evaluation.inputs.Multisine().sample(...))")
     if not isinstance(u, Tensor):
         raise DataError(f"u must be a torch.Tensor (B, K, {nu}), got {type(u).__name__}")

@@ -278,8 +278,10 @@ def _yardstick(ev: Mapping) -> list[str]:
     lines = ["## Against the yardstick", "",
              "The yardstick of a test is the lowest RMSE among the filters given the same Q, R "
              "and S₀ (`ekf`, `ukf`, `ekf_ct`). The learned observer to deploy was chosen "
-             f"before the test, on {sel.get('n_traj', '?')} validation trajectories of their "
-             f"own seed ({sel.get('rule', 'lowest Test-M RMSE')}): **{chosen or 'none'}**.", "",
+             f"before the test by the rule \"{sel.get('rule', 'lowest Test-M RMSE')}\", on "
+             f"{sel.get('n_traj', '?')} validation trajectories: **{chosen or 'none'}**. "
+             "Test N has no noise, so its yardstick is the integrators' error alone: read "
+             "its ratio against the observers' own RMSE.", "",
              "| test | yardstick | its RMSE | chosen / yardstick | same, where both converge "
              "(trajectories) | chosen diverged | yardstick diverged |",
              "|---|---|---|---|---|---|---|"]

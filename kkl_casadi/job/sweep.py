@@ -444,6 +444,18 @@ def _ratio_cell(row: dict, key: str, nd: int = 3) -> str:
     return f"{_f(fin, nd)}f{int((row.get('diverged') or {}).get(ys, 0))}"
 
 
+def _n_rmse(row: dict) -> str:
+    """The best learned observer's own Test-N RMSE (no noise: its bias), beside the
+    yardstick's: without noise the yardstick's error is the integrators' alone, so a ratio
+    to it says little."""
+    n = row.get("N")
+    if not n:
+        return "—"
+    best = row["M"]["best_kkl"]
+    v, y = n["rmse"].get(best), n["rmse"].get(n.get("yardstick", "ekf"))
+    return f"{_f(v, 4)} (yardstick {_f(y, 4)})" if v is not None else "—"
+
+
 def report(summary: dict) -> str:
     """``report.md`` of a sweep."""
     o = summary["over_seeds"]
@@ -456,7 +468,8 @@ def report(summary: dict) -> str:
              "per seed and test; below 1 the learned observer is better. Protocol version "
              f"{summary.get('protocol_version', 1)}.", "",
              "| seed | best learned | yardstick M / W / N | best / yardstick, Test M | "
-             "kkl_opt_latent / yardstick, M | best / yardstick, Test W | Test N (no noise) | "
+             "kkl_opt_latent / yardstick, M | best / yardstick, Test W | best's Test-N RMSE "
+             "(no noise) | "
              "learned diverged | opt_latent < contract | §6.3: W(low R) / W(high R) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary["per_seed"]:
@@ -466,7 +479,7 @@ def report(summary: dict) -> str:
                      f"{_ratio_cell(r['M'], 'best_over_ekf')} | "
                      f"{_ratio_cell(r['M'], 'opt_latent_over_ekf')} | "
                      f"{_ratio_cell(r['W'], 'best_over_ekf')} | "
-                     f"{_ratio_cell(r.get('N', {}), 'm_best_over_ekf')} | "
+                     f"{_n_rmse(r)} | "
                      f"{r['learned_diverged']} | {r['opt_latent_below_contract']} | "
                      f"{_f(claim.get('W_low_over_high'))} |")
     lines += ["", "| over seeds | median | worst | best | spread (max − min) | "
@@ -474,8 +487,7 @@ def report(summary: dict) -> str:
     left: list[str] = []
     for key, label in (("M_best_over_ekf", "best / yardstick, Test M"),
                        ("M_opt_latent_over_ekf", "kkl_opt_latent / yardstick, Test M"),
-                       ("W_best_over_ekf", "best / yardstick, Test W"),
-                       ("N_m_best_over_ekf", "best / yardstick, Test N (no noise)")):
+                       ("W_best_over_ekf", "best / yardstick, Test W")):
         s = o.get(key)
         if not s or not (s["n"] or s.get("left_out")):
             continue

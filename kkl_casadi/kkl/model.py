@@ -169,11 +169,11 @@ class KKLObserver(Observer):
     def _check(self, y: Tensor, s0: Tensor, n: int, what: str, u: Tensor | None = None):
         who = f"{self.name}.simulate"
         if not isinstance(y, Tensor):
-            raise not_a_tensor(who, "y", y, f"(B, K, {self.ny})")
+            raise not_a_tensor(who, "y", y, f"(B, N, {self.ny})")
         if not isinstance(s0, Tensor):
             raise not_a_tensor(who, what, s0, f"(B, {n})")
         if self.nu and u is not None and not isinstance(u, Tensor):
-            raise not_a_tensor(who, "u", u, f"(B, K, {self.nu})")
+            raise not_a_tensor(who, "u", u, f"(B, N, {self.nu})")
         if y.ndim != 3 or y.shape[-1] != self.ny or y.shape[1] < 1:
             raise DataError(f"y must be a tensor (B, N >= 1, {self.ny}), got {tuple(y.shape)}")
         check_input(self._input_spec(), u, y.shape[0], y.shape[1])  # also: u_k inside U

@@ -18,9 +18,9 @@ import numpy as np
 from ..errors import SystemDefinitionError
 from .symbolic import SymbolicSystem
 
-__all__ = ["CATALOGUE", "QUADRUPLE_TANK", "forced_van_der_pol", "forced_van_der_pol_exo",
-           "get_system", "linear", "lorenz",
-           "quadruple_tank",
+__all__ = ["CATALOGUE", "QUADRUPLE_TANK", "QUBE_SERVO2", "forced_van_der_pol",
+           "forced_van_der_pol_exo", "get_system", "linear", "lorenz", "quadruple_tank",
+           "qube_servo2",
            "reverse_duffing", "rossler", "van_der_pol", "van_der_pol_cubic"]
 
 
@@ -220,6 +220,67 @@ def rossler(a: float = 0.2, b: float = 0.2, c: float = 5.7) -> SymbolicSystem:
                           stage1_options={"traj_fraction": 0.9})
 
 
+#: The Quanser Qube-Servo 2 parameters identified on the hardware of the recordings
+#: (kkl_casadi/data/qube_servo2/, SI units): pendulum and arm masses and lengths, gravity,
+#: motor resistance and constant, viscous damping of arm and pendulum.
+QUBE_SERVO2 = {"m_p": 0.024, "L_p": 0.129, "m_r": 0.095, "L_r": 0.085, "g": 9.81,
+               "R_m": 14.0, "k_m": 0.01, "D_r": 0.0005, "D_p": -3e-5}
+
+
+def qube_servo2(measure: str = "both", **params: float) -> SymbolicSystem:
+    """Quanser Qube-Servo 2 rotary pendulum, motor voltage 0 (the recordings' free motion).
+
+    State ``x = (θ, α, θ̇, α̇)``: arm angle, pendulum angle (0 upright, π hanging; the
+    convention of :func:`kkl_casadi.datasets.qube_servo2_recording`), their rates.  With
+    ``J_p = m_p L_p²/12``, ``J_r = m_r L_r²/12``, the motor torque ``τ_m = k_m² θ̇ / R_m``
+    (back EMF at V = 0) and
+
+    ``a = 4J_r + L_p²m_p sin²α + 4L_r²m_p``, ``b = 4J_p + L_p²m_p``, ``c = 2L_pL_rm_p cos α``,
+    ``d = c² − ab < 0``,
+    ``G_α = −8D_pα̇ + L_p²m_p θ̇² sin 2α + 4L_p g m_p sin α``,
+    ``G_θ = 4D_rθ̇ + L_p²m_p α̇θ̇ sin 2α + 2L_pL_rm_p α̇² sin α − 4τ_m``:
+
+    ``θ̈ = (−L_pL_rm_p cos α · G_α + b G_θ)/d``, ``α̈ = (2L_pL_rm_p cos α · G_θ − ½ a G_α)/d``.
+
+    The hanging rest is stable (eigenvalues −1.10 ± 15.95j, −2.19 and 0, the 0 the arm's
+    position). f does not depend on θ, so θ must be measured: ``measure="both"`` gives
+    ``y = (θ, α)`` (``qube_servo2``), ``measure="theta"`` gives ``y = θ``
+    (``qube_servo2_theta``: α, θ̇, α̇ estimated from the arm alone).  The domain holds the
+    recordings (|θ| ≤ 1.5, α in [0.5, 5.8], |θ̇| ≤ 13, |α̇| ≤ 27) with a margin; the initial
+    box spans their first samples.  Parameters: :data:`QUBE_SERVO2`, each overridable by
+    keyword.
+    """
+    if measure not in ("both", "theta"):
+        raise SystemDefinitionError(f"measure must be 'both' or 'theta', got {measure!r}")
+    unknown = sorted(set(params) - set(QUBE_SERVO2))
+    if unknown:
+        raise SystemDefinitionError(f"unknown Qube-Servo 2 parameter(s) {unknown}; the "
+                                    f"parameters are {sorted(QUBE_SERVO2)}")
+    q = dict(QUBE_SERVO2, **params)
+    m_p, L_p, m_r, L_r, g = q["m_p"], q["L_p"], q["m_r"], q["L_r"], q["g"]
+    J_p, J_r = m_p * L_p ** 2 / 12, m_r * L_r ** 2 / 12
+    x = ca.SX.sym("x", 4)
+    al, thd, ald = x[1], x[2], x[3]
+    tau_m = q["k_m"] ** 2 * thd / q["R_m"]          # −k_m (V − k_m θ̇) / R_m at V = 0
+    a = 4 * J_r + L_p ** 2 * m_p * ca.sin(al) ** 2 + 4 * L_r ** 2 * m_p
+    b = 4 * J_p + L_p ** 2 * m_p
+    c = 2 * L_p * L_r * m_p * ca.cos(al)
+    d = c ** 2 - a * b
+    G_a = -8 * q["D_p"] * ald + L_p ** 2 * m_p * thd ** 2 * ca.sin(2 * al) \
+        + 4 * L_p * g * m_p * ca.sin(al)
+    G_t = 4 * q["D_r"] * thd + L_p ** 2 * m_p * ald * thd * ca.sin(2 * al) \
+        + 2 * L_p * L_r * m_p * ald ** 2 * ca.sin(al) - 4 * tau_m
+    thdd = (-L_p * L_r * m_p * ca.cos(al) * G_a + b * G_t) / d
+    aldd = (2 * L_p * L_r * m_p * ca.cos(al) * G_t - 0.5 * a * G_a) / d
+    f = ca.vertcat(thd, ald, thdd, aldd)
+    h, outs = (x[:2], ("theta", "alpha")) if measure == "both" else (x[0], ("theta",))
+    return SymbolicSystem(
+        x, f, h, name="qube_servo2" if measure == "both" else "qube_servo2_theta",
+        domain=([-2.0, 0.0, -15.0, -30.0], [2.0, 2 * math.pi, 15.0, 30.0]),
+        init_box=([-1.0, 0.5, -1.5, -13.0], [1.0, 2 * math.pi - 0.5, 1.5, 13.0]),
+        state_names=("theta", "alpha", "theta_dot", "alpha_dot"), output_names=outs)
+
+
 CATALOGUE = {
     "vdp": van_der_pol,
     "van_der_pol": van_der_pol,
@@ -233,6 +294,8 @@ CATALOGUE = {
     "quadtank_pumps": lambda: quadruple_tank(pumps=True),
     "forced_vdp": forced_van_der_pol,
     "forced_vdp_exo": forced_van_der_pol_exo,
+    "qube_servo2": qube_servo2,
+    "qube_servo2_theta": lambda: qube_servo2("theta"),
 }
 
 

@@ -232,6 +232,25 @@ class TorchSystem:
     B: nn.Module | None = None
 
 
+def _names(names, n: int, prefix: str, what: str) -> tuple[str, ...]:
+    """``n`` distinct identifiers (default ``prefix1 … prefix<n>``), checked."""
+    if names is None:
+        return tuple(f"{prefix}{i + 1}" for i in range(n))
+    if isinstance(names, str) or not all(isinstance(v, str) for v in names):
+        raise SystemDefinitionError(f"{what} must be a sequence of {n} strings, got {names!r}")
+    names = tuple(names)
+    if len(names) != n:
+        raise SystemDefinitionError(f"{what} must name {n} entries, got {len(names)}: "
+                                    f"{list(names)}")
+    bad = [v for v in names if not v.isidentifier()]
+    if bad:
+        raise SystemDefinitionError(f"{what}: {bad} are not identifiers (letters, digits and "
+                                    "_, not starting with a digit)")
+    if len(set(names)) != n:
+        raise SystemDefinitionError(f"{what} must be distinct, got {list(names)}")
+    return names
+
+
 class SymbolicSystem:
     """A nonlinear system ``ẋ = f(x), y = h(x)`` on a box domain, in CasADi SX — or, with known
     inputs, ``ẋ = f(x, u), y = h(x, u)``.
@@ -280,10 +299,15 @@ class SymbolicSystem:
     stage1_options : dict, optional
         The same for stage 1 (:data:`kkl_casadi.options.STAGE1_PRESETS`), under the caller's
         ``options`` of :func:`~kkl_casadi.riccati.train_info_inv` (Rössler in the catalogue).
+    state_names, output_names, input_names : sequence of str, optional
+        Identifiers of the states, outputs and inputs (one per entry, distinct): the column
+        names of recorded data and of estimated signals.  Default ``x1 … x_nx``, ``y1 …``,
+        ``u1 …``.
 
     Attributes
     ----------
     nx, ny, nu, name, domain, init_box, input_domain, test_input
+    state_names, output_names, input_names : tuple of str
     weights : dict
         ``{"Q": (nx, nx) array, "R": (ny, ny) array}``: the default weights, checked.
     stage2_options, stage1_options : dict
@@ -299,7 +323,7 @@ class SymbolicSystem:
 
     def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None, u=None,
                  input_domain=None, test_input=None, weights=None, stage2_options=None,
-                 stage1_options=None):
+                 stage1_options=None, state_names=None, output_names=None, input_names=None):
         if not isinstance(x, ca.SX):
             raise SystemDefinitionError(
                 f"x must be a casadi.SX column of symbols (SX.sym('x', n)), got "
@@ -355,6 +379,9 @@ class SymbolicSystem:
                 raise SystemDefinitionError(f"{what}: traj_fraction > 0 needs an autonomous "
                                             "system (trajectories with inputs depend on the "
                                             "signal); leave it out")
+        self.state_names = _names(state_names, self.nx, "x", "state_names")
+        self.output_names = _names(output_names, self.ny, "y", "output_names")
+        self.input_names = _names(input_names, self.nu, "u", "input_names")
         args, names_in = ([x], ["x"]) if u is None else ([x, u], ["x", "u"])
         self.f = ca.Function("f", args, [f], names_in, ["f"])
         self.h = ca.Function("h", args, [h], names_in, ["h"])

@@ -111,9 +111,11 @@ def load_learned(run_dir, system=None, names: Iterable[str] = LEARNED, *,
     out."""
     from kkl_casadi.kkl import load_observer
     from kkl_casadi.kkl.checkpoint import observer_path
-    from kkl_casadi.options import canonical_variant
+    from kkl_casadi.options import VARIANTS, canonical_variant
     out = {}
     for name in names:
+        if name == "kkl_regress" and name not in VARIANTS:
+            continue          # not a stage-2 checkpoint of a run: fitted by bench_regress.py
         p = observer_path(Path(run_dir) / "stage2", canonical_variant(name))
         if missing_ok and not p.is_file():
             continue

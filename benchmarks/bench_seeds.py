@@ -118,7 +118,7 @@ def report(system: str, s: dict, preset: str) -> None:
     # Test N (no noise): the learned observer's own RMSE against max(1.5 × the yardstick's,
     # 0.01) — the yardstick's is the integrators' error alone, so a ratio to it means little
     n_ok = []
-    for q, p in per.items():
+    for p in per.values():
         r = p.get("N")
         if r is not None and r["rmse"] is not None and r["yardstick_rmse"] is not None:
             bound = max(1.5 * r["yardstick_rmse"], 0.01)

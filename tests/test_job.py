@@ -209,8 +209,10 @@ def test_a_failing_worker_is_one_line_and_stops_the_run(tmp_path, monkeypatch, c
     assert isinstance(info.value.__cause__, cfp._RemoteTraceback)  # raised in a worker
     # the workers' log records reach this process's loggers, labelled with their task
     worker = [r.getMessage() for r in caplog.records if r.processName != "MainProcess"]
-    assert "[R stage1] building the plant" in worker
-    assert all(m.startswith(("[R stage1] ", "[compare_R stage1] ")) for m in worker)
+    # whichever of the two stage-1 trainings fails first stops the run: R's or compare_R's
+    labels = ("[R stage1] ", "[compare_R stage1] ")
+    assert any(m in (lab + "building the plant" for lab in labels) for m in worker)
+    assert all(m.startswith(labels) for m in worker)
     capfd.readouterr()
     out = tmp_path / "run"
     assert cli.main(["run", "singular_plant:p", "--preset", "smoke", "--jobs", "2", "--out",

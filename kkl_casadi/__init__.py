@@ -9,8 +9,8 @@ The package follows the pipeline, one layer on the next (``docs/design.md`` §2 
 5. :mod:`kkl_casadi.riccati` — stage 1, :func:`train_info_inv` / :func:`load_info_inv` (``P̂⁻¹``);
 6. :mod:`kkl_casadi.kkl` — stage 2, :func:`train_observer` / :func:`load_observer`;
 7. :mod:`kkl_casadi.torch_to_casadi` — :func:`to_casadi` (torch → CasADi → C);
-8. :mod:`kkl_casadi.job` — :func:`run`, :func:`evaluate`, :func:`export_run` and the
-   ``kkl-casadi`` command.
+8. :mod:`kkl_casadi.job` — :func:`run`, :func:`evaluate`, :func:`export_run`,
+   :func:`estimate` and the ``kkl-casadi`` command.
 
 Shared pieces below them: :mod:`.errors` (every error a user can cause is a :class:`KKLError`),
 :mod:`.integrate` (the one RK4), :mod:`.weights` (Q, R), :mod:`.storage` (atomic files,
@@ -37,7 +37,7 @@ _LAZY = {
     "KKLObserver": "kkl", "NodeREN": "kkl", "load_observer": "kkl", "train_observer": "kkl",
     "Observer": "observer",
     "SymbolicSystem": "systems",
-    "evaluate": "job", "run": "job", "export_run": "job",
+    "evaluate": "job", "run": "job", "export_run": "job", "estimate": "job",
     "to_casadi": "torch_to_casadi",
     "to_torch": "casadi_to_torch",
 }

@@ -103,7 +103,7 @@ def rollout_sampled(fun: Callable[[Tensor, Tensor], Tensor], x0: Tensor, v: Tens
     fun : callable ``(x (B, n), v (B, m)) -> (B, n)``
     x0 : Tensor ``(B, n)``, the state at t_0
     v : Tensor ``(B, N, m)``, the input at t_0, …, t_{N-1}
-    dt : float
+    dt : float, or a sequence of the N − 1 step lengths t_{k+1} − t_k
     v_end : Tensor ``(B, N, m)``, optional
         The input at the end of each step where it differs from the next sample's (a known
         input held over the step while y is interpolated: ``v_end[:, k]`` is used at
@@ -117,6 +117,12 @@ def rollout_sampled(fun: Callable[[Tensor, Tensor], Tensor], x0: Tensor, v: Tens
     x = x0
     for k in range(v.shape[-2] - 1):
         end = v[..., k + 1, :] if v_end is None else v_end[..., k, :]
-        x = rk4_step(fun, x, v[..., k, :], dt, u_next=end)
+        x = rk4_step(fun, x, v[..., k, :], step_length(dt, k), u_next=end)
         xs.append(x)
     return torch.stack(xs, dim=-2)
+
+
+def step_length(dt, k: int) -> float:
+    """Step ``k`` of ``dt``: ``dt`` itself for a number, ``dt[k]`` for a sequence of step
+    lengths (irregular sampling)."""
+    return dt[k] if isinstance(dt, (list, tuple)) else dt

@@ -3,7 +3,8 @@
 An observer maps a measurement sequence to a state-estimate sequence,
 ``observer.simulate(y, xhat0, dt) -> xhat``:
 
-* ``y``: Tensor ``(B, N, ny)``, the measurements y_0 ... y_{N-1} at t_k = k·dt;
+* ``y``: Tensor ``(B, N, ny)``, the measurements y_0 ... y_{N-1} at t_k = k·dt (or at the times
+  of a recording: ``dt`` may be the N − 1 step lengths ``numpy.diff(t)``, :func:`sample_steps`);
 * ``xhat0``: Tensor ``(B, nx)``, the initial guess at t_0, before y_0 (a KKL observer starts
   at z_0 = T̂(x̂_0));
 * returns Tensor ``(B, N, nx)``: one estimate per sample, x̂(t_k) from y_0 ... y_k only (the
@@ -41,7 +42,7 @@ from .errors import DataError, InputTypeError, SystemDefinitionError
 
 Tensor = torch.Tensor
 
-__all__ = ["Observer", "torch_model"]
+__all__ = ["Observer", "sample_steps", "step_at", "torch_model"]
 
 #: The methods whose array arguments a subclass of :class:`Observer` accepts as NumPy arrays.
 _SIMULATE_METHODS = ("simulate", "simulate_with_cov", "simulate_latent")
@@ -140,7 +141,8 @@ class Observer(abc.ABC):
         """Check the arguments of :meth:`simulate` and raise :class:`DataError` if unusable.
 
         ``y`` must be a finite floating tensor ``(B, N, ny)`` with N >= 1, ``xhat0`` a finite
-        tensor ``(B, nx)`` of the same dtype and device, ``dt`` a positive finite number.
+        tensor ``(B, nx)`` of the same dtype and device, ``dt`` a positive finite number or
+        N − 1 of them (:func:`sample_steps`).
         """
         nx = getattr(self, "nx", None) if nx is None else nx
         ny = getattr(self, "ny", None) if ny is None else ny
@@ -166,9 +168,56 @@ class Observer(abc.ABC):
             raise DataError(f"{who}: y contains NaN or inf (measurements must be finite)")
         if not torch.isfinite(xhat0).all():
             raise DataError(f"{who}: xhat0 contains NaN or inf")
-        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (
-                math.isfinite(dt) and dt > 0):
+        sample_steps(dt, y.shape[1], who=who)
+
+
+def sample_steps(dt: Any, n_samples: int, *, who: str = "simulate") -> float | list[float]:
+    """The step lengths ``t_{k+1} − t_k`` between ``n_samples`` samples, checked.
+
+    ``dt`` is a positive finite number (uniform sampling; returned as a float) or a 1-D
+    sequence, array or tensor of ``n_samples − 1`` positive finite numbers (a recording's own
+    time differences, ``numpy.diff(t)``; returned as a list of floats).  Every observer's
+    ``simulate`` takes either: step k, from t_k to t_{k+1}, has length ``dt[k]``.
+
+    Raises
+    ------
+    DataError
+        ``dt`` is neither, has the wrong length, or holds a step that is not positive.
+    """
+    if isinstance(dt, bool):
+        raise DataError(f"{who}: dt must be a positive finite number or {n_samples - 1} step "
+                        f"lengths, got {dt!r}")
+    if isinstance(dt, (int, float, np.floating, np.integer)) or (
+            isinstance(dt, (np.ndarray, torch.Tensor)) and dt.ndim == 0):
+        h = float(dt)
+        if not (math.isfinite(h) and h > 0):
             raise DataError(f"{who}: dt must be a positive finite number, got {dt!r}")
+        return h
+    try:
+        steps = (dt.detach().cpu().double().numpy() if isinstance(dt, torch.Tensor)
+                 else np.asarray(dt, dtype=float))
+    except (TypeError, ValueError):
+        raise DataError(f"{who}: dt must be a positive finite number or a sequence of "
+                        f"{n_samples - 1} step lengths, got {type(dt).__name__}") from None
+    if steps.ndim != 1 or steps.size != n_samples - 1:
+        raise DataError(f"{who}: dt must hold one step length per interval, {n_samples - 1} "
+                        f"for {n_samples} samples, got shape {steps.shape}")
+    if n_samples == 1:
+        raise DataError(f"{who}: one sample has no step: pass dt as a number (the sample "
+                        "period, which the sampled-data filters weigh R with)")
+    bad = np.flatnonzero(~(np.isfinite(steps) & (steps > 0)))
+    if bad.size:
+        raise DataError(f"{who}: the step lengths must be positive and finite; step {bad[0]} "
+                        f"is {steps[bad[0]]!r} (are the sample times increasing?)")
+    return steps.tolist()
+
+
+def step_at(steps: float | list[float], k: int) -> float:
+    """Step ``k`` of :func:`sample_steps`' result (the last step for ``k`` past it: the
+    sample period of the last sample)."""
+    if isinstance(steps, float):
+        return steps
+    return steps[min(k, len(steps) - 1)]
 
 
 def not_a_tensor(who: str, key: str, value: Any, shape: str) -> InputTypeError:

@@ -372,7 +372,9 @@ def test_compiled_c_matches_torch(trained, tmp_path, run_key, variant):
     K = 3000
     x0, xhat0 = draw_initial_states(system, 1, seed=11)
     plant = simulate_plant(system, x0, "M", n_steps=K, dt=DT, seed=11)
-    samples = [" ".join(f"{v:.17g}" for v in yk) for yk in plant.y[0].tolist()]
+    # one line per sample: t_k, then y_k (the times 0, dt, 2 dt, ... of the plant)
+    samples = [" ".join(f"{v:.17g}" for v in [k * DT] + yk)
+               for k, yk in enumerate(plant.y[0].tolist())]
     assert len(samples) == K + 1
     args = [str(binary)] + [f"{v:.17g}" for v in xhat0[0].tolist()]
 
@@ -381,8 +383,9 @@ def test_compiled_c_matches_torch(trained, tmp_path, run_key, variant):
         assert proc.returncode == 0, proc.stderr
         return np.array([[float(v) for v in ln.split()] for ln in proc.stdout.splitlines()])
 
-    # comments and blank lines are no samples: neither a line out nor a step
-    text = "# y\n" + "\n".join(samples[:5]) + "\n\n# more\n" + "\n".join(samples[5:]) + "\n"
+    # a header, comments and blank lines are no samples: neither a line out nor a step
+    text = ("t,y1\n# y\n" + "\n".join(samples[:5]) + "\n\n# more\n" + "\n".join(samples[5:])
+            + "\n")
     got = run_main(text)
     with torch.no_grad():
         ref = obs.simulate(plant.y, xhat0, DT)[0].numpy()
@@ -392,12 +395,23 @@ def test_compiled_c_matches_torch(trained, tmp_path, run_key, variant):
     print(f"\n[compiled C] {run_key}/{variant}: {K + 1} samples, max rel error {err:.2e}")
     assert err < TRAJ_TOL
     # one sample: x̂_0 = τ̂(T̂(x̂0)), whatever y_0; no sample: no line
-    for y0 in (samples[0], "123.5"):
+    for y0 in (samples[0], "0.5 123.5"):
         one = run_main(y0 + "\n")
         assert one.shape == (1, 2) and _rel(one[0], first) < VALUE_TOL
     assert run_main("").shape == (0,) and run_main("# nothing\n\n").shape == (0,)
-    bad = subprocess.run([str(binary)], input="1 2\n", capture_output=True, text=True)
-    assert bad.returncode == 1 and "expected 1 number" in bad.stderr
+    # irregular times: the C main steps by t_k - t_{k-1}, as simulate does with dt = diff(t)
+    t = np.concatenate([[0.0], np.cumsum(DT * np.random.default_rng(5).uniform(0.5, 1.5,
+                                                                           K))])
+    irregular = [" ".join(f"{v:.17g}" for v in [tk] + yk)
+                 for tk, yk in zip(t.tolist(), plant.y[0].tolist())]
+    got = run_main("\n".join(irregular) + "\n")
+    with torch.no_grad():
+        ref = obs.simulate(plant.y, xhat0, np.diff(t))[0].numpy()
+    assert _rel(got, ref) < TRAJ_TOL
+    for text, match in (("1 2 3\n", "expected 2 numbers"), ("t,y\nt,y\n", "expected 2"),
+                        ("0 1\n0 2\n", "does not increase"), ("nan 1\n", "not finite")):
+        bad = subprocess.run([str(binary)], input=text, capture_output=True, text=True)
+        assert bad.returncode == 1 and match in bad.stderr, (text, bad.stderr)
 
 
 def test_export_bad_inputs(trained, tmp_path, monkeypatch):
@@ -632,13 +646,13 @@ def test_observer_with_inputs_exports_to_casadi_and_c(tmp_path):
     assert res["nu"] == 1 and res["input_domain"] == [[-1.0], [1.0]]
     assert list(res["functions"]["step"]["inputs"]) == ["z", "y_prev", "y", "u", "dt"]
     assert "step(z, y_{k-1}, y_k, u_{k-1}, dt)" in res["usage"]
-    lines = "\n".join(f"{yk[0]:.17g} {uk[0]:.17g}"
-                      for yk, uk in zip(plant.y[0].tolist(), u[0].tolist()))
+    lines = "\n".join(f"{k * DT:.17g},{yk[0]:.17g},{uk[0]:.17g}"
+                      for k, (yk, uk) in enumerate(zip(plant.y[0].tolist(), u[0].tolist())))
     proc = subprocess.run([res["binary"]] + [f"{v:.17g}" for v in xhat0[0].tolist()],
                           input=lines + "\n", capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     got = np.array([[float(v) for v in ln.split()] for ln in proc.stdout.splitlines()])
     assert got.shape == ref.shape
     assert _rel(got, ref) < TRAJ_TOL
-    bad = subprocess.run([res["binary"]], input="1\n", capture_output=True, text=True)
-    assert bad.returncode == 1 and "expected 2 number" in bad.stderr
+    bad = subprocess.run([res["binary"]], input="0 1\n", capture_output=True, text=True)
+    assert bad.returncode == 1 and "expected 3 numbers" in bad.stderr

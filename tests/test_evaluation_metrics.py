@@ -180,6 +180,61 @@ def test_evaluate_observers_protocol_equals_keywords():
         evaluate_observers(vdp, {"ekf": EKF(vdp)}, "M", protocol=opts, progress=False)
 
 
+def test_a_plants_own_protocol_is_the_evaluations_default():
+    """A system's protocol= replaces the standard grid and noise levels; the caller's fields
+    still override it; the measurement noise has the plant's level (its sample std, an
+    independent estimate, within 10 %)."""
+    import casadi as ca
+
+    from kkl_casadi import SymbolicSystem
+    from kkl_casadi.errors import SystemDefinitionError
+    x = ca.SX.sym("x", 2)
+    f = ca.vertcat(x[1], -x[0] - 0.3 * x[1])
+    own = dict(dt=0.02, horizon=4.0, t_window=(2.0, 4.0), sigma_v=0.05, sigma_w=0.4)
+    s = SymbolicSystem(x, f, x[0], domain=([-3, -3], [3, 3]), protocol=own)
+    ev = evaluate_observers(s, {"ekf": EKF(s)}, ("M", "W"), n_traj=20, progress=False,
+                            keep_trajectories=True)
+    p = ev.block["protocol"]
+    assert (p["dt"], p["horizon"], p["t_window"]) == (0.02, 4.0, [2.0, 4.0])
+    assert ev.runs["M"].plant.y.shape[1] == 201
+    assert p["tests"]["M"]["sigma_v"] == 0.05 and p["tests"]["W"]["sigma_w"] == 0.4
+    assert p["tests"]["M"]["sigma_w"] == 0.0 and p["tests"]["W"]["sigma_v"] == 0.0
+    v = ev.runs["M"].plant.y - ev.runs["M"].plant.y_clean
+    assert float(v.std()) == pytest.approx(0.05, rel=0.1)
+    w = ev.runs["W"].plant.w
+    assert float(w.std()) == pytest.approx(0.4, rel=0.1)
+    # the caller's protocol and fields win
+    ev2 = evaluate_observers(s, {"ekf": EKF(s)}, "M", n_traj=2, dt=0.01, progress=False)
+    assert ev2.block["protocol"]["dt"] == 0.01 and ev2.block["protocol"]["horizon"] == 4.0
+    ev3 = evaluate_observers(s, {"ekf": EKF(s)}, "M", protocol=Protocol(n_traj=2, horizon=1.0,
+                             t_window=(0.5, 1.0)), progress=False)
+    assert ev3.block["protocol"]["dt"] == 0.01
+    assert ev3.block["protocol"]["tests"]["M"]["sigma_v"] == 0.5
+    for bad, match in ((dict(dtt=1), "unknown option"), (dict(dt=-1), "positive"),
+                       (dict(t_window=(5, 40)), "within the horizon"),
+                       (dict(n_traj=5), "unknown option")):
+        with pytest.raises(SystemDefinitionError, match=match):
+            SymbolicSystem(x, f, x[0], domain=([-3, -3], [3, 3]), protocol=bad)
+
+
+def test_errors_of_periodic_states_are_taken_modulo_two_pi():
+    """An estimate off by whole turns in a periodic state scores as its remainder; the other
+    states are untouched (the same numbers as the hand-computed RMSE)."""
+    from kkl_casadi.evaluation.metrics import wrap_periodic
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 50, 3, generator=g, dtype=torch.float64)
+    d = 0.1 * torch.randn(4, 50, 3, generator=g, dtype=torch.float64)
+    turns = torch.randint(-3, 4, (4, 50), generator=g).to(torch.float64)
+    xh = x + d
+    xh[..., 1] += 2 * math.pi * turns
+    w = wrap_periodic(x, xh, (1,))
+    assert torch.allclose(w, x + d, atol=1e-12)
+    t = torch.arange(50, dtype=torch.float64) * 0.1
+    m = observer_metrics(x, w, t, t_window=(0.0, 5.0), n_boot=10)
+    assert m["rmse"] == pytest.approx(float(np.sqrt((d ** 2).sum(-1).mean())), rel=1e-12)
+    assert torch.equal(wrap_periodic(x, xh, ()), xh)
+
+
 class _LinearLatent:
     """ż = D z + b y: contracting with rate min(-eig D) in the Euclidean metric."""
 

@@ -298,15 +298,16 @@ def test_c_main_refuses_u_outside_input_domain(tmp_path):
     def run(text):
         return subprocess.run([main], input=text, capture_output=True, text=True, timeout=60)
 
-    ok = run(f"0.1 {u_max}\n0.2 {-u_max}\n")
+    # each line: t, y, u
+    ok = run(f"0 0.1 {u_max}\n0.01 0.2 {-u_max}\n")
     assert ok.returncode == 0 and len(ok.stdout.splitlines()) == 2, ok.stderr  # one per line
-    bad = run(f"0.1 0.0\n0.2 {1.5 * u_max}\n0.3 0.0\n")
+    bad = run(f"0 0.1 0.0\n0.01 0.2 {1.5 * u_max}\n0.02 0.3 0.0\n")
     assert bad.returncode == 1 and len(bad.stdout.splitlines()) == 1   # x̂_0, then stop
     err = bad.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"line 2: u_1 = {1.5 * u_max:g} leaves "
                                                f"input_domain [{-u_max:g}, {u_max:g}]")
     assert "scale the input into U, or retrain with a wider input_domain" in err[0]
-    nan = run("0.1 nan\n")
+    nan = run("0 0.1 nan\n")
     assert nan.returncode == 1 and "u_1 = nan is not finite" in nan.stderr
     # the same refusal as the torch observer's
     with pytest.raises(Exception, match="u leaves input_domain"):

@@ -15,6 +15,7 @@ module         what it computes
                :func:`evaluate_observers`
 ``figures``    the paper's figures (PNG; imports matplotlib, so it is not loaded here)
 ``report``     ``report.md`` of a run
+``recorded``   observers on one recording at its own sample times, scores modulo 2π
 =============  ==============================================================================
 """
 

@@ -4,7 +4,8 @@ An observer maps a measurement sequence to a state-estimate sequence:
 
 ``observer.simulate(y, xhat0, dt) -> xhat``
 
-* ``y``: Tensor ``(B, N, ny)``, the measurements y_0 ... y_{N-1} at t_k = k·dt;
+* ``y``: Tensor ``(B, N, ny)``, the measurements y_0 ... y_{N-1} at t_k = k·dt (``dt`` may be the
+  N − 1 step lengths of a recording, :func:`~kkl_casadi.observer.sample_steps`);
 * ``xhat0``: Tensor ``(B, nx)``, the initial guess at t_0, before y_0 (a KKL observer starts at
   z_0 = T̂(x̂_0));
 * returns Tensor ``(B, N, nx)``: x̂(t_0) ... x̂(t_{N-1}), the estimate at t_k from y_0 ... y_k
@@ -37,7 +38,7 @@ import torch
 from ..device import torch_threads
 from ..errors import ConfigError, SystemDefinitionError
 from ..integrate import rk4_step
-from ..observer import Observer, torch_model
+from ..observer import Observer, sample_steps, step_at, torch_model
 from ..weights import weight_matrix
 from .inputs import check_input
 
@@ -74,14 +75,16 @@ class _ModelObserver(Observer):
 
     def _run(self, rhs, y: Tensor, x0: Tensor, dt: float, u: Tensor | None = None) -> Tensor:
         """``rhs(x, (y, u))`` integrated through the samples: x̂(t_0) = x0, then one RK4 step
-        per interval with y linear from y_k to y_{k+1} and u_k held; ``(B, N, nx)``."""
+        per interval (of length ``dt`` or ``dt[k]``) with y linear from y_k to y_{k+1} and u_k
+        held; ``(B, N, nx)``."""
         xs = torch.empty((x0.shape[0], y.shape[1], x0.shape[-1]), dtype=x0.dtype,
                          device=x0.device)
         xs[:, 0] = x0
         x = x0
+        steps = sample_steps(dt, y.shape[1], who=self.name)
         for k in range(y.shape[1] - 1):
             uk = None if u is None else u[:, k]
-            x = rk4_step(rhs, x, (y[:, k], uk), dt, u_next=(y[:, k + 1], uk))
+            x = rk4_step(rhs, x, (y[:, k], uk), step_at(steps, k), u_next=(y[:, k + 1], uk))
             xs[:, k + 1] = x
         return xs
 
@@ -178,12 +181,13 @@ class EKF(_Weighted):
         \\hat x_{k+1} = F(\\hat x_{k|k}), \\qquad S_{k+1} = Φ S_{k|k} Φ^\\top + Q_d,
 
     with ``C = ∂h/∂x`` at the predicted ``x̂``, ``(Q_d, R_d) = (Q dt, R / dt)``
-    (:func:`discrete_weights`), ``x̂_0 = xhat0`` and ``S_0 = S0`` (default ``I``).  ``Φ`` is
-    the RK4 step of the variational equation ``Φ' = A(x)Φ``, ``Φ(0) = I``, taken jointly with
-    the state: exactly the Jacobian of the RK4 map ``F``.  On a linear plant this is the
-    discrete Kalman filter of the RK4 transition matrix.  :meth:`simulate` returns
-    ``x̂_{k|k}``, the estimate at t_k from ``y_0 … y_k``; with known inputs ``u_k`` is held
-    over [t_k, t_{k+1}] and enters ``h(x, u_k)``.
+    (:func:`discrete_weights`; with irregular steps, the step's own dt, the update at t_k
+    weighed with the dt of the step that follows it), ``x̂_0 = xhat0`` and ``S_0 = S0``
+    (default ``I``). ``Φ`` is the RK4 step of the variational equation ``Φ' = A(x)Φ``,
+    ``Φ(0) = I``, taken jointly with the state: exactly the Jacobian of the RK4 map ``F``.
+    On a linear plant this is the discrete Kalman filter of the RK4 transition matrix.
+    :meth:`simulate` returns ``x̂_{k|k}``, the estimate at t_k from ``y_0 … y_k``; with known
+    inputs ``u_k`` is held over [t_k, t_{k+1}] and enters ``h(x, u_k)``.
 
     Parameters
     ----------
@@ -208,9 +212,8 @@ class EKF(_Weighted):
         ``(B, N, nx, nx)``."""
         u, xs, Ss, S = self._start(y, xhat0, dt, u)
         dtype, device = xhat0.dtype, xhat0.device
-        Qd, Rd = discrete_weights(self.Q, self.R, float(dt))
-        Qd = torch.as_tensor(Qd, dtype=dtype, device=device)
-        Rd = torch.as_tensor(Rd, dtype=dtype, device=device)
+        steps = sample_steps(dt, y.shape[1], who=self.name)
+        weights = _StepWeights(self.Q, self.R, dtype, device)
         f, h, A, C = (self._fh(k) for k in ("f", "h", "A", "C"))
         eye = torch.eye(self.nx, dtype=dtype, device=device)
 
@@ -224,6 +227,8 @@ class EKF(_Weighted):
                 _one_thread(device):
             for k in range(N):
                 uk = None if u is None else u[:, k]
+                hk = step_at(steps, k)
+                Qd, Rd = weights(hk)
                 Ck = C(x, uk)                                    # update with y_k
                 CS = Ck @ S
                 Syy = CS @ Ck.transpose(-1, -2) + Rd
@@ -235,7 +240,7 @@ class EKF(_Weighted):
                 xs[:, k], Ss[:, k] = x, S
                 if k + 1 < N:                                    # prediction to t_{k+1}
                     Phi0 = eye.expand_as(S)
-                    x, Phi = rk4_step(variational, (x, Phi0), uk, dt)
+                    x, Phi = rk4_step(variational, (x, Phi0), uk, hk)
                     S = Phi @ S @ Phi.transpose(-1, -2) + Qd
                     S = 0.5 * (S + S.transpose(-1, -2))
         return xs, Ss
@@ -289,6 +294,7 @@ class EKFContinuous(_Weighted):
         dtype, device = xhat0.dtype, xhat0.device
         Q = torch.as_tensor(self.Q, dtype=dtype, device=device)
         R_inv = torch.as_tensor(self.R_inv, dtype=dtype, device=device)
+        steps = sample_steps(dt, y.shape[1], who=self.name)
         with torch.set_grad_enabled(self.requires_grad and torch.is_grad_enabled()):
             x = xhat0
             xs[:, 0], Ss[:, 0] = x, S
@@ -298,7 +304,7 @@ class EKFContinuous(_Weighted):
 
             for k in range(y.shape[1] - 1):
                 uk = None if u is None else u[:, k]
-                x, S = rk4_step(joint, (x, S), (y[:, k], uk), dt,
+                x, S = rk4_step(joint, (x, S), (y[:, k], uk), step_at(steps, k),
                                 u_next=(y[:, k + 1], uk))   # y linear on [t_k, t_k+1]
                 S = 0.5 * (S + S.transpose(-1, -2))   # remove rounding asymmetry
                 xs[:, k + 1], Ss[:, k + 1] = x, S
@@ -378,6 +384,22 @@ def discrete_weights(Q: np.ndarray, R: np.ndarray, dt: float) -> tuple[np.ndarra
     return np.asarray(Q, float) * dt, np.asarray(R, float) / dt
 
 
+class _StepWeights:
+    """``(Q_d, R_d)`` of :func:`discrete_weights` as tensors for a step length, built once per
+    distinct length (a recording's steps vary; the update at sample k takes R_d of the step
+    that follows it, the last sample that of the step before)."""
+
+    def __init__(self, Q, R, dtype, device):
+        self.Q, self.R, self.like, self._cache = Q, R, dict(dtype=dtype, device=device), {}
+
+    def __call__(self, h: float) -> tuple[Tensor, Tensor]:
+        if h not in self._cache:
+            Qd, Rd = discrete_weights(self.Q, self.R, h)
+            self._cache[h] = (torch.as_tensor(Qd, **self.like),
+                              torch.as_tensor(Rd, **self.like))
+        return self._cache[h]
+
+
 class UKF(_CovFilter):
     """Unscented Kalman filter on the sampled plant, with the same Q, R as the EKF.
 
@@ -454,9 +476,8 @@ class UKF(_CovFilter):
         u = self._input(y, u)
         B, K, n = y.shape[0], y.shape[1], self.nx
         dtype, device = xhat0.dtype, xhat0.device
-        Qd, Rd = discrete_weights(self.Q, self.R, float(dt))
-        Qd = torch.as_tensor(Qd, dtype=dtype, device=device)
-        Rd = torch.as_tensor(Rd, dtype=dtype, device=device)
+        steps = sample_steps(dt, K, who=self.name)
+        weights = _StepWeights(self.Q, self.R, dtype, device)
         wm = torch.as_tensor(self.wm, dtype=dtype, device=device)
         wc = torch.as_tensor(self.wc, dtype=dtype, device=device)
         f, h = self._fh("f"), self._fh("h")
@@ -474,6 +495,8 @@ class UKF(_CovFilter):
                 _one_thread(device):
             for k in range(K):
                 uk = None if u is None else u[:, k, None].expand(B, 2 * n + 1, self.nu)
+                hk = step_at(steps, k)
+                Qd, Rd = weights(hk)
                 chi = self._sigma(x, S)                                  # update with y_k
                 yhat, dy, Pyy = mean_cov(h(chi, uk))
                 Pyy = Pyy + Rd
@@ -486,7 +509,7 @@ class UKF(_CovFilter):
                 if k + 1 == K:
                     break
                 chi = self._sigma(x, S)                                  # time update
-                chi = rk4_step(f, chi, uk, dt)
+                chi = rk4_step(f, chi, uk, hk)
                 x, _, S = mean_cov(chi)
                 S = S + Qd
                 S = 0.5 * (S + S.transpose(-1, -2))

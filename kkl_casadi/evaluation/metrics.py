@@ -16,6 +16,7 @@ observer driven by the same ``y`` approach each other, against the certified rat
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -63,6 +64,7 @@ __all__ = [
     "per_trajectory_mse",
     "rmse",
     "window_mask",
+    "wrap_periodic",
 ]
 
 def as_numpy(a: Any) -> np.ndarray:
@@ -324,8 +326,8 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
         A keyword that is neither an argument nor a protocol field, an empty or malformed
         ``observers``, an unknown test, and the protocol values refused where they are used.
     """
-    p = _resolve_protocol(protocol, protocol_fields)
-    tests = stack_tests(test)
+    p = _resolve_protocol(protocol, protocol_fields, system)
+    tests = _with_protocol_noise(stack_tests(test), p)
     device = None if device is None else resolve_device(device)
     _check_observers(observers)
     x0, xhat0, n_traj = _initial_states(system, p, x0, xhat0, dtype, device)
@@ -333,8 +335,11 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
                                   p.dt, p.seed, x0)
     block: dict = {"protocol": _protocol_block(p, n_traj, tests, u_desc)}
     plants = _simulate_plants(system, x0, tests, p, u_sig)
+    periodic = tuple(getattr(system, "periodic", ()) or ())
+    if periodic:
+        block["protocol"]["periodic"] = [system.state_names[j] for j in periodic]
     res, estimates = _run_observers(observers, tests, plants, xhat0, p, progress=progress,
-                                    keep_trajectories=keep_trajectories)
+                                    keep_trajectories=keep_trajectories, periodic=periodic)
     runs: dict = {}
     for spec, plant in zip(tests, plants):
         block[spec.name] = res[spec.name]
@@ -344,13 +349,33 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
     return EvaluationResult(block=block, runs=runs)
 
 
-def _resolve_protocol(protocol: Protocol | None, fields: Mapping[str, Any]) -> Protocol:
-    """``protocol`` (default ``Protocol()``) with the fields given as keywords replaced."""
+def _resolve_protocol(protocol: Protocol | None, fields: Mapping[str, Any],
+                      system: Any = None) -> Protocol:
+    """``protocol`` (default the system's own, ``system.protocol`` over ``Protocol()``) with
+    the fields given as keywords replaced."""
     if protocol is None:
-        protocol = Protocol()
+        protocol = Protocol.from_dict(getattr(system, "protocol", None) or {})
     elif not isinstance(protocol, Protocol):
         raise InputTypeError(f"protocol must be a Protocol, got {type(protocol).__name__}")
     return protocol.replace(**fields) if fields else protocol
+
+
+def _with_protocol_noise(tests: Sequence[NoiseSpec], p: Protocol) -> list[NoiseSpec]:
+    """The tests with the protocol's noise levels: ``p.sigma_v`` for every test with
+    measurement noise, ``p.sigma_w`` for every test with process noise (None keeps the
+    test's own)."""
+    out = []
+    for spec in tests:
+        changes = {k: float(getattr(p, k)) for k in ("sigma_v", "sigma_w")
+                   if getattr(p, k) is not None and getattr(spec, k) > 0}
+        if changes:
+            desc = ", ".join(f"{k} = {v:g} in place of {getattr(spec, k):g}"
+                             for k, v in changes.items())
+            spec = dataclasses.replace(spec, **changes,
+                                       description=f"{spec.description}; the protocol sets "
+                                                   f"{desc}")
+        out.append(spec)
+    return out
 
 
 def _check_observers(observers: Any) -> None:
@@ -421,7 +446,8 @@ def _simulate_plants(system: Any, x0: Tensor, tests: Sequence[NoiseSpec], p: Pro
 
 def _run_observers(observers: Mapping[str, Any], tests: Sequence[NoiseSpec],
                    plants: Sequence[PlantTrajectory], xhat0: Tensor, p: Protocol, *,
-                   progress: bool, keep_trajectories: bool) -> tuple[dict, dict]:
+                   progress: bool, keep_trajectories: bool,
+                   periodic: Sequence[int] = ()) -> tuple[dict, dict]:
     """Run every observer and score it on every test: ``({test: {name: metrics}},
     {test: {name: x̂}})`` (no estimates unless ``keep_trajectories``)."""
     from tqdm.auto import tqdm
@@ -442,7 +468,7 @@ def _run_observers(observers: Mapping[str, Any], tests: Sequence[NoiseSpec],
             xh_all, secs = _rollout(name, obs, plants, y_all, u_all, xhat0_all, p.dt)
             for k, (spec, plant) in enumerate(zip(tests, plants)):
                 xh = xh_all[k * n_b:(k + 1) * n_b]
-                m = _score(plant, xh, p)
+                m = _score(plant, xh, p, periodic)
                 m["sim_seconds"] = secs
                 res[spec.name][name] = m
                 if keep_trajectories:
@@ -488,8 +514,23 @@ def _old_alignment(name: str, obs: Any, xh: Tensor) -> Tensor:
     return xh[:, :-1]
 
 
-def _score(plant: PlantTrajectory, xh: Tensor, p: Protocol) -> dict:
-    """:func:`observer_metrics` of one estimate with the protocol's options."""
+def wrap_periodic(x: Tensor, xhat: Tensor, periodic: Sequence[int]) -> Tensor:
+    """``xhat`` with each periodic state moved by the multiple of 2π that brings it nearest
+    ``x`` (its error wrapped to [−π, π)): the estimate that the metrics score."""
+    if not periodic:
+        return xhat
+    idx = list(periodic)
+    out = xhat.clone()
+    e = xhat[..., idx] - x[..., idx].to(xhat)
+    out[..., idx] = x[..., idx].to(xhat) + torch.remainder(e + math.pi, 2 * math.pi) - math.pi
+    return out
+
+
+def _score(plant: PlantTrajectory, xh: Tensor, p: Protocol, periodic: Sequence[int] = ()
+           ) -> dict:
+    """:func:`observer_metrics` of one estimate with the protocol's options (the errors of
+    periodic states modulo 2π, :func:`wrap_periodic`)."""
+    xh = wrap_periodic(plant.x, xh, periodic)
     return observer_metrics(plant.x, xh, plant.t, t_window=p.t_window, threshold=p.threshold,
                             div_bound=p.div_bound, n_boot=p.n_boot, ci_level=p.ci_level,
                             seed=p.seed)

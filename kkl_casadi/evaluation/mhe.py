@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, SystemDefinitionError
-from ..observer import Observer
+from ..observer import Observer, sample_steps
 from ..weights import weight_matrix
 from .baselines import discrete_weights
 from .inputs import check_input
@@ -199,6 +199,15 @@ class MHE(Observer):
         """Run the MHE on every trajectory (a Python loop over IPOPT solves; CPU); ``u`` the
         known input ``(B, K, nu)`` of a system with inputs."""
         self.check_inputs(y, xhat0, dt)
+        steps = sample_steps(dt, y.shape[1], who=self.name)
+        if not isinstance(steps, float):
+            if max(steps) - min(steps) > 1e-9 * max(steps):
+                raise ConfigError(f"{self.name}: the MHE needs one sample period (its NLPs are "
+                                  "built for one RK4 step); these steps range from "
+                                  f"{min(steps):g} to {max(steps):g}: resample the recording "
+                                  "or leave the MHE out")
+            steps = steps[0]
+        dt = steps
         u = check_input(self.system, u, y.shape[0], y.shape[1], like=y)
         self._bind(float(dt))
         yn = y.detach().cpu().double().numpy()

@@ -1,14 +1,16 @@
 """The main job and the command line: :func:`run` (train → evaluate → report),
-:func:`evaluate`, :func:`export_run` (a run's observer for use without torch) and
-``kkl-casadi`` (:mod:`.cli`).
+:func:`evaluate`, :func:`export_run` (a run's observer for use without torch),
+:func:`estimate` (a run's observers on recorded measurements) and ``kkl-casadi``
+(:mod:`.cli`).
 
 The names are imported on first use, so that ``kkl-casadi --help`` loads no torch."""
 
 import importlib
 
-_LAZY = {"evaluate": "pipeline", "run": "pipeline", "export_run": "export"}
+_LAZY = {"evaluate": "pipeline", "run": "pipeline", "export_run": "export",
+         "estimate": "estimate"}
 
-__all__ = ["evaluate", "export_run", "run"]
+__all__ = ["estimate", "evaluate", "export_run", "run"]
 
 
 def __getattr__(name: str):

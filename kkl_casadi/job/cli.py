@@ -6,6 +6,9 @@
                           [--device cpu|cuda] [--json]
     kkl-casadi evaluate DIR [--device cpu|cuda] [--json]
     kkl-casadi export RUN_DIR [--variant ...] [--out DIR] [--c]
+    kkl-casadi estimate RUN_DIR --data FILE.csv [--variant NAME|all] [--time COL] [--y COL,...]
+                          [--u COL,...] [--reference COL,...] [--window T0:T1] [--x0 X,...]
+                          [--out DIR] [--json]
     kkl-casadi train-info SYSTEM [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR] [--json]
     kkl-casadi train-observer SYSTEM --info DIR [--variant kkl_opt|kkl_opt_latent|...]
                           [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR] [--json]
@@ -43,7 +46,7 @@ from pathlib import Path
 from ..errors import USER_ERRORS, ConfigError
 from ..options.variants import LEGACY_VARIANTS, VARIANTS
 from .console import (MILESTONE_LOGGERS, ConsoleFormatter, VersionAction, console,  # noqa: F401
-                      is_terminal, run_summary, stage_summary,
+                      estimate_summary, is_terminal, run_summary, stage_summary,
                       standalone_training, sweep_summary)
 from .usercode import one_line, user_code_error, with_user_location
 
@@ -161,6 +164,25 @@ def _common(p: argparse.ArgumentParser, system: bool = True) -> None:
                       help="the stages' details on stderr (-vv: also their debug lines)")
 
 
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"{text!r}: give column names separated by commas")
+    return names
+
+
+def _numbers(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give numbers separated by commas, e.g. "
+                                         "0,3.1416,0,0") from None
+
+
+def _variant_or_all(name: str) -> str:
+    return name if name == "all" else _variant_arg(name)
+
+
 def _json_flag(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--json", action="store_true",
                    help=f"print {what} as JSON on stdout instead of the summary")
@@ -220,9 +242,38 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output directory (default: RUN_DIR/export/VARIANT)")
     p.add_argument("--c", action="store_true",
                    help="also C sources + header (CasADi code generator) and an example main "
-                        "(y from stdin, one line per step -> x̂), built with $CC, cc, gcc or "
-                        "clang")
+                        "(reads 't y [u]' per line from stdin, a header allowed, steps by the "
+                        "recorded times, prints x̂ per line), built with $CC, cc, gcc or clang")
     _common(p, system=False)
+    p = add("estimate", "run a run's observers and baselines on recorded measurements (CSV)")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="directory written by `kkl-casadi run`")
+    p.add_argument("--data", required=True, metavar="FILE.csv",
+                   help="the recording: comma separated, one header line naming the columns")
+    p.add_argument("--variant", default="all", type=_variant_or_all,
+                   metavar="{all," + ",".join(VARIANTS) + "}",
+                   help="the learned observer(s) to run beside ekf, ukf and pgain")
+    p.add_argument("--time", default=None, metavar="COL",
+                   help="the column of sample times in seconds, increasing; the steps may "
+                        "vary (default: time, else t)")
+    p.add_argument("--y", type=_names, default=None, metavar="COL,...",
+                   help="the columns of the outputs, in the system's order (default: its "
+                        "output names)")
+    p.add_argument("--u", type=_names, default=None, metavar="COL,...",
+                   help="systems with known inputs: the input columns (default: its input "
+                        "names)")
+    p.add_argument("--reference", type=_names, default=None, metavar="COL,...",
+                   help="recorded states to score against: STATE (a column of that name) or "
+                        "STATE=COLUMN (default: every column named like a state)")
+    p.add_argument("--window", default=None, metavar="T0:T1",
+                   help="the scoring window in seconds, either side may be left out "
+                        "(default: the first time + 2 s to the end)")
+    p.add_argument("--x0", type=_numbers, default=None, metavar="X,...",
+                   help="the initial guess, one number per state (default: the measured "
+                        "states from the first sample, the others from the system's guess)")
+    p.add_argument("--out", default=None,
+                   help="output directory (default: RUN_DIR/estimate_<data file stem>)")
+    _common(p, system=False)
+    _json_flag(p, "estimate.json")
     p = add("train-info", "stage 1 alone: learn the inverse information matrix P̂⁻¹")
     _common(p)
     p.add_argument("--out", default=None,
@@ -362,6 +413,13 @@ def _dispatch(args, progress: bool) -> int:
         from .export import export_run
         res = export_run(args.run_dir, variant=args.variant, out=args.out, c=args.c)
         print(f"wrote {res['out']}: {', '.join(res['files'])}")
+        return 0
+    if args.cmd == "estimate":
+        from .estimate import estimate_file
+        rec = estimate_file(args.run_dir, args.data, variant=args.variant, time=args.time,
+                            y=args.y, u=args.u, reference=args.reference, window=args.window,
+                            out=args.out, x0=args.x0, device=args.device, progress=progress)
+        estimate_summary(rec, args)
         return 0
     system = get_system(args.system)
     Q, R = plant_weights(system, args.Q, args.R)

@@ -270,3 +270,29 @@ def stage_summary(args, out: Path, m: dict) -> None:
     print(f"wrote {out}{os.sep}: {observer_path(out, variant).name}, "
           f"{stage2_json_path(out, variant).name} (every metric; --json prints it)")
     print(f"load:  kkl_casadi.load_observer('{observer_path(out, variant)}', system)")
+
+
+def estimate_summary(rec: dict, args=None) -> None:
+    """What ``kkl-casadi estimate`` prints: the RMSE table against the recorded references
+    and where the files are; with ``--json`` estimate.json itself."""
+    if getattr(args, "json", False):
+        print(json.dumps(rec, indent=2, default=str))
+        return
+    out = Path(rec["out"])
+    print(f"{rec['system']} on {Path(rec['data']).name}: {rec['n_samples']} samples, "
+          f"t from {rec['time'][0]:.4g} to {rec['time'][1]:.4g} s")
+    refs = rec.get("references") or []
+    if rec.get("rmse") and refs:
+        w = rec["window"]
+        print(f"RMSE over t in [{w[0]:.4g}, {w[1]:.4g}] s"
+              + (f" ({', '.join(rec['periodic'])} modulo 2π)" if rec.get("periodic") else ""))
+        width = max([len(o) for o in rec["observers"]] + [12])
+        print(f"  {'':{width}s}  " + "  ".join(f"{r:>10s}" for r in refs))
+        for obs in rec["observers"]:
+            vals = [rec["rmse"][obs][r] for r in refs]
+            print(f"  {obs:{width}s}  " + "  ".join(
+                f"{'diverged':>10s}" if v is None else f"{v:10.4g}" for v in vals))
+    else:
+        print("no reference column: estimates only (name recorded states with --reference "
+              "to score them)")
+    print(f"wrote {out}{os.sep}: estimates.csv, estimate.json, estimate.png, report.md")

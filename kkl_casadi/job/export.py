@@ -159,10 +159,12 @@ def _export(run_dir: Path, cfg: dict, system, obs, full: str, out: Path, c: bool
         files += write_c_sources(out, fns, meta)
         meta["c"] = {"sources": [f"{C_BASENAME}.c", f"{C_BASENAME}.h", "main.c"],
                      "build": "cc " + " ".join(BUILD_CMD),
-                     "run": ("./main [xhat0 ...] < yu.txt  (one sample 'y_k u_k' per line; "
-                             "prints xhat_k per line, one line per sample)" if obs.nu else
-                             "./main [xhat0 ...] < y.txt  (one sample y_k per line; prints "
-                             "xhat_k per line, one line per sample)")}
+                     "run": ("./main [xhat0 ...] < recording.csv  (one sample 't_k y_k u_k' "
+                             "per line, a header allowed, the times increasing; prints xhat_k "
+                             "per line, one line per sample)" if obs.nu else
+                             "./main [xhat0 ...] < recording.csv  (one sample 't_k y_k' per "
+                             "line, a header allowed, the times increasing; prints xhat_k per "
+                             "line, one line per sample)")}
     atomic_write_json(out / "observer.json", meta)
     files.append("observer.json")
     result = dict(meta, out=str(out), files=files)

@@ -45,9 +45,10 @@ from ..weights import plant_weights
 
 log = logging.getLogger(__name__)
 
-#: evaluation budget per preset (the protocol's dt and horizon are fixed; only the number of
-#: Monte-Carlo trajectories changes for the smoke test)
-EVAL = {"smoke": dict(n_traj=6), "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
+#: evaluation budget per preset: the protocol's (the plant's own where it has one); the smoke
+#: preset, a plumbing check of untrained models, scores 6 trajectories over 10 s
+EVAL = {"smoke": dict(n_traj=6, horizon=10.0, t_window=(5.0, 10.0)),
+        "quick": dict(n_traj=100), "paper": dict(n_traj=100)}
 #: the tests of a run: the protocol's M and W, and N (Test M without its noise: the bias)
 TESTS = ("M", "W", "N")
 #: torch CPU threads of every training of a run, in this process and in the workers of

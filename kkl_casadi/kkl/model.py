@@ -15,7 +15,7 @@ from ..errors import ConfigError, DataError
 from ..evaluation.inputs import check_input
 from ..integrate import rollout_sampled
 from ..seeding import no_global_rng
-from ..observer import Observer, not_a_tensor
+from ..observer import Observer, not_a_tensor, sample_steps
 from .losses import psi_kkl, psi_latent
 from .maps import ScaledMLP
 from .noderen import LinearLatent, NodeREN
@@ -187,11 +187,10 @@ class KKLObserver(Observer):
                         u: Tensor | None = None) -> Tensor:
         """Latent trajectory ``(B, N, nz)`` at the N sample times of ``y (B, N, ny)`` from
         ``z0 (B, nz)`` at t_0: RK4 on [t_k, t_{k+1}] with y linear from y_k to y_{k+1} (the
-        known input u_k held), the causal scheme of docs/design.md."""
+        known input u_k held), the causal scheme of docs/design.md.  ``dt`` is the sample
+        period or the N − 1 step lengths (:func:`~kkl_casadi.observer.sample_steps`)."""
         self._check(y, z0, self.nz, "z0", u)
-        dt = float(dt)
-        if not dt > 0:
-            raise DataError(f"dt must be > 0, got {dt}")
+        dt = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
         d = self.dtype
         with torch.set_grad_enabled(grad):
             yd = y.to(d)

@@ -45,7 +45,7 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError, DataError
-from ..observer import Observer
+from ..observer import Observer, sample_steps
 from ..seeding import check_seed, generator, no_global_rng
 from ..storage import load_checkpoint, save_checkpoint
 from .maps import ScaledMLP
@@ -105,6 +105,8 @@ def filter_outputs(y: Tensor, f_diag: Tensor, g: Tensor, dt: float, z0: Tensor) 
         b_0 = \\frac{1 - a}{λ}, \\quad
         b_1 = \\frac{1}{λ} - \\frac{1 - a}{λ^2 dt}.
 
+    ``dt`` is the sample period or the N − 1 step lengths
+    (:func:`~kkl_casadi.observer.sample_steps`; then ``a``, ``b_0``, ``b_1`` per step).
     Returns ``(B, N, nz)``, ``z[:, 0] = z0``.
 
     The coefficients are computed in float64 and then rounded to the dtype of ``y``: ``b_1``
@@ -115,7 +117,11 @@ def filter_outputs(y: Tensor, f_diag: Tensor, g: Tensor, dt: float, z0: Tensor) 
     dtype it runs in.
     """
     lam = (-f_diag).detach().to(device="cpu", dtype=torch.float64)
-    x = lam * float(dt)
+    steps = sample_steps(dt, y.shape[1], who="filter_outputs")
+    # one row of coefficients per step (a single row, broadcast, for a uniform dt)
+    h = torch.as_tensor([steps] if isinstance(steps, float) else steps,
+                        dtype=torch.float64).unsqueeze(-1)           # (S, 1)
+    x = lam * h                                                       # (S, nz)
     like = dict(dtype=y.dtype, device=y.device)
     a = torch.exp(-x).to(**like)
     b0 = (1.0 - a.to(device="cpu", dtype=torch.float64)) / lam   # 1 − a: exact for a ≥ ½
@@ -126,17 +132,22 @@ def filter_outputs(y: Tensor, f_diag: Tensor, g: Tensor, dt: float, z0: Tensor) 
     series = torch.zeros_like(x)
     for m in range(9, -1, -1):
         series = 1.0 / math.factorial(m + 2) - x * series
-    b1 = torch.where(x < 0.1, float(dt) * series, (x - om) / (lam * x))
-    g0 = b0.to(**like).unsqueeze(-1) * g                # (nz, ny)
-    g1 = b1.to(**like).unsqueeze(-1) * g
+    b1 = torch.where(x < 0.1, h * series, (x - om) / (lam * x))
+    b0, b1 = b0.to(**like), b1.to(**like)
+    if b0.shape[0] == 1:                                # uniform: (nz,) coefficients
+        a, b0, b1 = a[0], b0[0], b1[0]
     B, N = y.shape[0], y.shape[1]
-    gy0 = y[:, :-1] @ g0.transpose(0, 1)               # (B, N-1, nz): y_k's term
-    gy1 = (y[:, 1:] - y[:, :-1]) @ g1.transpose(0, 1)  # the slope's term
+    if b0.ndim == 1:
+        gy0 = y[:, :-1] @ (b0.unsqueeze(-1) * g).transpose(0, 1)   # (B, N-1, nz): y_k's term
+        gy1 = (y[:, 1:] - y[:, :-1]) @ (b1.unsqueeze(-1) * g).transpose(0, 1)  # the slope's
+    else:                                               # (b_i G y)_j = b_ij (G y)_j per step
+        gy0 = b0 * (y[:, :-1] @ g.transpose(0, 1))
+        gy1 = b1 * ((y[:, 1:] - y[:, :-1]) @ g.transpose(0, 1))
     z = torch.empty((B, N, f_diag.numel()), dtype=y.dtype, device=y.device)
     zk = z0
     z[:, 0] = zk
     for k in range(N - 1):
-        zk = a * zk + gy0[:, k] + gy1[:, k]
+        zk = (a if a.ndim == 1 else a[k]) * zk + gy0[:, k] + gy1[:, k]
         z[:, k + 1] = zk
     return z
 

@@ -247,8 +247,13 @@ def qube_servo2(measure: str = "both", **params: float) -> SymbolicSystem:
     ``y = (θ, α)`` (``qube_servo2``), ``measure="theta"`` gives ``y = θ``
     (``qube_servo2_theta``: α, θ̇, α̇ estimated from the arm alone).  The domain holds the
     recordings (|θ| ≤ 1.5, α in [0.5, 5.8], |θ̇| ≤ 13, |α̇| ≤ 27) with a margin; the initial
-    box spans their first samples.  Parameters: :data:`QUBE_SERVO2`, each overridable by
-    keyword.
+    box spans their first samples.  θ and α are periodic (errors modulo 2π, a measured α that
+    a recording wraps at ±π unwrapped online); the guess for recorded data is the hanging rest
+    ``(0, π, 0, 0)``.  Its own protocol is the hardware's: dt = 0.004 s, 12 s, the RMSE from
+    2 s, Test M's noise 0.003 rad (about one encoder count).  Its weights
+    ``Q = diag(1e-4, 1e-4, 0.1, 0.1)``, ``R = 10⁻⁶ I`` were fixed by a rule on half of the
+    recordings (``benchmarks/experiments/qube_weights.py``).  Parameters:
+    :data:`QUBE_SERVO2`, each overridable by keyword.
     """
     if measure not in ("both", "theta"):
         raise SystemDefinitionError(f"measure must be 'both' or 'theta', got {measure!r}")
@@ -278,7 +283,14 @@ def qube_servo2(measure: str = "both", **params: float) -> SymbolicSystem:
         x, f, h, name="qube_servo2" if measure == "both" else "qube_servo2_theta",
         domain=([-2.0, 0.0, -15.0, -30.0], [2.0, 2 * math.pi, 15.0, 30.0]),
         init_box=([-1.0, 0.5, -1.5, -13.0], [1.0, 2 * math.pi - 0.5, 1.5, 13.0]),
-        state_names=("theta", "alpha", "theta_dot", "alpha_dot"), output_names=outs)
+        state_names=("theta", "alpha", "theta_dot", "alpha_dot"), output_names=outs,
+        periodic=("theta", "alpha"), guess=(0.0, math.pi, 0.0, 0.0),
+        # the hardware's own test: 250 Hz, recordings of about 12 s scored from 2 s, the
+        # measurement noise of about one encoder count (2π/2048 ≈ 0.003 rad)
+        protocol=dict(dt=0.004, horizon=12.0, t_window=(2.0, 12.0), sigma_v=0.003),
+        # fixed by the rule of benchmarks/experiments/qube_weights.py on recordings 1 3 5 7
+        # (docs/results.md, "The Qube-Servo 2"): process noise on the accelerations
+        weights={"Q": np.diag([1e-4, 1e-4, 0.1, 0.1]), "R": 1e-6})
 
 
 CATALOGUE = {

@@ -22,6 +22,7 @@ from ..casadi_to_torch import to_torch
 from ..options import (STAGE1_PRESETS, STAGE2_PRESETS, resolve_stage1_options,
                        resolve_stage2_options)
 from ..weights import check_weights
+from ..options.protocol import check_plant_protocol
 
 __all__ = ["ObservabilityCheck", "SymbolicSystem", "TorchSystem", "is_detectable"]
 
@@ -303,11 +304,32 @@ class SymbolicSystem:
         Identifiers of the states, outputs and inputs (one per entry, distinct): the column
         names of recorded data and of estimated signals.  Default ``x1 … x_nx``, ``y1 …``,
         ``u1 …``.
+    periodic : sequence of str, optional
+        The states that are angles, of period 2π (names from ``state_names``): their errors
+        are taken modulo 2π, and a measured angle that a recording wraps at ±π is unwrapped
+        online, each sample moved by the multiple of 2π nearest the one before it
+        (:func:`kkl_casadi.estimate`).  Default none.
+    guess : sequence of nx numbers, optional
+        The initial guess x̂₀ for recorded data (:func:`kkl_casadi.estimate`) of the states the
+        output does not measure directly: the plant's rest, for instance (the Qube-Servo 2:
+        the pendulum hanging, velocities 0).  Default the centre of ``init_box``.
+    protocol : dict, optional
+        The plant's own evaluation settings, over the standard protocol's
+        (:class:`~kkl_casadi.evaluation.protocol.Protocol`): ``dt``, ``horizon``,
+        ``t_window``, ``sigma_v``, ``sigma_w`` (the noise levels of Test M and Test W),
+        ``threshold``, ``div_bound``, ``plant_substeps``; what :func:`kkl_casadi.run`
+        evaluates with (a hardware plant sampled at its own rate, with its sensors' noise).
 
     Attributes
     ----------
     nx, ny, nu, name, domain, init_box, input_domain, test_input
     state_names, output_names, input_names : tuple of str
+    periodic : tuple of int
+        Indices of the periodic states.
+    guess : (nx,) ndarray
+        The default initial guess for recorded data.
+    protocol : dict
+        The plant's own protocol settings (empty for the standard protocol).
     weights : dict
         ``{"Q": (nx, nx) array, "R": (ny, ny) array}``: the default weights, checked.
     stage2_options, stage1_options : dict
@@ -323,7 +345,8 @@ class SymbolicSystem:
 
     def __init__(self, x, f, h, *, domain, name: str = "system", init_box=None, u=None,
                  input_domain=None, test_input=None, weights=None, stage2_options=None,
-                 stage1_options=None, state_names=None, output_names=None, input_names=None):
+                 stage1_options=None, state_names=None, output_names=None, input_names=None,
+                 periodic=None, guess=None, protocol=None):
         if not isinstance(x, ca.SX):
             raise SystemDefinitionError(
                 f"x must be a casadi.SX column of symbols (SX.sym('x', n)), got "
@@ -382,6 +405,9 @@ class SymbolicSystem:
         self.state_names = _names(state_names, self.nx, "x", "state_names")
         self.output_names = _names(output_names, self.ny, "y", "output_names")
         self.input_names = _names(input_names, self.nu, "u", "input_names")
+        self.periodic = self._periodic(periodic)
+        self.guess = self._guess(guess)
+        self.protocol = check_plant_protocol(protocol, SystemDefinitionError)
         args, names_in = ([x], ["x"]) if u is None else ([x, u], ["x", "u"])
         self.f = ca.Function("f", args, [f], names_in, ["f"])
         self.h = ca.Function("h", args, [h], names_in, ["h"])
@@ -392,6 +418,30 @@ class SymbolicSystem:
             self.B = ca.Function("B", args, [ca.densify(ca.jacobian(f, u))], names_in, ["B"])
             self.D = ca.Function("D", args, [ca.densify(ca.jacobian(h, u))], names_in, ["D"])
         self._torch = None
+
+    def _periodic(self, periodic) -> tuple[int, ...]:
+        if periodic is None:
+            return ()
+        if isinstance(periodic, str) or not all(isinstance(v, str) for v in periodic):
+            raise SystemDefinitionError(f"periodic must be a sequence of state names, got "
+                                        f"{periodic!r}")
+        unknown = [v for v in periodic if v not in self.state_names]
+        if unknown:
+            raise SystemDefinitionError(f"periodic names {unknown}, which are not states; the "
+                                        f"states are {list(self.state_names)}")
+        return tuple(sorted({self.state_names.index(v) for v in periodic}))
+
+    def _guess(self, guess) -> np.ndarray:
+        if guess is None:
+            return 0.5 * (self.init_box[0] + self.init_box[1])
+        try:
+            g = np.asarray(guess, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            g = np.empty(0)
+        if g.size != self.nx or not np.all(np.isfinite(g)):
+            raise SystemDefinitionError(f"guess must be {self.nx} finite numbers (one per "
+                                        f"state), got {guess!r}")
+        return g
 
     @staticmethod
     def _input_symbols(u, state_names, input_domain):
@@ -702,7 +752,10 @@ class SymbolicSystem:
         return SymbolicSystem(self.x, f, h, domain=self.domain, init_box=self.init_box,
                               name=f"{self.name}@u={np.array2string(u0, precision=4)}",
                               weights=self.weights, stage2_options=self.stage2_options,
-                              stage1_options=self.stage1_options)
+                              stage1_options=self.stage1_options,
+                              state_names=self.state_names, output_names=self.output_names,
+                              periodic=[self.state_names[i] for i in self.periodic],
+                              guess=self.guess, protocol=self.protocol)
 
     def __repr__(self) -> str:
         inputs = "" if self.u is None else (

@@ -7,7 +7,8 @@ functions here.  Layout of the output folder::
     info_inv.casadi                                the run's stage-1 P̂⁻¹ (when the run has one)
     observer.json                                  nx, ny, nz, dt, fingerprint, Q, R, variant, ...
     kkl_observer.c, kkl_observer.h                 with c=True: CasADi's CodeGenerator
-    main.c, main                                   with c=True: y from stdin -> x̂ on stdout
+    main.c, main                                   with c=True: t, y [, u] per line from stdin
+                                                   -> x̂ per line on stdout
 
 Every file is written atomically (:func:`kkl_casadi.storage.atomic_write_bytes`).
 """
@@ -34,8 +35,9 @@ __all__ = ["BUILD_CMD", "C_BASENAME", "FORMAT", "FUNCTION_PREFIX", "build_c", "c
            "find_c_compiler", "save_function", "signature", "write_c_sources"]
 
 #: observer.json["format"].  2 (0.2.0): ``step(z, y_prev, y, [u,] dt)``, y linear over the step,
-#: and main.c prints one estimate per sample (protocol version 2); 1 (0.1): ``step(z, y, [u,]
-#: dt)`` with y held, main.c printing one line more than it read.
+#: and main.c reads ``t y [u]`` per line and prints one estimate per sample (protocol version
+#: 2); 1 (0.1): ``step(z, y, [u,] dt)`` with y held, main.c reading y alone at the run's dt and
+#: printing one line more than it read.
 FORMAT = "kkl-casadi-deploy/2"
 C_BASENAME = "kkl_observer"
 FUNCTION_PREFIX = "kkl"
@@ -48,18 +50,20 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
  * Written by kkl-casadi export.  Build and run in this folder:
  *
  *     cc -O2 -o main main.c $c_file -lm
- *     ./main [XHAT0_1 ... XHAT0_$nx] < y.txt
+ *     ./main [XHAT0_1 ... XHAT0_$nx] < recording.csv
  *
- * stdin holds one sample per line, at t_k = k * DT: the measurement y_k ($ny number(s))$input_doc,
- * separated by blanks or commas (empty lines and lines starting with '#' are skipped).  It
- * prints one line per sample, the estimate at t_k from y_0 ... y_k ($nx numbers, %.17g): for
- * the first sample xhat_0 = tau(z_0), z_0 = T(xhat0) (default xhat0: the centre of the
- * training domain); for each later one the RK4 step z_k = $step_doc over [t_{k-1}, t_k],
- * y linear between the two samples, then xhat_k = tau(z_k).$input_check_doc
+ * stdin holds one sample per line: its time t_k (s), the measurement y_k ($ny number(s))$input_doc,
+ * separated by blanks or commas; a header line before the first sample, empty lines and
+ * lines starting with '#' are skipped.  The times must increase; the steps may vary (the
+ * observer steps by t_k - t_{k-1}, no sample period is compiled in).  It prints one line per
+ * sample, the estimate at t_k from y_0 ... y_k ($nx numbers, %.17g): for the first sample
+ * xhat_0 = tau(z_0), z_0 = T(xhat0) (default xhat0: the centre of the training domain); for
+ * each later one the RK4 step z_k = $step_doc over [t_{k-1}, t_k], y linear between the two
+ * samples, then xhat_k = tau(z_k).$input_check_doc
  *
  * Exit status: 0 at the end of stdin; 1 for a line it refuses (wrong count of numbers, a
- * number that is not finite$input_exit_doc), with one line on stderr; 2 for wrong
- * arguments.
+ * number that is not finite, a time that does not increase$input_exit_doc), with one line on
+ * stderr; 2 for wrong arguments.
  */
 #include <math.h>
 #include <stdio.h>
@@ -72,9 +76,9 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
 #define NY $ny
 #define NU $nu
 #define NZ $nz
+#define NCOL (1 + NY + NU) /* t, y, u */
 #define LINE_MAX_CHARS 65536
 
-static const casadi_real DT = $dt;
 static const casadi_real XHAT0[NX] = {$xhat0};
 /* input_domain, the box U the observer was trained on (u outside it is refused) */
 static const casadi_real U_LO[NU > 0 ? NU : 1] = {$u_lo};
@@ -124,8 +128,14 @@ static void print_vec(const casadi_real *v, int n) {
   putchar('\n');
 }
 
-/* 0 if y is finite and u lies in input_domain; else the message on stderr and 1. */
-static int check_sample(long k, const casadi_real *y) {
+/* 0 if t and y are finite and u lies in input_domain; else the message on stderr and 1. */
+static int check_sample(long k, const casadi_real *row) {
+  const casadi_real *y = row + 1;
+  if (!isfinite((double)row[0])) {
+    fprintf(stderr, "line %ld: t = %g is not finite; give the sample's time\n", k,
+            (double)row[0]);
+    return 1;
+  }
   for (int j = 0; j < NY; ++j) {
     if (!isfinite((double)y[j])) {
       fprintf(stderr, "line %ld: y_%d = %g is not finite; give finite measurements\n", k,
@@ -149,12 +159,12 @@ static int check_sample(long k, const casadi_real *y) {
   return 0;
 }
 
-/* Parse exactly NY + NU numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
+/* Parse exactly NCOL numbers from a line; 1 = parsed, 0 = skip the line, -1 = malformed. */
 static int parse_line(char *line, casadi_real *y) {
   char *p = line;
   while (*p == ' ' || *p == '\t' || *p == '\r' || *p == '\n') ++p;
   if (*p == '\0' || *p == '#') return 0;
-  for (int i = 0; i < NY + NU; ++i) {
+  for (int i = 0; i < NCOL; ++i) {
     while (*p == ' ' || *p == '\t' || *p == ',') ++p;
     char *end;
     y[i] = strtod(p, &end);
@@ -165,11 +175,21 @@ static int parse_line(char *line, casadi_real *y) {
   return *p == '\0' ? 1 : -1;
 }
 
+/* A line holding a letter (a header of column names) is not a sample. */
+static int is_header(const char *line) {
+  for (const char *p = line; *p; ++p)
+    if ((*p >= 'a' && *p <= 'z' && *p != 'e') || (*p >= 'A' && *p <= 'Z' && *p != 'E') ||
+        *p == '_')
+      return 1;
+  return 0;
+}
+
 int main(int argc, char **argv) {
-  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], y[NY + NU], prev[NY + NU];
+  casadi_real xhat0[NX], z[NZ], z_next[NZ], xhat[NX], row[NCOL], prev[NCOL], h;
+  casadi_real *y = row + 1, *py = prev + 1;
   static char line[LINE_MAX_CHARS];
   if (argc != 1 && argc != NX + 1) {
-    fprintf(stderr, "usage: %s [XHAT0_1 ... XHAT0_%d] < y.txt\n", argv[0], NX);
+    fprintf(stderr, "usage: %s [XHAT0_1 ... XHAT0_%d] < recording.csv\n", argv[0], NX);
     return 2;
   }
   for (int i = 0; i < NX; ++i) {
@@ -190,22 +210,36 @@ int main(int argc, char **argv) {
   }
   if (call(${prefix}_T, xhat0, 0, 0, 0, 0, z)) return 1;
   long k = 0, n = 0;
+  int header_allowed = 1;
   while (fgets(line, sizeof line, stdin)) {
     ++k;
-    int got = parse_line(line, y);
+    int got = parse_line(line, row);
     if (got == 0) continue;
+    if (got < 0 && header_allowed && is_header(line)) {
+      header_allowed = 0;
+      continue;
+    }
+    header_allowed = 0;
     if (got < 0) {
-      fprintf(stderr, "line %ld: expected %d number(s)\n", k, NY + NU);
+      fprintf(stderr, "line %ld: expected %d numbers (t, then %d for y%s)\n", k, NCOL, NY,
+              NU ? " and u" : "");
       return 1;
     }
-    if (check_sample(k, y)) return 1;
+    if (check_sample(k, row)) return 1;
     if (n++ > 0) { /* the step over [t_{k-1}, t_k], now that y_k has arrived */
+      h = row[0] - prev[0];
+      if (!(h > 0)) {
+        fprintf(stderr, "line %ld: t = %.17g does not increase (the sample before: %.17g); "
+                "sort the samples and drop repeated times\n", k, (double)row[0],
+                (double)prev[0]);
+        return 1;
+      }
       if ($step_call) return 1;
       memcpy(z, z_next, sizeof z);
     }
     if (call(${prefix}_tau, z, 0, 0, 0, 0, xhat)) return 1;
     print_vec(xhat, NX);
-    memcpy(prev, y, sizeof prev);
+    memcpy(prev, row, sizeof prev);
   }
   return 0;
 }
@@ -268,12 +302,12 @@ def write_c_sources(out: Path, fns: dict[str, ca.Function], meta: dict) -> list[
     u_tol = 1e-9 * max([1.0] + [abs(v) for v in u_lo + u_hi])
     main = _MAIN_C.substitute(
         variant=meta["variant"], system=meta["system"], nx=meta["nx"], ny=meta["ny"], nu=nu,
-        nz=meta["nz"], dt=repr(float(meta["dt"])), prefix=p,
+        nz=meta["nz"], prefix=p,
         input_doc=f" then the known input u_k ({nu} number(s))" if nu else "",
-        step_doc=("step(z_{k-1}, y_{k-1}, y_k, u_{k-1}, DT) (u held over the step)" if nu
-                  else "step(z_{k-1}, y_{k-1}, y_k, DT)"),
-        step_call=(f"call({p}_step, z, prev, y, prev + NY, &DT, z_next)" if nu
-                   else f"call({p}_step, z, prev, y, &DT, 0, z_next)"),
+        step_doc=("step(z_{k-1}, y_{k-1}, y_k, u_{k-1}, t_k - t_{k-1}) (u held over the step)"
+                  if nu else "step(z_{k-1}, y_{k-1}, y_k, t_k - t_{k-1})"),
+        step_call=(f"call({p}_step, z, py, y, py + NY, &h, z_next)" if nu
+                   else f"call({p}_step, z, py, y, &h, 0, z_next)"),
         xhat0=", ".join(repr(float(v)) for v in meta["xhat0_default"]),
         u_lo=", ".join(map(repr, u_lo)), u_hi=", ".join(map(repr, u_hi)), u_tol=repr(u_tol),
         input_check_doc=("\n * A line whose u leaves input_domain (the box U the observer "

@@ -231,7 +231,7 @@ def test_errors_of_periodic_states_are_taken_modulo_two_pi():
     assert torch.allclose(w, x + d, atol=1e-12)
     t = torch.arange(50, dtype=torch.float64) * 0.1
     m = observer_metrics(x, w, t, t_window=(0.0, 5.0), n_boot=10)
-    assert m["rmse"] == pytest.approx(float(np.sqrt((d ** 2).sum(-1).mean())), rel=1e-12)
+    assert m["rmse"] == pytest.approx(float(torch.sqrt((d ** 2).sum(-1).mean())), rel=1e-12)
     assert torch.equal(wrap_periodic(x, xh, ()), xh)
 
 

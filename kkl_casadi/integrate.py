@@ -125,4 +125,6 @@ def rollout_sampled(fun: Callable[[Tensor, Tensor], Tensor], x0: Tensor, v: Tens
 def step_length(dt, k: int) -> float:
     """Step ``k`` of ``dt``: ``dt`` itself for a number, ``dt[k]`` for a sequence of step
     lengths (irregular sampling)."""
-    return dt[k] if isinstance(dt, (list, tuple)) else dt
+    if isinstance(dt, (list, tuple)) or getattr(dt, "ndim", 0) == 1:
+        return float(dt[k])
+    return dt

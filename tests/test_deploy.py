@@ -409,6 +409,7 @@ def test_compiled_c_matches_torch(trained, tmp_path, run_key, variant):
         ref = obs.simulate(plant.y, xhat0, np.diff(t))[0].numpy()
     assert _rel(got, ref) < TRAJ_TOL
     for text, match in (("1 2 3\n", "expected 2 numbers"), ("t,y\nt,y\n", "expected 2"),
+                        ("0.5 1.o\n", "expected 2"),         # a typo is no header
                         ("0 1\n0 2\n", "does not increase"), ("nan 1\n", "not finite")):
         bad = subprocess.run([str(binary)], input=text, capture_output=True, text=True)
         assert bad.returncode == 1 and match in bad.stderr, (text, bad.stderr)

@@ -45,7 +45,7 @@ def test_sample_steps_checks_the_steps():
         sample_steps([], 1)
 
 
-def test_sampled_ekf_with_irregular_steps_is_filterpys_kalman_filter():
+def test_sampled_filters_with_irregular_steps_are_filterpys_kalman_filter():
     """On a linear plant the sampled-data EKF is the Kalman filter of the RK4 transition
     matrix Φ_k = Σ_{m≤4} (A h_k)^m / m!, with Q_d = Q h_k and R_d = R / h_k of each step
     (the update at t_k weighed with the step that follows it, the last with the one
@@ -70,6 +70,9 @@ def test_sampled_ekf_with_irregular_steps_is_filterpys_kalman_filter():
             Phi = np.eye(2) + Ah + Ah @ Ah / 2 + Ah @ Ah @ Ah / 6 + Ah @ Ah @ Ah @ Ah / 24
             kf.predict(F=Phi, Q=Q_LIN * h[k])
     np.testing.assert_allclose(xh[0].numpy(), np.array(ref), rtol=0, atol=1e-10)
+    # the UKF too: the unscented transform is exact on a linear plant
+    xu = UKF(lin, Q_LIN, R_LIN).simulate(torch.tensor(y[None]), torch.tensor(x0[None]), h)
+    np.testing.assert_allclose(xu[0].numpy(), np.array(ref), rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("cls", [OpenLoop, EKFContinuous])
@@ -262,3 +265,15 @@ def test_estimate_refuses_bad_recordings_before_writing(qube_run, tmp_path, caps
     with pytest.raises(DataError, match="not finite"):
         kkl_casadi.estimate({"ukf": UKF(systems.get_system("qube_servo2_theta"))}, t,
                             np.full(t.size, np.nan))
+
+
+def test_read_csv_names_the_files_own_lines(tmp_path):
+    from kkl_casadi.job.estimate import read_csv
+    p = tmp_path / "r.csv"
+    p.write_text("\ufefftime,theta\n0,1\n\n0.1,2\n", encoding="utf-8")   # a BOM, a blank line
+    header, data = read_csv(p)
+    assert header == ["time", "theta"]
+    np.testing.assert_array_equal(data, [[0, 1], [0.1, 2]])
+    p.write_text("time,theta\n0,1\n\n0.1,x\n")
+    with pytest.raises(DataError, match="line 4, column 'theta': 'x' is not a number"):
+        read_csv(p)

@@ -233,6 +233,11 @@ def test_errors_of_periodic_states_are_taken_modulo_two_pi():
     m = observer_metrics(x, w, t, t_window=(0.0, 5.0), n_boot=10)
     assert m["rmse"] == pytest.approx(float(torch.sqrt((d ** 2).sum(-1).mean())), rel=1e-12)
     assert torch.equal(wrap_periodic(x, xh, ()), xh)
+    # a trajectory whose periodic state blows up stays diverged: wrapping hides nothing
+    xh[2, 30:, 1] = 1e4
+    w = wrap_periodic(x, xh, (1,), div_bound=100.0)
+    assert torch.equal(w[2], xh[2]) and torch.allclose(w[0], x[0] + d[0], atol=1e-12)
+    assert observer_metrics(x, w, t, t_window=(0.0, 5.0), n_boot=10)["diverged"] == 1
 
 
 class _LinearLatent:

@@ -467,8 +467,11 @@ def _run_observers(observers: Mapping[str, Any], tests: Sequence[NoiseSpec],
             bar.set_postfix_str(name)
             xh_all, secs = _rollout(name, obs, plants, y_all, u_all, xhat0_all, p.dt)
             for k, (spec, plant) in enumerate(zip(tests, plants)):
-                xh = xh_all[k * n_b:(k + 1) * n_b]
-                m = _score(plant, xh, p, periodic)
+                # periodic states on the branch nearest the truth: every metric, the
+                # yardstick's ratios and the figures see errors modulo 2π
+                xh = wrap_periodic(plant.x, xh_all[k * n_b:(k + 1) * n_b], periodic,
+                                   p.div_bound)
+                m = _score(plant, xh, p)
                 m["sim_seconds"] = secs
                 res[spec.name][name] = m
                 if keep_trajectories:
@@ -514,23 +517,28 @@ def _old_alignment(name: str, obs: Any, xh: Tensor) -> Tensor:
     return xh[:, :-1]
 
 
-def wrap_periodic(x: Tensor, xhat: Tensor, periodic: Sequence[int]) -> Tensor:
+def wrap_periodic(x: Tensor, xhat: Tensor, periodic: Sequence[int],
+                  div_bound: float | None = None) -> Tensor:
     """``xhat`` with each periodic state moved by the multiple of 2π that brings it nearest
-    ``x`` (its error wrapped to [−π, π)): the estimate that the metrics score."""
+    ``x`` (its error wrapped to [−π, π)): the estimate that the metrics score.  With
+    ``div_bound``, the trajectories that diverged (:func:`diverged_mask` of the raw estimate)
+    are left as they are, so that wrapping never hides a divergence."""
     if not periodic:
         return xhat
     idx = list(periodic)
     out = xhat.clone()
     e = xhat[..., idx] - x[..., idx].to(xhat)
-    out[..., idx] = x[..., idx].to(xhat) + torch.remainder(e + math.pi, 2 * math.pi) - math.pi
+    wrapped = x[..., idx].to(xhat) + torch.remainder(e + math.pi, 2 * math.pi) - math.pi
+    if div_bound is not None:
+        keep = torch.as_tensor(diverged_mask(xhat, div_bound), device=xhat.device)
+        wrapped = torch.where(keep[:, None, None], xhat[..., idx], wrapped)
+    out[..., idx] = wrapped
     return out
 
 
-def _score(plant: PlantTrajectory, xh: Tensor, p: Protocol, periodic: Sequence[int] = ()
-           ) -> dict:
-    """:func:`observer_metrics` of one estimate with the protocol's options (the errors of
-    periodic states modulo 2π, :func:`wrap_periodic`)."""
-    xh = wrap_periodic(plant.x, xh, periodic)
+def _score(plant: PlantTrajectory, xh: Tensor, p: Protocol) -> dict:
+    """:func:`observer_metrics` of one estimate with the protocol's options (``xh`` with its
+    periodic states already wrapped, :func:`wrap_periodic`)."""
     return observer_metrics(plant.x, xh, plant.t, t_window=p.t_window, threshold=p.threshold,
                             div_bound=p.div_bound, n_boot=p.n_boot, ci_level=p.ci_level,
                             seed=p.seed)

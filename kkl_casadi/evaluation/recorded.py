@@ -249,9 +249,11 @@ def state_error(xhat: np.ndarray, x: np.ndarray, periodic: bool) -> np.ndarray:
 
 
 def check_window(t: np.ndarray, window: tuple | None = None) -> tuple[float, float, np.ndarray]:
-    """``(t0, t1, mask)`` of a scoring window over the times ``t``: default from
-    ``t[0] + 2`` s to the end; refused if empty or holding no sample."""
-    t0, t1 = (t[0] + 2.0, t[-1]) if window is None else (float(window[0]), float(window[1]))
+    """``(t0, t1, mask)`` of a scoring window ``(t0, t1)`` over the times ``t`` (either end
+    None: from ``t[0] + 2`` s, to the end); refused if empty or holding no sample."""
+    lo, hi = (None, None) if window is None else window
+    t0 = t[0] + 2.0 if lo is None else float(lo)
+    t1 = t[-1] if hi is None else float(hi)
     if not t0 < t1:
         raise ConfigError(f"the window must be T0:T1 with T0 < T1, got {t0:g}:{t1:g}")
     mask = (t >= t0) & (t <= t1)

@@ -162,12 +162,16 @@ def read_csv(path) -> tuple[list[str], np.ndarray]:
     where a number belongs."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")    # a spreadsheet's byte-order mark too
     except FileNotFoundError:
         raise DataError(f"--data {path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"--data {path}: cannot read it ({exc})") from None
-    rows = [r for r in csv.reader(io.StringIO(text)) if r and any(c.strip() for c in r)]
+    reader = csv.reader(io.StringIO(text))
+    numbered = [(reader.line_num, r) for r in reader]
+    kept = [(n, r) for n, r in numbered if r and any(c.strip() for c in r)]
+    lines = [n for n, _ in kept]
+    rows = [r for _, r in kept]
     if len(rows) < 3:
         raise DataError(f"--data {path}: need a header line and at least 2 samples, got "
                         f"{len(rows)} line(s)")
@@ -178,16 +182,16 @@ def read_csv(path) -> tuple[list[str], np.ndarray]:
     if len(set(header)) != len(header):
         raise DataError(f"--data {path}: repeated column names in the header {header}")
     data = np.empty((len(rows) - 1, len(header)))
-    for i, row in enumerate(rows[1:], start=2):
+    for i, row in enumerate(rows[1:]):
         if len(row) != len(header):
-            raise DataError(f"--data {path}: line {i} has {len(row)} fields, the header "
-                            f"{len(header)}")
+            raise DataError(f"--data {path}: line {lines[i + 1]} has {len(row)} fields, the "
+                            f"header {len(header)}")
         for j, c in enumerate(row):
             try:
-                data[i - 2, j] = float(c)
+                data[i, j] = float(c)
             except ValueError:
-                raise DataError(f"--data {path}: line {i}, column {header[j]!r}: {c.strip()!r}"
-                                " is not a number") from None
+                raise DataError(f"--data {path}: line {lines[i + 1]}, column {header[j]!r}: "
+                                f"{c.strip()!r} is not a number") from None
     return header, data
 
 
@@ -281,12 +285,14 @@ def estimate_file(run_dir, data, *, variant: str = "all", time: str | None = Non
         _columns(header, list(ref_cols.values()), [], "--reference", "references", data)
     t = table[:, it]
     win = parse_window(window) if isinstance(window, str) or window is None else window
-    if win is not None:
-        win = (t[0] + 2.0 if win[0] is None else win[0], t[-1] if win[1] is None else win[1])
     check_recording(system, t, table[:, iy], None if iu is None else table[:, iu])
-    check_window(t, win)
+    if ref_cols:                       # scored only against references
+        check_window(t, win)
     if x0 is not None:
-        x0 = np.asarray(x0, dtype=float)
+        try:
+            x0 = np.asarray(x0, dtype=float)
+        except (TypeError, ValueError):
+            raise DataError(f"x0 must be {system.nx} numbers, got {x0!r}") from None
     refs = {n: table[:, header.index(c)] for n, c in ref_cols.items()}
     if refs:
         bad = [n for n, v in refs.items() if not np.all(np.isfinite(v))]
@@ -384,8 +390,9 @@ def _figure(est: Estimates, system, refs, record) -> bytes:
         shown = None
         if ref is not None:
             shown = ref
-            if j in est.periodic:      # drawn on the branch of the estimates
-                base = est.xhat[next(iter(est.xhat))][:, j]
+            live = [o for o in est.xhat if o not in est.diverged]
+            if j in est.periodic and live:   # drawn on the branch of a converged estimate
+                base = est.xhat[live[0]][:, j]
                 shown = base - state_error(base, ref, True)
             ax.plot(est.time, shown, color="k", lw=2.2, label=f"{name} (recorded)")
         elif j in meas:

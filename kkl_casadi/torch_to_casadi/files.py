@@ -175,13 +175,13 @@ static int parse_line(char *line, casadi_real *y) {
   return *p == '\0' ? 1 : -1;
 }
 
-/* A line holding a letter (a header of column names) is not a sample. */
+/* A line whose first field is not a number (a header of column names) is not a sample. */
 static int is_header(const char *line) {
-  for (const char *p = line; *p; ++p)
-    if ((*p >= 'a' && *p <= 'z' && *p != 'e') || (*p >= 'A' && *p <= 'Z' && *p != 'E') ||
-        *p == '_')
-      return 1;
-  return 0;
+  const char *p = line;
+  while (*p == ' ' || *p == '\t') ++p;
+  char *end;
+  strtod(p, &end);
+  return end == p;
 }
 
 int main(int argc, char **argv) {

@@ -213,7 +213,7 @@ class EKF(_Weighted):
         u, xs, Ss, S = self._start(y, xhat0, dt, u)
         dtype, device = xhat0.dtype, xhat0.device
         steps = sample_steps(dt, y.shape[1], who=self.name)
-        weights = _StepWeights(self.Q, self.R, dtype, device)
+        Qd_all, Rd_all = _step_weights(self.Q, self.R, steps, y.shape[1], dtype, device)
         f, h, A, C = (self._fh(k) for k in ("f", "h", "A", "C"))
         eye = torch.eye(self.nx, dtype=dtype, device=device)
 
@@ -228,7 +228,7 @@ class EKF(_Weighted):
             for k in range(N):
                 uk = None if u is None else u[:, k]
                 hk = step_at(steps, k)
-                Qd, Rd = weights(hk)
+                Qd, Rd = Qd_all[k], Rd_all[k]
                 Ck = C(x, uk)                                    # update with y_k
                 CS = Ck @ S
                 Syy = CS @ Ck.transpose(-1, -2) + Rd
@@ -384,20 +384,21 @@ def discrete_weights(Q: np.ndarray, R: np.ndarray, dt: float) -> tuple[np.ndarra
     return np.asarray(Q, float) * dt, np.asarray(R, float) / dt
 
 
-class _StepWeights:
-    """``(Q_d, R_d)`` of :func:`discrete_weights` as tensors for a step length, built once per
-    distinct length (a recording's steps vary; the update at sample k takes R_d of the step
-    that follows it, the last sample that of the step before)."""
-
-    def __init__(self, Q, R, dtype, device):
-        self.Q, self.R, self.like, self._cache = Q, R, dict(dtype=dtype, device=device), {}
-
-    def __call__(self, h: float) -> tuple[Tensor, Tensor]:
-        if h not in self._cache:
-            Qd, Rd = discrete_weights(self.Q, self.R, h)
-            self._cache[h] = (torch.as_tensor(Qd, **self.like),
-                              torch.as_tensor(Rd, **self.like))
-        return self._cache[h]
+def _step_weights(Q: np.ndarray, R: np.ndarray, steps: float | list[float], n_samples: int,
+                  dtype, device) -> tuple[Tensor, Tensor]:
+    """``(Q_d, R_d)`` of :func:`discrete_weights` for every sample at once, as tensors
+    ``(N, nx, nx)``, ``(N, ny, ny)`` (one pair, broadcast, for a uniform dt): the entry k for
+    the update at t_k and the prediction to t_{k+1}, with the dt of the step that follows t_k
+    (the last sample that of the step before, :func:`~kkl_casadi.observer.step_at`)."""
+    h = torch.as_tensor([step_at(steps, k) for k in range(n_samples)]
+                        if not isinstance(steps, float) else [steps], dtype=torch.float64)
+    Qt, Rt = torch.as_tensor(Q, dtype=torch.float64), torch.as_tensor(R, dtype=torch.float64)
+    # discrete_weights for every step, in float64, then in the filter's dtype
+    Qd = (Qt * h[:, None, None]).to(dtype=dtype, device=device)
+    Rd = (Rt / h[:, None, None]).to(dtype=dtype, device=device)
+    if Qd.shape[0] == 1:
+        Qd, Rd = Qd.expand(n_samples, *Qt.shape), Rd.expand(n_samples, *Rt.shape)
+    return Qd, Rd
 
 
 class UKF(_CovFilter):
@@ -477,7 +478,7 @@ class UKF(_CovFilter):
         B, K, n = y.shape[0], y.shape[1], self.nx
         dtype, device = xhat0.dtype, xhat0.device
         steps = sample_steps(dt, K, who=self.name)
-        weights = _StepWeights(self.Q, self.R, dtype, device)
+        Qd_all, Rd_all = _step_weights(self.Q, self.R, steps, K, dtype, device)
         wm = torch.as_tensor(self.wm, dtype=dtype, device=device)
         wc = torch.as_tensor(self.wc, dtype=dtype, device=device)
         f, h = self._fh("f"), self._fh("h")
@@ -496,7 +497,7 @@ class UKF(_CovFilter):
             for k in range(K):
                 uk = None if u is None else u[:, k, None].expand(B, 2 * n + 1, self.nu)
                 hk = step_at(steps, k)
-                Qd, Rd = weights(hk)
+                Qd, Rd = Qd_all[k], Rd_all[k]
                 chi = self._sigma(x, S)                                  # update with y_k
                 yhat, dy, Pyy = mean_cov(h(chi, uk))
                 Pyy = Pyy + Rd

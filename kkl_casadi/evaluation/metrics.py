@@ -64,6 +64,7 @@ __all__ = [
     "per_trajectory_mse",
     "rmse",
     "window_mask",
+    "wrap_angle",
     "wrap_periodic",
 ]
 
@@ -517,6 +518,12 @@ def _old_alignment(name: str, obs: Any, xh: Tensor) -> Tensor:
     return xh[:, :-1]
 
 
+def wrap_angle(e):
+    """An angle difference wrapped to [−π, π): NumPy arrays, tensors or floats (``%`` takes
+    the sign of the divisor in both)."""
+    return (e + math.pi) % (2 * math.pi) - math.pi
+
+
 def wrap_periodic(x: Tensor, xhat: Tensor, periodic: Sequence[int],
                   div_bound: float | None = None) -> Tensor:
     """``xhat`` with each periodic state moved by the multiple of 2π that brings it nearest
@@ -527,8 +534,7 @@ def wrap_periodic(x: Tensor, xhat: Tensor, periodic: Sequence[int],
         return xhat
     idx = list(periodic)
     out = xhat.clone()
-    e = xhat[..., idx] - x[..., idx].to(xhat)
-    wrapped = x[..., idx].to(xhat) + torch.remainder(e + math.pi, 2 * math.pi) - math.pi
+    wrapped = x[..., idx].to(xhat) + wrap_angle(xhat[..., idx] - x[..., idx].to(xhat))
     if div_bound is not None:
         keep = torch.as_tensor(diverged_mask(xhat, div_bound), device=xhat.device)
         wrapped = torch.where(keep[:, None, None], xhat[..., idx], wrapped)

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, DataError
+from .metrics import as_numpy, wrap_angle
 
 __all__ = ["Recording", "Estimates", "check_recording", "check_window", "initial_guess",
            "measured_states",
@@ -94,10 +95,8 @@ def measured_states(system: Any) -> dict[int, int]:
 def _array(name: str, value: Any, shape: tuple) -> np.ndarray:
     """``value`` as a float64 array of ``shape`` (a 1-D array for one column); one-line
     errors for the wrong type, shape or a non-finite entry."""
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().double().numpy()
     try:
-        a = np.asarray(value, dtype=float)
+        a = as_numpy(value)
     except (TypeError, ValueError):
         raise DataError(f"{name} must be an array of numbers, got {type(value).__name__}") \
             from None
@@ -117,9 +116,10 @@ def check_recording(system: Any, t: Any, y: Any, u: Any = None) -> Recording:
     """The arrays of a recording, checked against ``system``: ``t`` (N,) finite and strictly
     increasing with N ≥ 2, ``y`` (N, ny) (or (N,) for one output), ``u`` (N, nu) for a system
     with known inputs and None otherwise."""
-    if isinstance(t, torch.Tensor):
-        t = t.detach().cpu().double().numpy()
-    tt = np.asarray(t, dtype=float)
+    try:
+        tt = as_numpy(t)
+    except (TypeError, ValueError):
+        raise DataError(f"t must be an array of numbers, got {type(t).__name__}") from None
     if tt.ndim != 1 or tt.size < 2:
         raise DataError(f"t must be a 1-D array of at least 2 sample times, got shape "
                         f"{tt.shape}")
@@ -245,7 +245,7 @@ def run_recording(system: Any, observers: Mapping[str, Any], t: Any, y: Any, u: 
 def state_error(xhat: np.ndarray, x: np.ndarray, periodic: bool) -> np.ndarray:
     """``x̂ − x``, wrapped to [−π, π) for a periodic state."""
     e = np.asarray(xhat, float) - np.asarray(x, float)
-    return (e + math.pi) % TWO_PI - math.pi if periodic else e
+    return wrap_angle(e) if periodic else e
 
 
 def check_window(t: np.ndarray, window: tuple | None = None) -> tuple[float, float, np.ndarray]:

@@ -48,11 +48,9 @@ def observers_of_run(run_dir, *, variant: str = "all", system: Any = None,
     name.  Refused with a one-line :class:`CheckpointError` or :class:`ConfigError`: a folder
     without run.json, a model other than the run's, a missing checkpoint.
     """
-    from ..evaluation.baselines import EKF, UKF, PGain
-    from ..kkl import load_observer
     from ..kkl.checkpoint import observer_path
-    from ..riccati import load_info_inv
     from ..systems import get_system
+    from .pipeline import _another_model, _baselines, _load_all
     run_dir = Path(run_dir)
     cfg = read_run_json(run_dir) if run_dir.is_dir() else None
     if cfg is None:
@@ -67,9 +65,7 @@ def observers_of_run(run_dir, *, variant: str = "all", system: Any = None,
             raise ConfigError("the run was made from a SymbolicSystem object; pass system=")
         system = get_system(cfg["system"])
     if system.fingerprint != cfg.get("fingerprint"):
-        raise CheckpointError(f"{run_dir} was trained for {cfg.get('system_name')!r} "
-                              f"(fingerprint {cfg.get('fingerprint')}), not for the system "
-                              f"given, {system.name!r} (fingerprint {system.fingerprint})")
+        raise CheckpointError(_another_model(run_dir, cfg, system, cfg.get("system")))
     if variant == "all":
         names = [n for n in VARIANTS if observer_path(run_dir / "stage2", n).is_file()]
         if not names:
@@ -80,12 +76,9 @@ def observers_of_run(run_dir, *, variant: str = "all", system: Any = None,
         if not observer_path(run_dir / "stage2", names[0]).is_file():
             raise CheckpointError(f"{run_dir}/stage2 holds no {names[0]} observer: choose "
                                   "--variant all or one the run trained")
-    observers: dict = {n: load_observer(observer_path(run_dir / "stage2", n), system,
-                                        map_location=device) for n in names}
-    Q, R = np.asarray(cfg["Q"], float), np.asarray(cfg["R"], float)
-    info = load_info_inv(run_dir / "stage1", map_location=device)
-    observers.update({"ekf": EKF(system, Q, R), "ukf": UKF(system, Q, R),
-                      "pgain": PGain(system, info, R)})
+    info, observers = _load_all(system, run_dir, names, device)
+    refs = _baselines(system, info, np.asarray(cfg["Q"], float), np.asarray(cfg["R"], float))
+    observers.update({n: refs[n] for n in BASELINES})
     return system, observers, cfg
 
 

@@ -137,6 +137,22 @@ def baselines(system, info_inv, Q, R) -> dict:
             "ukf": UKF(system, Q, R), "ekf_ct": EKFContinuous(system, Q, R)}
 
 
+def qube_alpha_rmse(system, observers: Mapping) -> dict:
+    """``{recording: {observer: α RMSE}}`` on the eight Qube-Servo 2 recordings, each run by
+    :func:`kkl_casadi.estimate` as a user would (modulo 2π, from the first time + 2 s; None
+    where an estimate diverged)."""
+    import kkl_casadi
+    from kkl_casadi import datasets
+    names = list(system.output_names)
+    rows = {}
+    for i in range(1, 9):
+        d = datasets.qube_servo2_recording(i)
+        est = kkl_casadi.estimate(observers, d["time"], np.stack([d[n] for n in names], -1),
+                                  system=system, reference={"alpha": d["alpha"]})
+        rows[i] = {n: est.scores["rmse"][n]["alpha"] for n in observers}
+    return rows
+
+
 def yardstick_of(block: Mapping, test: str = "M") -> str:
     """The yardstick of ``test`` in an evaluation block: the filter (``ekf``, ``ukf``,
     ``ekf_ct``) with the lowest RMSE, as the library defines it

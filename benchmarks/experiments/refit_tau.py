@@ -29,10 +29,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from common import arguments, load_run, pin_threads, timed, write_json  # noqa: E402
+from common import (arguments, load_run, pin_threads, qube_alpha_rmse, timed,  # noqa: E402
+                    write_json)
 
-import kkl_casadi  # noqa: E402
-from kkl_casadi import datasets  # noqa: E402
 from kkl_casadi.evaluation.metrics import evaluate_observers  # noqa: E402
 from kkl_casadi.evaluation.plant import draw_initial_states, simulate_plant  # noqa: E402
 from kkl_casadi.evaluation.plant import validation_seed  # noqa: E402
@@ -108,13 +107,7 @@ def main():
         out["validation"][test] = r
         print(f"  validation Test {test}: " + ", ".join(f"{n} {v:.4f}" for n, v in r.items()))
     if system.name in ("qube_servo2", "qube_servo2_theta"):
-        names = list(system.output_names)
-        rows = {}
-        for i in range(1, 9):
-            d = datasets.qube_servo2_recording(i)
-            est = kkl_casadi.estimate(observers, d["time"], np.stack([d[n] for n in names], -1),
-                                      system=system, reference={"alpha": d["alpha"]})
-            rows[i] = {n: est.scores["rmse"][n]["alpha"] for n in observers}
+        rows = qube_alpha_rmse(system, observers)
         out["recordings"] = rows
         for n in observers:
             vals = [rows[i][n] for i in rows]

@@ -282,7 +282,7 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
                    horizon: float = 30.0, n_steps: int | None = None, seed: int = 0,
                    generator: torch.Generator | None = None,
                    model: Any = None, u: Tensor | None = None,
-                   substeps: int | None = None) -> PlantTrajectory:
+                   substeps: int | None = None, warn_left: bool = True) -> PlantTrajectory:
     """Simulate eq:sys with held process noise and sampled noisy measurements.
 
     RK4 on ``x' = f(x) + w_k`` over ``[t_k, t_{k+1}]`` in ``substeps`` steps of ``dt /
@@ -316,6 +316,9 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         too, its last sample then held to t_K.
     substeps : int, default :data:`PLANT_SUBSTEPS`
         RK4 steps per sample interval.
+    warn_left : bool
+        Log a warning when trajectories leave the domain (the caller who drops them says so
+        itself).
 
     Returns
     -------
@@ -391,7 +394,7 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         first = torch.argmax(bad.to(torch.int8), dim=1)
         exit_time = torch.where(left, t[first], torch.full_like(t[first], math.inf))
     n_left = int(left.sum().item())
-    if n_left:
+    if n_left and warn_left:
         log.warning("%s: plant trajectories that left the domain (still scored): "
                     "Test %s: %d of %d", getattr(system, "name", "system"), test.name,
                     n_left, B)

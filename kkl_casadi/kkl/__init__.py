@@ -8,7 +8,9 @@ module          what it computes
 ``losses``      ``ℓ_pde``, ``ℓ_inv``, ``ℓ_opt`` (eq:loss_L) and the gains Ψ̂_KKL, ψ̂, Ψ̂_opt
 ``model``       :class:`KKLModel`, :class:`KKLObserver`, :func:`build_model`
 ``objective``   eq:loss_L bound to a model (:class:`LossContext`), :func:`evaluate_losses`
-``run``         one resumable training (Adam, then the Levenberg–Marquardt ``polish``)
+``run``         one resumable training (Adam, the Levenberg–Marquardt ``polish``, then the
+                trajectory-consistency phase)
+``shooting``    ℓ_traj, the multiple-shooting loss along simulated plant trajectories
 ``restarts``    several trainings from their seeds, the best kept on validation trajectories
 ``train``       :func:`train_observer`, the entry point over the steps above
 ``checkpoint``  :func:`load_observer`

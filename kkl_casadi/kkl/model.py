@@ -51,6 +51,26 @@ class KKLModel(nn.Module):
         return torch.cat([y, (u.to(y) - self.u_centre.to(y)) / self.u_scale.to(y)], -1)
 
 
+def latent_rollout(model, y: Tensor, u: Tensor | None, z0: Tensor, dt, *,
+                   implicit_grad: bool = False) -> Tensor:
+    """The latent trajectory ``(B, N, nz)`` of ``model`` from ``z0`` through ``y (B, N, ny)``
+    (and the known input ``u``, held over each step while y is interpolated): the scheme of
+    :meth:`KKLObserver.simulate_latent`.  ``implicit_grad``: see
+    :func:`~.noderen.ren_apply` (exact first derivatives through the rollout)."""
+    phi = model.phi
+    mats = phi.matrices()
+
+    def fun(z, v):
+        return phi.apply(mats, z, v, implicit_grad=implicit_grad)
+
+    v = model.latent_input(y, u)
+    if u is None:
+        return rollout_sampled(fun, z0, v, dt)
+    # the end of step k: y_{k+1} with u_k still held
+    v_end = model.latent_input(torch.cat([y[:, 1:], y[:, -1:]], 1), u)
+    return rollout_sampled(fun, z0, v, dt, v_end=v_end)
+
+
 def build_model(nx: int, ny: int, domain, cfg: Mapping[str, Any], latent: str,
                 generator: torch.Generator, x_ref: Tensor | None = None,
                 input_domain=None) -> KKLModel:
@@ -149,11 +169,6 @@ class KKLObserver(Observer):
         p = next(iter(self.model.parameters()), None)
         return p.device if p is not None else torch.device("cpu")
 
-    def _fun(self):
-        mats = self.model.phi.matrices()
-        apply = self.model.phi.apply
-        return lambda z, y: apply(mats, z, y)
-
     def _input_spec(self):
         """What :func:`check_input` needs: the attached system, else the model's own record
         (``nu`` and the training box U from its input scaling)."""
@@ -193,15 +208,8 @@ class KKLObserver(Observer):
         dt = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
         d = self.dtype
         with torch.set_grad_enabled(grad):
-            yd = y.to(d)
-            if u is None:
-                return rollout_sampled(self._fun(), z0.to(d), self.model.latent_input(yd, None),
-                                       dt)
-            ud = u.to(d)
-            v = self.model.latent_input(yd, ud)
-            # the end of step k: y_{k+1} with u_k still held
-            v_end = self.model.latent_input(torch.cat([yd[:, 1:], yd[:, -1:]], 1), ud)
-            return rollout_sampled(self._fun(), z0.to(d), v, dt, v_end=v_end)
+            return latent_rollout(self.model, y.to(d), None if u is None else u.to(d),
+                                  z0.to(d), dt)
 
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, *, grad: bool = False,
                  u: Tensor | None = None) -> Tensor:

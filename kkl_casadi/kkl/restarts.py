@@ -76,7 +76,7 @@ def best_restart(run: TrainingRun, system, info, Qm, Rm, preset, out, dev, progr
                    None if out is None else restarts_dir(out, variant) / f"r{r}", dev)
         if resume:
             sub.resume()
-        if sub.start < cfg["iters"] + cfg["lm_steps"]:  # a finished restart is only reloaded
+        if sub.start < sub.total:  # a finished restart is only reloaded
             train_run(sub, progress)
             if sub.ckpt is not None:
                 finish_run(sub, info, preset)
@@ -99,7 +99,9 @@ def best_restart(run: TrainingRun, system, info, Qm, Rm, preset, out, dev, progr
     r, sub = best
     run.model.load_state_dict(sub.model.state_dict())
     run.history, run.lm_state = list(sub.history), dict(sub.lm_state)
-    run.start, run.elapsed = cfg["iters"] + cfg["lm_steps"], secs
+    # the chosen restart's phase, with its own trajectories (l_traj is reported on its windows)
+    run.shoot_best, run.shoot, run.shoot_val = sub.shoot_best, sub.shoot, sub.shoot_val
+    run.start, run.elapsed = run.total, secs
     run.meta["restart"] = {"chosen": r, "seeds": seeds, "select": cfg["restart_select"],
                            "score": scores}
     if cfg["restart_select"] == "trajectories":

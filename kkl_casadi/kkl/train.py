@@ -115,7 +115,7 @@ def train_observer(system, info_inv: nn.Module, Q, R, *, variant: str, preset: s
     run = TrainingRun(system, info, Qm, Rm, variant, preset, seed, cfg, out, dev)
     if resume:
         run.resume()
-    if cfg["restarts"] > 1 and run.start < cfg["iters"] + cfg["lm_steps"]:
+    if cfg["restarts"] > 1 and run.start < run.total:
         best_restart(run, system, info, Qm, Rm, preset, out, dev, progress, resume)
     else:
         train_run(run, progress)

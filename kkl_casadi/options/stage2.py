@@ -43,6 +43,14 @@ restart_traj      validation trajectories (``"trajectories"``,
                   :func:`kkl_casadi.kkl.trajectory_score`) or of lowest training objective on
                   the validation points (``"loss"``, :func:`kkl_casadi.kkl.selection_loss`);
                   the others stay on disk
+shoot_iters,      trajectory consistency (:mod:`kkl_casadi.kkl.shooting`): this many Adam
+shoot_lr          iterations after the polish, at ``shoot_lr`` with cosine decay, on eq:loss_L
+                  plus ℓ_traj (0: off)
+shoot_window,     ℓ_traj's windows: length H (s), windows per iteration, and the noise-free
+shoot_batch,      trajectories (over ``traj_horizon`` seconds from the init box, at the plant's
+shoot_traj        protocol dt) they are cut from
+w_traj,           weights of ``|τ̂(z) − x|²`` and ``|z − T̂(x)|²`` along the windows
+w_traj_latent
 ================  =============================================================================
 
 Why the values are what they are, with the measurements: docs/notes/2026-12-16-stage2-polish.md
@@ -60,7 +68,8 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ["ADDED_OPTIONS", "ARCH_KEYS", "PRESETS", "RESTART_KEYS", "RESTART_SELECT", "default_nz",
+__all__ = ["ADDED_OPTIONS", "ARCH_KEYS", "PRESETS", "RESTART_KEYS", "RESTART_SELECT", "SHOOT_KEYS",
+           "default_nz",
            "poles_arg", "resolve_stage2_options"]
 
 _COMMON = {
@@ -90,6 +99,13 @@ _COMMON = {
     "restarts": 1,           # trainings from different seeds, the best on validation kept
     "restart_select": "trajectories",  # ... by Test-M RMSE on validation trajectories, or "loss"
     "restart_traj": 50,      # how many validation trajectories
+    "shoot_iters": 0,        # Adam iterations of the trajectory-consistency phase (0: off)
+    "shoot_window": 1.0,     # its window length H (s)
+    "shoot_batch": 32,       # windows per iteration
+    "shoot_traj": 64,        # noise-free plant trajectories the windows are cut from
+    "shoot_lr": 1e-3,        # the phase's Adam learning rate (cosine decay, lr_min_ratio)
+    "w_traj": 1.0,           # weight of |τ̂(z) − x|² along the windows
+    "w_traj_latent": 1.0,    # weight of |z − T̂(x)|² along the windows
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -114,7 +130,13 @@ ARCH_KEYS = ("nz", "nq", "hidden", "layers", "rate", "eps", "affine_injection", 
 #: the behaviour before them (a checkpoint without the key resumes under that value)
 ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
                   "restarts": 1, "restart_select": "trajectories", "restart_traj": 50,
-                  "w_pde_state": 0.0}
+                  "w_pde_state": 0.0, "shoot_iters": 0, "shoot_window": 1.0,
+                  "shoot_batch": 32, "shoot_traj": 64, "shoot_lr": 1e-3, "w_traj": 1.0,
+                  "w_traj_latent": 1.0}
+#: the options of the trajectory-consistency phase (after Adam and the polish): a checkpoint
+#: that has not reached the phase continues into it under new values
+SHOOT_KEYS = ("shoot_iters", "shoot_window", "shoot_batch", "shoot_traj", "shoot_lr", "w_traj",
+              "w_traj_latent")
 #: how stage 2 scores a restart
 RESTART_SELECT = ("trajectories", "loss")
 #: the options of the choice among restarts, left out of each restart's own training
@@ -138,15 +160,16 @@ def resolve_stage2_options(preset: str = "quick", options: Mapping[str, Any] | N
             raise ConfigError(f"unknown stage-2 option {k!r}; known: {sorted(cfg)}")
         cfg[k] = v
     for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq", "lm_points",
-              "lm_chunk", "lm_steps", "restarts", "restart_traj"):
-        low = 0 if k == "lm_steps" else 1
+              "lm_chunk", "lm_steps", "restarts", "restart_traj", "shoot_iters", "shoot_batch",
+              "shoot_traj"):
+        low = 0 if k in ("lm_steps", "shoot_iters") else 1
         if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < low:
             raise ConfigError(f"{k} must be an integer >= {low}, got {cfg[k]!r}")
-    for k in ("lr", "radius", "rate", "eps", "lm_mu"):
+    for k in ("lr", "radius", "rate", "eps", "lm_mu", "shoot_window", "shoot_lr"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")
     for k in ("w_pde", "w_inv", "w_opt", "w_gain", "w_pde_state", "warmup", "traj_fraction",
-              "traj_speed"):
+              "traj_speed", "w_traj", "w_traj_latent"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] >= 0):
             raise ConfigError(f"{k} must be a non-negative number, got {cfg[k]!r}")
     for k in ("traj_fraction", "traj_speed"):
@@ -156,6 +179,15 @@ def resolve_stage2_options(preset: str = "quick", options: Mapping[str, Any] | N
             and cfg["traj_horizon"] > 0):
         raise ConfigError(f"traj_horizon must be a positive number of seconds, got "
                           f"{cfg['traj_horizon']!r}")
+    if cfg["shoot_iters"] > 0:
+        if cfg["shoot_window"] >= cfg["traj_horizon"]:
+            raise ConfigError(f"shoot_window ({cfg['shoot_window']} s) must be shorter than "
+                              f"traj_horizon ({cfg['traj_horizon']} s), the length of the "
+                              "trajectories the windows are cut from; shorten it")
+        if cfg["w_traj"] == 0 and cfg["w_traj_latent"] == 0:
+            raise ConfigError("shoot_iters > 0 with w_traj = w_traj_latent = 0 trains on no "
+                              "trajectory term; give one of them a positive weight or set "
+                              "shoot_iters to 0")
     if cfg["restart_select"] not in RESTART_SELECT:
         raise ConfigError(f"restart_select must be one of {sorted(RESTART_SELECT)}, got "
                           f"{cfg['restart_select']!r}")

@@ -18,7 +18,16 @@ Jacobian ``J`` from ``torch.func.vmap(torch.func.jacrev(·))`` over the rows; st
 (Nielsen's rule: accepted steps shrink ``μ`` by ``max(1/3, 1 − (2ρ − 1)³)``, rejected ones
 grow it by a doubling factor).
 
-Public API: :func:`lm_step`, :class:`ResidualBlock`, :class:`DenseRows`,
+**Matrix-free steps.**  A linearization without ``K`` but with the products ``J d`` and
+``Jᵀ y`` (``FactoredRows(..., solver="cg")``) is solved by conjugate gradients on the
+parameter form ``(JᵀJ + λ I) δ = −Jᵀ r`` (:func:`cg_solve`), ``λ = μ · mean_r ‖J_r‖²`` — the
+damping of the row form, so the exact solution is the same step; each CG iteration costs one
+``J d`` and one ``Jᵀ y``, linear in the rows, where forming ``J Jᵀ`` grows with their square
+and its Cholesky factor with their cube.  Started from ``δ = 0``, every CG iterate lowers the
+damped model ``‖r + J δ‖² + λ ‖δ‖²``, so a truncated solve is still a descent step, judged by
+the same gain ratio.
+
+Public API: :func:`lm_step`, :func:`cg_solve`, :class:`ResidualBlock`, :class:`DenseRows`,
 :class:`Linearization`.
 """
 
@@ -34,7 +43,7 @@ from torch.func import jacrev, vmap
 
 Tensor = torch.Tensor
 
-__all__ = ["ResidualBlock", "DenseRows", "Linearization", "lm_step"]
+__all__ = ["ResidualBlock", "DenseRows", "Linearization", "cg_solve", "lm_step"]
 
 
 @dataclass
@@ -105,18 +114,50 @@ class Linearization:
 
     ``K`` is ``J Jᵀ`` (row form) or ``JᵀJ`` (parameter form); ``solve(L)``, given the Cholesky
     factor ``L`` of ``K + λI``, returns the step ``δ`` (flat, in parameter order) and ``J δ``;
-    ``jt(y)``, where given, is ``Jᵀy`` (flat, in parameter order).
+    ``jt(y)``, where given, is ``Jᵀy`` (flat, in parameter order).  A matrix-free
+    linearization has ``K = None`` and ``solve = None`` and gives ``jt``, ``jv(d) = J d`` and
+    ``gram_scale = mean_r ‖J_r‖²`` (the mean diagonal of ``J Jᵀ``) instead.
     """
 
     r: Tensor
-    K: Tensor
-    solve: Callable
+    K: Tensor | None
+    solve: Callable | None
     jt: Callable | None = None
+    jv: Callable | None = None
+    gram_scale: float | None = None
+
+
+def cg_solve(matvec: Callable, b: Tensor, *, max_iter: int, rtol: float) -> tuple[Tensor, int]:
+    """Conjugate gradients for ``M δ = b``, ``M`` symmetric positive definite, from ``δ = 0``.
+
+    Stops when ``‖b − M δ‖ ≤ rtol ‖b‖`` or after ``max_iter`` products ``matvec(d) = M d``.
+    Returns ``δ`` and the number of products taken.
+    """
+    x = torch.zeros_like(b)
+    res = b.clone()
+    d = res.clone()
+    rr = float(res @ res)
+    stop = (rtol ** 2) * rr
+    it = 0
+    while it < max_iter and rr > stop:
+        Md = matvec(d)
+        it += 1
+        dMd = float(d @ Md)
+        if not dMd > 0:   # a lost direction (rounding): keep the iterate so far
+            break
+        alpha = rr / dMd
+        x.add_(d, alpha=alpha)
+        res.sub_(Md, alpha=alpha)
+        rr_new = float(res @ res)
+        d.mul_(rr_new / rr).add_(res)
+        rr = rr_new
+    return x, it
 
 
 def lm_step(model: nn.Module, rows, mu: float, *, max_tries: int = 8,
             mu_bounds: tuple[float, float] = (1e-12, 1e6),
-            gram_dtype: torch.dtype | None = None) -> dict:
+            gram_dtype: torch.dtype | None = None, cg_iters: int = 200,
+            cg_rtol: float = 1e-6) -> dict:
     """One Levenberg–Marquardt step on ``‖r(θ)‖²``, ``r`` the stacked rows.
 
     The parameters of ``model`` are updated in place if a step with gain ratio ``ρ > 10⁻³``
@@ -136,11 +177,15 @@ def lm_step(model: nn.Module, rows, mu: float, *, max_tries: int = 8,
     gram_dtype : torch dtype, optional
         Form ``K`` in this dtype (``torch.float32`` is faster on CPU but makes the step
         inexact; the gain ratio, in the residual's dtype, still decides).
+    cg_iters, cg_rtol : int, float
+        A matrix-free linearization (``K`` None): at most ``cg_iters`` CG iterations per
+        damping value, stopped at the relative residual ``cg_rtol`` (:func:`cg_solve`).
 
     Returns
     -------
     dict with ``mu`` (for the next step), ``loss_before``, ``loss_after`` (``‖r‖²`` on these
-    rows), ``accepted``, ``tries``, ``rows``.
+    rows), ``accepted``, ``tries``, ``rows``, and for a matrix-free step ``cg_iters`` (the CG
+    iterations of all tries).
     """
     if isinstance(rows, (list, tuple)):
         rows = DenseRows(rows)
@@ -153,19 +198,31 @@ def lm_step(model: nn.Module, rows, mu: float, *, max_tries: int = 8,
         lin = rows.linearize(params, buffers, names, gram_dtype)
         r, K = lin.r, lin.K
         f0 = float(r.square().sum())
-        scale = float(K.diagonal().mean()) or 1.0
-        eye = torch.eye(K.shape[0], dtype=K.dtype, device=K.device)
         nu, out = 2.0, {"accepted": False, "loss_before": f0, "loss_after": f0,
                         "rows": r.numel()}
+        if K is None:
+            scale = float(lin.gram_scale) or 1.0
+            g = lin.jt(r)
+            out["cg_iters"] = 0
+        else:
+            scale = float(K.diagonal().mean()) or 1.0
+            eye = torch.eye(K.shape[0], dtype=K.dtype, device=K.device)
         tries = 0
         while tries < max_tries:
             tries += 1
-            L, info = torch.linalg.cholesky_ex(K + (mu * scale) * eye)
-            if int(info) != 0:
-                mu = min(mu * nu, mu_bounds[1])
-                nu *= 2
-                continue
-            d, Jd = lin.solve(L)
+            if K is None:
+                # (JᵀJ + λI) δ = −Jᵀr, the normal equations of the damped step
+                d, its = cg_solve(lambda v, lam=mu * scale: lin.jt(lin.jv(v)) + lam * v, -g,
+                                  max_iter=cg_iters, rtol=cg_rtol)
+                out["cg_iters"] += its
+                Jd = lin.jv(d)
+            else:
+                L, info = torch.linalg.cholesky_ex(K + (mu * scale) * eye)
+                if int(info) != 0:
+                    mu = min(mu * nu, mu_bounds[1])
+                    nu *= 2
+                    continue
+                d, Jd = lin.solve(L)
             steps = dict(zip(names, torch.split(d, sizes)))
             trial = {k: params[k] + steps[k].reshape(params[k].shape) for k in names}
             f1 = float(rows.values(trial, buffers).square().sum())

@@ -174,3 +174,82 @@ def test_bad_input_gives_typed_errors(vdp):
     with pytest.raises(ConfigError):
         draw_initial_states(vdp, 3, seed=-1)
     assert n_steps_for(0.01, 30.0) == 3000
+
+
+@pytest.mark.parametrize("name", ["vdp", "forced_vdp", "quadtank", "vdp_chain2"])
+def test_compiled_casadi_engine_equals_the_torch_loop(name):
+    """The JIT-compiled CasADi interval (the system's own expressions) against the exported
+    torch modules stepped in Python: the same RK4 steps, so float64 rounding apart."""
+    from kkl_casadi import systems
+
+    s = systems.get_system(name)
+    g = torch.Generator().manual_seed(1)
+    x0, _ = draw_initial_states(s, 7, 5)
+    u = None
+    if s.nu:
+        lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in s.input_domain)
+        u = lo + (hi - lo) * torch.rand(7, 151, s.nu, generator=g, dtype=torch.float64)
+    ref = simulate_plant(s, x0, "W", dt=0.02, horizon=3.0, seed=4, u=u, engine="torch",
+                         warn_left=False)
+    out = simulate_plant(s, x0, "W", dt=0.02, horizon=3.0, seed=4, u=u, engine="casadi",
+                         warn_left=False)
+    auto = simulate_plant(s, x0, "W", dt=0.02, horizon=3.0, seed=4, u=u, warn_left=False)
+    scale = float(ref.x.abs().max())
+    assert float((out.x - ref.x).abs().max()) <= 1e-12 * scale
+    assert torch.equal(auto.x, out.x) and torch.equal(out.y - out.y_clean, ref.y - ref.y_clean)
+    assert out.x.dtype == torch.float64 and out.x.shape == ref.x.shape
+
+
+def test_engine_choice_and_refusals(vdp, monkeypatch):
+    from kkl_casadi.evaluation import plant as plant_mod
+
+    x0 = torch.tensor([[1.0, 0.5]], dtype=torch.float64)
+    with pytest.raises(ConfigError, match="engine must be"):
+        simulate_plant(vdp, x0, "N", dt=0.01, horizon=0.1, engine="numba")
+    with pytest.raises(ConfigError, match="needs a SymbolicSystem"):
+        simulate_plant(vdp.to_torch(), x0, "N", dt=0.01, horizon=0.1, engine="casadi")
+    with pytest.raises(ConfigError, match="float64 arrays on the CPU"):
+        simulate_plant(vdp, x0.float(), "N", dt=0.01, horizon=0.1, engine="casadi")
+    # float32 (auto): the torch loop, in float32
+    assert simulate_plant(vdp, x0.float(), "N", dt=0.01, horizon=0.1).x.dtype == torch.float32
+
+    # no C compiler: auto falls back to the torch loop (same numbers), casadi says what to do
+    class NoJit:
+        def __getattr__(self, k):
+            return getattr(plant_mod.ca, k)
+
+        @staticmethod
+        def Function(*args):
+            if len(args) > 3 and args[3].get("jit"):
+                raise RuntimeError("compiler 'shell' failed: cc: not found")
+            return plant_mod.ca.Function(*args)
+
+        SX = plant_mod.ca.SX
+
+    ref = simulate_plant(vdp, x0, "W", dt=0.01, horizon=0.5, seed=2, engine="torch")
+    monkeypatch.setattr(plant_mod, "_INTERVALS", {})
+    monkeypatch.setattr(plant_mod, "ca", NoJit())
+    fallback = simulate_plant(vdp, x0, "W", dt=0.01, horizon=0.5, seed=2)
+    assert torch.equal(fallback.x, ref.x)
+    with pytest.raises(ConfigError, match="cc: not found.*install it"):
+        simulate_plant(vdp, x0, "W", dt=0.01, horizon=0.5, seed=2, engine="casadi")
+
+
+def test_compiled_plants_are_not_confused_and_foreign_models_are_refused():
+    """Two plants whose constants differ below CasADi's printed precision get their own
+    compiled step; ``engine="casadi"`` with another plant's ``model=`` is refused, while
+    ``"auto"`` integrates that model with torch; an empty batch works."""
+    a, b = van_der_pol(1.5), van_der_pol(1.500004)
+    x0 = torch.tensor([[1.0, 0.5], [-1.0, 2.0]], dtype=torch.float64)
+    for s in (a, b):
+        ref = simulate_plant(s, x0, "N", dt=0.01, horizon=2.0, engine="torch")
+        out = simulate_plant(s, x0, "N", dt=0.01, horizon=2.0, engine="casadi")
+        assert float((out.x - ref.x).abs().max()) <= 1e-12
+    other = van_der_pol(2.0).to_torch()
+    with pytest.raises(ConfigError, match="not the model= given"):
+        simulate_plant(a, x0, "N", dt=0.01, horizon=0.5, model=other, engine="casadi")
+    mixed = simulate_plant(a, x0, "N", dt=0.01, horizon=0.5, model=other)
+    ref = simulate_plant(van_der_pol(2.0), x0, "N", dt=0.01, horizon=0.5, engine="torch")
+    assert torch.equal(mixed.x, ref.x)
+    empty = simulate_plant(a, x0[:0], "W", dt=0.01, horizon=0.5)
+    assert empty.x.shape == (0, 51, 2)

@@ -631,6 +631,46 @@ def test_lm_steps_under_a_cap_equal_lm_steps_on_the_smaller_subsets(tmp_path):
     assert m["completed"] and torch.equal(net(x), full)
 
 
+
+def test_matrix_free_lm_follows_the_cholesky_lm_and_resumes(tmp_path):
+    """``lm_solver="cg"`` solved tightly takes the Cholesky solver's steps (the same rows,
+    the same damping): the trained P̂⁻¹ agrees closely; the cap does not apply to it
+    (``lm_step_samples``), its CG iterations are counted, and an interrupted CG polish
+    resumes to the same weights.  Bad solver options are refused by name."""
+    from kkl_casadi.options.stage1 import lm_sizes
+    from kkl_casadi.options.stage1 import resolve_stage1_options as _resolve_preset
+    vdp = systems.van_der_pol()
+    x = torch.as_tensor(np.random.default_rng(4).uniform(-2, 2, size=(20, 2)))
+    tight = dict(_LM, lm_solver="cg", lm_cg_iters=3000, lm_cg_rtol=1e-12)
+    chol, m_chol = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5,
+                                  progress=False, options=_LM)
+    cg, m_cg = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False,
+                              options=tight)
+    assert m_chol["lm_cg_products"] == 0 and m_cg["lm_cg_products"] > 6
+    assert m_cg["lm_solver"] == "cg"
+    with torch.no_grad():
+        a, b = chol(x), cg(x)
+    assert float((a - b).abs().max()) <= 1e-5 * float(a.abs().max())
+    # the cap applies to the Gram rows of the Cholesky solver only
+    cfg = dict(PRESETS["paper"], lm_solver="cg")
+    assert lm_sizes(cfg, 4) == (1500, 250) and lm_sizes(PRESETS["paper"], 4) == (900, 150)
+    # an interrupted CG polish resumes exactly
+    loose = dict(_LM, lm_solver="cg", lm_cg_iters=20)
+    ref, _ = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, progress=False,
+                            options=loose)
+    train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path, progress=False,
+                   options=loose, stop_after=PRESETS["smoke"]["epochs"] + 1)
+    res, m = train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                            progress=False, options=loose)
+    assert m["completed"] and torch.equal(res(x), ref(x))
+    with pytest.raises(kkl_casadi.errors.CheckpointError, match="lm_cg_iters"):
+        train_info_inv(vdp, np.eye(2), 1.0, preset="smoke", seed=5, out=tmp_path,
+                       progress=False, options=dict(loose, lm_cg_iters=21))
+    for key, bad in (("lm_solver", "lu"), ("lm_cg_iters", 0), ("lm_cg_iters", 2.5),
+                     ("lm_cg_rtol", 0.0), ("lm_cg_rtol", 1.0), ("lm_cg_rtol", True)):
+        with pytest.raises(ConfigError, match=key):
+            _resolve_preset("paper", {key: bad})
+
 def test_plant_stage1_options_sit_under_the_overrides():
     from helpers import oscillator
     base = oscillator()

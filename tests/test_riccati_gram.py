@@ -119,3 +119,77 @@ def test_factored_rows_refuse_a_model_that_is_not_an_info_inv_mlp():
     net.mlp = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.ReLU(), torch.nn.Linear(3, 3))
     with pytest.raises(ConfigError, match="MLP layout"):
         FactoredRows(net, [])
+
+
+@pytest.mark.parametrize("anchor", [True, False])
+def test_matrix_free_products_equal_the_dense_jacobian(anchor):
+    """``solver="cg"``: ``J d``, ``Jᵀ y`` and the mean of ``diag(J Jᵀ)`` from the factors
+    against the dense per-row Jacobian of ``vmap(jacrev(·))``."""
+    net, st, x, xs, Pi, Q, terms = _setup(anchor, seed=2)
+    dense, fact = _both(net, x, xs, Pi, Q, terms)
+    fact.solver = "cg"
+    names = [k for k, _ in net.named_parameters()]
+    params = {k: p.detach() for k, p in net.named_parameters()}
+    bufs = dict(net.named_buffers())
+    lin = fact.linearize(params, bufs, names)
+    assert lin.K is None and lin.solve is None
+    J = torch.cat([b.jacobian(params, bufs, names) for b in dense.blocks], 0)
+    np.testing.assert_allclose(lin.r.numpy(), dense.values(params, bufs).numpy(), rtol=0,
+                               atol=1e-12)
+    g = torch.Generator().manual_seed(5)
+    d = torch.randn(J.shape[1], generator=g, dtype=torch.float64)
+    y = torch.randn(J.shape[0], generator=g, dtype=torch.float64)
+    ref_jv, ref_jt = J @ d, J.T @ y
+    assert float((lin.jv(d) - ref_jv).abs().max()) <= 1e-12 * float(ref_jv.abs().max())
+    assert float((lin.jt(y) - ref_jt).abs().max()) <= 1e-12 * float(ref_jt.abs().max())
+    scale = float(J.square().sum(1).mean())
+    assert abs(lin.gram_scale - scale) <= 1e-12 * scale
+
+
+def test_cg_solve_against_numpy():
+    from kkl_casadi.least_squares import cg_solve
+
+    rng = np.random.default_rng(0)
+    B = rng.standard_normal((40, 25))
+    M = B.T @ B + 0.1 * np.eye(25)   # SPD, condition ~10³
+    b = rng.standard_normal(25)
+    Mt = torch.as_tensor(M)
+    x, its = cg_solve(lambda v: Mt @ v, torch.as_tensor(b), max_iter=200, rtol=1e-12)
+    np.testing.assert_allclose(x.numpy(), np.linalg.solve(M, b), rtol=1e-9, atol=1e-11)
+    assert its <= 60
+    # truncated: the iterate after 3 products lowers the quadratic ½xᵀMx − bᵀx below 0 (its
+    # value at the start) but not to the minimum
+    x3, its3 = cg_solve(lambda v: Mt @ v, torch.as_tensor(b), max_iter=3, rtol=1e-12)
+    q = lambda v: 0.5 * v @ M @ v - b @ v  # noqa: E731
+    assert its3 == 3 and q(np.linalg.solve(M, b)) < q(x3.numpy()) < 0
+
+
+def test_matrix_free_lm_steps_follow_the_cholesky_steps():
+    """Solved to a tight tolerance, the CG step is the Cholesky step (the same λ); truncated
+    to a few iterations it is still a descent, every step accepted."""
+    runs = []
+    for solver, iters, rtol in (("cholesky", 0, 0.0), ("cg", 2000, 1e-13), ("cg", 5, 1e-13)):
+        net, st, x, xs, Pi, Q, terms = _setup(True, seed=1)
+        _, fact = _both(net, x, xs, Pi, Q, terms)
+        fact.solver = solver
+        mu, hist = 1e-3, []
+        for _ in range(5):
+            out = lm_step(net, fact, mu, cg_iters=iters, cg_rtol=rtol)
+            assert out["accepted"]
+            assert ("cg_iters" in out) == (solver == "cg")
+            mu = out["mu"]
+            hist.append((out["loss_before"], out["loss_after"]))
+        runs.append(np.array(hist))
+    chol, exact, trunc = runs
+    np.testing.assert_allclose(exact, chol, rtol=1e-6, atol=0)
+    assert np.all(trunc[:, 1] < trunc[:, 0])
+    assert trunc[-1, 1] > chol[-1, 1]   # five CG iterations per try reach less
+
+
+def test_factored_rows_refuse_an_unknown_solver():
+    from kkl_casadi.errors import ConfigError
+
+    net = InfoInvNet(2, ([-1, -1], [1, 1]), hidden=(4,))
+    with pytest.raises(ConfigError, match="solver must be 'cholesky' or 'cg'"):
+        FactoredRows(net, [], solver="lu")
+

@@ -378,3 +378,64 @@ def test_a_free_input_symbol_points_to_u():
     x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
     with pytest.raises(SystemDefinitionError, match="declare known inputs with u="):
         SymbolicSystem(x, ca.vertcat(x[1], -x[0] + u[0]), x[0], domain=([-1, -1], [1, 1]))
+
+
+def _chain_rhs(x, n, mu=1.0, kappa=0.5):
+    """The coupled Van der Pol chain written out by hand (numpy)."""
+    p, v = x[:n], x[n:]
+    acc = np.empty(n)
+    for i in range(n):
+        left = p[i - 1] - p[i] if i > 0 else 0.0
+        right = p[i + 1] - p[i] if i < n - 1 else 0.0
+        acc[i] = mu * (1 - p[i] ** 2) * v[i] - p[i] + kappa * (left + right)
+    return np.concatenate([v, acc])
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_vdp_chain_against_its_equations_and_a_finite_difference(n):
+    import control
+
+    s = systems.vdp_chain(n)
+    assert (s.nx, s.ny, s.name) == (2 * n, 1, f"vdp_chain{n}")
+    assert s.state_names[0] == "p1" and s.state_names[n] == "v1"
+    rng = np.random.default_rng(n)
+    for x in rng.uniform(-2, 2, (5, 2 * n)):
+        np.testing.assert_allclose(np.asarray(s.f(x)).ravel(), _chain_rhs(x, n), rtol=1e-14,
+                                   atol=1e-14)
+        A = np.asarray(s.A(x))   # CasADi's Jacobian against a central difference of its f
+        eps = 1e-6
+        fd = np.stack([(np.asarray(s.f(x + eps * e)) - np.asarray(s.f(x - eps * e))).ravel()
+                       / (2 * eps) for e in np.eye(2 * n)], 1)
+        np.testing.assert_allclose(A, fd, rtol=1e-7, atol=1e-7)
+    # the linearization at 0 in closed form, [[0, I], [−I + κ L, μ I]] with L the path
+    # graph's Laplacian (free ends), and its observability from p_1 (python-control)
+    A0, C0 = s.linearize(np.zeros(2 * n))
+    lap = -2 * np.eye(n) + np.eye(n, k=1) + np.eye(n, k=-1)
+    lap[0, 0] = lap[-1, -1] = -1 if n > 1 else 0
+    want = np.block([[np.zeros((n, n)), np.eye(n)], [-np.eye(n) + 0.5 * lap, np.eye(n)]])
+    np.testing.assert_allclose(A0, want, rtol=0, atol=1e-15)
+    assert np.linalg.matrix_rank(control.obsv(A0, C0)) == 2 * n
+    if n == 1:   # one oscillator is Van der Pol itself
+        vdp = systems.van_der_pol()
+        for x in rng.uniform(-2, 2, (5, 2)):
+            np.testing.assert_array_equal(np.asarray(s.f(x)), np.asarray(vdp.f(x)))
+
+
+def test_vdp_chain_trajectories_stay_in_the_domain_and_its_refusals():
+    from scipy.integrate import solve_ivp
+
+    from kkl_casadi.errors import SystemDefinitionError
+
+    for n in (2, 4):
+        s = systems.vdp_chain(n)
+        lo, hi = (np.asarray(b) for b in s.domain)
+        blo, bhi = (np.asarray(b) for b in s.init_box)
+        for x0 in np.random.default_rng(7).uniform(blo, bhi, (4, 2 * n)):
+            sol = solve_ivp(lambda t, x: _chain_rhs(x, n), (0, 20), x0, rtol=1e-8, atol=1e-8)
+            assert sol.success and np.all(sol.y.min(1) > lo) and np.all(sol.y.max(1) < hi)
+    ends = systems.vdp_chain(3, measure="ends")
+    assert ends.ny == 2 and ends.output_names == ("p1", "p3") and ends.name == "vdp_chain3_ends"
+    with pytest.raises(SystemDefinitionError, match="n >= 1"):
+        systems.vdp_chain(0)
+    with pytest.raises(SystemDefinitionError, match="'first' or 'ends'"):
+        systems.vdp_chain(2, measure="last")

@@ -12,9 +12,19 @@ samples, so that no estimator shares the plant's integrator; the process noise
 ``w_k ~ N(0, sigma_w^2 I)`` is one draw per sample, held constant over ``t_k -> t_{k+1}`` and
 added to the drift; the measurements are ``y_k = h(x(t_k)) + v_k`` at every sample
 ``k = 0 .. K`` with ``v_k ~ N(0, sigma_v^2 I)`` i.i.d.  Everything is batched over
-trajectories in torch.  The noise is drawn from a seeded CPU :class:`torch.Generator` in float64
+trajectories.  The noise is drawn from a seeded CPU :class:`torch.Generator` in float64
 and only then moved to the target device/dtype, so a seed gives the same noise on CPU and GPU and
 bit-identical trajectories on CPU.
+
+Two engines integrate the same RK4 steps.  For a :class:`~kkl_casadi.SymbolicSystem` in float64
+on the CPU, one sample interval (its ``substeps`` RK4 steps, built from the system's own CasADi
+expressions) is compiled to machine code by CasADi's JIT with the system's C compiler (once
+per system and step, well under a second), then mapped over the batch (``Function.map``: one
+call per sample for every trajectory).  Otherwise (another dtype or device, a torch model, an
+empty batch, or no working C compiler) the exported torch modules step in a Python loop, which
+pays a few microseconds of overhead per operation and step.  Both agree to float64 rounding
+(``tests/test_evaluation_plant.py``); ``benchmarks/bench_plant.py`` prints their times side by
+side.
 
 Three scenarios are predefined: :data:`TEST_M` (measurement noise, sigma_v = 0.5),
 :data:`TEST_W` (process noise, sigma_w = 0.25) and :data:`TEST_N` (neither: the observer's
@@ -27,10 +37,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
+import tempfile
 import zlib
 from collections.abc import Sequence
 from typing import Any
 
+import casadi as ca
 import numpy as np
 import torch
 
@@ -282,7 +295,8 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
                    horizon: float = 30.0, n_steps: int | None = None, seed: int = 0,
                    generator: torch.Generator | None = None,
                    model: Any = None, u: Tensor | None = None,
-                   substeps: int | None = None, warn_left: bool = True) -> PlantTrajectory:
+                   substeps: int | None = None, warn_left: bool = True,
+                   engine: str = "auto") -> PlantTrajectory:
     """Simulate eq:sys with held process noise and sampled noisy measurements.
 
     RK4 on ``x' = f(x) + w_k`` over ``[t_k, t_{k+1}]`` in ``substeps`` steps of ``dt /
@@ -319,6 +333,11 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
     warn_left : bool
         Log a warning when trajectories leave the domain (the caller who drops them says so
         itself).
+    engine : {"auto", "casadi", "torch"}
+        Who integrates (module docstring): ``"auto"`` takes the compiled CasADi interval for a
+        SymbolicSystem with a float64 CPU ``x0`` (and ``model`` None or the system's own
+        ``to_torch()``) when it compiles, else the torch loop; ``"casadi"`` refuses what it
+        cannot compile.
 
     Returns
     -------
@@ -347,6 +366,25 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) \
             or substeps < 1:
         raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
+    if engine not in ("auto", "casadi", "torch"):
+        raise ConfigError(f"engine must be 'auto', 'casadi' or 'torch', got {engine!r}")
+    symbolic = hasattr(system, "f_expr") and hasattr(system, "to_torch")
+    if engine == "casadi" and not symbolic:
+        raise ConfigError("engine='casadi' needs a SymbolicSystem (its CasADi expressions); "
+                          "use engine='torch' for a torch model")
+    own_model = symbolic and (model is None or model is system.to_torch())
+    if engine == "casadi" and not own_model:
+        raise ConfigError("engine='casadi' integrates the system's own expressions, not the "
+                          "model= given; leave model out or use engine='torch'")
+    interval = None
+    if engine == "casadi" or (
+            engine == "auto" and own_model and x0.dtype == torch.float64
+            and x0.device.type == "cpu" and x0.shape[0] > 0):
+        if x0.dtype != torch.float64 or x0.device.type != "cpu":
+            raise ConfigError("engine='casadi' integrates float64 arrays on the CPU; pass x0 "
+                              "as a float64 CPU tensor or use engine='torch'")
+        interval = _compiled_interval(system, dt / int(substeps), int(substeps),
+                                      required=engine == "casadi")
     model = model if model is not None else torch_model(system)
     B = x0.shape[0]
     dtype, device = x0.dtype, x0.device
@@ -370,14 +408,17 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
         def drift(x, kw):
             return f(x, kw[0]) + kw[1]
 
-        xs = torch.empty((B, n_steps + 1, nx), dtype=dtype, device=device)
-        xs[:, 0] = x0
-        x = x0
         h_sub = dt / int(substeps)
-        for k in range(n_steps):
-            for _ in range(int(substeps)):
-                x = rk4_step(drift, x, (k, w[:, k]), h_sub)
-            xs[:, k + 1] = x
+        if interval is not None:
+            xs = _casadi_states(interval, system, x0, w, u, n_steps)
+        else:
+            xs = torch.empty((B, n_steps + 1, nx), dtype=dtype, device=device)
+            xs[:, 0] = x0
+            x = x0
+            for k in range(n_steps):
+                for _ in range(int(substeps)):
+                    x = rk4_step(drift, x, (k, w[:, k]), h_sub)
+                xs[:, k + 1] = x
         y_clean = h(xs, None)
         y = y_clean + v
         t = time_grid(n_steps, dt, dtype=dtype, device=device)
@@ -400,6 +441,66 @@ def simulate_plant(system: Any, x0: Tensor, test: NoiseSpec | str = "M", *, dt: 
                     n_left, B)
     return PlantTrajectory(t=t, x=xs, y=y, y_clean=y_clean, w=w, v=v, left_domain=left,
                            exit_time=exit_time, test=test, dt=float(dt), seed=seed, u=u)
+
+
+#: compiled sample intervals, by (system expressions, step, substeps); None: no compiler
+_INTERVALS: dict = {}
+
+
+def _compiled_interval(system: Any, h_sub: float, substeps: int, *, required: bool):
+    """One sample interval of the plant, ``x_{k+1} = RK4^s(f(·, u_k) + w_k, x_k, h)`` (the
+    toolkit's :func:`~kkl_casadi.integrate.rk4_step` on SX), JIT-compiled by CasADi with the
+    system's C compiler; cached.  None (the torch loop takes over) when it does not compile,
+    unless ``required``."""
+    key = (system.f.serialize(), float(h_sub), int(substeps))   # full precision constants
+    if key in _INTERVALS and (_INTERVALS[key] is not None or not required):
+        return _INTERVALS[key]
+    xs_ = ca.SX.sym("x", system.nx)
+    ws_ = ca.SX.sym("w", system.nx)
+    us_ = None if not system.nu else ca.SX.sym("u", system.nu)
+
+    def drift(x, _):
+        return (system.f(x) if us_ is None else system.f(x, us_)) + ws_
+
+    x = xs_
+    for _ in range(substeps):
+        x = rk4_step(drift, x, None, h_sub)
+    ins = [xs_, ws_] + ([] if us_ is None else [us_])
+    # the compiler's temporary files in the temporary folder, never the working directory
+    jit = {"flags": ["-O2"], "directory": tempfile.gettempdir() + os.sep}
+    try:
+        fn = ca.Function("kkl_plant_interval", ins, [x],
+                         {"jit": True, "compiler": "shell", "jit_options": jit})
+    except RuntimeError as exc:
+        why = ([ln.strip() for ln in str(exc).splitlines() if ln.strip()] or ["no message"])[-1]
+        if required:
+            raise ConfigError(f"engine='casadi' could not compile the plant's step ({why}); "
+                              "CasADi's JIT calls gcc: install it, or use engine='torch'") \
+                from exc
+        log.info("plant simulation: CasADi's JIT could not compile (%s); the torch loop "
+                 "integrates instead", why)
+        fn = None
+    _INTERVALS[key] = fn
+    return fn
+
+
+def _casadi_states(interval, system: Any, x0: Tensor, w: Tensor, u: Tensor | None,
+                   n_steps: int) -> Tensor:
+    """The states ``(B, K + 1, nx)`` of :func:`simulate_plant`: the compiled ``interval``
+    mapped over the ``B`` trajectories (CasADi's column-major layout: one column each), called
+    once per sample on float64 arrays."""
+    B, nx = x0.shape
+    if B == 0:
+        return torch.empty((0, n_steps + 1, nx), dtype=torch.float64)
+    step = interval.map(B)
+    w_np = w.detach().numpy().transpose(1, 2, 0)             # (K, nx, B)
+    u_np = None if u is None else u.detach().numpy().transpose(1, 2, 0)
+    xs = np.empty((n_steps + 1, nx, B))
+    xs[0] = x0.detach().numpy().T
+    for k in range(n_steps):
+        args = (xs[k], w_np[k]) if u_np is None else (xs[k], w_np[k], u_np[k])
+        xs[k + 1] = step(*args).toarray()
+    return torch.from_numpy(np.ascontiguousarray(xs.transpose(2, 0, 1)))
 
 
 def _driven(model: Any, u: Tensor | None):

@@ -42,6 +42,11 @@ lm_max_rows        cap on the Gram rows of one LM step, (lm_rows + lm_sup_rows)�
                    above it both counts shrink in proportion (0: no cap). Paper: 10 500, which
                    leaves plants with nx ≤ 3 at 1500 + 250 and gives nx = 4 900 + 150
 lm_gram            dtype of the Gram matrix J Jᵀ
+lm_solver          ``"cholesky"`` (form J Jᵀ, factor it) or ``"cg"`` (matrix-free: conjugate
+                   gradients on JᵀJ + λI through the products J d and Jᵀ y, cost linear in
+                   the rows, in float64; ``lm_max_rows`` and ``lm_gram`` do not apply)
+lm_cg_iters,       CG iterations per damping value and the relative residual that stops them
+lm_cg_rtol
 traj_fraction,     share of the training and validation samples, and of the starts of the
 traj_horizon       Riccati targets, drawn along noise-free plant trajectories from the init box
                    over ``traj_horizon`` seconds instead of uniformly in the domain (for a
@@ -71,6 +76,7 @@ _COMMON = dict(lr=3e-3, lr_min=1e-5, eq_weight=10.0, anchor=True, ref_are=True, 
                sup_dt=0.02, sup_tol=1e-2, polish_iters=0, polish_n=10_000, polish_sup=10.0,
                polish_chunk=100, polish_history=50, polish_method="lbfgs", lm_mu=1e-3,
                lm_rows=1000, lm_sup_rows=500, lm_max_rows=0, lm_gram="float64",
+               lm_solver="cholesky", lm_cg_iters=200, lm_cg_rtol=1e-6,
                traj_fraction=0.0, traj_horizon=30.0, traj_speed=0.0, val_metric="plain")
 PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(_COMMON, n_train=1024, n_val=256, epochs=4, batch=256, lr_min=1e-4,
@@ -158,6 +164,17 @@ def resolve_stage1_options(preset: str | Mapping = "quick", options: Mapping | N
     if cfg["val_metric"] not in ("plain", "relative"):
         raise ConfigError(f"val_metric must be 'plain' or 'relative', got "
                           f"{cfg['val_metric']!r}")
+    if cfg["lm_solver"] not in ("cholesky", "cg"):
+        raise ConfigError(f"lm_solver must be 'cholesky' or 'cg', got {cfg['lm_solver']!r}")
+    it = cfg["lm_cg_iters"]
+    if isinstance(it, bool) or not isinstance(it, (int, float)) or not math.isfinite(it) \
+            or int(it) != it or int(it) < 1:
+        raise ConfigError(f"lm_cg_iters must be an integer >= 1, got {it!r}")
+    cfg["lm_cg_iters"] = int(it)
+    if isinstance(cfg["lm_cg_rtol"], bool) or not isinstance(cfg["lm_cg_rtol"], (int, float)) \
+            or not 0 < cfg["lm_cg_rtol"] < 1:
+        raise ConfigError(f"lm_cg_rtol must be a number in (0, 1), got {cfg['lm_cg_rtol']!r}")
+    cfg["lm_cg_rtol"] = float(cfg["lm_cg_rtol"])
     if cfg["lm_gram"] not in DTYPES:
         raise ConfigError(f"lm_gram must be one of {sorted(DTYPES)}, got {cfg['lm_gram']!r}")
     if not (cfg["lm_mu"] > 0 and math.isfinite(cfg["lm_mu"])):
@@ -195,6 +212,8 @@ def lm_sizes(cfg, nx: int) -> tuple[int, int]:
     factor with the cube, so uncapped a step's cost grows with nx⁴ to nx⁶.
     """
     n_res, n_sup, cap = cfg["lm_rows"], cfg["lm_sup_rows"], cfg["lm_max_rows"]
+    if cfg.get("lm_solver", "cholesky") == "cg":  # matrix-free: the cost is linear in the rows
+        return n_res, n_sup
     m = nx * (nx + 1) // 2
     if cap and (n_res + n_sup) * m > cap:
         scale = cap / ((n_res + n_sup) * m)

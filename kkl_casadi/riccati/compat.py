@@ -16,7 +16,8 @@ __all__ = ["ADDED_OPTIONS", "as_trained", "saved_metrics"]
 #: options added after checkpoints were first written, with the value an older checkpoint
 #: was trained under (it resumes when the run keeps that value)
 ADDED_OPTIONS = {"traj_fraction": 0.0, "traj_horizon": 30.0, "traj_speed": 0.0,
-                  "val_metric": "plain", "lm_max_rows": 0}
+                  "val_metric": "plain", "lm_max_rows": 0, "lm_solver": "cholesky",
+                  "lm_cg_iters": 200, "lm_cg_rtol": 1e-6}
 
 
 def as_trained(old: dict, new: dict, nx: int) -> dict:

@@ -19,9 +19,12 @@ with ``U = ∂r/∂z``, ``V = ∂r/∂ż``, ``U_a = ∂r/∂z_a`` (vectors of th
            (U^c_r \\cdot U^{c'}_s)\\,(\\tilde a^c_r \\cdot \\tilde a^{c'}_s),
 
 a handful of ``rows × rows`` products over the layer widths instead of one over all weights,
-and ``Jᵀy`` is ``Σ_c U^{cT} diag(y) Ã^c`` per layer.  ``U, V, U_a`` come from one
-``vmap(jacrev(·))`` with respect to zero "probes" added to ``z, ż, z_a`` of the hand-written
-forward and forward-mode tangent of the MLP (:meth:`InfoInvNet.mlp_with_tangent`).  Exact:
+and ``Jᵀy`` is ``Σ_c U^{cT} diag(y) Ã^c`` per layer, ``J d`` the row sums
+``Σ_c (U^c ∘ Ã^c D^T) 1`` for a layer step ``D = [ΔW Δb]``: the matrix-free LM step
+(``solver="cg"``) uses only these two products, never ``K``: a cost linear in the rows.
+``U, V, U_a`` come from one ``vmap(jacrev(·))`` with respect to zero "probes" added to
+``z, ż, z_a`` of the hand-written forward and forward-mode tangent of the MLP
+(:meth:`InfoInvNet.mlp_with_tangent`).  Exact:
 ``tests/test_riccati_gram.py`` checks ``K``, ``r`` and ``Jᵀy`` against the dense
 :class:`~kkl_casadi.least_squares.DenseRows` at 1e-12.
 
@@ -83,10 +86,17 @@ class FactoredRows:
     model : InfoInvNet
         Float64 recommended; its parameters are the unknowns.
     blocks : list of FactoredBlock
+    solver : {"cholesky", "cg"}
+        ``"cholesky"``: :meth:`linearize` forms ``K = J Jᵀ``; ``"cg"``: it gives the products
+        ``J d``, ``Jᵀ y`` and the mean of ``diag(J Jᵀ)`` from the same factors, for the
+        matrix-free steps of :func:`~kkl_casadi.least_squares.lm_step` (cost linear in the
+        rows).
     """
 
-    def __init__(self, model, blocks):
-        self.model, self.blocks = model, list(blocks)
+    def __init__(self, model, blocks, solver="cholesky"):
+        if solver not in ("cholesky", "cg"):
+            raise ConfigError(f"solver must be 'cholesky' or 'cg', got {solver!r}")
+        self.model, self.blocks, self.solver = model, list(blocks), solver
         self.lin = _linear_layers(model)
 
     # -- one row, functional in the probes ------------------------------------------------
@@ -123,7 +133,9 @@ class FactoredRows:
                           for b in self.blocks])
 
     # -- the linear model -----------------------------------------------------------------
-    def linearize(self, params, buffers, names, gram_dtype=None) -> Linearization:
+    def _factors(self, params):
+        """``r``, ``Uc[j] = (U, V, U_a)`` per row, ``Ac[j] = (ã, ã̇)`` per row and the anchor
+        inputs ``ã_a`` of every linear layer ``j`` (None without an anchor)."""
         model, lin = self.model, self.lin
         p0 = self._zero_probes(params)
         rs, U = [], [[[], [], []] for _ in lin]   # U[j][c]: (rows, out_j) blocks, c = p, t, a
@@ -153,9 +165,38 @@ class FactoredRows:
             if model._has_anchor:
                 a_anchor = [torch.cat([aa, torch.ones_like(aa[:1])]) for _, _, aa in inputs]
         r = torch.cat(rs)
-        dt = r.dtype if gram_dtype is None else gram_dtype
         Uc = [[torch.cat(U[j][c]) for c in range(3)] for j in range(len(lin))]
         Ac = [[torch.cat(A[j][c]) for c in range(2)] for j in range(len(lin))]
+        return r, Uc, Ac, a_anchor
+
+    def _check_names(self, names):
+        missing = [nm for nm in names if not any(nm in (f"mlp.{i}.weight", f"mlp.{i}.bias")
+                                                  for i in self.lin)]
+        if missing:
+            raise ConfigError(f"FactoredRows: parameters outside the MLP: {missing}")
+
+    def _jt(self, Uc, Ac, a_anchor, names):
+        def jt(y):  # Jᵀy in the order of ``names``
+            grads = {}
+            for j, i in enumerate(self.lin):
+                up, ut, ua = Uc[j]
+                ap, at = Ac[j]
+                g = up.T @ (y[:, None] * ap) + ut.T @ (y[:, None] * at)
+                if a_anchor is not None:
+                    g = g + (ua.T @ y)[:, None] * a_anchor[j][None, :]
+                grads[f"mlp.{i}.weight"], grads[f"mlp.{i}.bias"] = g[:, :-1], g[:, -1]
+            return torch.cat([grads[nm].reshape(-1) for nm in names])
+        return jt
+
+    def linearize(self, params, buffers, names, gram_dtype=None) -> Linearization:
+        """The rows and their linear model at ``params``: ``K = J Jᵀ`` (``solver="cholesky"``)
+        or the products ``J d``, ``Jᵀ y`` (``"cg"``)."""
+        self._check_names(names)
+        r, Uc, Ac, a_anchor = self._factors(params)
+        if self.solver == "cg":
+            return self._matrix_free(params, names, r, Uc, Ac, a_anchor)
+        lin = self.lin
+        dt = r.dtype if gram_dtype is None else gram_dtype
         m = r.numel()
         K = torch.zeros(m, m, dtype=dt, device=r.device)
         C = torch.zeros_like(K)   # cross-channel terms; K += C + Cᵀ at the end
@@ -185,25 +226,49 @@ class FactoredRows:
         K += C.T
         del C
         K = K.to(r.dtype)
-
-        missing = [nm for nm in names if not any(nm in (f"mlp.{i}.weight", f"mlp.{i}.bias")
-                                                  for i in lin)]
-        if missing:
-            raise ConfigError(f"FactoredRows: parameters outside the MLP: {missing}")
-
-        def jt(y):  # Jᵀy in the order of ``names``
-            grads = {}
-            for j, i in enumerate(lin):
-                up, ut, ua = Uc[j]
-                ap, at = Ac[j]
-                g = up.T @ (y[:, None] * ap) + ut.T @ (y[:, None] * at)
-                if a_anchor is not None:
-                    g = g + (ua.T @ y)[:, None] * a_anchor[j][None, :]
-                grads[f"mlp.{i}.weight"], grads[f"mlp.{i}.bias"] = g[:, :-1], g[:, -1]
-            return torch.cat([grads[nm].reshape(-1) for nm in names])
+        jt = self._jt(Uc, Ac, a_anchor, names)
 
         def solve(L):
             y = torch.cholesky_solve(r[:, None], L)[:, 0]
             return -jt(y), -(K @ y)
 
         return Linearization(r, K, solve, jt)
+
+    def _matrix_free(self, params, names, r, Uc, Ac, a_anchor) -> Linearization:
+        """``J d`` and ``Jᵀ y`` from the factors: a row's derivative along a step ``D = [ΔW Δb]``
+        of layer ``j`` is ``U·(D ã) + V·(D ã̇) + U_a·(D ã_a)``; the mean of ``‖J_r‖²``
+        expands the same sum of outer products."""
+        lin = self.lin
+        shapes = {nm: params[nm].shape for nm in names}
+        sizes = [params[nm].numel() for nm in names]
+        jt = self._jt(Uc, Ac, a_anchor, names)
+
+        def jv(d):  # J d, d flat in the order of ``names``
+            parts = dict(zip(names, torch.split(d, sizes)))
+            out = torch.zeros_like(r)
+            for j, i in enumerate(lin):
+                wn, bn = f"mlp.{i}.weight", f"mlp.{i}.bias"
+                W = parts[wn].reshape(shapes[wn]) if wn in parts else \
+                    torch.zeros_like(self.model.get_parameter(wn), dtype=r.dtype)
+                b = parts[bn] if bn in parts else \
+                    torch.zeros_like(self.model.get_parameter(bn), dtype=r.dtype)
+                D = torch.cat([W, b[:, None]], 1)              # (out_j, in_j + 1)
+                up, ut, ua = Uc[j]
+                ap, at = Ac[j]
+                out += (up * (ap @ D.T)).sum(1) + (ut * (at @ D.T)).sum(1)
+                if a_anchor is not None:
+                    out += ua @ (D @ a_anchor[j])
+            return out
+
+        diag = torch.zeros_like(r)   # ‖J_r‖² = Σ_j ‖U ãᵀ + V ã̇ᵀ + U_a ã_aᵀ‖_F²
+        for j in range(len(lin)):
+            up, ut, ua = Uc[j]
+            ap, at = Ac[j]
+            terms = [(up, ap), (ut, at)]
+            if a_anchor is not None:
+                terms.append((ua, a_anchor[j].expand_as(ap)))
+            for c, (u1, a1) in enumerate(terms):
+                for c2 in range(c, len(terms)):
+                    u2, a2 = terms[c2]
+                    diag += (1.0 if c2 == c else 2.0) * (u1 * u2).sum(1) * (a1 * a2).sum(1)
+        return Linearization(r, None, None, jt, jv, float(diag.mean()))

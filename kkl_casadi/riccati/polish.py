@@ -41,17 +41,20 @@ def _lbfgs_chunks(model, cfg, lbfgs_state, loss_fn):
     return run, lb
 
 
-def _lm_chunks(model, state, rows_at, gram):
+def _lm_chunks(model, state, rows_at, cfg):
     """``run(n)``: ``n`` Levenberg–Marquardt steps (:func:`~kkl_casadi.least_squares.lm_step`)
-    on the rows ``rows_at(k)`` of step ``k``; the damping is carried in ``state``."""
+    on the rows ``rows_at(k)`` of step ``k``; the damping is carried in ``state``, and the CG
+    iterations of matrix-free steps counted in ``state["lm_cg_products"]``."""
     from ..least_squares import lm_step
 
     def run(n):
         accepted, loss = 0, math.nan
         for i in range(n):
             res = lm_step(model, rows_at(state["polish_evals"] + i), state["lm_mu"],
-                          gram_dtype=torch_dtype(gram))
+                          gram_dtype=torch_dtype(cfg["lm_gram"]), cg_iters=cfg["lm_cg_iters"],
+                          cg_rtol=cfg["lm_cg_rtol"])
             state["lm_mu"] = res["mu"]
+            state["lm_cg_products"] = state.get("lm_cg_products", 0) + res.get("cg_iters", 0)
             accepted += res["accepted"]
             loss = res["loss_after"]
         return n, loss, accepted > 0

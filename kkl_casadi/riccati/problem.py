@@ -236,7 +236,7 @@ class Problem:
             blocks.append(FactoredBlock(self._value_row, self.xe, None,
                                         (self.Se, self.Se_n.sqrt()),
                                         math.sqrt(cfg["eq_weight"])))
-        return FactoredRows(model, blocks)
+        return FactoredRows(model, blocks, solver=cfg["lm_solver"])
 
     def val_loss(self, model) -> float:
         """Mean ‖ϱ‖²/‖Q‖² (+ ARE term) on the validation samples: picks the weights.  Plain

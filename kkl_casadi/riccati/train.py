@@ -57,9 +57,10 @@ class Stage1Result(NamedTuple):
         ``train_seconds``, ``epochs_run``, ``best_epoch``, ``best_val_loss`` (the validation
         loss that chose the weights), ``completed``, ``preset``, ``seed``, ``dtype``, ``Q``,
         ``R``, ``system``, ``n_train``, ``traj_fraction``, ``traj_horizon``, ``traj_speed``,
-        ``val_metric``, ``lm_max_rows``, ``lm_step_samples`` (residual and target samples of
-        one LM step, :func:`lm_sizes`), ``riccati_targets`` (``n``, ``valid``,
-        ``from_eq``) and ``polish_evals``.
+        ``val_metric``, ``lm_max_rows``, ``lm_solver``, ``lm_cg_iters``, ``lm_cg_rtol``,
+        ``lm_step_samples`` (residual and target samples of one LM step, :func:`lm_sizes`),
+        ``lm_cg_products`` (CG iterations of the matrix-free LM steps, 0 otherwise),
+        ``riccati_targets`` (``n``, ``valid``, ``from_eq``) and ``polish_evals``.
     """
 
     info_inv: InfoInvNet
@@ -87,7 +88,7 @@ class _Run:
         self.state = {"epoch": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0,
                       "seconds": 0.0, "history": [], "completed": False, "adam_done": False,
                       "polish_evals": 0, "polish_done": False, "polish_history": [],
-                      "lm_mu": None}
+                      "lm_mu": None, "lm_cg_products": 0}
         self.lbfgs_state = None
         self.best_sd = copy.deepcopy(model.state_dict())
         self.ckpt = Path(out) / CHECKPOINT_NAME if out is not None else None
@@ -250,8 +251,7 @@ def _polish_phase(problem: Problem, run: _Run, units, progress: bool):
             log.info("stage 1: LM steps on %d + %d samples instead of %d + %d (lm_max_rows=%d "
                      "Gram rows for nx=%d)", n_res, n_sup, cfg["lm_rows"], cfg["lm_sup_rows"],
                      cfg["lm_max_rows"], problem.nx)
-        step = _lm_chunks(model, state, lambda k: problem.lm_rows(model, k, x_po, terms),
-                          cfg["lm_gram"])
+        step = _lm_chunks(model, state, lambda k: problem.lm_rows(model, k, x_po, terms), cfg)
     else:
         step, lbfgs = _lbfgs_chunks(model, cfg, run.lbfgs_state,
                                     lambda: problem.polish_loss(model, x_po, terms))
@@ -289,8 +289,10 @@ def _finish(problem: Problem, run: _Run, cfg, seed, equilibria, completed, out
                     "system": run.meta["system"], "n_train": cfg["n_train"],
                     "traj_fraction": cfg["traj_fraction"], "traj_horizon": cfg["traj_horizon"],
                     "traj_speed": cfg["traj_speed"], "val_metric": cfg["val_metric"],
-                    "lm_max_rows": cfg["lm_max_rows"],
+                    "lm_max_rows": cfg["lm_max_rows"], "lm_solver": cfg["lm_solver"],
+                    "lm_cg_iters": cfg["lm_cg_iters"], "lm_cg_rtol": cfg["lm_cg_rtol"],
                     "lm_step_samples": list(lm_sizes(cfg, problem.nx)),
+                    "lm_cg_products": int(state.get("lm_cg_products", 0)),
                     "riccati_targets": problem.sup_info,
                     "polish_evals": int(state["polish_evals"])})
     if out is not None:

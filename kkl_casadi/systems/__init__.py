@@ -9,9 +9,9 @@ the shipped recordings), looked up by :func:`get_system` (a catalogue name or
 """
 
 from .catalogue import (CATALOGUE, get_system, linear, lorenz, quadruple_tank, qube_servo2,
-                        reverse_duffing, rossler, van_der_pol, van_der_pol_cubic)
+                        reverse_duffing, rossler, van_der_pol, van_der_pol_cubic, vdp_chain)
 from .symbolic import ObservabilityCheck, SymbolicSystem, TorchSystem
 
 __all__ = ["CATALOGUE", "ObservabilityCheck", "SymbolicSystem", "TorchSystem", "get_system",
            "linear", "lorenz", "quadruple_tank", "qube_servo2", "reverse_duffing", "rossler",
-           "van_der_pol", "van_der_pol_cubic"]
+           "van_der_pol", "van_der_pol_cubic", "vdp_chain"]

@@ -21,7 +21,7 @@ from .symbolic import SymbolicSystem
 __all__ = ["CATALOGUE", "QUADRUPLE_TANK", "QUBE_SERVO2", "forced_van_der_pol",
            "forced_van_der_pol_exo", "get_system", "linear", "lorenz", "quadruple_tank",
            "qube_servo2",
-           "reverse_duffing", "rossler", "van_der_pol", "van_der_pol_cubic"]
+           "reverse_duffing", "rossler", "van_der_pol", "van_der_pol_cubic", "vdp_chain"]
 
 
 def van_der_pol(mu: float = 1.0) -> SymbolicSystem:
@@ -126,6 +126,41 @@ QUADRUPLE_TANK = {"A": (28.0, 32.0, 28.0, 32.0), "a": (0.071, 0.057, 0.071, 0.05
                   "k": (3.33, 3.35), "gamma": (0.70, 0.60), "kc": 0.50, "g": 981.0,
                   "v": (3.0, 3.0)}
 
+
+def vdp_chain(n: int = 2, mu: float = 1.0, kappa: float = 0.5, *,
+              measure: str = "first") -> SymbolicSystem:
+    """A chain of ``n`` Van der Pol oscillators coupled by springs: ``nx = 2n`` states.
+
+    .. math::  \\ddot p_i = μ (1 − p_i^2) \\dot p_i − p_i + κ (p_{i−1} − 2 p_i + p_{i+1}),
+
+    free ends (the missing neighbours' terms dropped), state ``(p_1..p_n, v_1..v_n)``,
+    ``v_i = ṗ_i``; ``y = p_1`` (``measure="first"``) or ``(p_1, p_n)`` (``"ends"``).  The
+    scalable family of the cost benchmark (``benchmarks/bench_scaling.py``): ``n = 1`` is the
+    Van der Pol oscillator on a wider domain.  The linearization at 0 is observable from
+    ``p_1`` alone (a path graph's Laplacian has simple eigenvalues and no eigenvector vanishes
+    at an end).  Trajectories from the initial box (positions in ±2, velocities in ±3: its
+    corners and 64 random starts for each n = 1..4, 30 s) stay in |p_i| ≤ 2.68,
+    |v_i| ≤ 5.83; the domain adds a margin: ±3 and ±6.5.
+    """
+    n = int(n)
+    if n < 1:
+        raise SystemDefinitionError(f"vdp_chain needs n >= 1 oscillators, got {n}")
+    if measure not in ("first", "ends"):
+        raise SystemDefinitionError(f"measure must be 'first' or 'ends', got {measure!r}")
+    x = ca.SX.sym("x", 2 * n)
+    p, v = x[:n], x[n:]
+    acc = []
+    for i in range(n):
+        lap = (p[i - 1] - p[i] if i > 0 else 0) + (p[i + 1] - p[i] if i < n - 1 else 0)
+        acc.append(mu * (1 - p[i] ** 2) * v[i] - p[i] + kappa * lap)
+    f = ca.vertcat(v, *acc)
+    y = p[0] if measure == "first" or n == 1 else ca.vertcat(p[0], p[n - 1])
+    outs = ("p1",) if measure == "first" or n == 1 else ("p1", f"p{n}")
+    return SymbolicSystem(x, f, y, domain=([-3.0] * n + [-6.5] * n, [3.0] * n + [6.5] * n),
+                          name=f"vdp_chain{n}" + ("" if outs == ("p1",) else "_ends"),
+                          init_box=([-2.0] * n + [-3.0] * n, [2.0] * n + [3.0] * n),
+                          state_names=tuple(f"p{i + 1}" for i in range(n))
+                          + tuple(f"v{i + 1}" for i in range(n)), output_names=outs)
 
 def quadruple_tank(time_unit: float = 10.0, *, pumps: bool = False,
                    level_eps: float = 1e-3) -> SymbolicSystem:
@@ -308,6 +343,9 @@ CATALOGUE = {
     "forced_vdp_exo": forced_van_der_pol_exo,
     "qube_servo2": qube_servo2,
     "qube_servo2_theta": lambda: qube_servo2("theta"),
+    "vdp_chain2": lambda: vdp_chain(2),
+    "vdp_chain3": lambda: vdp_chain(3),
+    "vdp_chain4": lambda: vdp_chain(4),
 }
 
 

@@ -9,8 +9,9 @@ Run (alone: one heavy job at a time)::
 For each ``nx`` it runs ``kkl-casadi run vdp_chain<nx/2>`` (``n = 1`` is Van der Pol on the
 chain's domain, :func:`kkl_casadi.systems.vdp_chain`) in a fresh process (``--jobs`` worker
 processes for the trainings; 1 times every stage in series) and prints from its files:
-stage 1 per R (``stage1.json`` ``train_seconds``: Adam and polish), each stage-2 variant
-(``stage2_*.json``), the evaluation with baselines, figures and report
+stage 1 per R (``stage1.json`` ``train_seconds``: Adam and polish; ``_R2`` the comparison
+weight's), each stage-2 variant (``stage2_*.json``), the evaluation with baselines, figures and
+report
 (``metrics.json`` ``wall_seconds``), the whole run and the process's peak RSS.  The last row
 is the exponent ``p`` of the least-squares fit ``time ∝ nx^p`` over the plants of the table.
 
@@ -74,6 +75,9 @@ def _child(nx: int, preset: str, fraction: float, jobs: int, compare_r: bool, ou
     if compare_r:
         row["stage1_R2"] = json.loads((out / "compare_R" / "stage1" / "stage1.json")
                                       .read_text())["train_seconds"]
+        for f in sorted((out / "compare_R" / "stage2").glob("stage2_*.json")):
+            row[f.stem.removeprefix("stage2_") + "_R2"] = json.loads(f.read_text())[
+                "train_seconds"]
     for f in sorted((out / "stage2").glob("stage2_*.json")):
         row[f.stem.removeprefix("stage2_")] = json.loads(f.read_text())["train_seconds"]
     self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -25,27 +25,24 @@ initial box followed along the plant) — the target: CG no worse than 1.1× the
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
-
-import torch
 
 from kkl_casadi.evaluation.plant import draw_initial_states
 from kkl_casadi.riccati import train_info_inv
 from kkl_casadi.riccati.oracle import compare_by_forgetting
 from kkl_casadi.systems import get_system
 
-from common import arguments, pin_threads
+from common import arguments, pin_threads, timed
 
 SOLVERS = ("cholesky", "cg")
 
 
-def _train(system, tmp: Path, tag: str, options: dict, seed: int, preset: str = "paper"):
-    t0 = time.perf_counter()
-    res = train_info_inv(system, 1.0, 1.0,
-                         preset=preset, seed=seed, out=tmp / tag, progress=False,
-                         resume=False, options=options)
-    return res, time.perf_counter() - t0
+def _train(system, tmp: Path, tag: str, options: dict, seed: int):
+    """Stage 1 on the paper preset with ``options``, Q = I, R = 1; and its wall time."""
+    with timed() as t:
+        res = train_info_inv(system, 1.0, 1.0, preset="paper", seed=seed, out=tmp / tag,
+                             progress=False, resume=False, options=options)
+    return res, t.seconds
 
 
 def cost(args) -> None:
@@ -111,5 +108,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(1)
     main()

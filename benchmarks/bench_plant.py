@@ -16,17 +16,13 @@ difference of the states (the same RK4 steps: float64 rounding).
 
 from __future__ import annotations
 
-import time
-
-import torch
-
 from kkl_casadi.evaluation import plant as plant_mod
 from kkl_casadi.evaluation.plant import draw_initial_states, simulate_plant
 from kkl_casadi.evaluation.inputs import Multisine
 from kkl_casadi.options.protocol import Protocol
 from kkl_casadi.systems import get_system
 
-from common import arguments, pin_threads
+from common import arguments, pin_threads, timed
 
 
 def main(argv=None) -> None:
@@ -47,22 +43,19 @@ def main(argv=None) -> None:
                                    seed=args.seed)
         kw = dict(dt=p.dt, horizon=p.horizon, seed=args.seed, u=u, substeps=p.plant_substeps,
                   warn_left=False)
-        t0 = time.perf_counter()
-        ref = simulate_plant(s, x0, "W", engine="torch", **kw)
-        t_torch = time.perf_counter() - t0
-        plant_mod._INTERVALS.clear()
-        t0 = time.perf_counter()
-        plant_mod._compiled_interval(s, p.dt / p.plant_substeps, p.plant_substeps,
-                                     required=True)
-        t_comp = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        new = simulate_plant(s, x0, "W", engine="casadi", **kw)
-        t_cas = time.perf_counter() - t0
+        with timed() as t_torch:
+            ref = simulate_plant(s, x0, "W", engine="torch", **kw)
+        plant_mod._INTERVALS.clear()   # the compilation timed alone, as a first call pays it
+        with timed() as t_comp:
+            plant_mod._compiled_interval(s, p.dt / p.plant_substeps, p.plant_substeps,
+                                         required=True)
+        with timed() as t_cas:
+            new = simulate_plant(s, x0, "W", engine="casadi", **kw)
         diff = float((new.x - ref.x).abs().max() / ref.x.abs().max())
-        print(f"{name:<18} {s.nx:>3} {ref.n_steps:>6} {t_torch:>8.2f} {t_comp:>9.2f} "
-              f"{t_cas:>8.2f} {t_torch / t_cas:>6.1f} {diff:>12.1e}")
+        print(f"{name:<18} {s.nx:>3} {ref.n_steps:>6} {t_torch.seconds:>8.2f} "
+              f"{t_comp.seconds:>9.2f} {t_cas.seconds:>8.2f} "
+              f"{t_torch.seconds / t_cas.seconds:>6.1f} {diff:>12.1e}")
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(1)
     main()

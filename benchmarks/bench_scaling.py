@@ -23,6 +23,7 @@ for a table in minutes; the columns are then not a run's time, and say so.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import subprocess
@@ -39,14 +40,17 @@ STAGE2_ITERS = ("iters", "lm_steps")
 
 
 def _system(nx: int, preset: str, fraction: float):
-    """The chain plant for ``nx`` (its catalogue name when nothing is scaled)."""
+    """The chain plant for ``nx``: its catalogue name when nothing is scaled (worker processes
+    can load it), else the system with the scaled iteration counts."""
     from kkl_casadi import SymbolicSystem
     from kkl_casadi.options import STAGE1_PRESETS, STAGE2_PRESETS
     from kkl_casadi.systems import vdp_chain
 
-    if fraction == 1.0:
-        return f"vdp_chain{nx // 2}" if nx > 2 else None
+    if fraction == 1.0 and nx > 2:
+        return f"vdp_chain{nx // 2}"
     s = vdp_chain(nx // 2)
+    if fraction == 1.0:   # one oscillator: no catalogue name of its own
+        return s
     o1 = {k: max(1, math.ceil(fraction * STAGE1_PRESETS[preset][k])) for k in STAGE1_ITERS
           if STAGE1_PRESETS[preset][k]}
     o2 = {k: max(1, math.ceil(fraction * STAGE2_PRESETS[preset][k])) for k in STAGE2_ITERS
@@ -61,11 +65,9 @@ def _child(nx: int, preset: str, fraction: float, jobs: int, compare_r: bool, ou
     import resource
 
     from kkl_casadi.job.pipeline import run
-    from kkl_casadi.systems import vdp_chain
 
     system = _system(nx, preset, fraction)
-    if system is None:  # nx = 2: one oscillator, not in the catalogue under its own name
-        system = vdp_chain(1)
+    if not isinstance(system, str):   # worker processes load a system by its name only
         jobs = 1
     m = run(system, preset=preset, seed=0, out=out, progress=False, compare_R=compare_r,
             jobs=jobs)
@@ -102,8 +104,8 @@ def main(argv=None) -> None:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--no-compare-R", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="keep the runs in this folder")
-    ap.add_argument("--child", type=int, default=None, help=argparse_suppress())
-    ap.add_argument("--child-out", type=Path, default=None, help=argparse_suppress())
+    ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-out", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if any(n < 2 or n % 2 for n in args.nx):
         raise SystemExit("--nx takes even state dimensions >= 2 (two states per oscillator)")
@@ -140,11 +142,6 @@ def main(argv=None) -> None:
     nxs = [r["nx"] for r in rows]
     print(f"{'p':>4} " + " ".join(f"{_exponent(nxs, [r.get(c) for r in rows]):>15.2f}"
                                   for c in cols))
-
-
-def argparse_suppress():
-    import argparse
-    return argparse.SUPPRESS
 
 
 if __name__ == "__main__":

@@ -138,9 +138,9 @@ def vdp_chain(n: int = 2, mu: float = 1.0, kappa: float = 0.5, *,
     scalable family of the cost benchmark (``benchmarks/bench_scaling.py``): ``n = 1`` is the
     Van der Pol oscillator on a wider domain.  The linearization at 0 is observable from
     ``p_1`` alone (a path graph's Laplacian has simple eigenvalues and no eigenvector vanishes
-    at an end).  Trajectories from the initial box (positions in ±2, velocities in ±3: its
-    corners and 64 random starts for each n = 1..4, 30 s) stay in |p_i| ≤ 2.68,
-    |v_i| ≤ 5.83; the domain adds a margin: ±3 and ±6.5.
+    at an end).  Initial box: positions in ±2, velocities in ±3; the domain, ±3 and ±6.5,
+    holds the trajectories from it with a margin (from its corners the middle oscillators'
+    velocities overshoot the box's most; ``tests/test_systems.py`` follows starts of it).
     """
     n = int(n)
     if n < 1:

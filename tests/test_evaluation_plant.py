@@ -10,6 +10,8 @@ from kkl_casadi.evaluation.plant import (TEST_M, TEST_W, NoiseSpec, draw_initial
                                  n_steps_for, noise_seed, simulate_plant)
 from kkl_casadi.systems import linear, van_der_pol
 
+from helpers import NoJit
+
 
 @pytest.fixture(scope="module")
 def vdp():
@@ -214,18 +216,6 @@ def test_engine_choice_and_refusals(vdp, monkeypatch):
     assert simulate_plant(vdp, x0.float(), "N", dt=0.01, horizon=0.1).x.dtype == torch.float32
 
     # no C compiler: auto falls back to the torch loop (same numbers), casadi says what to do
-    class NoJit:
-        def __getattr__(self, k):
-            return getattr(plant_mod.ca, k)
-
-        @staticmethod
-        def Function(*args):
-            if len(args) > 3 and args[3].get("jit"):
-                raise RuntimeError("compiler 'shell' failed: cc: not found")
-            return plant_mod.ca.Function(*args)
-
-        SX = plant_mod.ca.SX
-
     ref = simulate_plant(vdp, x0, "W", dt=0.01, horizon=0.5, seed=2, engine="torch")
     monkeypatch.setattr(plant_mod, "_INTERVALS", {})
     monkeypatch.setattr(plant_mod, "ca", NoJit())

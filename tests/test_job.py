@@ -98,6 +98,30 @@ def test_evaluate_reproduces_the_metrics_from_saved_models(vdp_run, tmp_path):
     assert _numbers(after["evaluation"]) == _numbers(before["evaluation"])
 
 
+def test_compiled_rollouts_give_the_numbers_of_the_torch_rollouts(vdp_run, tmp_path):
+    """The run's evaluation (compiled KKL observers, ekf, ekf_ct) against ``engine="torch"``
+    on the same saved models: the same metrics to float64 rounding, and each observer's
+    engine recorded."""
+    copy = tmp_path / "copy"
+    shutil.copytree(vdp_run, copy)
+    auto = json.loads((copy / "metrics.json").read_text())["evaluation"]
+    torch_ev = pipeline.evaluate(copy, progress=False, engine="torch")["evaluation"]
+    compiled = {n for n, e in auto["protocol"]["engine"].items() if e == "casadi"}
+    assert {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "ekf",
+            "ekf_ct"} <= compiled
+    assert not compiled & {"ukf", "pgain", "open_loop"}
+    assert set(torch_ev["protocol"]["engine"].values()) == {"torch"}
+    for test in ("M", "W", "N"):
+        for name, r in auto[test].items():
+            assert r["rmse"] == pytest.approx(torch_ev[test][name]["rmse"], rel=1e-9), name
+            assert r["diverged"] == torch_ev[test][name]["diverged"]
+    assert auto["selection"]["chosen"] == torch_ev["selection"]["chosen"]
+    assert auto["contraction"]["observed_rate_median"] == pytest.approx(
+        torch_ev["contraction"]["observed_rate_median"], rel=1e-6)
+    with pytest.raises(ConfigError, match="engine must be one of"):
+        pipeline.evaluate(copy, engine="numba")
+
+
 def test_a_run_directory_of_version_0_1_still_evaluates_and_exports(vdp_run, tmp_path):
     """A run written before 0.2.0 names its stage-2 files with the short variant spelling
     (``observer_opt.pt``) and records it in the checkpoints: it evaluates to the same numbers

@@ -74,6 +74,8 @@ __all__ = [
     "get_test",
     "initial_state_seed",
     "input_seed",
+    "jit_failure",
+    "jit_function",
     "n_steps_for",
     "noise_seed",
     "simulate_plant",
@@ -466,13 +468,10 @@ def _compiled_interval(system: Any, h_sub: float, substeps: int, *, required: bo
     for _ in range(substeps):
         x = rk4_step(drift, x, None, h_sub)
     ins = [xs_, ws_] + ([] if us_ is None else [us_])
-    # the compiler's temporary files in the temporary folder, never the working directory
-    jit = {"flags": ["-O2"], "directory": tempfile.gettempdir() + os.sep}
     try:
-        fn = ca.Function("kkl_plant_interval", ins, [x],
-                         {"jit": True, "compiler": "shell", "jit_options": jit})
+        fn = jit_function("kkl_plant_interval", ins, [x])
     except RuntimeError as exc:
-        why = ([ln.strip() for ln in str(exc).splitlines() if ln.strip()] or ["no message"])[-1]
+        why = jit_failure(exc)
         if required:
             raise ConfigError(f"engine='casadi' could not compile the plant's step ({why}); "
                               "CasADi's JIT calls gcc: install it, or use engine='torch'") \
@@ -482,6 +481,24 @@ def _compiled_interval(system: Any, h_sub: float, substeps: int, *, required: bo
         fn = None
     _INTERVALS[key] = fn
     return fn
+
+
+def jit_function(name: str, ins: list, outs: list) -> ca.Function:
+    """``casadi.Function(name, ins, outs)`` JIT-compiled to C by CasADi's ``shell`` compiler
+    (gcc, ``-O2``), its temporary files in the temporary folder, never the working directory.
+
+    Raises
+    ------
+    RuntimeError
+        CasADi's, when there is no compiler or the code does not compile
+        (:func:`jit_failure` gives its last line)."""
+    jit = {"flags": ["-O2"], "directory": tempfile.gettempdir() + os.sep}
+    return ca.Function(name, ins, outs, {"jit": True, "compiler": "shell", "jit_options": jit})
+
+
+def jit_failure(exc: BaseException) -> str:
+    """The last non-empty line of a failed JIT compilation's message."""
+    return ([ln.strip() for ln in str(exc).splitlines() if ln.strip()] or ["no message"])[-1]
 
 
 def _casadi_states(interval, system: Any, x0: Tensor, w: Tensor, u: Tensor | None,

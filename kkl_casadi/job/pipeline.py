@@ -56,6 +56,8 @@ TESTS = ("M", "W", "N")
 #: so a fixed count gives the same numbers for a seed on any machine and any ``jobs``; the
 #: evaluation runs on it too
 TRAIN_THREADS = 1
+#: the evaluation's rollouts (:func:`evaluate`): compiled where possible, or torch throughout
+ENGINES = ("auto", "torch")
 #: learned observers also trained with the comparison weight R (§6.3), per preset: the best
 #: variant everywhere, and the paper's own form on the paper preset; the first is drawn in
 #: weights_R_comparison_W.png
@@ -304,13 +306,23 @@ def _check_jobs(jobs, spec) -> None:
                           "(each worker builds it itself), not a SymbolicSystem object")
 
 
-def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) -> dict:
+def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None,
+             engine: str = "auto") -> dict:
     """Re-run only the evaluation from the models saved by :func:`run` in ``out``.
+
+    ``engine``: ``"auto"`` (as :func:`run` does) simulates the KKL observers, ``ekf`` and
+    ``ekf_ct`` through compiled C steps where CasADi's JIT finds a compiler
+    (:func:`~kkl_casadi.torch_to_casadi.rollout.compile_observers`) and every other observer in
+    torch; ``"torch"`` simulates every one in torch.  ``metrics.json["evaluation"]
+    ["protocol"]["engine"]`` records which one ran each.
 
     Refused before anything is written: a folder without run.json, a system whose model is
     not the one the run was trained for, and a folder whose checkpoints do not match its
-    run.json (:func:`check_run_folder`), each naming both sides."""
+    run.json (:func:`check_run_folder`), each naming both sides, and an unknown engine."""
     resolve_device(device)
+    if engine not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(map(repr, ENGINES))}, got "
+                          f"{engine!r}")
     out = Path(out)
     if not out.is_dir() or not (out / "run.json").is_file():
         raise CheckpointError(f"{out} holds no run.json: run `kkl-casadi run` first")
@@ -341,7 +353,7 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None) ->
     signal = (signal_from_dict(cfg["input"]) if cfg.get("input")
               else _test_input(system, None))
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
-                        extra, out, device, progress, None, signal)
+                        extra, out, device, progress, None, signal, engine)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
 
@@ -400,11 +412,13 @@ def _evaluate(*args, **kwargs) -> dict:
 
 
 def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
-                  device, progress, observability=None, signal=None) -> dict:
+                  device, progress, observability=None, signal=None,
+                  engine: str = "auto") -> dict:
     from ..evaluation.figures import SMOKE_NOTE, figures_from_evaluation
     from ..evaluation.metrics import evaluate_observers, observed_contraction
     from ..evaluation.report import write_report
     from ..evaluation.yardstick import compare_with_yardstick
+    from ..torch_to_casadi.rollout import compile_observers
     observers = dict(kkl)
     observers.update(_baselines(system, info, Qm, Rm))
     if extra:  # §6.3: the same observer trained with the other R, on the same data
@@ -415,10 +429,17 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
         refs = _baselines(system, extra["info"], Qm, extra["R"])
         for name in ("pgain", "ekf"):
             observers[compare_name(extra["R"], name)] = refs[name]
-    selection = _select_on_validation(system, kkl, seed, signal, device,
-                                      EVAL[preset]["n_traj"])
+    # the rollouts as compiled C where a translation exists (the same steps in float64,
+    # torch_to_casadi.rollout), the others in torch
+    if engine == "auto":
+        observers, engines = compile_observers(observers, device=device)
+    else:
+        engines = dict.fromkeys(observers, "torch")
+    selection = _select_on_validation(system, {n: observers[n] for n in kkl}, seed, signal,
+                                      device, EVAL[preset]["n_traj"])
     ev = evaluate_observers(system, observers, test=TESTS, seed=seed, u=signal,
                             device=device, progress=progress, **EVAL[preset])
+    ev.block["protocol"]["engine"] = engines
     compared = None
     if extra:  # Figs 3–4: the first COMPARE observer with R and with the other R, Test W
         name = next(iter(extra["observers"]))
@@ -433,7 +454,7 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
     # contraction of the learned latent dynamics observed along trajectories
     runM = ev.runs["M"]
     block["contraction"] = _contraction(kkl["kkl_opt"], runM.plant.y, runM,
-                                        observed_contraction)
+                                        observed_contraction, observers["kkl_opt"])
     stage2 = dict(s2["kkl_opt"])
     stage2["variants"] = s2
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
@@ -448,11 +469,12 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
     return metrics
 
 
-def _contraction(obs, y, run, observed_contraction) -> dict:
-    """Two latent trajectories (z₀ = T̂(x̂₀) and z₀ = T̂(x₀)) driven by the same y."""
+def _contraction(obs, y, run, observed_contraction, rollout=None) -> dict:
+    """Two latent trajectories (z₀ = T̂(x̂₀) and z₀ = T̂(x₀)) driven by the same y, through
+    ``rollout`` (``obs`` itself or its compiled form)."""
     with torch.no_grad():
         za = obs.model.T(run.xhat0.to(obs.dtype))
         zb = obs.model.T(run.plant.x[:, 0].to(obs.dtype))
-    res = observed_contraction(obs, y, za, zb, run.plant.dt, u=run.plant.u)
+    res = observed_contraction(rollout or obs, y, za, zb, run.plant.dt, u=run.plant.u)
     res.pop("d", None)
     return res

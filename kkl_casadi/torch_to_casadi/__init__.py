@@ -10,6 +10,8 @@ module          what it provides
 ``ekf``         :func:`ekf_step_function`: the sampled-data EKF's step (``ekf``: update with
                 y_k, then the prediction); :func:`ekf_ct_step_function`: the continuous-time
                 EKF's step (``ekf_ct``, Riccati update included)
+``rollout``     :func:`compiled`, :func:`compile_observers`: the evaluation's rollouts of a KKL
+                observer, ``ekf`` and ``ekf_ct`` with their sample step JIT-compiled to C
 ``errors``      :class:`DeployError`, :class:`CompilerNotFoundError`
 ==============  =============================================================================
 
@@ -20,7 +22,9 @@ from .ekf import ekf_ct_step_function, ekf_step_function
 from .errors import CompilerNotFoundError, DeployError
 from .files import build_c, find_c_compiler, save_function, write_c_sources
 from .functions import info_inv_function, observer_functions, to_casadi
+from .rollout import CompiledObserver, compile_observers, compiled
 
-__all__ = ["CompilerNotFoundError", "DeployError", "build_c", "ekf_ct_step_function",
-           "ekf_step_function", "find_c_compiler", "info_inv_function", "observer_functions",
-           "save_function", "to_casadi", "write_c_sources"]
+__all__ = ["CompiledObserver", "CompilerNotFoundError", "DeployError", "build_c",
+           "compile_observers", "compiled", "ekf_ct_step_function", "ekf_step_function",
+           "find_c_compiler", "info_inv_function", "observer_functions", "save_function",
+           "to_casadi", "write_c_sources"]

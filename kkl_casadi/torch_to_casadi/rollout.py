@@ -1,0 +1,315 @@
+"""Compiled rollouts: an observer's sample step as C code, for the evaluation.
+
+:func:`compiled` turns a trained :class:`~kkl_casadi.kkl.KKLObserver` or one of the
+model-based filters ``ekf`` (:class:`~kkl_casadi.evaluation.EKF`) and ``ekf_ct``
+(:class:`~kkl_casadi.evaluation.baselines.EKFContinuous`) into an observer with the same
+``simulate`` whose sample step is its CasADi translation — :func:`.functions.observer_functions`'
+``step``, :func:`.ekf.ekf_step_function`, :func:`.ekf.ekf_ct_step_function` —
+JIT-compiled to C (:func:`~kkl_casadi.evaluation.plant.jit_function`), accumulated over the
+samples (``mapaccum``) and mapped over the trajectories (``map``).  The steps are those of the
+torch observer (the same RK4 scheme: y linear from y_k to y_{k+1}, u_k held, docs/design.md
+"Sample alignment"), without the per-step cost of small torch tensors.
+
+* Numbers: float64 throughout.  A float64 model gives the torch observer's estimates to
+  float64 rounding; a float32 model (the quick and paper presets) is integrated as its float64
+  copy computes — ``T̂`` and ``τ̂`` evaluated by that copy in torch, batched over all samples.
+* Where it does not apply the torch observer runs: tensors on another device than the CPU, a
+  gradient requested, no C compiler (:func:`compiled` then returns None), an observer type
+  without a translation (``ukf``, ``pgain``, ``open_loop``, user observers: their own
+  ``simulate``, see :func:`compile_observers`).
+
+:func:`compile_observers` is what the job's evaluation calls: every observer it can compile,
+the others as given, and which engine each one got (``metrics.json["evaluation"]
+["protocol"]["engine"]``).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import torch
+
+from ..evaluation.baselines import EKF, EKFContinuous
+from ..evaluation.plant import jit_failure, jit_function
+from ..kkl.model import KKLModel, KKLObserver
+from ..observer import Observer, sample_steps, step_at
+from ..systems import SymbolicSystem
+from .ekf import ekf_ct_step_function, ekf_step_function
+from .errors import DeployError
+from .functions import observer_functions
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CompiledObserver", "compile_observers", "compiled"]
+
+Tensor = torch.Tensor
+
+#: samples per call of the accumulated step: bounds the memory of the states it returns
+CHUNK = 512
+#: JIT-compiled steps by their serialized expressions (None: no compiler)
+_STEPS: dict[str, ca.Function | None] = {}
+
+
+def _jit(fn: ca.Function) -> ca.Function | None:
+    """``fn`` compiled to C, cached by its serialized expressions; None without a compiler."""
+    key = fn.serialize()
+    if key not in _STEPS:
+        sym = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+        try:
+            _STEPS[key] = jit_function(f"{fn.name()}_jit", sym, fn.call(sym))
+        except RuntimeError as exc:
+            log.info("compiled rollout of %s: CasADi's JIT could not compile (%s); the torch "
+                     "observer runs instead", fn.name(), jit_failure(exc))
+            _STEPS[key] = None
+    return _STEPS[key]
+
+
+class CompiledObserver(Observer):
+    """An observer whose sample step runs as CasADi-compiled C (:func:`compiled`).
+
+    ``simulate(y, xhat0, dt, u=None)`` returns what the wrapped observer ``source`` returns,
+    computed in float64 (see the module docstring); it takes the same arguments, checked by
+    ``source``, and hands a call it cannot take (another device, a gradient) to ``source``.
+
+    Attributes
+    ----------
+    source : the torch observer
+    name, nx, ny, nu : those of ``source``
+    kind : ``"kkl"``, ``"ekf"`` or ``"ekf_ct"``
+    """
+
+    def __init__(self, source: Observer, step: ca.Function, kind: str, *, n_state: int,
+                 model: KKLModel | None = None):
+        self.source = source
+        self.kind = kind
+        self.name = source.name
+        self.nx, self.ny, self.nu = source.nx, source.ny, int(getattr(source, "nu", 0) or 0)
+        self._step = step
+        self._ns = int(n_state)
+        self._maps: dict[tuple[int, int], ca.Function] = {}
+        self._model = model                 # KKL: the float64 copy of T̂, τ̂
+
+    def __repr__(self) -> str:
+        return f"CompiledObserver({self.source!r})"
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return torch.float64
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device("cpu")
+
+    # ---------------------------------------------------------------------------------------
+    def _accumulate(self, s0: np.ndarray, steps: list[np.ndarray]) -> tuple[np.ndarray, ...]:
+        """Run the compiled step over K samples of B trajectories: ``s0 (B, ns)`` and the
+        per-step inputs ``(B, K, m)``; returns every output of the step ``(B, K, n_out)``
+        (the first is the accumulated state after each step), in chunks of :data:`CHUNK`.
+
+        CasADi's mapped layout, trajectory b's step k in column ``b·K + k`` of an
+        ``(m, B·K)`` column-major matrix, is the C-ordered ``(B, K, m)`` array itself: the
+        arrays are handed over as buffers, without copies."""
+        B, K = steps[0].shape[:2]
+        n_out = self._step.n_out()
+        outs = [np.empty((B, K, self._step.size1_out(i))) for i in range(n_out)]
+        s = np.ascontiguousarray(s0, dtype=float)
+        for c0 in range(0, K, CHUNK):
+            k = min(CHUNK, K - c0)
+            fn = self._maps.get((B, k))
+            if fn is None:
+                fn = self._maps[(B, k)] = self._step.mapaccum(f"{self._step.name()}_acc",
+                                                              k).map(B)
+            buf, run = fn.buffer()
+            ins = [s] + [np.ascontiguousarray(a[:, c0:c0 + k], dtype=float) for a in steps]
+            res = [np.empty((B, k, o.shape[2])) for o in outs]
+            for i, arr in enumerate(ins):
+                buf.set_arg(i, memoryview(arr))
+            for i, arr in enumerate(res):
+                buf.set_res(i, memoryview(arr))
+            run()
+            for o, r in zip(outs, res):
+                o[:, c0:c0 + k] = r
+            s = np.ascontiguousarray(res[0][:, -1])
+        return tuple(outs)
+
+    @staticmethod
+    def _takes(grad: bool, *tensors) -> bool:
+        """Whether the compiled step takes the call: no gradient, every tensor on the CPU."""
+        return not grad and all(t.device.type == "cpu" for t in tensors
+                                if isinstance(t, Tensor))
+
+    def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None, *,
+                 grad: bool = False) -> Tensor:
+        """Estimates ``(B, N, nx)`` at the sample times of ``y (B, N, ny)`` from ``x̂₀ (B, nx)``
+        (the known input ``u (B, N, nu)`` of a system with inputs), in ``y``'s dtype."""
+        if not self._takes(grad, y, xhat0, u):
+            kw = {} if u is None else {"u": u}
+            if grad:
+                kw["grad"] = True
+            return self.source.simulate(y, xhat0, dt, **kw)
+        u = self._checked(y, xhat0, dt, u)
+        steps = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
+        yn = y.detach().to(torch.float64).numpy()
+        un = None if u is None else u.detach().to(torch.float64).numpy()
+        x0 = xhat0.detach().to(torch.float64)
+        with torch.no_grad():
+            xh = self._estimates(yn, un, x0, steps)
+        return xh.to(y.dtype)
+
+    def _checked(self, y, xhat0, dt, u):
+        src = self.source
+        if self.kind == "kkl":
+            src._check(y, xhat0, self.nx, "xhat0", u)
+            return u
+        src.check_inputs(y, xhat0, dt)
+        return src._input(y, u)
+
+    def _estimates(self, y: np.ndarray, u: np.ndarray | None, x0: Tensor, steps) -> Tensor:
+        B, N, _ = y.shape
+        h = np.asarray([step_at(steps, k) for k in range(N)], float)
+        if self.kind == "kkl":
+            z = self.latent(y, u, self._model.T(x0).numpy(), h)
+            return self._model.tau(torch.from_numpy(z))
+        S0 = np.asarray(self.source.S0, float).reshape(1, -1, order="F")    # vec S₀
+        s0 = np.hstack([x0.numpy(), np.repeat(S0, B, 0)])
+        hk = np.broadcast_to(h[None, :, None], (B, N, 1))
+        if self.kind == "ekf":     # at t_k: the update with y_k, then the prediction
+            ins = [y] + ([] if u is None else [u]) + [hk]
+            return torch.from_numpy(self._accumulate(s0, ins)[1])
+        # ekf_ct: one joint step of (x̂, S) per interval; x̂(t_0) = x̂_0
+        xs = np.empty((B, N, self.nx))
+        xs[:, 0] = x0.numpy()
+        if N > 1:
+            ins = [y[:, :-1], y[:, 1:]] + ([] if u is None else [u[:, :-1]]) + [hk[:, :-1]]
+            xs[:, 1:] = self._accumulate(s0, ins)[0][:, :, :self.nx]
+        return torch.from_numpy(xs)
+
+    def latent(self, y: np.ndarray, u: np.ndarray | None, z0: np.ndarray,
+               h: np.ndarray) -> np.ndarray:
+        """The latent trajectory ``(B, N, nz)`` of a compiled KKL observer from ``z0 (B, nz)``
+        (float64 arrays; ``h`` the step of each sample, :func:`~kkl_casadi.observer.step_at`)."""
+        B, N, _ = y.shape
+        zs = np.empty((B, N, z0.shape[1]))
+        zs[:, 0] = z0
+        if N > 1:
+            hk = np.broadcast_to(h[None, :-1, None], (B, N - 1, 1))
+            ins = [y[:, :-1], y[:, 1:]] + ([] if u is None else [u[:, :-1]]) + [hk]
+            zs[:, 1:] = self._accumulate(z0, ins)[0]
+        return zs
+
+    def simulate_latent(self, y: Tensor, z0: Tensor, dt: float, *, grad: bool = False,
+                        u: Tensor | None = None) -> Tensor:
+        """:meth:`KKLObserver.simulate_latent <kkl_casadi.kkl.KKLObserver.simulate_latent>`,
+        compiled (a KKL observer only); in ``y``'s dtype."""
+        if self.kind != "kkl":
+            raise DeployError(f"{self.name} is a {self.kind} filter: it has no latent state")
+        if not self._takes(grad, y, z0, u):
+            return self.source.simulate_latent(y, z0, dt, grad=grad, u=u)
+        self.source._check(y, z0, self.source.nz, "z0", u)
+        steps = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
+        h = np.asarray([step_at(steps, k) for k in range(y.shape[1])], float)
+        z = self.latent(y.detach().double().numpy(),
+                        None if u is None else u.detach().double().numpy(),
+                        z0.detach().double().numpy(), h)
+        return torch.from_numpy(z).to(y.dtype)
+
+    def certificate(self):
+        """The wrapped observer's certificate (a KKL observer)."""
+        return self.source.certificate()
+
+
+def _square_state(nx: int):
+    """The filter's state ``s = (x, vec S)`` (column-major) split into ``x``, ``S``."""
+    s = ca.SX.sym("s", nx + nx * nx)
+    return s, s[:nx], ca.reshape(s[nx:], nx, nx)
+
+
+def _ekf_step(obs: EKF, system: SymbolicSystem) -> ca.Function:
+    f = ekf_step_function(system, obs.Q, obs.R)
+    s, x, S = _square_state(obs.nx)
+    y = ca.SX.sym("y", obs.ny)
+    u = [ca.SX.sym("u", obs.nu)] if obs.nu else []
+    dt = ca.SX.sym("dt")
+    xf, _Sf, xn, Sn = f(x, S, y, *u, dt)
+    return ca.Function("kkl_ekf_sample", [s, y, *u, dt], [ca.vertcat(xn, ca.vec(Sn)), xf])
+
+
+def _ekf_ct_step(obs: EKFContinuous, system: SymbolicSystem) -> ca.Function:
+    f = ekf_ct_step_function(system, obs.Q, obs.R)
+    s, x, S = _square_state(obs.nx)
+    yp, y = ca.SX.sym("y_prev", obs.ny), ca.SX.sym("y", obs.ny)
+    u = [ca.SX.sym("u", obs.nu)] if obs.nu else []
+    dt = ca.SX.sym("dt")
+    xn, Sn = f(x, S, yp, y, *u, dt)
+    return ca.Function("kkl_ekf_ct_sample", [s, yp, y, *u, dt], [ca.vertcat(xn, ca.vec(Sn))])
+
+
+def compiled(observer: Observer) -> CompiledObserver | None:
+    """The observer with its sample step compiled to C (:class:`CompiledObserver`), or None.
+
+    Parameters
+    ----------
+    observer : KKLObserver, EKF or EKFContinuous
+        A KKL observer of any variant (NodeREN or fixed linear latent dynamics, with or
+        without known inputs); a filter of a :class:`~kkl_casadi.SymbolicSystem` (its Q, R,
+        S₀ kept).  The exact classes: a subclass may compute something else.
+
+    Returns
+    -------
+    CompiledObserver, or None where CasADi's JIT finds no working C compiler.
+
+    Raises
+    ------
+    DeployError
+        Another observer type, a filter of a torch-only model, a model without a translation
+        (:func:`~.functions.to_casadi`).
+    """
+    kind = {KKLObserver: "kkl", EKF: "ekf", EKFContinuous: "ekf_ct"}.get(type(observer))
+    if kind is None:
+        raise DeployError(f"no compiled rollout for a {type(observer).__name__}; compiled "
+                          "takes a KKLObserver, an EKF or an EKFContinuous")
+    if kind == "kkl":
+        step = observer_functions(observer, name="kkl")["step"]
+        model = copy.deepcopy(observer.model).to(device="cpu", dtype=torch.float64)
+        model.requires_grad_(False)
+        n_state = observer.nz
+    else:
+        system = observer.system
+        if not isinstance(system, SymbolicSystem):
+            raise DeployError(f"{observer.name}: a compiled filter needs the SymbolicSystem "
+                              f"(CasADi expressions), got a {type(system).__name__}")
+        step = (_ekf_step if kind == "ekf" else _ekf_ct_step)(observer, system)
+        model, n_state = None, observer.nx * (observer.nx + 1)
+    fn = _jit(step)
+    if fn is None:
+        return None
+    return CompiledObserver(observer, fn, kind, n_state=n_state, model=model)
+
+
+def compile_observers(observers: Mapping[str, Any], *, device: Any = None
+                      ) -> tuple[dict[str, Any], dict[str, str]]:
+    """Every observer of ``observers`` that :func:`compiled` takes, compiled; the others as
+    given.
+
+    Returns ``(observers, engine)``: the same names in the same order, and ``{name:
+    "casadi" | "torch"}``.  Nothing is compiled for a device other than the CPU, nor without
+    a C compiler (then every observer keeps its torch rollout)."""
+    out: dict[str, Any] = {}
+    engine: dict[str, str] = {}
+    cpu = device is None or torch.device(device).type == "cpu"
+    for name, obs in observers.items():
+        fast = None
+        if cpu and type(obs) in (KKLObserver, EKF, EKFContinuous) and (
+                type(obs) is KKLObserver or isinstance(obs.system, SymbolicSystem)):
+            try:
+                fast = compiled(obs)
+            except DeployError as exc:       # a model without a translation
+                log.info("observer %s keeps its torch rollout: %s", name, exc)
+        out[name] = obs if fast is None else fast
+        engine[name] = "torch" if fast is None else "casadi"
+    return out, engine

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from kkl_casadi.evaluation.metrics import evaluate_observers
-from kkl_casadi.kkl.model import KKLObserver, build_model
+from kkl_casadi.kkl.model import Cast, KKLObserver, build_model
 from kkl_casadi.options.stage2 import resolve_stage2_options
 from kkl_casadi.riccati import InfoInvNet
 from kkl_casadi.systems import get_system
@@ -56,9 +56,13 @@ def untrained(system, seed: int) -> dict:
                                          input_domain=box), name, system=system)
            for name, latent in VARIANTS}
     torch.manual_seed(seed)
-    info = InfoInvNet(system.nx, system.domain, hidden=(64, 64, 64),
+    lo, hi = (np.asarray(b, float) for b in system.domain)
+    if system.nu:                   # P̂⁻¹(x, u) on the joint box, as stage 1 builds it
+        lo = np.concatenate([lo, np.asarray(box[0], float)])
+        hi = np.concatenate([hi, np.asarray(box[1], float)])
+    info = InfoInvNet(system.nx, (lo, hi), hidden=(64, 64, 64),
                       n_in=system.nx + system.nu if system.nu else None).float()
-    return {"kkl": kkl, "info": info}
+    return {"kkl": kkl, "info": Cast(info)}     # called in float32, as a loaded float32 P̂⁻¹
 
 
 def observers_of(system, run: Path | None, seed: int) -> dict:

@@ -81,7 +81,7 @@ def test_compiled_filters_equal_the_torch_filters(vdp, monkeypatch):
     monkeypatch.setattr(rollout_mod, "CHUNK", 50)
     y, xh0 = _data(vdp, B=3, horizon=1.5)
     Q, R, S0 = np.diag([0.5, 2.0]), np.array([[0.3]]), np.array([[2.0, 0.3], [0.3, 1.0]])
-    for cls in (EKF, EKFContinuous):
+    for cls in (EKF, EKFContinuous, UKF):
         obs = cls(vdp, Q, R, S0=S0)
         ref = obs.simulate(y, xh0, 0.01)
         out = compiled(obs).simulate(y, xh0, 0.01)
@@ -97,7 +97,8 @@ def test_irregular_steps_and_known_inputs(monkeypatch):
     u = Multisine().sample(s, B, N, 0.01, seed=2)
     y, xh0 = _data(s, B=B, horizon=(N - 1) * 0.01, u=u)
     steps = (0.01 + 0.004 * np.sin(np.arange(N - 1))).tolist()
-    for obs in (_kkl(s), EKF(s, 1.0, 0.5), EKFContinuous(s, 1.0, 0.5)):
+    for obs in (_kkl(s), EKF(s, 1.0, 0.5), EKFContinuous(s, 1.0, 0.5),
+                UKF(s, 1.0, 0.5, alpha=0.8, kappa=1.0)):
         with torch.no_grad():
             ref = obs.simulate(y, xh0, steps, u=u)
         out = compiled(obs).simulate(y, xh0, steps, u=u)
@@ -112,8 +113,8 @@ def test_what_is_not_compiled_runs_in_torch(vdp, monkeypatch):
                  "pgain": PGain(vdp, ConstantInfoInv(np.eye(2)))}
     out, engine = compile_observers(observers)
     assert list(out) == list(observers)
-    assert engine == {"kkl": "casadi", "ekf": "casadi", "ukf": "torch", "pgain": "torch"}
-    assert out["ukf"] is observers["ukf"] and out["pgain"] is observers["pgain"]
+    assert engine == {"kkl": "casadi", "ekf": "casadi", "ukf": "casadi", "pgain": "torch"}
+    assert out["pgain"] is observers["pgain"]
     # another device: nothing compiled
     _, engine = compile_observers(observers, device="cuda")
     assert set(engine.values()) == {"torch"}
@@ -121,8 +122,8 @@ def test_what_is_not_compiled_runs_in_torch(vdp, monkeypatch):
     y, xh0 = _data(vdp, B=2, horizon=0.2)
     g = out["kkl"].simulate(y, xh0, 0.01, grad=True)
     assert g.requires_grad
-    with pytest.raises(DeployError, match="no compiled rollout for a UKF"):
-        compiled(observers["ukf"])
+    with pytest.raises(DeployError, match="no compiled rollout for a PGain"):
+        compiled(observers["pgain"])
     with pytest.raises(DeployError, match="needs the SymbolicSystem"):
         compiled(EKF(vdp.to_torch()))
     with pytest.raises(DeployError, match="no latent state"):
@@ -137,3 +138,26 @@ def test_without_a_compiler_every_observer_keeps_its_torch_rollout(vdp, monkeypa
     out, engine = compile_observers(observers)
     assert engine == {"kkl": "torch", "ekf": "torch"}
     assert out["kkl"] is observers["kkl"]
+
+
+def test_the_ukf_trajectories_whose_factor_fails_are_the_torch_filters(vdp, monkeypatch):
+    """Where the compiled UKF's estimates are not finite (its Cholesky factor failed, where the
+    torch filter takes an eigenvalue-clamped one), the torch UKF runs those trajectories."""
+    y, xh0 = _data(vdp, B=4, horizon=0.5)
+    ukf = UKF(vdp)
+    ref = ukf.simulate(y, xh0, 0.01)
+    fast = compiled(ukf)
+    real = CompiledObserver._estimates
+
+    def broken(self, *args):             # a factor that failed on trajectory 2 at step 10
+        xh = real(self, *args)
+        xh[2, 10:] = float("nan")
+        return xh
+
+    monkeypatch.setattr(CompiledObserver, "_estimates", broken)
+    calls = []
+    monkeypatch.setattr(ukf, "simulate", lambda y_, x_, dt, **kw: calls.append(y_.shape[0])
+                        or UKF.simulate(ukf, y_, x_, dt, **kw))
+    out = fast.simulate(y, xh0, 0.01)
+    assert calls == [1]                  # only the broken trajectory ran again
+    assert _rel(out, ref) < 1e-12

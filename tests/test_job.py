@@ -99,7 +99,7 @@ def test_evaluate_reproduces_the_metrics_from_saved_models(vdp_run, tmp_path):
 
 
 def test_compiled_rollouts_give_the_numbers_of_the_torch_rollouts(vdp_run, tmp_path):
-    """The run's evaluation (compiled KKL observers, ekf, ekf_ct) against ``engine="torch"``
+    """The run's evaluation (compiled KKL observers, ekf, ukf, ekf_ct) against ``engine="torch"``
     on the same saved models: the same metrics to float64 rounding, and each observer's
     engine recorded."""
     copy = tmp_path / "copy"
@@ -107,9 +107,9 @@ def test_compiled_rollouts_give_the_numbers_of_the_torch_rollouts(vdp_run, tmp_p
     auto = json.loads((copy / "metrics.json").read_text())["evaluation"]
     torch_ev = pipeline.evaluate(copy, progress=False, engine="torch")["evaluation"]
     compiled = {n for n, e in auto["protocol"]["engine"].items() if e == "casadi"}
-    assert {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "ekf",
+    assert {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "ekf", "ukf",
             "ekf_ct"} <= compiled
-    assert not compiled & {"ukf", "pgain", "open_loop"}
+    assert not compiled & {"pgain", "open_loop"}
     assert set(torch_ev["protocol"]["engine"].values()) == {"torch"}
     for test in ("M", "W", "N"):
         for name, r in auto[test].items():

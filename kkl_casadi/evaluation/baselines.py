@@ -450,6 +450,7 @@ class UKF(_CovFilter):
         wm[0] = lam / (n + lam)
         wc[0] = wm[0] + 1.0 - alpha ** 2 + beta
         self.c, self.wm, self.wc = n + lam, wm, wc
+        self.spread = {"alpha": float(alpha), "beta": float(beta), "kappa": float(kappa)}
         self.last_cov: Tensor | None = None
 
     def _sigma(self, x: Tensor, S: Tensor) -> Tensor:

@@ -9,16 +9,18 @@ module          what it provides
                 and an example ``main``), :func:`build_c`, :func:`find_c_compiler`
 ``ekf``         :func:`ekf_step_function`: the sampled-data EKF's step (``ekf``: update with
                 y_k, then the prediction); :func:`ekf_ct_step_function`: the continuous-time
-                EKF's step (``ekf_ct``, Riccati update included)
+                EKF's step (``ekf_ct``, Riccati update included); :func:`ukf_step_function`:
+                the UKF's (``ukf``)
 ``rollout``     :func:`compiled`, :func:`compile_observers`: the evaluation's rollouts of a KKL
-                observer, ``ekf`` and ``ekf_ct`` with their sample step JIT-compiled to C
+                observer, ``ekf``, ``ukf`` and ``ekf_ct`` with their sample step JIT-compiled
+                to C
 ``errors``      :class:`DeployError`, :class:`CompilerNotFoundError`
 ==============  =============================================================================
 
 A run folder is exported by :func:`kkl_casadi.job.export_run` (``kkl-casadi export``).
 """
 
-from .ekf import ekf_ct_step_function, ekf_step_function
+from .ekf import ekf_ct_step_function, ekf_step_function, ukf_step_function
 from .errors import CompilerNotFoundError, DeployError
 from .files import build_c, find_c_compiler, save_function, write_c_sources
 from .functions import info_inv_function, observer_functions, to_casadi
@@ -27,4 +29,4 @@ from .rollout import CompiledObserver, compile_observers, compiled
 __all__ = ["CompiledObserver", "CompilerNotFoundError", "DeployError", "build_c",
            "compile_observers", "compiled", "ekf_ct_step_function", "ekf_step_function",
            "find_c_compiler", "info_inv_function", "observer_functions", "save_function",
-           "to_casadi", "write_c_sources"]
+           "to_casadi", "ukf_step_function", "write_c_sources"]

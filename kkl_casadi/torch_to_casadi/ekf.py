@@ -1,4 +1,5 @@
-"""The EKF baselines as one CasADi step each (a reference for the deployed observer: cost, MPC).
+"""The filter baselines as one CasADi step each (a reference for the deployed observer: cost,
+MPC; the compiled rollouts of the evaluation).
 
 * :func:`ekf_step_function`: the sampled-data EKF ``ekf`` of
   :class:`~kkl_casadi.evaluation.EKF` — the measurement update with ``y_k`` at t_k, then the
@@ -7,7 +8,11 @@
   :class:`~kkl_casadi.evaluation.baselines.EKFContinuous` — one joint RK4 step of
   ``(x̂, S)`` over [t_k, t_{k+1}] with y linear between y_k and y_{k+1}.
 
-Both follow their torch filter operation by operation (docs/design.md, "Sample alignment").
+* :func:`ukf_step_function`: the unscented filter ``ukf`` of
+  :class:`~kkl_casadi.evaluation.baselines.UKF` — the same update and prediction through
+  sigma points.
+
+Each follows its torch filter operation by operation (docs/design.md, "Sample alignment").
 A known input enters in one of two ways: the system's own input (a
 :class:`~kkl_casadi.systems.SymbolicSystem` with ``nu > 0``: ``f(x, u)``, ``h(x, u)``, as the
 torch filters use it), or ``input_matrix`` ``B`` of an autonomous system (``f(x) + B u``,
@@ -19,11 +24,12 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from ..evaluation.baselines import UKF
 from ..systems import SymbolicSystem
 from ..weights import weight_matrix
 from .errors import DeployError
 
-__all__ = ["ekf_ct_step_function", "ekf_step_function"]
+__all__ = ["ekf_ct_step_function", "ekf_step_function", "ukf_step_function"]
 
 
 def _model(system, input_matrix):
@@ -54,6 +60,17 @@ def _model(system, input_matrix):
 
 def _sym(M):
     return 0.5 * (M + M.T)
+
+
+def _sampled_function(name, x, S, y, u, dt, xf, Sf, x_next, S_next) -> ca.Function:
+    """The step of a sampled-data filter: ``(x, S, y, [u], dt) -> (xhat, S_filtered, x_next,
+    S_next)``."""
+    ins, names = [x, S, y], ["x", "S", "y"]
+    if u is not None:
+        ins.append(u)
+        names.append("u")
+    return ca.Function(name, ins + [dt], [xf, Sf, x_next, S_next], names + ["dt"],
+                       ["xhat", "S_filtered", "x_next", "S_next"])
 
 
 def ekf_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, input_matrix=None,
@@ -128,12 +145,7 @@ def ekf_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, input_matrix=None
     x_next = xf + h6 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
     Phi = eye + h6 * (k1p + 2.0 * k2p + 2.0 * k3p + k4p)
     S_next = _sym(ca.mtimes([Phi, Sf, Phi.T]) + Qm * dt)
-    ins, names = [x, S, y], ["x", "S", "y"]
-    if u is not None:
-        ins.append(u)
-        names.append("u")
-    return ca.Function(name, ins + [dt], [xf, Sf, x_next, S_next], names + ["dt"],
-                       ["xhat", "S_filtered", "x_next", "S_next"])
+    return _sampled_function(name, x, S, y, u, dt, xf, Sf, x_next, S_next)
 
 
 def ekf_ct_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, input_matrix=None,
@@ -200,3 +212,77 @@ def ekf_ct_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, input_matrix=N
         names.append("u")
     return ca.Function(name, ins + [dt], [x_next, S_next], names + ["dt"],
                        ["x_next", "S_next"])
+
+
+def ukf_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, alpha: float = 1.0,
+                      beta: float = 2.0, kappa: float = 0.0,
+                      name: str = "ukf_step") -> ca.Function:
+    """One step of the unscented filter of :class:`~kkl_casadi.evaluation.baselines.UKF`
+    (``ukf``) in CasADi: at t_k, from the prediction ``(x, S)``, the update with ``y = y_k``,
+
+    .. math::
+
+        χ = x ± \\text{columns of } L, \\; L L^\\top = (n + λ) S, \\quad
+        \\hat y = Σ W^m h(χ), \\quad P_{yy} = Σ W^c (h(χ) − \\hat y)(·)^\\top + R_d,
+
+        P_{xy} = Σ W^c (χ − x)(h(χ) − \\hat y)^\\top, \\quad K = P_{xy} P_{yy}^{-1}, \\quad
+        \\hat x_{k|k} = x + K (y_k − \\hat y), \\quad S_{k|k} = S − K P_{yy} K^\\top,
+
+    then the prediction: the sigma points of ``(x̂_{k|k}, S_{k|k})`` through one RK4 step of
+    ``f`` over dt, their weighted mean and covariance plus ``Q dt``; ``R_d = R / dt``, every
+    covariance symmetrized, the weights and λ of the torch filter (Wan & van der Merwe's
+    scaled transform with ``alpha``, ``beta``, ``kappa``).  ``L`` is the Cholesky factor
+    (``casadi.chol``); where ``(n + λ) S`` is not positive definite to rounding it is NaN,
+    while the torch filter falls back to an eigenvalue-clamped factor: a caller compares the
+    two only where this step's estimates are finite.
+
+    Returns
+    -------
+    casadi.Function
+        ``(x (nx), S (nx, nx), y (ny), dt) -> (xhat, S_filtered, x_next, S_next)``, or
+        ``(x, S, y, u (nu), dt) -> ...`` for a system with known inputs (``u = u_k``, held).
+    """
+    u, f, h, _A, _C = _model(system, None)
+    nx, ny = system.nx, system.ny
+    ref = UKF(system, Q, R, alpha=alpha, beta=beta, kappa=kappa)    # weights, checked
+    Qm, Rm = ca.DM(ref.Q), ca.DM(ref.R)
+    wm, wc, c = [float(w) for w in ref.wm], [float(w) for w in ref.wc], float(ref.c)
+    x = ca.SX.sym("x", nx)
+    S = ca.SX.sym("S", nx, nx)
+    y = ca.SX.sym("y", ny)
+    dt = ca.SX.sym("dt")
+
+    def sigma(m, P):
+        L = ca.chol(c * _sym(P)).T                  # lower: L Lᵀ = (n + λ) S
+        return [m] + [m + L[:, i] for i in range(nx)] + [m - L[:, i] for i in range(nx)]
+
+    def mean(pts):
+        return sum((w * p for w, p in zip(wm, pts)), ca.SX.zeros(pts[0].shape))
+
+    def cross(a, b):
+        return sum((w * ca.mtimes(p, q.T) for w, p, q in zip(wc, a, b)),
+                   ca.SX.zeros(a[0].shape[0], b[0].shape[0]))
+
+    chi = sigma(x, S)                               # the update with y_k
+    hy = [h(p, u) for p in chi]
+    yhat = mean(hy)
+    dy = [v - yhat for v in hy]
+    Pyy = cross(dy, dy) + Rm / dt
+    Pxy = cross([p - x for p in chi], dy)
+    gain = ca.solve(Pyy, Pxy.T).T
+    xf = x + ca.mtimes(gain, y - yhat)
+    Sf = _sym(S - ca.mtimes([gain, Pyy, gain.T]))
+    h2, h6 = 0.5 * dt, dt / 6.0                     # the prediction: RK4 of every point
+
+    def rk4(p):
+        k1 = f(p, u)
+        k2 = f(p + h2 * k1, u)
+        k3 = f(p + h2 * k2, u)
+        k4 = f(p + dt * k3, u)
+        return p + h6 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    pts = [rk4(p) for p in sigma(xf, Sf)]
+    x_next = mean(pts)
+    d = [p - x_next for p in pts]
+    S_next = _sym(cross(d, d) + Qm * dt)
+    return _sampled_function(name, x, S, y, u, dt, xf, Sf, x_next, S_next)

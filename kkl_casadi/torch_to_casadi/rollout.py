@@ -1,10 +1,12 @@
 """Compiled rollouts: an observer's sample step as C code, for the evaluation.
 
 :func:`compiled` turns a trained :class:`~kkl_casadi.kkl.KKLObserver` or one of the
-model-based filters ``ekf`` (:class:`~kkl_casadi.evaluation.EKF`) and ``ekf_ct``
-(:class:`~kkl_casadi.evaluation.baselines.EKFContinuous`) into an observer with the same
-``simulate`` whose sample step is its CasADi translation — :func:`.functions.observer_functions`'
-``step``, :func:`.ekf.ekf_step_function`, :func:`.ekf.ekf_ct_step_function` —
+model-based filters ``ekf`` (:class:`~kkl_casadi.evaluation.EKF`), ``ekf_ct``
+(:class:`~kkl_casadi.evaluation.baselines.EKFContinuous`) and ``ukf``
+(:class:`~kkl_casadi.evaluation.baselines.UKF`) into an observer with the same ``simulate``
+whose sample step is its CasADi translation — :func:`.functions.observer_functions`' ``step``,
+:func:`.ekf.ekf_step_function`, :func:`.ekf.ekf_ct_step_function`,
+:func:`.ekf.ukf_step_function` —
 JIT-compiled to C (:func:`~kkl_casadi.evaluation.plant.jit_function`), accumulated over the
 samples (``mapaccum``) and mapped over the trajectories (``map``).  The steps are those of the
 torch observer (the same RK4 scheme: y linear from y_k to y_{k+1}, u_k held, docs/design.md
@@ -15,8 +17,11 @@ torch observer (the same RK4 scheme: y linear from y_k to y_{k+1}, u_k held, doc
   copy computes — ``T̂`` and ``τ̂`` evaluated by that copy in torch, batched over all samples.
 * Where it does not apply the torch observer runs: tensors on another device than the CPU, a
   gradient requested, no C compiler (:func:`compiled` then returns None), an observer type
-  without a translation (``ukf``, ``pgain``, ``open_loop``, user observers: their own
-  ``simulate``, see :func:`compile_observers`).
+  without a translation (``pgain``: its P̂⁻¹ network at every RK4 stage is cheaper as
+  batched torch products than as scalar C; ``open_loop``; user observers: their own
+  ``simulate``, see :func:`compile_observers`).  The trajectories on which the compiled UKF's
+  estimates are not finite (a covariance whose Cholesky factor fails, where the torch filter
+  takes an eigenvalue-clamped one; a diverged filter) are run again by the torch UKF.
 
 :func:`compile_observers` is what the job's evaluation calls: every observer it can compile,
 the others as given, and which engine each one got (``metrics.json["evaluation"]
@@ -34,12 +39,12 @@ import casadi as ca
 import numpy as np
 import torch
 
-from ..evaluation.baselines import EKF, EKFContinuous
+from ..evaluation.baselines import EKF, UKF, EKFContinuous
 from ..evaluation.plant import jit_failure, jit_function
 from ..kkl.model import KKLModel, KKLObserver
 from ..observer import Observer, sample_steps, step_at
 from ..systems import SymbolicSystem
-from .ekf import ekf_ct_step_function, ekf_step_function
+from .ekf import ekf_ct_step_function, ekf_step_function, ukf_step_function
 from .errors import DeployError
 from .functions import observer_functions
 
@@ -80,7 +85,7 @@ class CompiledObserver(Observer):
     ----------
     source : the torch observer
     name, nx, ny, nu : those of ``source``
-    kind : ``"kkl"``, ``"ekf"`` or ``"ekf_ct"``
+    kind : ``"kkl"``, ``"ekf"``, ``"ekf_ct"`` or ``"ukf"``
     """
 
     def __init__(self, source: Observer, step: ca.Function, kind: str, *, n_state: int,
@@ -159,6 +164,12 @@ class CompiledObserver(Observer):
         x0 = xhat0.detach().to(torch.float64)
         with torch.no_grad():
             xh = self._estimates(yn, un, x0, steps)
+        if self.kind == "ukf":      # where the Cholesky factor failed: the torch filter's own
+            redo = ~torch.isfinite(xh).all(-1).all(-1)
+            if bool(redo.any()):
+                kw = {} if u is None else {"u": u[redo]}
+                xh[redo] = self.source.simulate(y[redo].double(), xhat0[redo].double(), dt,
+                                                **kw)
         return xh.to(y.dtype)
 
     def _checked(self, y, xhat0, dt, u):
@@ -178,7 +189,7 @@ class CompiledObserver(Observer):
         S0 = np.asarray(self.source.S0, float).reshape(1, -1, order="F")    # vec S₀
         s0 = np.hstack([x0.numpy(), np.repeat(S0, B, 0)])
         hk = np.broadcast_to(h[None, :, None], (B, N, 1))
-        if self.kind == "ekf":     # at t_k: the update with y_k, then the prediction
+        if self.kind in ("ekf", "ukf"):   # at t_k: the update with y_k, then the prediction
             ins = [y] + ([] if u is None else [u]) + [hk]
             return torch.from_numpy(self._accumulate(s0, ins)[1])
         # ekf_ct: one joint step of (x̂, S) per interval; x̂(t_0) = x̂_0
@@ -229,14 +240,25 @@ def _square_state(nx: int):
     return s, s[:nx], ca.reshape(s[nx:], nx, nx)
 
 
-def _ekf_step(obs: EKF, system: SymbolicSystem) -> ca.Function:
-    f = ekf_step_function(system, obs.Q, obs.R)
+def _sampled_step(f: ca.Function, obs, name: str) -> ca.Function:
+    """A sampled-data filter's step ``(x, S, y_k, [u_k], dt) -> (x̂_{k|k}, S_{k|k}, x_{k+1},
+    S_{k+1})`` (:func:`.ekf.ekf_step_function`, :func:`.ekf.ukf_step_function`) as
+    ``(s, y_k, [u_k], dt) -> (s_{k+1}, x̂_{k|k})`` on the state ``s = (x, vec S)``."""
     s, x, S = _square_state(obs.nx)
     y = ca.SX.sym("y", obs.ny)
     u = [ca.SX.sym("u", obs.nu)] if obs.nu else []
     dt = ca.SX.sym("dt")
     xf, _Sf, xn, Sn = f(x, S, y, *u, dt)
-    return ca.Function("kkl_ekf_sample", [s, y, *u, dt], [ca.vertcat(xn, ca.vec(Sn)), xf])
+    return ca.Function(name, [s, y, *u, dt], [ca.vertcat(xn, ca.vec(Sn)), xf])
+
+
+def _ekf_step(obs: EKF, system: SymbolicSystem) -> ca.Function:
+    return _sampled_step(ekf_step_function(system, obs.Q, obs.R), obs, "kkl_ekf_sample")
+
+
+def _ukf_step(obs: UKF, system: SymbolicSystem) -> ca.Function:
+    return _sampled_step(ukf_step_function(system, obs.Q, obs.R, **obs.spread), obs,
+                         "kkl_ukf_sample")
 
 
 def _ekf_ct_step(obs: EKFContinuous, system: SymbolicSystem) -> ca.Function:
@@ -249,12 +271,17 @@ def _ekf_ct_step(obs: EKFContinuous, system: SymbolicSystem) -> ca.Function:
     return ca.Function("kkl_ekf_ct_sample", [s, yp, y, *u, dt], [ca.vertcat(xn, ca.vec(Sn))])
 
 
+#: the observer classes with a compiled rollout (the exact classes: a subclass may compute
+#: something else)
+_KINDS = {KKLObserver: "kkl", EKF: "ekf", EKFContinuous: "ekf_ct", UKF: "ukf"}
+
+
 def compiled(observer: Observer) -> CompiledObserver | None:
     """The observer with its sample step compiled to C (:class:`CompiledObserver`), or None.
 
     Parameters
     ----------
-    observer : KKLObserver, EKF or EKFContinuous
+    observer : KKLObserver, EKF, EKFContinuous or UKF
         A KKL observer of any variant (NodeREN or fixed linear latent dynamics, with or
         without known inputs); a filter of a :class:`~kkl_casadi.SymbolicSystem` (its Q, R,
         S₀ kept).  The exact classes: a subclass may compute something else.
@@ -269,10 +296,10 @@ def compiled(observer: Observer) -> CompiledObserver | None:
         Another observer type, a filter of a torch-only model, a model without a translation
         (:func:`~.functions.to_casadi`).
     """
-    kind = {KKLObserver: "kkl", EKF: "ekf", EKFContinuous: "ekf_ct"}.get(type(observer))
+    kind = _KINDS.get(type(observer))
     if kind is None:
         raise DeployError(f"no compiled rollout for a {type(observer).__name__}; compiled "
-                          "takes a KKLObserver, an EKF or an EKFContinuous")
+                          "takes a KKLObserver, an EKF, an EKFContinuous or a UKF")
     if kind == "kkl":
         step = observer_functions(observer, name="kkl")["step"]
         model = copy.deepcopy(observer.model).to(device="cpu", dtype=torch.float64)
@@ -283,7 +310,8 @@ def compiled(observer: Observer) -> CompiledObserver | None:
         if not isinstance(system, SymbolicSystem):
             raise DeployError(f"{observer.name}: a compiled filter needs the SymbolicSystem "
                               f"(CasADi expressions), got a {type(system).__name__}")
-        step = (_ekf_step if kind == "ekf" else _ekf_ct_step)(observer, system)
+        step = {"ekf": _ekf_step, "ekf_ct": _ekf_ct_step, "ukf": _ukf_step}[kind](observer,
+                                                                                  system)
         model, n_state = None, observer.nx * (observer.nx + 1)
     fn = _jit(step)
     if fn is None:
@@ -304,7 +332,7 @@ def compile_observers(observers: Mapping[str, Any], *, device: Any = None
     cpu = device is None or torch.device(device).type == "cpu"
     for name, obs in observers.items():
         fast = None
-        if cpu and type(obs) in (KKLObserver, EKF, EKFContinuous) and (
+        if cpu and type(obs) in _KINDS and (
                 type(obs) is KKLObserver or isinstance(obs.system, SymbolicSystem)):
             try:
                 fast = compiled(obs)

@@ -122,6 +122,9 @@ def test_what_is_not_compiled_runs_in_torch(vdp, monkeypatch):
     y, xh0 = _data(vdp, B=2, horizon=0.2)
     g = out["kkl"].simulate(y, xh0, 0.01, grad=True)
     assert g.requires_grad
+    ekf = EKF(vdp)
+    ekf.requires_grad = True              # a filter differentiated through its simulate
+    assert compiled(ekf).simulate(y, xh0.clone().requires_grad_(), 0.01).requires_grad
     with pytest.raises(DeployError, match="no compiled rollout for a PGain"):
         compiled(observers["pgain"])
     with pytest.raises(DeployError, match="needs the SymbolicSystem"):

@@ -182,6 +182,16 @@ def _short_noise(spec: Mapping) -> str:
     return ", ".join(parts) or "noise-free"
 
 
+def _engine_line(engine: Mapping[str, str]) -> str:
+    """Which observers ran as compiled C steps and which in torch (the same numbers)."""
+    c = [f"`{n}`" for n, e in engine.items() if e == "casadi"]
+    t = [f"`{n}`" for n, e in engine.items() if e != "casadi"]
+    if not c:
+        return "Every observer was simulated in torch."
+    return (f"Simulated as compiled C steps (CasADi, float64; the torch observers' numbers to "
+            f"rounding): {', '.join(c)}; in torch: {', '.join(t) or 'none'}.")
+
+
 def _protocol(ev: Mapping) -> list[str]:
     p = ev["protocol"]
     n, lo_hi = p.get("n_traj"), p.get("t_window", [None, None])
@@ -197,6 +207,8 @@ def _protocol(ev: Mapping) -> list[str]:
              f"{p.get('seed')}) and starts from the same initial guess x̂0 on each. "
              f"Initial states: {p.get('x0', 'not recorded')}. "
              f"Integration: {p.get('integrator', 'not recorded')}.", ""]
+    if p.get("engine"):
+        lines += [_engine_line(p["engine"]), ""]
     if p.get("input"):
         lines += [_input_line(p["input"]), ""]
     for name in sorted(tests, key=lambda t: ({"M": 0, "W": 1}.get(t, 2), t)):

@@ -310,8 +310,8 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None,
              engine: str = "auto") -> dict:
     """Re-run only the evaluation from the models saved by :func:`run` in ``out``.
 
-    ``engine``: ``"auto"`` (as :func:`run` does) simulates the KKL observers, ``ekf`` and
-    ``ekf_ct`` through compiled C steps where CasADi's JIT finds a compiler
+    ``engine``: ``"auto"`` (as :func:`run` does) simulates the KKL observers, ``ekf``,
+    ``ukf`` and ``ekf_ct`` through compiled C steps where CasADi's JIT finds a compiler
     (:func:`~kkl_casadi.torch_to_casadi.rollout.compile_observers`) and every other observer in
     torch; ``"torch"`` simulates every one in torch.  ``metrics.json["evaluation"]
     ["protocol"]["engine"]`` records which one ran each.

@@ -88,14 +88,13 @@ class CompiledObserver(Observer):
     kind : ``"kkl"``, ``"ekf"``, ``"ekf_ct"`` or ``"ukf"``
     """
 
-    def __init__(self, source: Observer, step: ca.Function, kind: str, *, n_state: int,
+    def __init__(self, source: Observer, step: ca.Function, kind: str, *,
                  model: KKLModel | None = None):
         self.source = source
         self.kind = kind
         self.name = source.name
         self.nx, self.ny, self.nu = source.nx, source.ny, int(getattr(source, "nu", 0) or 0)
         self._step = step
-        self._ns = int(n_state)
         self._maps: dict[tuple[int, int], ca.Function] = {}
         self._model = model                 # KKL: the float64 copy of T̂, τ̂
 
@@ -152,10 +151,12 @@ class CompiledObserver(Observer):
                  grad: bool = False) -> Tensor:
         """Estimates ``(B, N, nx)`` at the sample times of ``y (B, N, ny)`` from ``x̂₀ (B, nx)``
         (the known input ``u (B, N, nu)`` of a system with inputs), in ``y``'s dtype."""
-        if not self._takes(grad, y, xhat0, u):
+        # a filter differentiates through simulate when its requires_grad is set
+        wants_grad = grad or bool(getattr(self.source, "requires_grad", False))
+        if not self._takes(wants_grad, y, xhat0, u):
             kw = {} if u is None else {"u": u}
-            if grad:
-                kw["grad"] = True
+            if self.kind == "kkl":
+                kw["grad"] = grad
             return self.source.simulate(y, xhat0, dt, **kw)
         u = self._checked(y, xhat0, dt, u)
         steps = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
@@ -304,7 +305,6 @@ def compiled(observer: Observer) -> CompiledObserver | None:
         step = observer_functions(observer, name="kkl")["step"]
         model = copy.deepcopy(observer.model).to(device="cpu", dtype=torch.float64)
         model.requires_grad_(False)
-        n_state = observer.nz
     else:
         system = observer.system
         if not isinstance(system, SymbolicSystem):
@@ -312,11 +312,11 @@ def compiled(observer: Observer) -> CompiledObserver | None:
                               f"(CasADi expressions), got a {type(system).__name__}")
         step = {"ekf": _ekf_step, "ekf_ct": _ekf_ct_step, "ukf": _ukf_step}[kind](observer,
                                                                                   system)
-        model, n_state = None, observer.nx * (observer.nx + 1)
+        model = None
     fn = _jit(step)
     if fn is None:
         return None
-    return CompiledObserver(observer, fn, kind, n_state=n_state, model=model)
+    return CompiledObserver(observer, fn, kind, model=model)
 
 
 def compile_observers(observers: Mapping[str, Any], *, device: Any = None

@@ -8,8 +8,8 @@ Run::
 For each plant, :func:`~kkl_casadi.evaluation.metrics.evaluate_observers` runs the observers
 of a run on Test M, W and N stacked (as the job does), once with every rollout in torch and
 once with :func:`~kkl_casadi.torch_to_casadi.rollout.compile_observers`' observers (the KKL
-observers, ``ekf`` and ``ekf_ct`` as compiled C steps; ``ukf``, ``pgain``, ``open_loop`` in
-torch either way).  It prints, per observer, the rollout's seconds for the three tests
+observers, ``ekf``, ``ukf`` and ``ekf_ct`` as compiled C steps; ``pgain`` in torch either
+way).  It prints, per observer, the rollout's seconds for the three tests
 (``sim_seconds`` × 3) both ways, their ratio and the largest relative difference of its
 RMSEs over the tests; then the seconds of the whole ``evaluate_observers`` call (the plant
 simulations included) both ways, and the compilation's.
@@ -18,8 +18,9 @@ The observers: those of a finished run (``--run``, one plant), or, by default, u
 networks of the quick preset's architecture in its float32 (stage 2: ``hidden`` 32, 2 layers,
 ``nq`` 16; P̂⁻¹: (64, 64, 64)), with the plant's Q, R — a rollout's cost depends on the
 architecture, not on the weights, while the RMSEs of untrained observers mean nothing beyond
-the comparison of the two engines (relative differences are those of float32 against float64
-for a float32 model).  One torch thread (``--threads``), as the job evaluates.
+the comparison of the two engines (for a float32 model the relative differences are float32
+rounding: the compiled step integrates the latent state in float64).  One torch thread
+(``--threads``), as the job evaluates.
 """
 
 from __future__ import annotations

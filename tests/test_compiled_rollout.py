@@ -1,10 +1,13 @@
 """Compiled rollouts of the evaluation (kkl_casadi.torch_to_casadi.rollout) against the torch
 observers they replace: the same estimates, the fallbacks, the refusals."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 
+from kkl_casadi.errors import DataError
 from kkl_casadi.evaluation import plant as plant_mod
 from kkl_casadi.evaluation.baselines import EKF, UKF, EKFContinuous, PGain
 from kkl_casadi.evaluation.inputs import Multisine
@@ -67,14 +70,23 @@ def test_compiled_kkl_observer_equals_the_torch_rollout(vdp, latent, monkeypatch
     assert _rel(fast.simulate(y.numpy(), xh0.numpy(), 0.01), ref) < 1e-12
 
 
-def test_a_float32_model_is_integrated_as_its_float64_copy(vdp):
+def test_a_float32_model_has_its_latent_state_integrated_in_float64(vdp):
     obs = _kkl(vdp, dtype="float32")
     y, xh0 = _data(vdp)
+    fast = compiled(obs)
     with torch.no_grad():
         ref32 = obs.simulate(y, xh0, 0.01)            # torch, in float32
-    out = compiled(obs).simulate(y, xh0, 0.01)
-    assert _rel(out, ref32) < 1e-5                    # float32 rounding, not a change of scheme
-    assert out.dtype == torch.float64
+        z0 = obs.model.T(xh0.float())
+        # the float64 copy of the same weights: the latent trajectory the compiled step takes
+        copy64 = KKLObserver(copy.deepcopy(obs.model).double(), obs.name, system=vdp)
+        z64 = copy64.simulate_latent(y, z0.double(), 0.01)
+    out = fast.simulate(y, xh0, 0.01)
+    assert out.dtype == torch.float64 and _rel(out, ref32) < 1e-5    # float32 rounding
+    z = fast.simulate_latent(y, z0, 0.01)
+    assert z.dtype == torch.float32                   # the model's dtype, as the torch observer
+    assert _rel(fast.latent(y.numpy(), None, z0.double().numpy(),
+                            np.full(y.shape[1], 0.01)), z64) < 1e-12
+    assert _rel(z, z64) < 1e-6
 
 
 def test_compiled_filters_equal_the_torch_filters(vdp, monkeypatch):
@@ -103,8 +115,15 @@ def test_irregular_steps_and_known_inputs(monkeypatch):
             ref = obs.simulate(y, xh0, steps, u=u)
         out = compiled(obs).simulate(y, xh0, steps, u=u)
         assert _rel(out, ref) < 1e-12, obs.name
-    with pytest.raises(Exception, match="u"):      # the torch observer's own check
-        compiled(_kkl(s)).simulate(y, xh0, 0.01)
+    kkl = _kkl(s)
+    with torch.no_grad():
+        z0 = kkl.model.T(xh0)
+        zref = kkl.simulate_latent(y, z0, steps, u=u)
+    assert _rel(compiled(kkl).simulate_latent(y, z0, steps, u=u), zref) < 1e-12
+    with pytest.raises(DataError, match="u"):      # the torch observer's own check
+        compiled(kkl).simulate(y, xh0, 0.01)
+    # no trajectory: an empty result of the right shape
+    assert compiled(kkl).simulate(y[:0], xh0[:0], 0.01, u=u[:0]).shape == (0, N, s.nx)
 
 
 def test_what_is_not_compiled_runs_in_torch(vdp, monkeypatch):

@@ -45,7 +45,7 @@ from .inputs import check_input
 Tensor = torch.Tensor
 
 __all__ = ["EKF", "EKFContinuous", "Observer", "OpenLoop", "PGain", "UKF",
-           "discrete_weights"]
+           "discrete_weights", "unscented_weights"]
 
 
 class _ModelObserver(Observer):
@@ -401,6 +401,27 @@ def _step_weights(Q: np.ndarray, R: np.ndarray, steps: float | list[float], n_sa
     return Qd, Rd
 
 
+def unscented_weights(n: int, alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0
+                      ) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(n + λ, Wm, Wc)`` of the scaled unscented transform of an ``n``-dimensional state
+    (Wan & van der Merwe): ``λ = α²(n + κ) − n``, ``Wm₀ = λ/(n + λ)``,
+    ``Wc₀ = Wm₀ + 1 − α² + β``, ``Wmᵢ = Wcᵢ = 1/(2(n + λ))`` for the 2n other points.
+
+    Raises
+    ------
+    ConfigError
+        ``alpha ≤ 0`` or ``n + λ ≤ 0``."""
+    lam = alpha ** 2 * (n + kappa) - n
+    if not (alpha > 0 and n + lam > 0):
+        raise ConfigError(f"UKF: need alpha > 0 and n + λ > 0 (λ = α²(n + κ) − n = {lam:g} "
+                          f"for n = {n}); raise kappa or alpha")
+    wm = np.full(2 * n + 1, 0.5 / (n + lam))
+    wc = wm.copy()
+    wm[0] = lam / (n + lam)
+    wc[0] = wm[0] + 1.0 - alpha ** 2 + beta
+    return n + lam, wm, wc
+
+
 class UKF(_CovFilter):
     """Unscented Kalman filter on the sampled plant, with the same Q, R as the EKF.
 
@@ -440,16 +461,7 @@ class UKF(_CovFilter):
         self.R = weight_matrix(R, self.ny, "R", definite=True)
         self.S0 = weight_matrix(np.eye(self.nx) if S0 is None else S0, self.nx, "S0",
                                 definite=True)
-        n = self.nx
-        lam = alpha ** 2 * (n + kappa) - n
-        if not (alpha > 0 and n + lam > 0):
-            raise ConfigError(f"UKF: need alpha > 0 and n + λ > 0 (λ = α²(n + κ) − n = {lam:g} "
-                              f"for n = {n}); raise kappa or alpha")
-        wm = np.full(2 * n + 1, 0.5 / (n + lam))
-        wc = wm.copy()
-        wm[0] = lam / (n + lam)
-        wc[0] = wm[0] + 1.0 - alpha ** 2 + beta
-        self.c, self.wm, self.wc = n + lam, wm, wc
+        self.c, self.wm, self.wc = unscented_weights(self.nx, alpha, beta, kappa)
         self.spread = {"alpha": float(alpha), "beta": float(beta), "kappa": float(kappa)}
         self.last_cov: Tensor | None = None
 

@@ -189,7 +189,8 @@ def _engine_line(engine: Mapping[str, str]) -> str:
     if not c:
         return "Every observer was simulated in torch."
     return (f"Simulated as compiled C steps (CasADi, float64; the torch observers' numbers to "
-            f"rounding): {', '.join(c)}; in torch: {', '.join(t) or 'none'}.")
+            f"rounding, float32 rounding for a float32 network): {', '.join(c)}; in torch: "
+            f"{', '.join(t) or 'none'}.")
 
 
 def _protocol(ev: Mapping) -> list[str]:

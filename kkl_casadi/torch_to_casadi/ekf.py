@@ -24,7 +24,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..evaluation.baselines import UKF
+from ..evaluation.baselines import unscented_weights
 from ..systems import SymbolicSystem
 from ..weights import weight_matrix
 from .errors import DeployError
@@ -236,6 +236,17 @@ def ukf_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, alpha: float = 1.
     while the torch filter falls back to an eigenvalue-clamped factor: a caller compares the
     two only where this step's estimates are finite.
 
+    Parameters
+    ----------
+    system : SymbolicSystem
+        With known inputs (``nu > 0``) the function takes ``u``: ``h(χ, u_k)`` and
+        ``f(χ, u_k)``, as the torch filter.
+    Q, R : weights (scalar, diagonal or matrix; Q ⪰ 0, R ≻ 0), the continuous-time densities
+    alpha, beta, kappa : float
+        The spread of the sigma points (:func:`~kkl_casadi.evaluation.baselines.
+        unscented_weights`), defaults those of the torch filter.
+    name : str
+
     Returns
     -------
     casadi.Function
@@ -244,9 +255,10 @@ def ukf_step_function(system: SymbolicSystem, Q=1.0, R=1.0, *, alpha: float = 1.
     """
     u, f, h, _A, _C = _model(system, None)
     nx, ny = system.nx, system.ny
-    ref = UKF(system, Q, R, alpha=alpha, beta=beta, kappa=kappa)    # weights, checked
-    Qm, Rm = ca.DM(ref.Q), ca.DM(ref.R)
-    wm, wc, c = [float(w) for w in ref.wm], [float(w) for w in ref.wc], float(ref.c)
+    Qm = ca.DM(weight_matrix(Q, nx, "Q", definite=False))
+    Rm = ca.DM(weight_matrix(R, ny, "R", definite=True))
+    c, wm, wc = unscented_weights(nx, alpha, beta, kappa)
+    c, wm, wc = float(c), [float(w) for w in wm], [float(w) for w in wc]
     x = ca.SX.sym("x", nx)
     S = ca.SX.sym("S", nx, nx)
     y = ca.SX.sym("y", ny)

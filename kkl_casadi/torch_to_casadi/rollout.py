@@ -12,9 +12,11 @@ samples (``mapaccum``) and mapped over the trajectories (``map``).  The steps ar
 torch observer (the same RK4 scheme: y linear from y_k to y_{k+1}, u_k held, docs/design.md
 "Sample alignment"), without the per-step cost of small torch tensors.
 
-* Numbers: float64 throughout.  A float64 model gives the torch observer's estimates to
-  float64 rounding; a float32 model (the quick and paper presets) is integrated as its float64
-  copy computes — ``T̂`` and ``τ̂`` evaluated by that copy in torch, batched over all samples.
+* Numbers: the step in float64.  A float64 model gives the torch observer's estimates to
+  float64 rounding.  A float32 model (the quick and paper presets) has its latent state
+  integrated in float64 with its own weights (exact in float64), while ``T̂`` and ``τ̂`` are
+  evaluated by the model itself, in its dtype, batched over all samples, as the torch
+  observer does: the estimates differ from the torch rollout's by float32 rounding.
 * Where it does not apply the torch observer runs: tensors on another device than the CPU, a
   gradient requested, no C compiler (:func:`compiled` then returns None), an observer type
   without a translation (``pgain``: its P̂⁻¹ network at every RK4 stage is cheaper as
@@ -30,7 +32,7 @@ the others as given, and which engine each one got (``metrics.json["evaluation"]
 
 from __future__ import annotations
 
-import copy
+import hashlib
 import logging
 from collections.abc import Mapping
 from typing import Any
@@ -41,7 +43,7 @@ import torch
 
 from ..evaluation.baselines import EKF, UKF, EKFContinuous
 from ..evaluation.plant import jit_failure, jit_function
-from ..kkl.model import KKLModel, KKLObserver
+from ..kkl.model import KKLObserver
 from ..observer import Observer, sample_steps, step_at
 from ..systems import SymbolicSystem
 from .ekf import ekf_ct_step_function, ekf_step_function, ukf_step_function
@@ -56,71 +58,85 @@ Tensor = torch.Tensor
 
 #: samples per call of the accumulated step: bounds the memory of the states it returns
 CHUNK = 512
-#: JIT-compiled steps by their serialized expressions (None: no compiler)
+#: JIT-compiled steps by the hash of their serialized expressions (None: no compiler), the
+#: :data:`CACHE_SIZE` most recent ones (a sweep worker compiles new networks for every run)
 _STEPS: dict[str, ca.Function | None] = {}
+CACHE_SIZE = 64
 
 
 def _jit(fn: ca.Function) -> ca.Function | None:
-    """``fn`` compiled to C, cached by its serialized expressions; None without a compiler."""
-    key = fn.serialize()
-    if key not in _STEPS:
-        sym = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
-        try:
-            _STEPS[key] = jit_function(f"{fn.name()}_jit", sym, fn.call(sym))
-        except RuntimeError as exc:
-            log.info("compiled rollout of %s: CasADi's JIT could not compile (%s); the torch "
-                     "observer runs instead", fn.name(), jit_failure(exc))
-            _STEPS[key] = None
-    return _STEPS[key]
+    """``fn`` compiled to C, cached by its expressions; None without a compiler."""
+    key = hashlib.sha256(fn.serialize().encode()).hexdigest()
+    if key in _STEPS:
+        _STEPS[key] = _STEPS.pop(key)        # the most recent last
+        return _STEPS[key]
+    sym = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
+    try:
+        out = jit_function(f"{fn.name()}_jit", sym, fn.call(sym))
+    except RuntimeError as exc:
+        log.info("compiled rollout of %s: CasADi's JIT could not compile (%s); the torch "
+                 "observer runs instead", fn.name(), jit_failure(exc))
+        out = None
+    while len(_STEPS) >= CACHE_SIZE:
+        del _STEPS[next(iter(_STEPS))]
+    _STEPS[key] = out
+    return out
 
 
 class CompiledObserver(Observer):
     """An observer whose sample step runs as CasADi-compiled C (:func:`compiled`).
 
-    ``simulate(y, xhat0, dt, u=None)`` returns what the wrapped observer ``source`` returns,
-    computed in float64 (see the module docstring); it takes the same arguments, checked by
-    ``source``, and hands a call it cannot take (another device, a gradient) to ``source``.
+    ``simulate(y, xhat0, dt, u=None)`` returns what the wrapped observer ``source`` returns
+    (the same shape and dtype; the numbers of the module docstring); it takes the same
+    arguments, checked by ``source``, and hands a call it cannot take (a tensor on another
+    device than the CPU, a gradient) to ``source``.
 
     Attributes
     ----------
-    source : the torch observer
-    name, nx, ny, nu : those of ``source``
-    kind : ``"kkl"``, ``"ekf"``, ``"ekf_ct"`` or ``"ukf"``
+    source : Observer
+        The torch observer.
+    name : str
+    nx, ny, nu : int
+        Those of ``source``.
+    kind : str
+        ``"kkl"``, ``"ekf"``, ``"ekf_ct"`` or ``"ukf"``.
     """
 
-    def __init__(self, source: Observer, step: ca.Function, kind: str, *,
-                 model: KKLModel | None = None):
+    def __init__(self, source: Observer, step: ca.Function, kind: str):
         self.source = source
         self.kind = kind
         self.name = source.name
         self.nx, self.ny, self.nu = source.nx, source.ny, int(getattr(source, "nu", 0) or 0)
         self._step = step
         self._maps: dict[tuple[int, int], ca.Function] = {}
-        self._model = model                 # KKL: the float64 copy of T̂, τ̂
 
     def __repr__(self) -> str:
         return f"CompiledObserver({self.source!r})"
 
     @property
-    def dtype(self) -> torch.dtype:
-        return torch.float64
+    def dtype(self) -> torch.dtype | None:
+        """The source's dtype (a KKL model's; NumPy arguments are converted to it)."""
+        return getattr(self.source, "dtype", None)
 
     @property
     def device(self) -> torch.device:
         return torch.device("cpu")
 
     # ---------------------------------------------------------------------------------------
-    def _accumulate(self, s0: np.ndarray, steps: list[np.ndarray]) -> tuple[np.ndarray, ...]:
+    def _accumulate(self, s0: np.ndarray, steps: list[np.ndarray], keep: int = 0,
+                    width: int | None = None) -> np.ndarray:
         """Run the compiled step over K samples of B trajectories: ``s0 (B, ns)`` and the
-        per-step inputs ``(B, K, m)``; returns every output of the step ``(B, K, n_out)``
-        (the first is the accumulated state after each step), in chunks of :data:`CHUNK`.
+        per-step inputs ``(B, K, m)``; returns output ``keep`` of every step, its first
+        ``width`` entries, ``(B, K, width)`` (output 0 is the state after the step), in chunks
+        of :data:`CHUNK` samples: only the kept part of the history is stored.
 
         CasADi's mapped layout, trajectory b's step k in column ``b·K + k`` of an
         ``(m, B·K)`` column-major matrix, is the C-ordered ``(B, K, m)`` array itself: the
         arrays are handed over as buffers, without copies."""
         B, K = steps[0].shape[:2]
-        n_out = self._step.n_out()
-        outs = [np.empty((B, K, self._step.size1_out(i))) for i in range(n_out)]
+        sizes = [self._step.size1_out(i) for i in range(self._step.n_out())]
+        width = sizes[keep] if width is None else width
+        out = np.empty((B, K, width))
         s = np.ascontiguousarray(s0, dtype=float)
         for c0 in range(0, K, CHUNK):
             k = min(CHUNK, K - c0)
@@ -130,16 +146,15 @@ class CompiledObserver(Observer):
                                                               k).map(B)
             buf, run = fn.buffer()
             ins = [s] + [np.ascontiguousarray(a[:, c0:c0 + k], dtype=float) for a in steps]
-            res = [np.empty((B, k, o.shape[2])) for o in outs]
+            res = [np.empty((B, k, n)) for n in sizes]
             for i, arr in enumerate(ins):
                 buf.set_arg(i, memoryview(arr))
             for i, arr in enumerate(res):
                 buf.set_res(i, memoryview(arr))
             run()
-            for o, r in zip(outs, res):
-                o[:, c0:c0 + k] = r
+            out[:, c0:c0 + k] = res[keep][:, :, :width]
             s = np.ascontiguousarray(res[0][:, -1])
-        return tuple(outs)
+        return out
 
     @staticmethod
     def _takes(grad: bool, *tensors) -> bool:
@@ -150,7 +165,10 @@ class CompiledObserver(Observer):
     def simulate(self, y: Tensor, xhat0: Tensor, dt: float, u: Tensor | None = None, *,
                  grad: bool = False) -> Tensor:
         """Estimates ``(B, N, nx)`` at the sample times of ``y (B, N, ny)`` from ``x̂₀ (B, nx)``
-        (the known input ``u (B, N, nu)`` of a system with inputs), in ``y``'s dtype."""
+        (the known input ``u (B, N, nu)`` of a system with inputs), in ``y``'s dtype.
+
+        ``grad=True`` (a KKL observer), or a filter whose ``requires_grad`` is set: the torch
+        observer runs, with its graph."""
         # a filter differentiates through simulate when its requires_grad is set
         wants_grad = grad or bool(getattr(self.source, "requires_grad", False))
         if not self._takes(wants_grad, y, xhat0, u):
@@ -160,6 +178,8 @@ class CompiledObserver(Observer):
             return self.source.simulate(y, xhat0, dt, **kw)
         u = self._checked(y, xhat0, dt, u)
         steps = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
+        if y.shape[0] == 0:
+            return torch.empty((0, y.shape[1], self.nx), dtype=y.dtype)
         yn = y.detach().to(torch.float64).numpy()
         un = None if u is None else u.detach().to(torch.float64).numpy()
         x0 = xhat0.detach().to(torch.float64)
@@ -184,21 +204,23 @@ class CompiledObserver(Observer):
     def _estimates(self, y: np.ndarray, u: np.ndarray | None, x0: Tensor, steps) -> Tensor:
         B, N, _ = y.shape
         h = np.asarray([step_at(steps, k) for k in range(N)], float)
-        if self.kind == "kkl":
-            z = self.latent(y, u, self._model.T(x0).numpy(), h)
-            return self._model.tau(torch.from_numpy(z))
+        if self.kind == "kkl":      # T̂, τ̂ by the model in its own dtype, batched
+            model = self.source.model
+            z0 = model.T(x0.to(self.source.dtype)).double().numpy()
+            z = torch.from_numpy(self.latent(y, u, z0, h))
+            return model.tau(z.to(self.source.dtype)).double()
         S0 = np.asarray(self.source.S0, float).reshape(1, -1, order="F")    # vec S₀
         s0 = np.hstack([x0.numpy(), np.repeat(S0, B, 0)])
         hk = np.broadcast_to(h[None, :, None], (B, N, 1))
         if self.kind in ("ekf", "ukf"):   # at t_k: the update with y_k, then the prediction
             ins = [y] + ([] if u is None else [u]) + [hk]
-            return torch.from_numpy(self._accumulate(s0, ins)[1])
+            return torch.from_numpy(self._accumulate(s0, ins, keep=1))
         # ekf_ct: one joint step of (x̂, S) per interval; x̂(t_0) = x̂_0
         xs = np.empty((B, N, self.nx))
         xs[:, 0] = x0.numpy()
         if N > 1:
             ins = [y[:, :-1], y[:, 1:]] + ([] if u is None else [u[:, :-1]]) + [hk[:, :-1]]
-            xs[:, 1:] = self._accumulate(s0, ins)[0][:, :, :self.nx]
+            xs[:, 1:] = self._accumulate(s0, ins, width=self.nx)
         return torch.from_numpy(xs)
 
     def latent(self, y: np.ndarray, u: np.ndarray | None, z0: np.ndarray,
@@ -211,24 +233,26 @@ class CompiledObserver(Observer):
         if N > 1:
             hk = np.broadcast_to(h[None, :-1, None], (B, N - 1, 1))
             ins = [y[:, :-1], y[:, 1:]] + ([] if u is None else [u[:, :-1]]) + [hk]
-            zs[:, 1:] = self._accumulate(z0, ins)[0]
+            zs[:, 1:] = self._accumulate(z0, ins)
         return zs
 
     def simulate_latent(self, y: Tensor, z0: Tensor, dt: float, *, grad: bool = False,
                         u: Tensor | None = None) -> Tensor:
         """:meth:`KKLObserver.simulate_latent <kkl_casadi.kkl.KKLObserver.simulate_latent>`,
-        compiled (a KKL observer only); in ``y``'s dtype."""
+        compiled (a KKL observer only); in the model's dtype, as the torch observer."""
         if self.kind != "kkl":
             raise DeployError(f"{self.name} is a {self.kind} filter: it has no latent state")
         if not self._takes(grad, y, z0, u):
             return self.source.simulate_latent(y, z0, dt, grad=grad, u=u)
         self.source._check(y, z0, self.source.nz, "z0", u)
         steps = sample_steps(dt, y.shape[1], who=f"{self.name}.simulate")
+        if y.shape[0] == 0:
+            return torch.empty((0, y.shape[1], self.source.nz), dtype=self.source.dtype)
         h = np.asarray([step_at(steps, k) for k in range(y.shape[1])], float)
         z = self.latent(y.detach().double().numpy(),
                         None if u is None else u.detach().double().numpy(),
                         z0.detach().double().numpy(), h)
-        return torch.from_numpy(z).to(y.dtype)
+        return torch.from_numpy(z).to(self.source.dtype)
 
     def certificate(self):
         """The wrapped observer's certificate (a KKL observer)."""
@@ -302,9 +326,10 @@ def compiled(observer: Observer) -> CompiledObserver | None:
         raise DeployError(f"no compiled rollout for a {type(observer).__name__}; compiled "
                           "takes a KKLObserver, an EKF, an EKFContinuous or a UKF")
     if kind == "kkl":
+        if observer.device.type != "cpu":
+            raise DeployError(f"{observer.name}: a compiled rollout needs the model on the CPU, "
+                              f"it is on {observer.device}")
         step = observer_functions(observer, name="kkl")["step"]
-        model = copy.deepcopy(observer.model).to(device="cpu", dtype=torch.float64)
-        model.requires_grad_(False)
     else:
         system = observer.system
         if not isinstance(system, SymbolicSystem):
@@ -312,31 +337,36 @@ def compiled(observer: Observer) -> CompiledObserver | None:
                               f"(CasADi expressions), got a {type(system).__name__}")
         step = {"ekf": _ekf_step, "ekf_ct": _ekf_ct_step, "ukf": _ukf_step}[kind](observer,
                                                                                   system)
-        model = None
     fn = _jit(step)
-    if fn is None:
-        return None
-    return CompiledObserver(observer, fn, kind, model=model)
+    return None if fn is None else CompiledObserver(observer, fn, kind)
 
 
 def compile_observers(observers: Mapping[str, Any], *, device: Any = None
                       ) -> tuple[dict[str, Any], dict[str, str]]:
-    """Every observer of ``observers`` that :func:`compiled` takes, compiled; the others as
-    given.
+    """Every observer that :func:`compiled` takes, compiled; the others as given.
 
-    Returns ``(observers, engine)``: the same names in the same order, and ``{name:
-    "casadi" | "torch"}``.  Nothing is compiled for a device other than the CPU, nor without
-    a C compiler (then every observer keeps its torch rollout)."""
+    Parameters
+    ----------
+    observers : mapping name -> observer
+    device : str or torch.device, optional
+        Where the evaluation runs: nothing is compiled for another device than the CPU.
+
+    Returns
+    -------
+    (dict, dict)
+        The observers, the same names in the same order, and ``{name: "casadi" | "torch"}``:
+        ``"casadi"`` for a :class:`CompiledObserver` (whose calls with a gradient still run
+        in torch), ``"torch"`` for the others — every one without a C compiler.
+    """
     out: dict[str, Any] = {}
     engine: dict[str, str] = {}
     cpu = device is None or torch.device(device).type == "cpu"
     for name, obs in observers.items():
         fast = None
-        if cpu and type(obs) in _KINDS and (
-                type(obs) is KKLObserver or isinstance(obs.system, SymbolicSystem)):
+        if cpu and type(obs) in _KINDS:
             try:
                 fast = compiled(obs)
-            except DeployError as exc:       # a model without a translation
+            except DeployError as exc:   # a torch-only model, a module without a translation
                 log.info("observer %s keeps its torch rollout: %s", name, exc)
         out[name] = obs if fast is None else fast
         engine[name] = "torch" if fast is None else "casadi"

@@ -4,6 +4,7 @@ Run (one heavy job at a time)::
 
     python benchmarks/bench_lm.py cost [--systems vdp lorenz quadtank vdp_chain3 vdp_chain4]
     python benchmarks/bench_lm.py accuracy [--systems vdp duffing] [--seed 0]
+                                           [--solvers cholesky cg] [--cg-iters N]
 
 ``cost``: per plant, three stage-1 trainings on the paper preset's LM settings with a short
 Adam phase (``--epochs``, 20 000 samples, 500 Riccati targets) from the same seed — without a
@@ -20,6 +21,8 @@ the held-out relative PDRE residual (``pdre_residual_rel``, also along trajector
 at the equilibrium, the training time, and the largest relative error against the forgetting
 oracle (:func:`~kkl_casadi.riccati.oracle.compare_by_forgetting`, scipy, on 12 points of the
 initial box followed along the plant) — the target: CG no worse than 1.1× the dense residual.
+``--solvers`` picks the trainings, ``--cg-iters`` the CG training's ``lm_cg_iters`` (its row
+then reads ``cg/N``).
 """
 
 from __future__ import annotations
@@ -82,11 +85,15 @@ def accuracy(args) -> None:
         s = get_system(name)
         x0, _ = draw_initial_states(s, 12, 12345)
         with tempfile.TemporaryDirectory() as tmp:
-            for solver in SOLVERS:
-                res, t = _train(s, Path(tmp), solver, {"lm_solver": solver}, args.seed)
+            for solver in args.solvers:
+                opts, label = {"lm_solver": solver}, solver
+                if solver == "cg" and args.cg_iters is not None:
+                    opts["lm_cg_iters"] = args.cg_iters
+                    label = f"cg/{args.cg_iters}"
+                res, t = _train(s, Path(tmp), solver, opts, args.seed)
                 m = res.metrics
                 orc = compare_by_forgetting(res.info_inv, s, x0.numpy(), 1.0, 1.0, T=30.0)
-                print(f"{name:<10} {solver:<8} {m['pdre_residual_rel']:>9.3e} "
+                print(f"{name:<10} {label:<8} {m['pdre_residual_rel']:>9.3e} "
                       f"{_num(m['pdre_residual_rel_traj']):>9.3e} "
                       f"{_num(m.get('equilibrium_are_rel_err')):>9.2e} "
                       f"{_num(orc['median_rel_err']):>10.3e} {_num(orc['max_rel_err']):>10.3e} "
@@ -99,6 +106,10 @@ def main(argv=None) -> None:
     ap.add_argument("--systems", nargs="+", default=None)
     ap.add_argument("--steps", type=int, default=3, help="cost: LM steps per solver")
     ap.add_argument("--epochs", type=int, default=3, help="cost: Adam epochs before them")
+    ap.add_argument("--solvers", nargs="+", choices=SOLVERS, default=list(SOLVERS),
+                    help="accuracy: the solvers to train with")
+    ap.add_argument("--cg-iters", type=int, default=None,
+                    help="accuracy: lm_cg_iters of the cg training (default the option's)")
     args = ap.parse_args(argv)
     pin_threads(args.threads)
     if args.systems is None:

@@ -53,7 +53,7 @@ def vdp():
 @pytest.mark.parametrize("latent", ["noderen", "linear"])
 def test_compiled_kkl_observer_equals_the_torch_rollout(vdp, latent, monkeypatch):
     # several chunks of the accumulated step, the last one shorter
-    monkeypatch.setattr(rollout_mod, "CHUNK", 64)
+    monkeypatch.setattr(plant_mod, "CHUNK", 64)
     obs = _kkl(vdp, latent)
     y, xh0 = _data(vdp)
     fast = compiled(obs)
@@ -90,7 +90,7 @@ def test_a_float32_model_has_its_latent_state_integrated_in_float64(vdp):
 
 
 def test_compiled_filters_equal_the_torch_filters(vdp, monkeypatch):
-    monkeypatch.setattr(rollout_mod, "CHUNK", 50)
+    monkeypatch.setattr(plant_mod, "CHUNK", 50)
     y, xh0 = _data(vdp, B=3, horizon=1.5)
     Q, R, S0 = np.diag([0.5, 2.0]), np.array([[0.3]]), np.array([[2.0, 0.3], [0.3, 1.0]])
     for cls in (EKF, EKFContinuous, UKF):
@@ -103,7 +103,7 @@ def test_compiled_filters_equal_the_torch_filters(vdp, monkeypatch):
 def test_irregular_steps_and_known_inputs(monkeypatch):
     """A system with a known input and a recording's own step lengths: every compiled
     observer follows its torch form (u_k held, the step's own dt)."""
-    monkeypatch.setattr(rollout_mod, "CHUNK", 16)
+    monkeypatch.setattr(plant_mod, "CHUNK", 16)
     s = get_system("forced_vdp")
     B, N = 3, 60
     u = Multisine().sample(s, B, N, 0.01, seed=2)

@@ -179,10 +179,14 @@ def test_bad_input_gives_typed_errors(vdp):
 
 
 @pytest.mark.parametrize("name", ["vdp", "forced_vdp", "quadtank", "vdp_chain2"])
-def test_compiled_casadi_engine_equals_the_torch_loop(name):
+def test_compiled_casadi_engine_equals_the_torch_loop(name, monkeypatch):
     """The JIT-compiled CasADi interval (the system's own expressions) against the exported
-    torch modules stepped in Python: the same RK4 steps, so float64 rounding apart."""
+    torch modules stepped in Python: the same RK4 steps, so float64 rounding apart (over
+    several chunks of the accumulated interval, the last one shorter)."""
     from kkl_casadi import systems
+    from kkl_casadi.evaluation import plant as plant_mod
+
+    monkeypatch.setattr(plant_mod, "CHUNK", 64)
 
     s = systems.get_system(name)
     g = torch.Generator().manual_seed(1)

@@ -73,6 +73,7 @@ __all__ = [
     "draw_initial_states",
     "get_test",
     "initial_state_seed",
+    "accumulate_compiled",
     "input_seed",
     "jit_failure",
     "jit_function",
@@ -504,20 +505,62 @@ def jit_failure(exc: BaseException) -> str:
 def _casadi_states(interval, system: Any, x0: Tensor, w: Tensor, u: Tensor | None,
                    n_steps: int) -> Tensor:
     """The states ``(B, K + 1, nx)`` of :func:`simulate_plant`: the compiled ``interval``
-    mapped over the ``B`` trajectories (CasADi's column-major layout: one column each), called
-    once per sample on float64 arrays."""
+    accumulated over the samples and mapped over the ``B`` trajectories
+    (:func:`accumulate_compiled`), on float64 arrays."""
     B, nx = x0.shape
     if B == 0:
         return torch.empty((0, n_steps + 1, nx), dtype=torch.float64)
-    step = interval.map(B)
-    w_np = w.detach().numpy().transpose(1, 2, 0)             # (K, nx, B)
-    u_np = None if u is None else u.detach().numpy().transpose(1, 2, 0)
-    xs = np.empty((n_steps + 1, nx, B))
-    xs[0] = x0.detach().numpy().T
-    for k in range(n_steps):
-        args = (xs[k], w_np[k]) if u_np is None else (xs[k], w_np[k], u_np[k])
-        xs[k + 1] = step(*args).toarray()
-    return torch.from_numpy(np.ascontiguousarray(xs.transpose(2, 0, 1)))
+    x0_np = x0.detach().numpy()
+    steps = [w.detach().numpy()]
+    if u is not None:
+        steps.append(u[:, :n_steps].detach().numpy())
+    xs = np.empty((B, n_steps + 1, nx))
+    xs[:, 0] = x0_np
+    if n_steps:
+        xs[:, 1:] = accumulate_compiled(interval, x0_np, steps)
+    return torch.from_numpy(xs)
+
+
+#: samples per call of :func:`accumulate_compiled`: bounds the memory of the outputs it holds
+CHUNK = 512
+
+
+def accumulate_compiled(step: ca.Function, s0: np.ndarray, steps: Sequence[np.ndarray], *,
+                        keep: int = 0, width: int | None = None,
+                        cache: dict | None = None) -> np.ndarray:
+    """Run ``step(s, *inputs) -> (s_next, ...)`` over K samples of B trajectories.
+
+    ``s0 (B, ns)`` and the per-step inputs ``(B, K, m)``; returns output ``keep`` of every
+    step, its first ``width`` entries, ``(B, K, width)`` (output 0 is the state after the
+    step), computed by CasADi's ``mapaccum`` over the samples and ``map`` over the
+    trajectories in chunks of :data:`CHUNK` samples, so that only the kept part of the
+    history is stored.  CasADi's mapped layout, trajectory b's step k in column ``b·K + k``
+    of an ``(m, B·K)`` column-major matrix, is the C-ordered ``(B, K, m)`` array itself: the
+    arrays are handed over as buffers, without copies.  ``cache`` keeps the mapped functions
+    by ``(B, chunk length)``.
+    """
+    cache = {} if cache is None else cache
+    B, K = steps[0].shape[:2]
+    sizes = [step.size1_out(i) for i in range(step.n_out())]
+    width = sizes[keep] if width is None else width
+    out = np.empty((B, K, width))
+    s = np.ascontiguousarray(s0, dtype=float)
+    for c0 in range(0, K, CHUNK):
+        k = min(CHUNK, K - c0)
+        fn = cache.get((B, k))
+        if fn is None:
+            fn = cache[(B, k)] = step.mapaccum(f"{step.name()}_acc", k).map(B)
+        buf, run = fn.buffer()
+        ins = [s] + [np.ascontiguousarray(a[:, c0:c0 + k], dtype=float) for a in steps]
+        res = [np.empty((B, k, n)) for n in sizes]
+        for i, arr in enumerate(ins):
+            buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(res):
+            buf.set_res(i, memoryview(arr))
+        run()
+        out[:, c0:c0 + k] = res[keep][:, :, :width]
+        s = np.ascontiguousarray(res[0][:, -1])
+    return out
 
 
 def _driven(model: Any, u: Tensor | None):

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from ..evaluation.baselines import EKF, UKF, EKFContinuous
-from ..evaluation.plant import jit_failure, jit_function
+from ..evaluation.plant import accumulate_compiled, jit_failure, jit_function
 from ..kkl.model import KKLObserver
 from ..observer import Observer, sample_steps, step_at
 from ..systems import SymbolicSystem
@@ -56,8 +56,6 @@ __all__ = ["CompiledObserver", "compile_observers", "compiled"]
 
 Tensor = torch.Tensor
 
-#: samples per call of the accumulated step: bounds the memory of the states it returns
-CHUNK = 512
 #: JIT-compiled steps by the hash of their serialized expressions (None: no compiler), the
 #: :data:`CACHE_SIZE` most recent ones (a sweep worker compiles new networks for every run)
 _STEPS: dict[str, ca.Function | None] = {}
@@ -125,36 +123,10 @@ class CompiledObserver(Observer):
     # ---------------------------------------------------------------------------------------
     def _accumulate(self, s0: np.ndarray, steps: list[np.ndarray], keep: int = 0,
                     width: int | None = None) -> np.ndarray:
-        """Run the compiled step over K samples of B trajectories: ``s0 (B, ns)`` and the
-        per-step inputs ``(B, K, m)``; returns output ``keep`` of every step, its first
-        ``width`` entries, ``(B, K, width)`` (output 0 is the state after the step), in chunks
-        of :data:`CHUNK` samples: only the kept part of the history is stored.
-
-        CasADi's mapped layout, trajectory b's step k in column ``b·K + k`` of an
-        ``(m, B·K)`` column-major matrix, is the C-ordered ``(B, K, m)`` array itself: the
-        arrays are handed over as buffers, without copies."""
-        B, K = steps[0].shape[:2]
-        sizes = [self._step.size1_out(i) for i in range(self._step.n_out())]
-        width = sizes[keep] if width is None else width
-        out = np.empty((B, K, width))
-        s = np.ascontiguousarray(s0, dtype=float)
-        for c0 in range(0, K, CHUNK):
-            k = min(CHUNK, K - c0)
-            fn = self._maps.get((B, k))
-            if fn is None:
-                fn = self._maps[(B, k)] = self._step.mapaccum(f"{self._step.name()}_acc",
-                                                              k).map(B)
-            buf, run = fn.buffer()
-            ins = [s] + [np.ascontiguousarray(a[:, c0:c0 + k], dtype=float) for a in steps]
-            res = [np.empty((B, k, n)) for n in sizes]
-            for i, arr in enumerate(ins):
-                buf.set_arg(i, memoryview(arr))
-            for i, arr in enumerate(res):
-                buf.set_res(i, memoryview(arr))
-            run()
-            out[:, c0:c0 + k] = res[keep][:, :, :width]
-            s = np.ascontiguousarray(res[0][:, -1])
-        return out
+        """The compiled step over the samples (:func:`~kkl_casadi.evaluation.plant.
+        accumulate_compiled`), its mapped functions kept on the observer."""
+        return accumulate_compiled(self._step, s0, steps, keep=keep, width=width,
+                                   cache=self._maps)
 
     @staticmethod
     def _takes(grad: bool, *tensors) -> bool:

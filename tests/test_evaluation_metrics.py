@@ -277,3 +277,32 @@ def test_observed_contraction_linear_latent():
         observed_contraction(obs, y, z0a, z0a, 0.01)
     with pytest.raises(ConfigError):
         observed_contraction(object(), y, z0a, z0b, 0.01)
+
+
+def test_plant_trajectories_that_blow_up_are_left_out_of_every_score():
+    """ẋ = x² − x: from x₀ < 1 it decays to 0, above 1 it escapes in finite time. Under Test
+    W's process noise some trajectories cross 1 and become non-finite; they are left out of
+    every test (the same initial states), counted per test, and the others scored."""
+    import casadi as ca
+
+    from kkl_casadi.evaluation.metrics import evaluate_observers
+    from kkl_casadi.systems import SymbolicSystem
+    x = ca.SX.sym("x", 1)
+    sysm = SymbolicSystem(x, x ** 2 - x, x, domain=([-2.0], [2.0]), name="escape",
+                          init_box=([0.0], [0.9]))
+    obs = {"open_loop": OpenLoop(sysm)}
+    kw = dict(n_traj=40, seed=3, horizon=6.0, t_window=(3.0, 6.0), n_boot=1, progress=False)
+    ev = evaluate_observers(sysm, obs, test=("M", "W"), sigma_w=4.0, **kw)
+    pro = ev.block["protocol"]
+    assert pro["plant_nonfinite"]["M"] == 0 and pro["plant_nonfinite"]["W"] > 0
+    kept = pro["n_traj_scored"]
+    assert kept == 40 - pro["plant_nonfinite"]["W"]
+    for test in ("M", "W"):
+        run = ev.runs[test]
+        assert run.plant.x.shape[0] == kept and torch.isfinite(run.plant.x).all()
+        assert math.isfinite(ev.block[test]["open_loop"]["rmse"])
+    # the M trajectories kept are those of the same initial states: the first samples agree
+    torch.testing.assert_close(ev.runs["M"].plant.x[:, 0], ev.runs["W"].plant.x[:, 0])
+    assert torch.equal(ev.runs["M"].xhat0, ev.runs["W"].xhat0) and len(ev.runs["M"].xhat0) == kept
+    with pytest.raises(DataError, match="every plant trajectory became non-finite"):
+        evaluate_observers(sysm, obs, test=("W",), sigma_w=200.0, **kw)

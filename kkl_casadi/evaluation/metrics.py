@@ -336,6 +336,7 @@ def evaluate_observers(system: Any, observers: Mapping[str, Any],
                                   p.dt, p.seed, x0)
     block: dict = {"protocol": _protocol_block(p, n_traj, tests, u_desc)}
     plants = _simulate_plants(system, x0, tests, p, u_sig)
+    plants, xhat0 = _finite_plants(system, plants, xhat0, block["protocol"])
     periodic = tuple(getattr(system, "periodic", ()) or ())
     if periodic:
         block["protocol"]["periodic"] = [system.state_names[j] for j in periodic]
@@ -443,6 +444,30 @@ def _simulate_plants(system: Any, x0: Tensor, tests: Sequence[NoiseSpec], p: Pro
                  int(plant.left_domain.sum()))
         plants.append(plant)
     return plants
+
+
+def _finite_plants(system: Any, plants: Sequence[PlantTrajectory], xhat0: Tensor,
+                   protocol: dict) -> tuple[list[PlantTrajectory], Tensor]:
+    """The plant trajectories whose state stayed finite in every test (the same initial states
+    in each), and their initial guesses: a model that blows up under a test's noise (a pole
+    of f crossed) gives no truth to score against.  Those left out are counted per test in
+    ``protocol["plant_nonfinite"]`` and named in a warning."""
+    ok = torch.stack([pl.finite for pl in plants]).all(dim=0)
+    if bool(ok.all()):
+        return list(plants), xhat0
+    counts = {pl.test.name: int((~pl.finite).sum()) for pl in plants}
+    name = getattr(system, "name", "system")
+    if not bool(ok.any()):
+        raise DataError(f"{name}: every plant trajectory became non-finite (per test: "
+                        + ", ".join(f"Test {k} {v}" for k, v in counts.items())
+                        + "); shrink init_box or the noise levels, or check f")
+    log.warning("%s: plant trajectories that became non-finite (%s of %d) are left out of "
+                "every observer's score, in every test; %d scored", name,
+                ", ".join(f"Test {k}: {v}" for k, v in counts.items() if v), ok.numel(),
+                int(ok.sum()))
+    protocol["plant_nonfinite"] = counts
+    protocol["n_traj_scored"] = int(ok.sum())
+    return [pl.subset(ok) for pl in plants], xhat0[ok]
 
 
 def _run_observers(observers: Mapping[str, Any], tests: Sequence[NoiseSpec],

@@ -29,7 +29,8 @@ side.
 Three scenarios are predefined: :data:`TEST_M` (measurement noise, sigma_v = 0.5),
 :data:`TEST_W` (process noise, sigma_w = 0.25) and :data:`TEST_N` (neither: the observer's
 own bias).  Trajectories that leave the system's domain are *flagged*
-(:attr:`PlantTrajectory.left_domain`), never dropped.
+(:attr:`PlantTrajectory.left_domain`), never dropped here (an evaluation leaves out only
+those whose state becomes non-finite, :func:`~kkl_casadi.evaluation.metrics.evaluate_observers`).
 """
 
 from __future__ import annotations
@@ -287,6 +288,20 @@ class PlantTrajectory:
     def n_steps(self) -> int:
         """K, the number of sample intervals (``y`` has K + 1 samples)."""
         return self.x.shape[1] - 1
+
+    def subset(self, keep: Tensor) -> PlantTrajectory:
+        """The trajectories ``keep`` (a boolean ``(B,)`` mask or indices) of this batch."""
+        def cut(v):
+            return None if v is None else v[keep]
+        return dataclasses.replace(self, x=self.x[keep], y=self.y[keep],
+                                   y_clean=self.y_clean[keep], w=self.w[keep],
+                                   v=self.v[keep], left_domain=self.left_domain[keep],
+                                   exit_time=self.exit_time[keep], u=cut(self.u))
+
+    @property
+    def finite(self) -> Tensor:
+        """``(B,)`` bool: True where the state and the measurements stay finite."""
+        return torch.isfinite(self.x).all(dim=(1, 2)) & torch.isfinite(self.y).all(dim=(1, 2))
 
     def summary(self) -> dict:
         """JSON-able summary: number of trajectories and how many left the domain."""

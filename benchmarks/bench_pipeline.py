@@ -50,6 +50,11 @@ def table(m: dict) -> None:
           f"{s1['lambda_min_pinv']:.3g}, equilibrium ARE rel. err "
           f"{s1['equilibrium_are_rel_err']}, {s1['train_seconds']:.0f} s")
     for name, b in m["stage2"]["variants"].items():
+        if name == "kkl_regress":   # no PDE losses: its filter rates and fit
+            lam = b.get("eigenvalues") or [float("nan")]
+            print(f"  {name:23s} rates {min(lam):.3g}..{max(lam):.3g} /s (ω {b['omega']:.3g}), "
+                  f"held-out τ̂ RMS {b['fit']['tau_rms']:.3g}  {b['train_seconds']:.0f} s")
+            continue
         print(f"  stage 2 {name:15s} l_pde {b['l_pde']:.3g}  l_inv {b['l_inv']:.3g}  "
               f"l_opt {b.get('l_opt')}  l_opt_rel {b.get('l_opt_rel')}  "
               f"{b['train_seconds']:.0f} s")

@@ -52,8 +52,8 @@ from kkl_casadi.options import resolve_stage2_options
 from kkl_casadi.riccati import ConstantInfoInv
 from linear_check import solve_filter_are
 
-from common import (LEARNED, load_learned, load_run, parse_stage2_arguments, stage1_info_inv,
-                    stage2_arguments, timed)
+from common import (STAGE2_VARIANTS, load_learned, load_run, parse_stage2_arguments,
+                    stage1_info_inv, stage2_arguments, timed)
 
 D64 = torch.float64
 
@@ -159,7 +159,7 @@ def bench_oracle(args):
           f"K_opt={K.ravel().round(5).tolist()}, Kalman S trace={np.trace(S):.4f}")
     g = torch.Generator().manual_seed(9)
     xs = (torch.rand(500, 2, generator=g, dtype=D64) * 2 - 1) * 1.6
-    for variant in LEARNED:
+    for variant in STAGE2_VARIANTS:
         with timed() as clock:
             o, m = train_observer(sysm, ConstantInfoInv(S), Q, R, variant=variant,
                                   preset=args.preset, seed=0, progress=False,
@@ -244,7 +244,7 @@ def bench_where(args):
           f"states lie in the init box, {100 * share:.1f} % of the domain's volume")
     print(f"{'observer':16s} {'states':10s} {'l_pde rel':>10s} {'l_pde_state':>11s} "
           f"{'l_inv':>9s} {'sig_min dT/dx':>13s} {'|dtau/dz|':>9s}")
-    for v, obs in load_learned(run, sysm, LEARNED, missing_ok=True).items():
+    for v, obs in load_learned(run, sysm, STAGE2_VARIANTS, missing_ok=True).items():
         m = obs.model.double()
         mats = m.phi.matrices()
         for name, P in (("trajectory", X), ("uniform", U)):

@@ -49,9 +49,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-#: the learned observers of a run (kkl_casadi.options.VARIANTS, and kkl_regress where a
-#: benchmark fits it), in the order tables print them
+#: the learned observers of a run (kkl_casadi.options.LEARNED), in the order tables print them
 LEARNED = ("kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "kkl_regress")
+#: the stage-2 trainings among them (a NodeREN or fixed linear φ̂ on a stage-1 result)
+STAGE2_VARIANTS = tuple(n for n in LEARNED if n != "kkl_regress")
 #: the filters that compete for the yardstick (kkl_casadi.evaluation.yardstick.FILTERS)
 FILTERS = ("ekf", "ukf", "ekf_ct")
 #: the tests of a run: the protocol's M and W, and N (Test M without its noise)
@@ -108,16 +109,15 @@ def load_learned(run_dir, system=None, names: Iterable[str] = LEARNED, *,
                  missing_ok: bool = False) -> dict:
     """The learned observers ``{name: KKLObserver}`` of ``run_dir/stage2`` (``run_dir`` may
     also be a run's ``compare_R`` folder); with ``missing_ok`` those without a file are left
-    out."""
+    out, and ``kkl_regress`` without one always (a run of a system with inputs, or made before
+    runs fitted it, has none)."""
     from kkl_casadi.kkl import load_observer
     from kkl_casadi.kkl.checkpoint import observer_path
-    from kkl_casadi.options import VARIANTS, canonical_variant
+    from kkl_casadi.options import canonical_variant
     out = {}
     for name in names:
-        if name == "kkl_regress" and name not in VARIANTS:
-            continue          # not a stage-2 checkpoint of a run: fitted by bench_regress.py
-        p = observer_path(Path(run_dir) / "stage2", canonical_variant(name))
-        if missing_ok and not p.is_file():
+        p = observer_path(Path(run_dir) / "stage2", canonical_variant(name, learned=True))
+        if (missing_ok or name == "kkl_regress") and not p.is_file():
             continue
         out[name] = load_observer(p, system)
     return out

@@ -173,6 +173,16 @@ def output_dir(path: str | os.PathLike, flag: str = "--out",
         yield path
 
 
+def checkpoint_kind(path: str | os.PathLike) -> str | None:
+    """The ``kind`` a checkpoint written by :func:`save_checkpoint` records (None for a file
+    that is not one; :func:`load_checkpoint` then says why)."""
+    try:
+        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except Exception:   # unreadable: the loader that follows gives the message
+        return None
+    return payload.get("kind") if isinstance(payload, dict) else None
+
+
 def checkpoint_meta(path: str | os.PathLike, kind: str) -> dict:
     """The metadata of the checkpoint ``path`` of ``kind`` (refused as by
     :func:`load_checkpoint`)."""

@@ -191,8 +191,8 @@ def test_estimate_command_on_a_simulated_qube_recording(qube_run, tmp_path, caps
     assert "RMSE over t in" in printed and "ekf" in printed
     assert sorted(p.name for p in out.iterdir()) == ["estimate.json", "estimate.png",
                                                      "estimates.csv", "report.md"]
-    names = ["kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "ekf", "ukf",
-             "pgain"]
+    names = ["kkl_opt_latent", "kkl_opt", "kkl_contract", "kkl_heuristic", "kkl_regress",
+             "ekf", "ukf", "pgain"]
     states = ["theta", "alpha", "theta_dot", "alpha_dot"]
     header = (out / "estimates.csv").read_text().splitlines()[0].split(",")
     assert header == ["time", "theta"] + [f"{o}:{s}" for o in names for s in states]

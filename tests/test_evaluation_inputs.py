@@ -237,6 +237,9 @@ def test_the_pipeline_runs_a_system_with_inputs(tmp_path, monkeypatch):
     proto = m["evaluation"]["protocol"]
     assert proto["input"]["kind"] == "multisine" and proto["input"]["freqs"] == [0.1, 0.2]
     assert {"kkl_opt_latent", "pgain", "ekf"} <= set(m["evaluation"]["M"])
+    # the regression KKL is for autonomous plants: not fitted, and said so
+    assert "kkl_regress" not in m["evaluation"]["M"]
+    assert "known inputs" in m["stage2"]["not_trained"]["kkl_regress"]
     assert len(m["stage1"]["equilibrium"]) == 3   # (x_e, u_c)
     report = (out / "report.md").read_text()
     assert "Known input" in report and "f = 0.1, 0.2 Hz" in report

@@ -12,7 +12,8 @@ from kkl_casadi import systems
 from kkl_casadi.job import cli, export_run, pipeline
 from kkl_casadi.errors import CheckpointError, ConfigError
 
-OBSERVERS = {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "pgain", "ekf",
+OBSERVERS = {"kkl_opt", "kkl_opt_latent", "kkl_contract", "kkl_heuristic", "kkl_regress",
+             "pgain", "ekf",
              "ukf", "ekf_ct", "open_loop"}
 
 
@@ -51,7 +52,11 @@ def test_metrics_json_follows_the_schema(vdp_run):
     for key in ("l_pde", "l_inv", "l_opt", "l_opt_rel", "contraction_rate", "train_seconds"):
         assert key in m["stage2"]
     assert set(m["stage2"]["variants"]) == {"kkl_opt", "kkl_opt_latent", "kkl_contract",
-                                            "kkl_heuristic"}
+                                            "kkl_heuristic", "kkl_regress"}
+    reg = m["stage2"]["variants"]["kkl_regress"]
+    assert reg["chosen"] in range(len(reg["candidates"])) and reg["omega"] > 0
+    assert "not_trained" not in m["stage2"]
+    assert set(m["evaluation"]["selection"]["rmse"]) == set(m["stage2"]["variants"])
     ev = m["evaluation"]
     assert "protocol" in ev
     for test in ("M", "W", "N"):
@@ -143,13 +148,19 @@ def test_a_run_directory_of_version_0_1_still_evaluates_and_exports(vdp_run, tmp
             ckpt.unlink()
             (stage2 / f"stage2_{variant}.json").rename(stage2 / f"stage2_{legacy}.json")
             renamed += 1
+    # ... and no kkl_regress (fitted by runs since): evaluated without it, with a warning
+    for f in ("observer_kkl_regress.pt", "stage2_kkl_regress.json"):
+        (old / "stage2" / f).unlink()
     assert renamed == 5 and not list(old.glob("**/observer_kkl_*.pt"))
     before = json.loads((old / "metrics.json").read_text())
     assert cli.main(["evaluate", str(old), "--quiet"]) == 0
     after = json.loads((old / "metrics.json").read_text())
-    assert _numbers(after["evaluation"]) == _numbers(before["evaluation"])
-    new, legacy = export_run(vdp_run, out=tmp_path / "new_export"), export_run(
-        old, out=tmp_path / "old_export")
+    drop = {"kkl_regress"}
+    assert _numbers(after["evaluation"]) == {
+        t: {n: r for n, r in b.items() if n not in drop}
+        for t, b in _numbers(before["evaluation"]).items()}
+    new, legacy = (export_run(vdp_run, variant="kkl_opt_latent", out=tmp_path / "new_export"),
+                   export_run(old, variant="kkl_opt_latent", out=tmp_path / "old_export"))
     for f in ("tau.casadi", "step.casadi", "info_inv.casadi"):
         assert (tmp_path / "new_export" / f).read_bytes() == (tmp_path / "old_export" / f
                                                               ).read_bytes()
@@ -183,6 +194,8 @@ def test_run_resumes_from_checkpoints(vdp_run, tmp_path, monkeypatch):
     for name in pipeline.VARIANTS:
         ref = load_observer(vdp_run / "stage2" / f"observer_{name}.pt", vdp)
         pairs.append((seen["kkl"][name].model, ref.model))
+    ref = load_observer(vdp_run / "stage2" / "observer_kkl_regress.pt", vdp)
+    pairs += [(seen["kkl"]["kkl_regress"].T, ref.T), (seen["kkl"]["kkl_regress"].tau, ref.tau)]
     ref = load_observer(vdp_run / "compare_R" / "stage2" / "observer_kkl_opt_latent.pt", vdp)
     pairs.append((seen["extra"]["observers"]["kkl_opt_latent"].model, ref.model))
     for mine, ref in pairs:
@@ -211,6 +224,16 @@ def test_parallel_trainings_give_the_serial_numbers(vdp_run, tmp_path):
         assert all(torch.equal(a[k], b[k]) for k in a)
     # the comparison-weight branch was trained by the workers too
     assert (vdp_run / "compare_R" / "stage2" / "observer_kkl_opt_latent.pt").is_file()
+    # kkl_regress (a task without stage 1) too, as this process fits it
+    from kkl_casadi.kkl import train_regression_kkl
+    with torch_threads(pipeline.TRAIN_THREADS):
+        reg, _ = train_regression_kkl(vdp, preset="smoke", seed=3, progress=False,
+                                      evaluation=pipeline.regress_evaluation("smoke"))
+    ref_reg = load_observer(vdp_run / "stage2" / "observer_kkl_regress.pt", vdp)
+    np.testing.assert_array_equal(reg.eigenvalues, ref_reg.eigenvalues)
+    for mine, ref in ((reg.T, ref_reg.T), (reg.tau, ref_reg.tau)):
+        a, b = mine.state_dict(), ref.state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_a_failing_worker_is_one_line_and_stops_the_run(tmp_path, monkeypatch, capfd, caplog):
@@ -536,3 +559,65 @@ def test_export_subcommand_writes_loadable_functions(vdp_run, tmp_path, capsys):
     got = np.asarray(step(z0[0].numpy(), y[0, 0].numpy(), y[0, 1].numpy(), 0.01)).ravel()
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
     assert cli.main(["export", str(tmp_path / "nothing"), "--quiet"]) == 2
+
+
+def test_export_defaults_to_the_variant_the_run_chose(vdp_run, tmp_path):
+    """`kkl-casadi export RUN_DIR` without --variant exports the observer the run chose on its
+    validation trajectories (metrics.json); kkl_regress exports as the others do."""
+    import casadi as ca
+
+    from kkl_casadi.kkl import load_observer
+    chosen = json.loads((vdp_run / "metrics.json").read_text())["evaluation"]["selection"][
+        "chosen"]
+    res = export_run(vdp_run, out=tmp_path / "default")
+    assert res["variant"] == chosen
+    res = export_run(vdp_run, variant="kkl_regress", out=tmp_path / "reg")
+    obs = load_observer(vdp_run / "stage2" / "observer_kkl_regress.pt")
+    assert res["nz"] == obs.nz and res["variant"] == "kkl_regress"
+    T, step, tau = (ca.Function.load(str(tmp_path / "reg" / f"{k}.casadi"))
+                    for k in ("T", "step", "tau"))
+    y = torch.tensor([[[0.7], [-0.4], [0.1]]], dtype=torch.float64)
+    xh0 = torch.tensor([[0.2, -0.1]], dtype=torch.float64)
+    ref = obs.simulate(y, xh0, 0.01)[0, -1].numpy()
+    z = T(xh0[0].numpy())
+    for k in (1, 2):
+        z = step(z, y[0, k - 1].numpy(), y[0, k].numpy(), 0.01)
+    np.testing.assert_allclose(np.asarray(tau(z)).ravel(), ref, rtol=0, atol=1e-12)
+
+
+def test_train_observer_fits_kkl_regress_without_a_stage_1(tmp_path, capsys):
+    out = tmp_path / "reg"
+    assert cli.main(["train-observer", "vdp", "--variant", "kkl_regress", "--preset", "smoke",
+                     "--out", str(out), "--quiet"]) == 0
+    assert "observer_kkl_regress.pt" in capsys.readouterr().out
+    assert (out / "observer_kkl_regress.pt").is_file()
+    assert cli.main(["train-observer", "vdp", "--variant", "kkl_regress", "--info",
+                     str(tmp_path), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "needs no stage-1 result; drop --info" in capsys.readouterr().err
+    assert cli.main(["train-observer", "vdp", "--variant", "kkl_opt", "--out",
+                     str(tmp_path / "x"), "--quiet"]) == 2
+    assert "give --info" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    assert cli.main(["train-observer", "forced_vdp", "--variant", "kkl_regress", "--out",
+                     str(tmp_path / "x"), "--quiet"]) == 2
+    assert "known inputs" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_a_plant_that_gives_kkl_regress_nothing_to_fit_runs_without_it(tmp_path, monkeypatch):
+    """A DataError of kkl_regress (an output that does not move, trajectories that leave the
+    domain) leaves the run going: metrics.json and `evaluate` say why it has none."""
+    import kkl_casadi.kkl as kkl_mod
+    from kkl_casadi.errors import DataError
+
+    def nothing(system, **kw):
+        raise DataError("output 1 does not move along any of the trajectories")
+    monkeypatch.setattr(kkl_mod, "train_regression_kkl", nothing)
+    monkeypatch.setattr(pipeline, "TESTS", ("M",))
+    out = tmp_path / "run"
+    m = pipeline.run("vdp", preset="smoke", out=out, progress=False, compare_R=False, jobs=1)
+    why = m["stage2"]["not_trained"]["kkl_regress"]
+    assert "does not move" in why and "kkl_regress" not in m["evaluation"]["M"]
+    assert "kkl_regress" not in m["stage2"]["variants"]
+    assert "does not move" in (out / "report.md").read_text()
+    m2 = pipeline.evaluate(out, progress=False)
+    assert m2["stage2"]["not_trained"]["kkl_regress"] == why

@@ -5,6 +5,8 @@ exact step, y linear between samples), the closed form of a ramp's response, the
 continuous Sylvester equations (the linear immersion), the closed form of the latent error.
 """
 
+import json
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -280,3 +282,169 @@ def test_trajectories_leaving_the_domain_are_refused():
                                   init_box=([1.0], [1.5]))   # ẋ = x leaves at once
     with pytest.raises(DataError, match="stay in the domain"):
         fit_regression_kkl(sysm, horizon=5.0, burn=1.0, iters=1, progress=False)
+
+
+# --------------------------------------------------------------------------------------------
+# kkl_regress in a run: the rates chosen by the run (train_regression_kkl)
+
+def test_output_rate_of_sines_is_their_angular_frequency():
+    """ω of y_j = a sin(w_j t + φ) is w_j (RMS of the derivative over RMS of the signal) for
+    every amplitude and phase; two outputs give the geometric mean of their rates."""
+    from kkl_casadi.kkl.regress import output_rate
+    dt = 1e-3
+    t = torch.arange(0, 200.0, dt, dtype=torch.float64)
+    rng = np.random.default_rng(0)
+    amp, ph = rng.uniform(0.5, 3.0, (5, 1)), rng.uniform(0, 6.3, (5, 1))
+    w1, w2 = np.pi, 0.2 * np.pi                # whole periods in the 200 s
+    y1 = torch.from_numpy(amp) * torch.sin(w1 * t + torch.from_numpy(ph)) + 7.0
+    y2 = torch.from_numpy(amp[::-1].copy()) * torch.cos(w2 * t + torch.from_numpy(ph))
+    # the difference quotient of a sine: 2 sin(w dt/2)/dt = w (1 − (w dt)²/24 + …)
+    assert output_rate(y1.unsqueeze(-1), dt) == pytest.approx(w1, rel=1e-5)
+    y = torch.stack([y1, y2], -1)
+    assert output_rate(y, dt) == pytest.approx(np.sqrt(w1 * w2), rel=1e-5)
+    with pytest.raises(DataError, match="constant"):
+        output_rate(torch.ones(3, 100, 1, dtype=torch.float64), dt)
+
+
+def test_candidate_banks_span_the_ratio_from_each_scale():
+    from kkl_casadi.kkl.regress import candidate_banks
+    banks = candidate_banks(3, 2.0, [0.2, 0.5], 10.0)
+    assert [b.size for b in banks] == [7, 7]
+    for s, b in zip((0.2, 0.5), banks):
+        assert b[0] == pytest.approx(0.4 * s / 0.2) and b[-1] == pytest.approx(10 * b[0])
+        np.testing.assert_allclose(b[1:] / b[:-1], (10.0) ** (1 / 6), rtol=1e-12)
+
+
+def test_regression_observer_in_casadi_steps_as_the_torch_filters(fitted):
+    """to_casadi(kkl_regress): T, tau and the step of the filters (y linear between the
+    samples, steps from 1e-5 s, in the series branch of b₁, to 0.7 s) against the torch
+    observer's own rollout."""
+    from kkl_casadi.torch_to_casadi import to_casadi
+    f = to_casadi(fitted)
+    assert set(f) == {"phi", "tau", "T", "step"}
+    rng = np.random.default_rng(2)
+    steps = np.concatenate([[1e-5, 0.7, 0.05], rng.uniform(0.005, 0.02, 36)])
+    y = torch.from_numpy(rng.standard_normal((1, steps.size + 1, 1)))
+    xh0 = torch.tensor([[0.3, -0.5]], dtype=torch.float64)
+    ref = fitted.simulate(y, xh0, steps)[0].numpy()
+    z = f["T"](xh0[0].numpy())
+    got = [np.asarray(f["tau"](z)).ravel()]
+    for k, h in enumerate(steps):
+        z = f["step"](z, y[0, k].numpy(), y[0, k + 1].numpy(), h)
+        got.append(np.asarray(f["tau"](z)).ravel())
+    np.testing.assert_allclose(np.array(got), ref, rtol=0, atol=1e-12)
+    zz, yy = rng.standard_normal(3), rng.standard_normal(1)
+    lam = np.asarray(fitted.eigenvalues)
+    np.testing.assert_allclose(np.asarray(f["phi"](zz, yy)).ravel(), -lam * zz + lam * yy,
+                               rtol=1e-14)
+    # the loader's contract: model.T, model.tau, model.phi and simulate_latent
+    mphi = fitted.model.phi(torch.from_numpy(zz[None]), torch.from_numpy(yy[None]))
+    np.testing.assert_allclose(mphi[0].numpy(), -lam * zz + lam * yy, rtol=1e-14)
+    assert fitted.model.T is fitted.T and fitted.model.tau is fitted.tau
+    z0 = fitted.T(xh0)
+    np.testing.assert_array_equal(fitted.simulate_latent(y, z0, steps).numpy(),
+                                  fitted.latent(y, z0, steps).numpy())
+
+
+_SMOKE = {"iters": 30, "screen_iters": 30, "rate_scales": [0.5, 1.5], "n_traj": 10,
+          "span": 8.0, "val_traj": 6}
+_EVAL = {"horizon": 12.0, "t_window": (6.0, 12.0)}
+
+
+def test_the_run_keeps_the_bank_of_lowest_validation_rmse_and_resumes(tmp_path, monkeypatch):
+    """With screen_iters = iters the kept observer is the screened one: its Test-M RMSE on
+    the validation trajectories of the choice (their own seed), computed here, is the one
+    recorded for its bank and the lowest; the files are written, the screening's removed;
+    the same call again loads the observer (nothing fitted); other options are refused."""
+    from kkl_casadi.evaluation.plant import validation_seed
+    from kkl_casadi.kkl import regress
+    osc = _oscillator()
+    obs, m = regress.train_regression_kkl(osc, preset="smoke", seed=4, out=tmp_path,
+                                          options=_SMOKE, evaluation=_EVAL, progress=False)
+    cands = m["candidates"]
+    assert len(cands) == 2 and m["omega"] == pytest.approx(1.0, rel=0.02)   # ẋ₁ = x₂, ẋ₂ = −x₁
+    assert [c["lam_min"] for c in cands] == pytest.approx([0.5 * m["omega"], 1.5 * m["omega"]])
+    np.testing.assert_array_equal(obs.eigenvalues, cands[m["chosen"]]["eigenvalues"])
+    ev = evaluate_observers(osc, {"k": obs}, test="M", seed=validation_seed(4, "kkl_regress rates"),
+                            n_traj=6, n_boot=1, progress=False, **_EVAL).block["M"]["k"]
+    assert ev["rmse"] == pytest.approx(cands[m["chosen"]]["val_rmse"], rel=1e-12)
+    assert ev["rmse"] == min(c["val_rmse"] for c in cands)
+    assert (tmp_path / "observer_kkl_regress.pt").is_file()
+    assert (tmp_path / "stage2_kkl_regress.json").is_file()
+    assert not (tmp_path / regress.SCREEN_DIR).exists()
+
+    def no_fit(*a, **k):
+        raise AssertionError("fitted again")
+    monkeypatch.setattr(regress._Fit, "run", no_fit)
+    again, m2 = regress.train_regression_kkl(osc, preset="smoke", seed=4, out=tmp_path,
+                                             options=_SMOKE, evaluation=_EVAL, progress=False)
+    assert m2["candidates"] == json.loads(json.dumps(cands))
+    for a, b in ((again.T, obs.T), (again.tau, obs.tau)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(ConfigError, match="another config"):
+        regress.train_regression_kkl(osc, preset="smoke", seed=4, out=tmp_path,
+                                     options=dict(_SMOKE, iters=31, screen_iters=31),
+                                     evaluation=_EVAL, progress=False)
+
+
+def test_an_interrupted_choice_resumes_after_the_screening(tmp_path, monkeypatch):
+    """Stopped at the choice (after every bank's screening), the call resumes from the
+    screened banks (no bank screened again) and gives the observer of an uninterrupted call
+    bit for bit."""
+    from kkl_casadi.kkl import regress
+    opts = dict(_SMOKE, screen_iters=10)
+    osc = _oscillator()
+    ref, _ = regress.train_regression_kkl(osc, preset="smoke", seed=1, out=tmp_path / "a",
+                                          options=opts, evaluation=_EVAL, progress=False)
+    import kkl_casadi.evaluation.metrics as metrics_mod
+    real = metrics_mod.evaluate_observers
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(metrics_mod, "evaluate_observers", stop)
+    with pytest.raises(KeyboardInterrupt):
+        regress.train_regression_kkl(osc, preset="smoke", seed=1, out=tmp_path / "b",
+                                     options=opts, evaluation=_EVAL, progress=False)
+    assert sorted(p.name for p in (tmp_path / "b" / regress.SCREEN_DIR).iterdir()) == \
+        ["bank0.pt", "bank1.pt"]
+    monkeypatch.setattr(metrics_mod, "evaluate_observers", real)
+    calls = []
+    run = regress._Fit.run
+    monkeypatch.setattr(regress._Fit, "run", lambda self, n, **k: (calls.append(n),
+                                                                    run(self, n, **k)))
+    obs, _ = regress.train_regression_kkl(osc, preset="smoke", seed=1, out=tmp_path / "b",
+                                          options=opts, evaluation=_EVAL, progress=False)
+    assert calls == [opts["iters"] - opts["screen_iters"]]     # only the chosen bank, on
+    for a, b in ((obs.T, ref.T), (obs.tau, ref.tau)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_regress_options_and_systems_with_inputs_are_refused():
+    from kkl_casadi.kkl.regress import train_regression_kkl
+    from kkl_casadi.options import resolve_regress_options
+    for bad, match in (({"rate_scales": []}, "rate_scales"), ({"rate_ratio": 1.0}, "rate_ratio"),
+                       ({"screen_iters": 99, "iters": 10}, "screen_iters"),
+                       ({"dtype": "float16"}, "dtype"), ({"nope": 1}, "unknown")):
+        with pytest.raises(ConfigError, match=match):
+            resolve_regress_options("quick", bad)
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    sysm = systems.SymbolicSystem(x, -x + u, x, u=u, domain=([-2.0], [2.0]),
+                                  input_domain=([-1.0], [1.0]))
+    with pytest.raises(ConfigError, match="known inputs"):
+        train_regression_kkl(sysm, preset="smoke", progress=False)
+
+
+def test_a_plant_at_rest_within_the_horizon_takes_its_rate_from_the_whole_probe(tmp_path):
+    """ẋ₁ = x₂, ẋ₂ = −9x₁ − 6x₂ (critically damped, rate 3 /s): over the second half of the
+    protocol's 30 s its output is below 1e-17, so ω comes from the whole of the probe
+    trajectories (the decay of t·e^{−3t} and e^{−3t}: between 1 and 6 /s)."""
+    from kkl_casadi.kkl.regress import train_regression_kkl
+    x = ca.SX.sym("x", 2)
+    sysm = systems.SymbolicSystem(x, ca.vertcat(x[1], -9 * x[0] - 6 * x[1]), x[0],
+                                  domain=([-3.0, -9.0], [3.0, 9.0]), name="damped",
+                                  init_box=([-1.0, -1.0], [1.0, 1.0]))
+    _, m = train_regression_kkl(sysm, preset="smoke", seed=0, options=_SMOKE,
+                                evaluation=_EVAL, progress=False)
+    assert 1.0 < m["omega"] < 6.0

@@ -185,10 +185,16 @@ def initial_state_seed(seed: int) -> int:
     return _derived_seed(seed, b"initial states")
 
 
-def validation_seed(seed: int) -> int:
+def validation_seed(seed: int, purpose: str | None = None) -> int:
     """Seed of the validation trajectories of a run (initial states and noise), derived from
-    the run seed with its own label: the choices made on them never see the test's."""
-    return _derived_seed(seed, b"validation trajectories")
+    the run seed with its own label: the choices made on them never see the test's.  With a
+    ``purpose`` (e.g. ``"kkl_regress rates"``), the seed of validation trajectories of their
+    own for a choice made inside one training, apart from those the run chooses its variant
+    on."""
+    label = b"validation trajectories"
+    if purpose is not None:
+        label += b": " + str(purpose).encode()
+    return _derived_seed(seed, label)
 
 
 def noise_seed(seed: int, test: NoiseSpec | str) -> int:

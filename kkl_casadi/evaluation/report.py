@@ -292,7 +292,8 @@ def _yardstick(ev: Mapping) -> list[str]:
              "The yardstick of a test is the lowest RMSE among the filters given the same Q, R "
              "and S₀ (`ekf`, `ukf`, `ekf_ct`). The learned observer to deploy was chosen "
              f"before the test by the rule \"{sel.get('rule', 'lowest Test-M RMSE')}\", on "
-             f"{sel.get('n_traj', '?')} validation trajectories: **{chosen or 'none'}**. "
+             f"{sel.get('n_traj', '?')} validation trajectories: **{chosen or 'none'}** "
+             "(what `kkl-casadi export RUN_DIR` exports without --variant). "
              "Test N has no noise, so its yardstick is the integrators' error alone: read "
              "its ratio against the observers' own RMSE.", "",
              "| test | yardstick | its RMSE | chosen / yardstick | same, where both converge "
@@ -347,10 +348,18 @@ def _stages(m: Mapping) -> list[str]:
               "",
               "| variant | ℓ_pde | ℓ_inv | ℓ_opt | ℓ_opt rel. | rate | train s |",
               "|---|---|---|---|---|---|---|"]
+    regress = None
     for name, b in s2.get("variants", {}).items():
+        if name == "kkl_regress":
+            regress = b
+            continue
         lines.append(f"| {name} | {_opt(b, 'l_pde')} | {_opt(b, 'l_inv')} | {_opt(b, 'l_opt')} "
                      f"| {_opt(b, 'l_opt_rel')} | {_opt(b, 'contraction_rate')} | "
                      f"{_opt(b, 'train_seconds', 3)} |")
+    if regress is not None:
+        lines += ["", *_regress_lines(regress)]
+    for name, why in (s2.get("not_trained") or {}).items():
+        lines += ["", f"{name}: {why}."]
     c = m["evaluation"].get("contraction") or {}
     if c:
         lines += ["", "Contraction of kkl_opt observed along the Test M trajectories (two latent "
@@ -360,6 +369,27 @@ def _stages(m: Mapping) -> list[str]:
                       f"{_opt(c, 'certified_rate')} 1/s; bound holds at every sample: "
                       f"{c.get('bound_holds')}."]
     return lines + [""]
+
+
+def _regress_lines(b: Mapping) -> list[str]:
+    """kkl_regress: its filter banks, which one the run kept and why."""
+    cands = b.get("candidates") or []
+    chosen = b.get("chosen")
+    lines = ["kkl_regress: fixed filters ż = Fz + Gy, F = −diag(λ), no stage 1; T̂ and τ̂ "
+             "regressed on noise-free simulated trajectories. The filter rates, chosen by the "
+             f"run: output rate ω = {_opt(b, 'omega')} /s, one bank of rates per candidate, "
+             f"each fitted and scored on {b.get('val_traj', '—')} validation trajectories of "
+             "their own seed (Test M); the lowest RMSE is kept.", "",
+             "| bank | λ from | λ to | validation RMSE, Test M | held-out τ̂ RMS | kept |",
+             "|---|---|---|---|---|---|"]
+    for i, c in enumerate(cands):
+        lines.append(f"| {i + 1} | {_opt(c, 'lam_min')} | {_opt(c, 'lam_max')} | "
+                     f"{_opt(c, 'val_rmse')} | {_opt(c, 'tau_rms_screen')} | "
+                     f"{'yes' if i == chosen else ''} |")
+    fit = b.get("fit") or {}
+    lines += ["", f"Kept bank fitted in {_opt(b, 'train_seconds', 3)} s (every bank included); "
+              f"held-out RMS error of τ̂ {_opt(fit, 'tau_rms')}."]
+    return lines
 
 
 def _files(m: Mapping, names: list[str]) -> list[str]:

@@ -19,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from ..options.variants import LEARNED  # the learned observers, in the order that breaks a tie
+
 __all__ = ["FILTERS", "LEARNED", "compare_with_yardstick", "ratio_over", "yardstick_name"]
 
 #: The filters that compete for the yardstick, in the order that breaks a tie.
 FILTERS = ("ekf", "ukf", "ekf_ct")
-#: The learned observers (the KKL variants and ``kkl_regress``), in the order that breaks a tie.
-LEARNED = ("kkl_opt_latent", "kkl_opt", "kkl_contract", "kkl_heuristic", "kkl_regress")
+
 
 
 def _rmse(m: Mapping | None) -> float:

@@ -10,7 +10,7 @@
                           [--u COL,...] [--reference COL,...] [--window T0:T1] [--x0 X,...]
                           [--out DIR] [--json]
     kkl-casadi train-info SYSTEM [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR] [--json]
-    kkl-casadi train-observer SYSTEM --info DIR [--variant kkl_opt|kkl_opt_latent|...]
+    kkl-casadi train-observer SYSTEM [--info DIR] [--variant kkl_opt|kkl_opt_latent|...]
                           [--R R] [--Q Q] [--preset ...] [--seed S] [--out DIR] [--json]
     kkl-casadi --version
 
@@ -44,7 +44,7 @@ import sys
 from pathlib import Path
 
 from ..errors import USER_ERRORS, ConfigError
-from ..options.variants import LEGACY_VARIANTS, VARIANTS
+from ..options.variants import LEARNED, LEGACY_VARIANTS, REGRESS
 from .console import (MILESTONE_LOGGERS, ConsoleFormatter, VersionAction, console,  # noqa: F401
                       estimate_summary, is_terminal, run_summary, stage_summary,
                       standalone_training, sweep_summary)
@@ -54,16 +54,16 @@ PRESETS = ("smoke", "quick", "paper")
 
 
 def _variant_arg(name: str) -> str:
-    """``--variant``: a name of :data:`kkl_casadi.options.VARIANTS`; a 0.1 spelling is taken
+    """``--variant``: a name of :data:`kkl_casadi.options.LEARNED`; a 0.1 spelling is taken
     with a one-line warning."""
     if name in LEGACY_VARIANTS:
         new = LEGACY_VARIANTS[name]
         print(f"kkl-casadi: warning: --variant {name} is spelled {new} since kkl-casadi 0.2.0 "
               "(the old spelling stops working in 0.3.0)", file=sys.stderr)
         return new
-    if name not in VARIANTS:
+    if name not in LEARNED:
         raise argparse.ArgumentTypeError(f"unknown variant {name!r}; choose one of "
-                                         f"{', '.join(VARIANTS)}")
+                                         f"{', '.join(LEARNED)}")
     return name
 #: exit status for errors the user can fix, on Ctrl-C (128 + SIGINT) and SIGTERM (128 + 15)
 EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 2, 130, 143
@@ -236,8 +236,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("export", "deploy a trained observer: CasADi functions, and C sources with --c",
             _EPILOG_EXPORT)
     p.add_argument("run_dir", metavar="RUN_DIR", help="directory written by `kkl-casadi run`")
-    p.add_argument("--variant", default="kkl_opt_latent", type=_variant_arg,
-                   metavar="{" + ",".join(VARIANTS) + "}", help="which observer to export")
+    p.add_argument("--variant", default=None, type=_variant_arg,
+                   metavar="{" + ",".join(LEARNED) + "}",
+                   help="which observer to export (default: the one the run chose on its "
+                        "validation trajectories, metrics.json; kkl_opt_latent before the "
+                        "run's evaluation)")
     p.add_argument("--out", default=None,
                    help="output directory (default: RUN_DIR/export/VARIANT)")
     p.add_argument("--c", action="store_true",
@@ -250,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, metavar="FILE.csv",
                    help="the recording: comma separated, one header line naming the columns")
     p.add_argument("--variant", default="all", type=_variant_or_all,
-                   metavar="{all," + ",".join(VARIANTS) + "}",
+                   metavar="{all," + ",".join(LEARNED) + "}",
                    help="the learned observer(s) to run beside ekf, ukf and pgain")
     p.add_argument("--time", default=None, metavar="COL",
                    help="the column of sample times in seconds, increasing; the steps may "
@@ -281,10 +284,11 @@ def build_parser() -> argparse.ArgumentParser:
     _json_flag(p, "stage 1's metrics (stage1.json)")
     p = add("train-observer", "stage 2 alone: learn one KKL observer on a stage-1 result")
     _common(p)
-    p.add_argument("--info", required=True,
-                   help="stage-1 directory (written by train-info) or its checkpoint file")
+    p.add_argument("--info", default=None,
+                   help="stage-1 directory (written by train-info) or its checkpoint file "
+                        "(default: none, which only kkl_regress takes: it needs no stage 1)")
     p.add_argument("--variant", default="kkl_opt", type=_variant_arg,
-                   metavar="{" + ",".join(VARIANTS) + "}", help="which observer to train")
+                   metavar="{" + ",".join(LEARNED) + "}", help="which observer to train")
     p.add_argument("--out", default=None, help="output directory (default: runs/SYSTEM_obs)")
     _json_flag(p, "the observer's stage-2 metrics (stage2_VARIANT.json)")
     return ap
@@ -436,8 +440,25 @@ def _dispatch(args, progress: bool) -> int:
         stage_summary(args, out, m)
         return 0
     from ..riccati import load_info_inv
-    from ..kkl import train_observer
+    from ..kkl import train_observer, train_regression_kkl
     from ..kkl.run import check_provenance
+    if args.variant == REGRESS:   # no stage 1: fitted on simulated trajectories
+        if args.info is not None:
+            raise ConfigError(f"{REGRESS} needs no stage-1 result; drop --info")
+        if pipeline.regress_skipped(system):
+            raise ConfigError(pipeline.regress_skipped(system))
+        out = Path(args.out or f"runs/{system.name}_obs")
+        pipeline.check_stage_folder(out, "stage2", system, Q, R, args.preset, args.seed,
+                                    typed=typed)
+        with output_dir(out), standalone_training():
+            _, m = train_regression_kkl(system, preset=args.preset, seed=args.seed, out=out,
+                                        progress=progress,
+                                        evaluation=pipeline.regress_evaluation(args.preset))
+        stage_summary(args, out, m)
+        return 0
+    if args.info is None:
+        raise ConfigError(f"--variant {args.variant} trains on a stage-1 result: give --info "
+                          f"DIR (written by `kkl-casadi train-info {args.system}`)")
     info = load_info_inv(args.info)
     check_provenance(info, system, Q, R)  # --info made for this system, Q and R
     out = Path(args.out or f"runs/{system.name}_obs")

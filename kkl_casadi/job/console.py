@@ -260,6 +260,21 @@ def stage_summary(args, out: Path, m: dict) -> None:
         return
     from ..kkl.checkpoint import observer_path, stage2_json_path
     variant = m.get("variant", args.variant)
+    if variant == "kkl_regress":
+        lam = m.get("eigenvalues") or [float("nan")]
+        fit = m.get("fit") or {}
+        print(f"{args.system} kkl_regress, preset {m.get('preset')}, seed {args.seed}: fitted "
+              f"in {num('train_seconds', '.1f')} s; filter rates {min(lam):.3g} to "
+              f"{max(lam):.3g} /s (bank {int(m.get('chosen', 0)) + 1} of "
+              f"{len(m.get('candidates') or [])}, lowest Test-M RMSE on validation "
+              f"trajectories; output rate ω = {num('omega')} /s)" + smoke)
+        tau = fit.get("tau_rms")
+        print("  held-out RMS error of τ̂: "
+              + ("—" if not isinstance(tau, (int, float)) else format(tau, ".3g")))
+        print(f"wrote {out}{os.sep}: {observer_path(out, variant).name}, "
+              f"{stage2_json_path(out, variant).name} (every metric; --json prints it)")
+        print(f"load:  kkl_casadi.load_observer('{observer_path(out, variant)}', system)")
+        return
     lm = (f", {m.get('lm_accepted')} of {m.get('lm_steps')} LM steps accepted"
           if m.get("lm_steps") else "")
     print(f"{args.system} stage 2 {variant}, preset {m.get('preset')}, seed {args.seed}: "

@@ -24,7 +24,7 @@ from ..errors import CheckpointError, ConfigError, DataError
 from ..evaluation.recorded import (Estimates, check_recording, check_window, run_recording,
                                    score)
 from ..observer import Observer
-from ..options import VARIANTS, canonical_variant
+from ..options import LEARNED, canonical_variant
 from ..storage import (atomic_write_bytes, atomic_write_json, atomic_write_text,
                        check_output_dir, make_output_dir)
 from .folders import read_run_json
@@ -67,12 +67,12 @@ def observers_of_run(run_dir, *, variant: str = "all", system: Any = None,
     if system.fingerprint != cfg.get("fingerprint"):
         raise CheckpointError(_another_model(run_dir, cfg, system, cfg.get("system")))
     if variant == "all":
-        names = [n for n in VARIANTS if observer_path(run_dir / "stage2", n).is_file()]
+        names = [n for n in LEARNED if observer_path(run_dir / "stage2", n).is_file()]
         if not names:
             raise CheckpointError(f"{run_dir}/stage2 holds no trained observer: let the "
                                   "`kkl-casadi run` of this folder finish")
     else:
-        names = [canonical_variant(variant)]
+        names = [canonical_variant(variant, learned=True)]
         if not observer_path(run_dir / "stage2", names[0]).is_file():
             raise CheckpointError(f"{run_dir}/stage2 holds no {names[0]} observer: choose "
                                   "--variant all or one the run trained")

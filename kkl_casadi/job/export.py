@@ -27,7 +27,7 @@ from ..torch_to_casadi.files import (BUILD_CMD, C_BASENAME, FORMAT, FUNCTION_PRE
 
 log = logging.getLogger(__name__)
 
-__all__ = ["export_run"]
+__all__ = ["DEFAULT_VARIANT", "chosen_variant", "export_run"]
 
 #: observer.json["usage"]: the causal scheme of the evaluation (docs/design.md, "Sample
 #: alignment"), one estimate per sample: the step to t_k is taken once y_k has arrived.
@@ -61,7 +61,28 @@ def _protocol_dt(run_dir: Path) -> float:
         return float(DEFAULT_PROTOCOL["dt"])
 
 
-def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = False,
+#: what :func:`export_run` exports without ``variant`` where the run has not chosen yet
+DEFAULT_VARIANT = "kkl_opt_latent"
+
+
+def chosen_variant(run_dir) -> str:
+    """The observer a run chose to deploy: ``metrics.json["evaluation"]["selection"]
+    ["chosen"]`` (the lowest Test-M RMSE on its validation trajectories), or
+    :data:`DEFAULT_VARIANT` where the run has no evaluation yet."""
+    try:
+        metrics = json.loads((Path(run_dir) / "metrics.json").read_text())
+        chosen = metrics["evaluation"]["selection"]["chosen"]
+    except (OSError, ValueError, KeyError, TypeError):
+        chosen = None
+    if not isinstance(chosen, str):
+        log.warning("%s records no observer chosen on validation trajectories (no evaluation "
+                    "yet, or one before 0.2): exporting %s; give --variant to choose",
+                    run_dir, DEFAULT_VARIANT)
+        return DEFAULT_VARIANT
+    return chosen
+
+
+def export_run(run_dir, *, variant: str | None = None, out=None, c: bool = False,
                system=None) -> dict:
     """Export the observer of a ``kkl-casadi run`` folder for use without torch.
 
@@ -69,9 +90,10 @@ def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = 
     ----------
     run_dir : path-like
         The output folder of :func:`kkl_casadi.run` (``run.json``, ``stage1/``, ``stage2/``).
-    variant : str
-        ``kkl_opt``, ``kkl_opt_latent``, ``kkl_contract`` or ``kkl_heuristic`` (the 0.1
-        spellings ``opt``, … warn and work).
+    variant : str, optional
+        ``kkl_opt``, ``kkl_opt_latent``, ``kkl_contract``, ``kkl_heuristic`` or
+        ``kkl_regress`` (the 0.1 spellings ``opt``, … warn and work); default the one the run
+        chose on its validation trajectories (:func:`chosen_variant`).
     out : path-like, optional
         Output folder, default ``RUN_DIR/export/<variant>``.
     c : bool
@@ -97,11 +119,14 @@ def export_run(run_dir, *, variant: str = "kkl_opt_latent", out=None, c: bool = 
     CompilerNotFoundError
         With ``c``: no C compiler; the CasADi files and C sources are written nevertheless.
     """
+    run_dir = Path(run_dir)
+    if variant is None:
+        variant = chosen_variant(run_dir)
+        log.info("exporting %s (the run's choice on its validation trajectories)", variant)
     try:
-        full = canonical_variant(variant)
+        full = canonical_variant(variant, learned=True)
     except ConfigError as exc:
         raise DeployError(str(exc)) from None
-    run_dir = Path(run_dir)
     cfg = _run_config(run_dir)
     if system is None:
         if cfg.get("system") is None:

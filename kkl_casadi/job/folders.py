@@ -143,14 +143,14 @@ def read_run_json(out: Path) -> dict | None:
 def checkpoint_files(out: Path) -> list[tuple[Path, str, str]]:
     """The checkpoints of a run folder: ``(path, kind, branch)``, branch ``"R"`` for the run's
     own weight and ``"compare_R"`` for the comparison weight; restarts last."""
-    from ..kkl.checkpoint import CKPT_KIND
+    from ..kkl.checkpoint import CKPT_KIND, checkpoint_kind
     from ..riccati.checkpoint import CHECKPOINT_NAME, KIND
     found = []
     for branch, base in (("R", out), ("compare_R", out / "compare_R")):
         if (base / "stage1" / CHECKPOINT_NAME).is_file():
             found.append((base / "stage1" / CHECKPOINT_NAME, KIND, branch))
-        found += [(p, CKPT_KIND, branch) for p in sorted((base / "stage2").glob("observer_*.pt"))
-                  if p.is_file()]
+        found += [(p, checkpoint_kind(p), branch)
+                  for p in sorted((base / "stage2").glob("observer_*.pt")) if p.is_file()]
     for branch, base in (("R", out), ("compare_R", out / "compare_R")):
         found += [(p, CKPT_KIND, branch + "/restart")
                   for p in sorted((base / "stage2").glob("restarts_*/r*/observer_*.pt"))
@@ -321,7 +321,7 @@ def check_stage_folder(out, stage: str, system, Q: np.ndarray, R: np.ndarray, pr
     checkpoint made for another system, preset, seed, Q or R — for ``variant``'s own file
     also on another stage-1 result than ``info`` (``--info info_arg``).  ``Q``, ``R`` are the
     resolved weights; ``typed`` the ones given on the command line."""
-    from ..kkl.checkpoint import CKPT_KIND, observer_path
+    from ..kkl.checkpoint import CKPT_KIND, checkpoint_kind, observer_path
     from ..kkl.run import state_hash
     from ..riccati.checkpoint import CHECKPOINT_NAME, KIND
     out = Path(out)
@@ -335,7 +335,8 @@ def check_stage_folder(out, stage: str, system, Q: np.ndarray, R: np.ndarray, pr
             else []
         label = "a stage-1 result"
     else:
-        files = [(p, CKPT_KIND, "R") for p in sorted(out.glob("observer_*.pt")) if p.is_file()]
+        files = [(p, checkpoint_kind(p), "R") for p in sorted(out.glob("observer_*.pt"))
+                 if p.is_file()]
         files += [(p, CKPT_KIND, "R/restart")
                   for p in sorted(out.glob("restarts_*/r*/observer_*.pt")) if p.is_file()]
         label = "an observer"

@@ -1,8 +1,9 @@
 """The trainings of one run in parallel worker processes (``kkl-casadi run --jobs N``).
 
 A run trains two stage-1 networks (the main R and, for §6.3, the comparison R) and, on each,
-its stage-2 variants.  They form a small task graph: every stage-2 variant waits only for the
-stage-1 network of its R.  :func:`train_parallel` executes that graph on ``jobs`` worker
+its stage-2 variants, and fits ``kkl_regress`` (no stage 1).  They form a small task graph:
+every stage-2 variant waits only for the stage-1 network of its R; ``kkl_regress`` is ready
+from the start.  :func:`train_parallel` executes that graph on ``jobs`` worker
 processes of this machine, longest tasks first, each with the run's fixed torch thread count
 (:data:`~.pipeline.TRAIN_THREADS`, so that the numbers equal those of a serial run).
 Every task writes its checkpoint into the run directory exactly as the serial run does; the
@@ -27,8 +28,10 @@ from ..errors import ConfigError
 log = logging.getLogger(__name__)
 
 #: stage-2 variants in the order they are handed to free workers (longest first, measured on
-#: the quick preset: docs/results.md, wall time); both stage-1 trainings come before them
-_ORDER = ("kkl_opt_latent", "kkl_opt", "kkl_contract", "kkl_heuristic")
+#: the quick preset: docs/results.md, wall time); both stage-1 trainings come before them.
+#: ``kkl_regress`` needs no stage 1: it is ready from the start
+_ORDER = ("kkl_opt_latent", "kkl_opt", "kkl_regress", "kkl_contract", "kkl_heuristic")
+_REGRESS = "kkl_regress"
 
 
 def default_jobs(device: str = "cpu") -> int:
@@ -151,13 +154,23 @@ def _stage1_task(spec: str, Q, R, preset: str, seed: int, out: str, device: str,
 
 
 def _stage2_task(spec: str, Q, R, preset: str, seed: int, stage1: str, out: str,
-                 variant: str, device: str, label: str) -> float:
+                 variant: str, device: str, label: str, evaluation: dict | None = None
+                 ) -> float:
     from ..kkl import train_observer
     from ..riccati import load_info_inv
     from ..systems import get_system
 
     _set_task(label)
     t0 = time.perf_counter()
+    if variant == _REGRESS:   # no stage 1 (the pipeline's own call, for the same files)
+        from ..errors import DataError
+        from ..kkl import train_regression_kkl
+        try:
+            train_regression_kkl(get_system(spec), preset=preset, seed=seed, out=Path(out),
+                                 progress=False, evaluation=evaluation)
+        except DataError:     # the run records it (pipeline.fit_regress) and goes on
+            pass
+        return time.perf_counter() - t0
     info = load_info_inv(stage1, map_location=device)
     train_observer(get_system(spec), info, Q, R, variant=variant, preset=preset, seed=seed,
                    out=Path(out), device=device, progress=False)
@@ -174,7 +187,9 @@ def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: st
     spec : str
         The system as a catalogue name or ``package.module:function`` (each worker builds it).
     branches : {key: {"Q": ..., "R": ..., "out": Path, "variants": [variant, ...]}}
-        One entry per weight R; ``out`` is the directory holding ``stage1/`` and ``stage2/``.
+        One entry per weight R; ``out`` is the directory holding ``stage1/`` and ``stage2/``;
+        a branch with ``kkl_regress`` among its variants gives its validation's protocol
+        fields as ``"regress_evaluation"``.
     preset, seed, device : as :func:`~.pipeline.run`
     jobs : int
         Worker processes (≥ 2).
@@ -204,6 +219,7 @@ def train_parallel(spec: str, branches: dict[str, dict[str, Any]], *, preset: st
     # ready tasks, handed to a worker only when one is free, the longest first: queued in
     # the executor they would run first come, first served
     ready = [(key, "stage1") for key in branches]
+    ready += [(key, _REGRESS) for key, b in branches.items() if _REGRESS in b["variants"]]
     n_tasks = len(branches) + sum(len(b["variants"]) for b in branches.values())
     bar = tqdm(total=n_tasks, desc=f"trainings ({jobs} workers)", disable=not progress,
                leave=False, dynamic_ncols=True)
@@ -245,7 +261,7 @@ def _run_graph(ex, jobs: int, branches: dict, ready: list, seconds: dict, bar, a
             else:
                 fut = ex.submit(_stage2_task, spec, b["Q"], b["R"], preset, seed,
                                 str(b["out"] / "stage1"), str(b["out"] / "stage2"), task,
-                                device, f"{key} {task}")
+                                device, f"{key} {task}", b.get("regress_evaluation"))
             running[fut] = (key, task)
         done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
         for fut in done:
@@ -263,7 +279,7 @@ def _run_graph(ex, jobs: int, branches: dict, ready: list, seconds: dict, bar, a
             bar.update(1)
             bar.set_postfix_str(f"{key} {task} done")
             if task == "stage1":
-                ready += [(key, v) for v in branches[key]["variants"]]
+                ready += [(key, v) for v in branches[key]["variants"] if v != _REGRESS]
 
 
 def stop_workers(ex) -> None:

@@ -8,7 +8,8 @@ Layout of ``out``::
 
     run.json                    what was asked (system spec, preset, Q, R, seed): used by evaluate
     stage1/                     info_inv.pt, stage1.json            (main R)
-    stage2/                     observer_<variant>.pt, stage2_<variant>.json
+    stage2/                     observer_<variant>.pt, stage2_<variant>.json (kkl_regress too,
+                                for a system without known inputs: no stage 1)
     compare_R/stage1, stage2    the COMPARE observers trained with the other R (Figs 3–4, §6.3)
     metrics.json                every metric (schema in docs/design.md)
     report.md                   the metrics with what they mean (evaluation/report.py)
@@ -33,10 +34,10 @@ from ..storage import (atomic_write_json, atomic_write_text, check_output_dir, o
                        remove_empty_dirs)
 from ..device import resolve_device, torch_threads
 from ..errors import CheckpointError, ConfigError
-from ..kkl.checkpoint import stage2_json_path
+from ..kkl.checkpoint import observer_path, stage2_json_path
 from .folders import (check_run_dir, check_run_folder, check_stage_folder,  # noqa: F401
                       checkpoint_files, comparison_weight, read_run_json)
-from ..options import VARIANTS
+from ..options import REGRESS, VARIANTS
 from ..evaluation.inputs import check_input, default_signal, parse_input, signal_from_dict
 from ..evaluation.protocol import PROTOCOL_VERSION
 from ..seeding import check_seed
@@ -92,6 +93,48 @@ def _r_label(R: np.ndarray) -> str:
     return "R = " + np.array2string(R, precision=3)
 
 
+def regress_skipped(system) -> str | None:
+    """Why a run of ``system`` fits no ``kkl_regress`` (None where it does): the regression
+    KKL filters the outputs of an autonomous plant, so a system with known inputs skips it."""
+    if getattr(system, "nu", 0):
+        return (f"{REGRESS} not fitted: {system.name} has known inputs (nu = {system.nu}), "
+                "and the regression KKL is for autonomous systems; choose another variant "
+                "(the stage-2 variants take known inputs)")
+    return None
+
+
+def fit_regress(system, preset: str, seed: int, out: Path, progress: bool):
+    """``kkl_regress`` of a run into ``out`` (its stage2/ folder): ``(observer, metrics)``,
+    or ``(None, {"variant", "not_trained"})`` where the plant gives it nothing to fit (a
+    :class:`~kkl_casadi.errors.DataError`: an output that does not move, trajectories that
+    leave the domain), written to ``stage2_kkl_regress.json`` so that the run goes on without
+    it and ``evaluate`` says why."""
+    from ..errors import DataError
+    from ..kkl import train_regression_kkl
+    from ..kkl.checkpoint import stage2_json_path
+    try:
+        return train_regression_kkl(system, preset=preset, seed=seed, out=out,
+                                    progress=progress, evaluation=regress_evaluation(preset))
+    except DataError as exc:
+        why = f"{REGRESS} not fitted: {exc}"
+        log.warning("%s; the run goes on without it", why)
+        block = {"variant": REGRESS, "not_trained": why}
+        atomic_write_json(stage2_json_path(out, REGRESS), block)
+        return None, block
+
+
+def regress_evaluation(preset: str) -> dict:
+    """The protocol fields of ``kkl_regress``'s choice of rates: the run's own evaluation
+    budget (:data:`EVAL`) without its number of trajectories."""
+    return {k: v for k, v in EVAL[preset].items() if k != "n_traj"}
+
+
+def run_variants(system) -> list[str]:
+    """The learned observers a run of ``system`` trains: every stage-2 variant, and
+    ``kkl_regress`` unless :func:`regress_skipped`."""
+    return list(VARIANTS) + ([] if regress_skipped(system) else [REGRESS])
+
+
 def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants):
     from ..kkl import train_observer
     from ..riccati import train_info_inv
@@ -100,9 +143,15 @@ def _train_all(system, Q, R, preset, seed, out: Path, device, progress, variants
                               device=device, progress=progress)
         observers, s2 = {}, {}
         for name in variants:
-            obs, m = train_observer(system, info, Q, R, variant=name,
-                                    preset=preset, seed=seed, out=out / "stage2",
-                                    device=device, progress=progress)
+            if name == REGRESS:   # no stage 1: the maps regressed on simulated trajectories
+                obs, m = fit_regress(system, preset, seed, out / "stage2", progress)
+                if obs is None:   # {"variant", "not_trained"}: the run goes on without it
+                    s2[name] = m
+                    continue
+            else:
+                obs, m = train_observer(system, info, Q, R, variant=name,
+                                        preset=preset, seed=seed, out=out / "stage2",
+                                        device=device, progress=progress)
             observers[name], s2[name] = obs, m
     return info, s1, observers, s2
 
@@ -218,16 +267,20 @@ def _run(plan: RunPlan, out: Path, preset, device, progress, compare_R, jobs) ->
     t0 = time.perf_counter()
     log.info("run %s preset=%s seed=%d -> %s", system.name, preset, seed, out)
     R2 = comparison_weight(Rm) if compare_R else None
+    variants = run_variants(system)
+    if regress_skipped(system):
+        log.info("%s", regress_skipped(system))
     if jobs > 1:  # the trainings in worker processes; the calls below then resume from them
         from .parallel import train_parallel
-        branches = {"R": {"Q": Qm, "R": Rm, "out": out, "variants": list(VARIANTS)}}
+        branches = {"R": {"Q": Qm, "R": Rm, "out": out, "variants": variants,
+                          "regress_evaluation": regress_evaluation(preset)}}
         if compare_R:
             branches["compare_R"] = {"Q": Qm, "R": R2, "out": out / "compare_R",
                                      "variants": list(COMPARE[preset])}
         train_parallel(spec, branches, preset=preset, seed=seed, device=device, jobs=jobs,
                        threads=TRAIN_THREADS, progress=progress)
     info, s1, kkl, s2 = _train_all(system, Qm, Rm, preset, seed, out, device, progress,
-                                   list(VARIANTS))
+                                   variants)
     extra = {}
     if compare_R:
         info2, _, kkl2, _ = _train_all(system, Qm, R2, preset, seed, out / "compare_R",
@@ -341,9 +394,23 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None,
         raise CheckpointError(f"{out}/run.json records no {', '.join(missing)}: it was not "
                               "written by `kkl-casadi run`; rerun that into the folder")
     Qm, Rm = np.asarray(cfg["Q"]), np.asarray(cfg["R"])
-    info, kkl = _load_all(system, out, list(VARIANTS), device)
+    variants = run_variants(system)
+    not_trained = {}
+    if REGRESS in variants and not observer_path(out / "stage2", REGRESS).is_file():
+        variants.remove(REGRESS)
+        rec = stage2_json_path(out / "stage2", REGRESS)
+        why = None
+        if rec.is_file():       # the run found nothing to fit
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                why = json.loads(rec.read_text()).get("not_trained")
+        if why is None:         # a run made before kkl_regress was part of runs
+            why = (f"{REGRESS} not fitted: the run was made before runs fitted it; rerun its "
+                   "`kkl-casadi run` command into the folder to fit it")
+            log.warning("%s: %s (evaluated without it)", out, why)
+        not_trained[REGRESS] = why
+    info, kkl = _load_all(system, out, variants, device)
     s1 = _metrics_file(out / "stage1" / "stage1.json")
-    s2 = {n: _metrics_file(stage2_json_path(out / "stage2", n)) for n in VARIANTS}
+    s2 = {n: _metrics_file(stage2_json_path(out / "stage2", n)) for n in variants}
     extra = {}
     if cfg.get("compare_R") and (out / "compare_R").is_dir():
         R2 = comparison_weight(Rm)
@@ -353,7 +420,8 @@ def evaluate(out, *, device: str = "cpu", progress: bool = True, system=None,
     signal = (signal_from_dict(cfg["input"]) if cfg.get("input")
               else _test_input(system, None))
     metrics = _evaluate(system, spec, cfg["preset"], cfg["seed"], Qm, Rm, info, kkl, s1, s2,
-                        extra, out, device, progress, None, signal, engine)
+                        extra, out, device, progress, None, signal, engine,
+                        not_trained=not_trained)
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
 
@@ -413,7 +481,7 @@ def _evaluate(*args, **kwargs) -> dict:
 
 def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, out: Path,
                   device, progress, observability=None, signal=None,
-                  engine: str = "auto") -> dict:
+                  engine: str = "auto", not_trained: dict | None = None) -> dict:
     from ..evaluation.figures import SMOKE_NOTE, figures_from_evaluation
     from ..evaluation.metrics import evaluate_observers, observed_contraction
     from ..evaluation.report import write_report
@@ -456,7 +524,13 @@ def _evaluate_run(system, spec, preset, seed, Qm, Rm, info, kkl, s1, s2, extra, 
     block["contraction"] = _contraction(kkl["kkl_opt"], runM.plant.y, runM,
                                         observed_contraction, observers["kkl_opt"])
     stage2 = dict(s2["kkl_opt"])
-    stage2["variants"] = s2
+    stage2["variants"] = {n: b for n, b in s2.items() if "not_trained" not in b}
+    why = dict(not_trained or {})
+    why.update({n: b["not_trained"] for n, b in s2.items() if "not_trained" in b})
+    if regress_skipped(system):
+        why[REGRESS] = regress_skipped(system)
+    if why:
+        stage2["not_trained"] = why
     metrics = {"system": system.name, "system_spec": spec, "preset": preset, "seed": seed,
                "protocol_version": PROTOCOL_VERSION,
                "Q": Qm, "R": Rm, "versions": _versions(), "stage1": s1, "stage2": stage2,

@@ -27,7 +27,8 @@ from .model import KKLModel, KKLObserver, build_model
 from .noderen import LinearLatent, NodeREN, contraction_margin, ren_apply, ren_matrices
 from ..options import VARIANTS
 from ..options.stage2 import PRESETS
-from .regress import RegressionKKL, fit_regression_kkl, load_regression_kkl
+from .regress import (RegressionKKL, fit_regression_kkl, load_regression_kkl,
+                      train_regression_kkl)
 from .objective import LossContext, evaluate_losses
 from .restarts import restart_seed, trajectory_score, validation_seed
 from .train import train_observer
@@ -36,5 +37,6 @@ __all__ = ["KKLModel", "KKLObserver", "LinearLatent", "LossContext", "NodeREN", 
            "RegressionKKL",
            "ScaledMLP", "VARIANTS", "build_model", "contraction_margin", "evaluate_losses",
            "fit_regression_kkl", "kkl_losses", "load_observer", "load_regression_kkl",
+           "train_regression_kkl",
            "psi_kkl", "psi_latent", "psi_opt", "ren_apply", "ren_matrices", "restart_seed",
            "sample_ball", "train_observer", "trajectory_score", "validation_seed"]

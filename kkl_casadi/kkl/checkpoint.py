@@ -10,7 +10,8 @@ import torch
 
 from .. import storage as _io
 from ..errors import CheckpointError
-from ..options import LEGACY_VARIANTS, VARIANTS, canonical_variant, default_nz, legacy_name
+from ..options import (LEGACY_VARIANTS, REGRESS, VARIANTS, canonical_variant, default_nz,
+                       legacy_name)
 from ..options.stage2 import ARCH_KEYS, poles_arg
 from ..riccati.checkpoint import wrong_system_message
 from ..seeding import generator as seeded
@@ -20,12 +21,23 @@ log = logging.getLogger(__name__)
 
 
 CKPT_KIND = "kkl_observer"
+#: the checkpoint of ``kkl_regress`` in a stage-2 folder (kind ``"kkl_regress"``)
+REGRESS_FILE = f"observer_{REGRESS}.pt"
+REGRESS_KIND = "kkl_regress"
+
+
+def checkpoint_kind(path) -> str:
+    """The kind of the stage-2 checkpoint at ``path``, from its name: ``kkl_regress``'s or a
+    stage-2 training's (:data:`CKPT_KIND`)."""
+    return REGRESS_KIND if Path(path).name == REGRESS_FILE else CKPT_KIND
 
 
 def _variant_file(out, variant: str, pattern: str) -> Path:
     """``out/<pattern % variant>``; a run directory written before 0.2.0 holds the file under
     the variant's old spelling, which is then used (so that it resumes, evaluates, exports)."""
     new = Path(out) / (pattern % variant)
+    if variant not in LEGACY_VARIANTS.values():    # kkl_regress: no 0.1 spelling
+        return new
     old = Path(out) / (pattern % legacy_name(variant))
     return old if not new.exists() and old.exists() else new
 
@@ -110,6 +122,10 @@ def _missing_observer(p: Path, variant: str | None) -> str:
     if variant is None and p.stem.startswith("observer_"):
         variant = p.stem[len("observer_"):]
     found = _variants_in(folder) if folder.is_dir() else []
+    if variant == REGRESS:
+        return (f"no checkpoint file at {p}; fit it there with kkl-casadi train-observer "
+                f"SYSTEM --variant {REGRESS} --out {folder} (no stage 1), or rerun the "
+                "`kkl-casadi run` of its run folder")
     if found:
         return (f"no checkpoint file at {p}; {folder} holds the variant(s) "
                 f"{', '.join(found)}: pass one of them, or train {variant or 'this one'} "
@@ -128,8 +144,10 @@ def _missing_observer(p: Path, variant: str | None) -> str:
 
 
 def load_observer(path, system=None, *, variant: str | None = None,
-                  map_location: str | torch.device | None = None) -> KKLObserver:
-    """Reload an observer saved by :func:`train_observer`.
+                  map_location: str | torch.device | None = None):
+    """Reload an observer saved by :func:`train_observer` (or, for ``kkl_regress``'s file
+    or ``variant="kkl_regress"``, the :class:`~kkl_casadi.kkl.regress.RegressionKKL` of a run,
+    on the CPU).
 
     Parameters
     ----------
@@ -146,13 +164,16 @@ def load_observer(path, system=None, *, variant: str | None = None,
     """
     p = Path(path)
     if variant is not None:
-        variant = canonical_variant(variant)
+        variant = canonical_variant(variant, learned=True)
     if p.is_dir() and variant is None:
         raise CheckpointError(_folder_without_variant(p))
     if variant is not None and (p.is_dir() or p.suffix != ".pt"):
         p = observer_path(p, variant)
     if not p.is_file():
         raise CheckpointError(_missing_observer(p, variant))
+    if variant == REGRESS or _io.checkpoint_kind(p) == REGRESS_KIND:
+        from .regress import load_regression_kkl
+        return load_regression_kkl(p, system)
     meta, st = _io.load_checkpoint(p, CKPT_KIND, map_location=map_location or "cpu")
     if system is not None and meta.get("fingerprint") != system.fingerprint:
         raise CheckpointError(wrong_system_message(p, meta, system,

@@ -59,7 +59,6 @@ and docs/notes/2026-12-16-stage2-gain-term-and-iterations.md.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -67,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ._checks import check_integers, preset_with
 
 __all__ = ["ADDED_OPTIONS", "ARCH_KEYS", "PRESETS", "RESTART_KEYS", "RESTART_SELECT", "SHOOT_KEYS",
            "default_nz",
@@ -152,19 +152,11 @@ def resolve_stage2_options(preset: str = "quick", options: Mapping[str, Any] | N
     ConfigError
         An unknown preset or option, or a value out of its range.
     """
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-    cfg = copy.deepcopy(PRESETS[preset])
-    for k, v in (options or {}).items():
-        if k not in cfg:
-            raise ConfigError(f"unknown stage-2 option {k!r}; known: {sorted(cfg)}")
-        cfg[k] = v
-    for k in ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq", "lm_points",
-              "lm_chunk", "lm_steps", "restarts", "restart_traj", "shoot_iters", "shoot_batch",
-              "shoot_traj"):
-        low = 0 if k in ("lm_steps", "shoot_iters") else 1
-        if isinstance(cfg[k], bool) or not isinstance(cfg[k], (int, np.integer)) or cfg[k] < low:
-            raise ConfigError(f"{k} must be an integer >= {low}, got {cfg[k]!r}")
+    cfg = preset_with(PRESETS, preset, options, "stage-2 option")
+    check_integers(cfg, ("n_train", "n_val", "iters", "batch", "hidden", "layers", "nq",
+                         "lm_points", "lm_chunk", "lm_steps", "restarts", "restart_traj",
+                         "shoot_iters", "shoot_batch", "shoot_traj"),
+                   {"lm_steps": 0, "shoot_iters": 0})
     for k in ("lr", "radius", "rate", "eps", "lm_mu", "shoot_window", "shoot_lr"):
         if not (isinstance(cfg[k], (int, float)) and math.isfinite(cfg[k]) and cfg[k] > 0):
             raise ConfigError(f"{k} must be a positive number, got {cfg[k]!r}")

@@ -58,7 +58,7 @@ _MAIN_C = string.Template(r"""/* Run the exported KKL observer ($variant, system
  * observer steps by t_k - t_{k-1}, no sample period is compiled in).  It prints one line per
  * sample, the estimate at t_k from y_0 ... y_k ($nx numbers, %.17g): for the first sample
  * xhat_0 = tau(z_0), z_0 = T(xhat0) (default xhat0: the centre of the training domain); for
- * each later one the RK4 step z_k = $step_doc over [t_{k-1}, t_k], y linear between the two
+ * each later one the observer step z_k = $step_doc over [t_{k-1}, t_k], y linear between the two
  * samples, then xhat_k = tau(z_k).$input_check_doc
  *
  * Exit status: 0 at the end of stdin; 1 for a line it refuses (wrong count of numbers, a

@@ -25,12 +25,16 @@ The translation follows the torch code operation by operation:
 * ``InfoInvNet``: scaling, MLP, anchor shift, ``softplus(· + log(e − 1))`` on the diagonal
   (torch's threshold 20 included), the scatter into ``L``, ``M L (M L)ᵀ + εI``;
 * the observer step: the RK4 step of :func:`kkl_casadi.integrate.rk4_step` over [t_k, t_{k+1}]
-  with y linear from y_k to y_{k+1} (the causal scheme of the evaluation, docs/design.md).
+  with y linear from y_k to y_{k+1} (the causal scheme of the evaluation, docs/design.md);
+* ``kkl_regress`` (:class:`~kkl_casadi.kkl.regress.RegressionKKL`): its maps as above, and the
+  exact step of its filters for a y linear between the samples
+  (:func:`~kkl_casadi.kkl.regress.filter_outputs`), the step length a symbolic input.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import re
 from collections.abc import Callable
 
@@ -42,10 +46,11 @@ from torch import nn
 from ..kkl.maps import ScaledMLP
 from ..kkl.model import KKLModel, KKLObserver
 from ..kkl.noderen import LinearLatent, NodeREN
+from ..kkl.regress import RegressionKKL
 from ..riccati.network import ConstantInfoInv, InfoInvNet
 from .errors import DeployError
 
-__all__ = ["to_casadi", "observer_functions", "info_inv_function"]
+__all__ = ["to_casadi", "observer_functions", "info_inv_function", "regression_functions"]
 
 _C_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 #: torch.nn.functional.softplus: ``x`` above the threshold, ``log1p(exp(x))`` below.
@@ -305,6 +310,59 @@ def observer_functions(observer: KKLObserver, *, name: str = "kkl") -> dict[str,
     }
 
 
+def regression_functions(observer: RegressionKKL, *, name: str = "kkl"
+                         ) -> dict[str, ca.Function]:
+    """``kkl_regress`` as the CasADi functions ``phi``, ``tau``, ``T``, ``step`` of
+    :func:`observer_functions` (the same signatures, so it exports and deploys alike).
+
+    ``phi(z, y) = F z + G y``; ``step(z, y_prev, y, dt)`` is the exact step of the filters
+    for y linear from ``y_prev`` to ``y`` over ``dt`` (eq. of
+    :func:`~kkl_casadi.kkl.regress.filter_outputs`): with ``x = λ dt``, ``a = e^{−x}``,
+
+    .. math::
+
+        z^+ = a z + b_0 (G y_{prev}) + b_1 (G (y - y_{prev})), \\qquad
+        b_0 = \\frac{1 - a}{λ}, \\quad
+        b_1 = dt \\sum_{m=0}^{9} \\frac{(-x)^m}{(m+2)!} \\ (x < 0.1), \\
+        \\frac{x - (1 - a)}{λ x} \\ \\text{otherwise},
+
+    ``1 − a`` as ``−expm1(−x)`` where ``x`` is small (:func:`casadi.expm1`).
+    """
+    if not isinstance(observer, RegressionKKL):
+        raise DeployError(f"expected a RegressionKKL, got {_type_name(observer)}")
+    name = _check_name(name)
+    nx, ny, nz = observer.nx, observer.ny, observer.nz
+    lam = np.asarray(observer.eigenvalues, float)
+    lam_z = ca.DM(np.tile(lam, ny))                    # the rate of each entry of z
+    G = ca.DM(np.asarray(observer._g, float))
+    x, z, y = ca.SX.sym("x", nx), ca.SX.sym("z", nz), ca.SX.sym("y", ny)
+    y_prev, dt = ca.SX.sym("y_prev", ny), ca.SX.sym("dt")
+    T_expr = _translate(_MAPS, _f64(observer.T), x, where="T")
+    tau_expr = _translate(_MAPS, _f64(observer.tau), z, where="tau")
+    for what, e, n in (("T", T_expr, nz), ("tau", tau_expr, nx)):
+        if e.shape != (n, 1):
+            raise DeployError(f"{what} translates to shape {e.shape}, expected ({n}, 1)")
+    xr = lam_z * dt
+    a = ca.exp(-xr)
+    om = -ca.expm1(-xr)                                 # 1 − a to full precision
+    series = ca.SX.zeros(nz, 1)
+    for m in range(9, -1, -1):                          # Σ (−x)^m / (m+2)!, Horner
+        series = 1.0 / math.factorial(m + 2) - xr * series
+    xs = ca.fmax(xr, 0.1)                               # the closed form where it is used
+    b1 = ca.if_else(xr < 0.1, dt * series, (xs + ca.expm1(-xs)) / (lam_z * xs))
+    b0 = om / lam_z
+    z_next = a * z + b0 * ca.mtimes(G, y_prev) + b1 * ca.mtimes(G, y - y_prev)
+    phi = ca.Function(f"{name}_phi", [z, y], [-lam_z * z + ca.mtimes(G, y)], ["z", "y"],
+                      ["zdot"])
+    return {
+        "phi": phi,
+        "tau": ca.Function(f"{name}_tau", [z], [tau_expr], ["z"], ["xhat"]),
+        "T": ca.Function(f"{name}_T", [x], [T_expr], ["x"], ["z"]),
+        "step": ca.Function(f"{name}_step", [z, y_prev, y, dt], [z_next],
+                            ["z", "y_prev", "y", "dt"], ["z_next"]),
+    }
+
+
 def info_inv_function(info_inv: InfoInvNet | ConstantInfoInv, *,
                       name: str = "info_inv") -> ca.Function:
     """``x (nx) -> P̂⁻¹(x) (nx × nx)`` as a CasADi function (stage-1 network or constant);
@@ -325,7 +383,8 @@ def to_casadi(obj, *, name: str | None = None):
 
     Parameters
     ----------
-    obj : KKLObserver, InfoInvNet, ConstantInfoInv, ScaledMLP, NodeREN or LinearLatent
+    obj : KKLObserver, RegressionKKL, InfoInvNet, ConstantInfoInv, ScaledMLP, NodeREN or
+        LinearLatent
     name : str, optional
         Function name (prefix for an observer); a C identifier.  Defaults: ``"kkl"`` for an
         observer, ``"info_inv"``, ``"mlp"``, ``"phi"``.
@@ -345,6 +404,8 @@ def to_casadi(obj, *, name: str | None = None):
     """
     if isinstance(obj, KKLObserver):
         return observer_functions(obj, name=name or "kkl")
+    if isinstance(obj, RegressionKKL):
+        return regression_functions(obj, name=name or "kkl")
     if type(obj) in (InfoInvNet, ConstantInfoInv):
         return info_inv_function(obj, name=name or "info_inv")
     if type(obj) is ScaledMLP:

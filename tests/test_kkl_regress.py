@@ -302,7 +302,7 @@ def test_output_rate_of_sines_is_their_angular_frequency():
     assert output_rate(y1.unsqueeze(-1), dt) == pytest.approx(w1, rel=1e-5)
     y = torch.stack([y1, y2], -1)
     assert output_rate(y, dt) == pytest.approx(np.sqrt(w1 * w2), rel=1e-5)
-    with pytest.raises(DataError, match="constant"):
+    with pytest.raises(DataError, match="does not move"):
         output_rate(torch.ones(3, 100, 1, dtype=torch.float64), dt)
 
 

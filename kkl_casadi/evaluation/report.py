@@ -195,7 +195,8 @@ def _engine_line(engine: Mapping[str, str]) -> str:
 
 def _protocol(ev: Mapping) -> list[str]:
     p = ev["protocol"]
-    n, lo_hi = p.get("n_traj"), p.get("t_window", [None, None])
+    # the trajectories scored: all those drawn, less any whose plant state became non-finite
+    n, lo_hi = p.get("n_traj_scored", p.get("n_traj")), p.get("t_window", [None, None])
     thr, bound = p.get("conv_threshold"), p.get("div_bound")
     boot = p.get("bootstrap", {})
     level = boot.get("level")
@@ -214,6 +215,12 @@ def _protocol(ev: Mapping) -> list[str]:
         lines += [_input_line(p["input"]), ""]
     for name in sorted(tests, key=lambda t: ({"M": 0, "W": 1}.get(t, 2), t)):
         lines.append(f"- **Test {name}**: {_noise(tests[name])}.")
+    if p.get("plant_nonfinite"):
+        lines.append(f"- Of the {p.get('n_traj')} plant trajectories drawn, those whose state "
+                     "became non-finite give no truth to score against and are left out of "
+                     "every test (the same initial states in each): "
+                     + ", ".join(f"Test {k}: {v}" for k, v in p["plant_nonfinite"].items())
+                     + f"; {n} scored.")
     if left:
         # the same words as the warning of evaluation.plant.simulate_plant, over the same
         # trajectories (the n of every test)

@@ -111,7 +111,6 @@ def fit_regress(system, preset: str, seed: int, out: Path, progress: bool):
     it and ``evaluate`` says why."""
     from ..errors import DataError
     from ..kkl import train_regression_kkl
-    from ..kkl.checkpoint import stage2_json_path
     try:
         return train_regression_kkl(system, preset=preset, seed=seed, out=out,
                                     progress=progress, evaluation=regress_evaluation(preset))

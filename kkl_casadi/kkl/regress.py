@@ -604,6 +604,9 @@ def train_regression_kkl(system: Any, *, preset: str = "quick", seed: int = 0, o
         try:
             metrics = json.loads((out / METRICS).read_text())
         except (OSError, ValueError):
+            metrics = None
+        if not isinstance(metrics, dict) or "candidates" not in metrics:
+            # lost, or a "not_trained" record of an earlier attempt: the checkpoint's copy
             metrics = dict(obs.meta.get("metrics", {}))
             atomic_write_json(out / METRICS, metrics)
         return obs, metrics

@@ -390,7 +390,6 @@ class _Fit:
         f_diag, g = filter_bank(lam, ny)
         self.lam, self.nx, self.ny, self.nz = np.asarray(lam, float), nx, ny, f_diag.size
         self.burn, self.seed, self.batch, self.iters = float(burn), int(seed), int(batch), 0
-        self.hidden, self.layers = int(hidden), int(layers)
         z = filter_outputs(y, torch.from_numpy(f_diag), torch.from_numpy(g), dt,
                            torch.zeros(y.shape[0], f_diag.size, dtype=y.dtype))
         kb = int(round(burn / dt))
@@ -417,8 +416,8 @@ class _Fit:
             self.tau = ScaledMLP(self.nz, nx, hidden, layers, in_center=Z.mean(0),
                                  in_scale=self.sz, out_center=X.mean(0), out_scale=self.sx,
                                  generator=self.gen, dtype=X.dtype)
-        self.params = list(self.T.parameters()) + list(self.tau.parameters())
-        self.opt = torch.optim.Adam(self.params, lr=lr)
+        self.opt = torch.optim.Adam(list(self.T.parameters()) + list(self.tau.parameters()),
+                                    lr=lr)
         self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, int(iters))
 
     def run(self, n: int, *, progress: bool = False, desc: str = "kkl_regress fit") -> None:
